@@ -1,0 +1,124 @@
+"""Timing helpers shared by every benchmark: warm-up, round-robin repeats, medians.
+
+On a shared 2-core machine single timings mean little; what holds up is a ratio of medians measured side by
+side. :func:`time_round_robin` runs every candidate once per round, in turn, so a load change hits them all
+alike, and reports medians (and quartiles) after warm-up.
+
+Example:
+    >>> import torch
+    >>> x = torch.randn(256, 256)
+    >>> stats = time_round_robin({"mm": lambda: x @ x, "add": lambda: x + x}, repeats=5, warmup=1)
+    >>> stats["mm"].median > 0
+    True
+"""
+
+from __future__ import annotations
+
+import statistics
+import time
+from dataclasses import asdict, dataclass, field
+from typing import Callable, Mapping
+
+__all__ = ["TimingStats", "time_round_robin", "time_once", "CLOCKS"]
+
+#: ``wall``: elapsed time (what a user waits); ``cpu``: CPU time of this process (all its threads), far
+#: less sensitive to other jobs on the machine but blind to work done in child processes.
+CLOCKS: dict[str, Callable[[], float]] = {"wall": time.perf_counter, "cpu": time.process_time}
+
+
+@dataclass
+class TimingStats:
+    """Seconds per call of one timed function.
+
+    Attributes:
+        median: median over the timed rounds.
+        q1, q3: lower and upper quartiles (spread, for plots and to judge noise).
+        min: fastest round.
+        repeats: number of timed rounds.
+        clock: ``wall`` or ``cpu``.
+        samples: every timed round, in order.
+    """
+
+    median: float
+    q1: float
+    q3: float
+    min: float
+    repeats: int
+    clock: str
+    samples: list[float] = field(default_factory=list, repr=False)
+
+    def to_dict(self, samples: bool = False) -> dict:
+        d = asdict(self)
+        if not samples:
+            d.pop("samples")
+        return d
+
+    @classmethod
+    def from_samples(cls, samples: list[float], clock: str = "wall") -> "TimingStats":
+        if not samples:
+            raise ValueError("samples: expected at least one timing, got none")
+        s = sorted(samples)
+        q = statistics.quantiles(s, n=4, method="inclusive") if len(s) > 1 else [s[0], s[0], s[0]]
+        return cls(median=statistics.median(s), q1=q[0], q3=q[2], min=s[0], repeats=len(s), clock=clock,
+                   samples=list(samples))
+
+
+def _clock(name: str) -> Callable[[], float]:
+    if name not in CLOCKS:
+        raise ValueError(f"clock: expected one of {sorted(CLOCKS)}, got {name!r}")
+    return CLOCKS[name]
+
+
+def time_once(fn: Callable[[], object], clock: str = "wall") -> tuple[float, object]:
+    """Time a single call (for work too slow to repeat, such as a full PRT bake); returns (seconds, result)."""
+    now = _clock(clock)
+    t = now()
+    out = fn()
+    return now() - t, out
+
+
+def time_round_robin(
+    fns: Mapping[str, Callable[[], object]],
+    repeats: int = 15,
+    warmup: int = 2,
+    min_time: float = 0.0,
+    max_repeats: int = 400,
+    clock: str = "wall",
+) -> dict[str, TimingStats]:
+    """Median time per call of several functions, run in turn each round.
+
+    Args:
+        fns: name -> zero-argument callable.
+        repeats: timed rounds (at least 1).
+        warmup: untimed rounds first (caches, allocator, lazy initialisation); at least 1.
+        min_time: run more rounds (up to ``max_repeats``) until each function has run about this many seconds
+            in total, so that fast functions get enough samples for a stable median.
+        max_repeats: cap on the rounds ``min_time`` may ask for.
+        clock: ``wall`` (elapsed) or ``cpu`` (process CPU time).
+
+    Returns:
+        name -> :class:`TimingStats` (seconds per call).
+
+    Raises:
+        ValueError: on an empty ``fns``, ``repeats < 1`` or an unknown clock.
+    """
+    if not fns:
+        raise ValueError("fns: expected at least one function to time, got none")
+    if repeats < 1:
+        raise ValueError(f"repeats: expected >= 1, got {repeats}")
+    now = _clock(clock)
+    warmup = max(int(warmup), 1)
+    t = now()
+    for _ in range(warmup):
+        for f in fns.values():
+            f()
+    per_round = (now() - t) / warmup
+    if min_time > 0 and per_round > 0:
+        repeats = int(min(max_repeats, max(repeats, min_time * len(fns) / per_round)))
+    samples: dict[str, list[float]] = {k: [] for k in fns}
+    for _ in range(repeats):
+        for k, f in fns.items():
+            t = now()
+            f()
+            samples[k].append(now() - t)
+    return {k: TimingStats.from_samples(v, clock) for k, v in samples.items()}
