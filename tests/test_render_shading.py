@@ -238,3 +238,19 @@ def test_top_level_exports_and_callable_render_package():
     # the name is both the subpackage and the function: calling either renders the same image
     assert torch.equal(top_render(*args).image, fn(*args).image)
     assert torch.equal(momoprt_torch.render(*args).image, fn(*args).image)
+
+def test_expand_transfer_fills_unshadowed_rows():
+    from momoprt_torch.render import expand_transfer, unshadowed_transfer
+
+    n = torch.nn.functional.normalize(torch.randn(2, 6, 3, dtype=torch.float64), dim=-1)
+    index = torch.tensor([1, 4])
+    for kind, t in (("vector", torch.randn(2, 2, 9, dtype=torch.float64)),
+                    ("matrix", torch.randn(2, 2, 9, 9, dtype=torch.float64))):
+        full = expand_transfer(t, index, n)
+        free = unshadowed_transfer(n, 3, kind)
+        assert full.shape == free.shape
+        torch.testing.assert_close(full[:, index], t)
+        others = torch.tensor([0, 2, 3, 5])
+        torch.testing.assert_close(full[:, others], free[:, others])
+    with pytest.raises(ShapeError, match="rows for transfer_vertices"):
+        expand_transfer(torch.zeros(3, 9), index, n)

@@ -86,7 +86,7 @@ from ..render import (
     scatter_pixels,
     shade_fragments,
 )
-from ..render.renderer import _expand_transfer
+from ..render.renderer import expand_transfer
 from ..render.shading import SHADING_MODES, transfer_kind, unshadowed_transfer
 from ..sh import num_coeffs
 from .illumination import estimate_illumination, saturation_weights
@@ -804,13 +804,13 @@ class Fitter(nn.Module):
             t = reg(theta)
             index = getattr(reg, "vertex_index", None)
             if index is not None and reg.num_vertices != self.model.num_vertices:
-                t = _expand_transfer(t.to(normals.dtype), index, normals)
+                t = expand_transfer(t.to(normals.dtype), index, normals)
             return t.to(normals.dtype)
         if self._bake_cache is None:
             self.rebake()
         t, index = self._bake_cache
         if index.numel() != self.model.num_vertices:
-            return _expand_transfer(t, index, normals)
+            return expand_transfer(t, index, normals)
         return t
 
     # ------------------------------------------------------------------ light

@@ -19,7 +19,7 @@ from .camera import Camera, apply_pose, face_camera, look_at, pose_matrix
 from .interpolation import interpolate, interpolate_pixels, scatter_pixels
 from .rasterizer import SUBPIXEL_BITS, Fragments, pixel_barycentrics, rasterize, rasterize_triangle_ids
 from .reference import rasterize_reference
-from .renderer import Renderer, RenderOutput, render, shade_fragments, to_srgb
+from .renderer import Renderer, RenderOutput, expand_transfer, render, shade_fragments, to_srgb
 from .shading import (
     SHADING_MODES,
     irradiance_from_transferred,
@@ -42,6 +42,7 @@ __all__ = [
     "antialias",
     "apply_pose",
     "edge_neighbours",
+    "expand_transfer",
     "face_camera",
     "interpolate",
     "interpolate_pixels",

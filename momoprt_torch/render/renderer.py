@@ -30,7 +30,7 @@ from .shading import (
     vertex_irradiance,
 )
 
-__all__ = ["RenderOutput", "Renderer", "render", "shade_fragments", "to_srgb"]
+__all__ = ["RenderOutput", "Renderer", "expand_transfer", "render", "shade_fragments", "to_srgb"]
 
 
 @dataclass
@@ -202,7 +202,7 @@ def render(
         normals = normals.unsqueeze(0)
     normals = normals.expand(bsz, -1, -1)
     if t is not None and transfer_vertices is not None:
-        t = _expand_transfer(t, transfer_vertices.to(device=t.device, dtype=torch.int64), normals)
+        t = expand_transfer(t, transfer_vertices.to(device=t.device, dtype=torch.int64), normals)
     frags = rasterize(vertices, faces, camera, cull_backfaces=cull_backfaces, chunk_size=chunk_size)
     radiance, e = shade_fragments(frags, normals, albedo.expand(bsz, -1, -1), light, t, per_pixel)
     image = scatter_pixels(radiance, frags, background)
@@ -213,8 +213,24 @@ def render(
     return RenderOutput(image=image, mask=frags.mask, fragments=frags, pixel_irradiance=e)
 
 
-def _expand_transfer(t: torch.Tensor, index: torch.Tensor, normals: torch.Tensor) -> torch.Tensor:
-    """Transfer for a vertex subset -> all vertices, the others unshadowed (differentiable in ``t``)."""
+def expand_transfer(t: torch.Tensor, index: torch.Tensor, normals: torch.Tensor) -> torch.Tensor:
+    """Transfer of a vertex subset (a baked or regressed region) -> transfer of every vertex, the others
+    unshadowed (``A_l Y(n)`` / identity), so that a scene pays for shadows only where it needs them.
+
+    Args:
+        t: vector ``(S, K)`` / ``(B, S, K)`` or matrix ``(S, K, K)`` / ``(B, S, K, K)`` transfer of the
+            ``S`` vertices in ``index``.
+        index: ``(S,)`` int64 vertex indices of the rows of ``t``.
+        normals: ``(B, V, 3)`` unit normals of the current shape (for the unshadowed rows).
+
+    Returns:
+        ``(B, V, K)`` or ``(B, V, K, K)``; differentiable in ``t`` and ``normals``.
+
+    Example:
+        >>> n = torch.nn.functional.normalize(torch.randn(1, 5, 3), dim=-1)
+        >>> expand_transfer(torch.zeros(2, 9), torch.tensor([0, 3]), n).shape
+        torch.Size([1, 5, 9])
+    """
     bsz = normals.shape[0]
     matrix = t.dim() == 4 or (t.dim() == 3 and t.shape[-1] == t.shape[-2] and t.shape[0] == index.numel())
     if t.dim() == (3 if matrix else 2):
