@@ -3,7 +3,9 @@
     python scripts/knobs.py [model=ict] [knobs.ray_counts=[64,256]] ...
 """
 
+import json
 import logging
+from pathlib import Path
 
 import hydra
 from omegaconf import DictConfig, OmegaConf
@@ -28,6 +30,10 @@ def main(cfg: DictConfig) -> None:
         progress=cfg.progress,
         **OmegaConf.to_container(cfg.knobs, resolve=True),
     )
+    # metrics.json like every script (scripts/collect.py reads it): one entry per knob setting
+    metrics = {"knobs": {f"{r['knob']}={r['value']}": {k: v for k, v in r.items() if k not in ("knob", "value")}
+                         for r in rows}}
+    (Path(cfg.paths.output_dir) / "metrics.json").write_text(json.dumps(metrics, indent=1, default=str) + "\n")
     for r in rows:
         log.info("%s = %s: %.4g s (%s), error side %.3f %%, ambient %.3f %%", r["knob"], r["value"], r["time_s"],
                  r["time_of"], r.get("error_side", float("nan")), r.get("error_ambient", float("nan")))

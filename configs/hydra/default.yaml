@@ -6,3 +6,7 @@ sweep:
   subdir: ${hydra.job.num}
 job:
   chdir: false
+callbacks:
+  # job_status.json in every run dir (running / completed / failed + traceback), read by scripts/collect.py
+  job_status:
+    _target_: momoprt_torch.experiments.collect.JobStatusCallback
