@@ -1,0 +1,59 @@
+# The paper's Table 1 (Sec. 3.2): time to draw a model sample and render it with the local model,
+# MoMo-PRT (vector and 9x9 matrix transfer) and full PRT (an embree bake of every new shape), with the
+# speed-ups relative to full PRT, a per-stage breakdown and the full-PRT ray count measured in the run.
+# Writes table1.json, table1.md, table1.png, renders/ and metrics.json to the Hydra run dir.
+#
+#   python scripts/table1.py experiment=table1_ict          # ICT-FaceKit (face region shadowed)
+#   python scripts/table1.py experiment=table1_synthetic    # the paper's size: 50,248 vertices / 100,492 triangles
+#   python scripts/table1.py momo_prt.checkpoint=outputs/train/<date>/momoprt.safetensors
+#   python scripts/table1.py model.resolution=16 render.width=32 repeats=2 full_prt.repeats=1   # smoke test
+defaults:
+  - _self_
+  - hydra: default
+  - paths: default
+  - model: synthetic
+  - light: side
+  - render: default
+  - camera: frontal
+  - experiment: null
+
+bands: 3
+# Vertices baked by full PRT and regressed by MoMo-PRT (null = every vertex); every triangle occludes and
+# the other vertices are shaded unshadowed by all methods. A full-PRT render must bake every vertex it
+# shows shadowed, so this is the same set for both PRT methods.
+regions: null
+sigma: 1.0          # the drawn coefficients' standard deviation
+seed: 0             # sample i of the sequence is the same face for every method
+# Local and MoMo-PRT: round robin (same faces, in turn), medians of `repeats` after `warmup` rounds.
+repeats: 15
+warmup: 2
+min_time: 0.0       # > 0: more rounds until each method ran this many seconds
+cpu_clock: true     # a second round robin on the process CPU clock (load-robust MoMo/local ratio)
+threads: 1          # torch intra-op threads for local and MoMo-PRT (the paper: 1); null = torch default
+full_prt:
+  kind: matrix      # the paper's 9x9 transfer matrices (vector bakes trace the same rays)
+  workers: 2        # bake processes (the paper: 6 threads); 1 = in the main process
+  repeats: 3
+  warmup: 1
+  seed: 0
+  default_rays: 1024   # the library default, timed beside the selected count
+  num_rays: null       # null = the smallest count of ray_selection within its tolerance
+ray_selection:      # measured on the first sample
+  ray_counts: [64, 128, 256, 512, 1024]
+  reference_rays: 8192
+  reference_seed: 1000003
+  tolerance: 0.01   # relative RMS shadowed irradiance over the baked vertices
+  light: side
+momo_prt:
+  kinds: [vector, matrix]
+  checkpoint: null  # a TransferRegression (.safetensors) for its kind; kinds without one are trained here
+  train:            # a small real regression (its weights do not change the timing; its images are real)
+    num_rays: 64
+    n: 32
+    k: 2
+    seed: 0
+    shard_size: 8
+    params: null    # driving coefficients; null = the paper's first 3 shape + 3 expression
+    workers: 2
+save_images: true
+progress: true

@@ -1,0 +1,77 @@
+"""The paper's Table 1: time to draw and render a model sample with local shading, MoMo-PRT and full PRT.
+
+    python scripts/table1.py experiment=table1_ict          # ICT-FaceKit, face region shadowed
+    python scripts/table1.py experiment=table1_synthetic    # 50,248 vertices / 100,492 triangles
+    python scripts/table1.py model.resolution=16 render.width=32 repeats=2 full_prt.repeats=1   # smoke test
+
+Artefacts (``table1.json``, ``table1.md``, ``table1.png``, ``renders/``, ``metrics.json``) go to the Hydra
+run dir under ``outputs/table1/``.
+"""
+
+from __future__ import annotations
+
+import json
+import logging
+from pathlib import Path
+
+import hydra
+import torch
+from omegaconf import DictConfig, OmegaConf
+
+log = logging.getLogger("table1")
+
+
+def run(cfg: DictConfig) -> dict:
+    """The script's work on a composed config; returns the metrics dict."""
+    from momoprt_torch.experiments.speed import run_table1
+
+    model = hydra.utils.instantiate(cfg.model)
+    light = hydra.utils.instantiate(cfg.light)
+    threads = torch.get_num_threads()
+    if cfg.threads:
+        torch.set_num_threads(int(cfg.threads))
+    try:
+        r = cfg.render
+        metrics = run_table1(
+            model,
+            cfg.paths.output_dir,
+            cache_dir=cfg.paths.cache_dir,
+            regions=None if cfg.regions is None else list(cfg.regions),
+            bands=int(cfg.bands),
+            light=light,
+            width=int(r.width),
+            height=None if r.height is None else int(r.height),
+            per_pixel=bool(r.per_pixel),
+            antialias=bool(r.antialias),
+            cull_backfaces=bool(r.cull_backfaces),
+            background=list(r.background),
+            camera=OmegaConf.to_container(cfg.camera, resolve=True),
+            sigma=float(cfg.sigma),
+            seed=int(cfg.seed),
+            repeats=int(cfg.repeats),
+            warmup=int(cfg.warmup),
+            min_time=float(cfg.min_time),
+            cpu_clock=bool(cfg.cpu_clock),
+            full_prt=OmegaConf.to_container(cfg.full_prt, resolve=True),
+            ray_selection=OmegaConf.to_container(cfg.ray_selection, resolve=True),
+            momo_prt=OmegaConf.to_container(cfg.momo_prt, resolve=True),
+            save_images=bool(cfg.save_images),
+            progress=bool(cfg.progress),
+        )
+    finally:
+        torch.set_num_threads(threads)
+    path = Path(cfg.paths.output_dir) / "metrics.json"
+    path.write_text(json.dumps(metrics, indent=2, default=str))
+    log.info("\n%s", (Path(cfg.paths.output_dir) / "table1.md").read_text())
+    return metrics
+
+
+@hydra.main(config_path="../configs", config_name="table1", version_base="1.3")
+def main(cfg: DictConfig) -> float:
+    metrics = run(cfg)
+    kind = "matrix" if "speedup/momo_prt_matrix" in metrics else "vector"
+    return float(metrics[f"speedup/momo_prt_{kind}"])
+
+
+if __name__ == "__main__":
+    main()
