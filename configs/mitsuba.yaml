@@ -1,0 +1,87 @@
+# Against the path tracer a user would otherwise pick: one shadowed face rendered by Mitsuba 3 (CPU LLVM
+# variant, `direct` integrator: direct light only, emitter + BSDF sampling with MIS, env map from the SH
+# light) at several spp, by MoMo-PRT, by full PRT at several ray counts and by the local model, all with
+# the same camera and light. Time per frame against error (ground truth: Mitsuba at reference_spp).
+# Writes pathtracer.csv/.md/.json/.png, metrics.json, comparison.png, difference.png and images/ to the
+# Hydra run dir. Mitsuba is optional: pip install "momoprt-torch[mitsuba]" and apt install libllvm19
+# (DRJIT_LIBLLVM_PATH is pointed at libLLVM-19/18/17 when unset).
+#
+#   python scripts/mitsuba_compare.py                                  # synthetic head (= experiment=mitsuba_synthetic)
+#   python scripts/mitsuba_compare.py experiment=mitsuba_ict           # ICT-FaceKit
+#   python scripts/mitsuba_compare.py mitsuba.threads=2 width=128 mitsuba.reference_spp=1024
+#   python scripts/mitsuba_compare.py light.name=side negative=clamp   # the side preset, clamped at 0
+defaults:
+  - _self_
+  - hydra: default
+  - paths: default
+  - model: synthetic
+  - experiment: null
+
+threads: 1            # torch intra-op threads (1 is fastest on a busy 2-core box)
+bands: 3
+width: 256            # square images
+# The light, in model space. `lobe` (momoprt_torch.render.mitsuba.lobe_light) is non-negative and
+# exactly band-limited, so Mitsuba's env map and the SH renderers see the same light; any
+# momoprt_torch.sh.light_preset name works too (side/directional go negative: set `negative`).
+light:
+  _target_: momoprt_torch.render.mitsuba.comparison_light
+  name: lobe
+  bands: ${bands}
+negative: error       # error | clamp (SH side shaded with the projection of the clamped map) | allow
+face:                 # momoprt_torch.experiments.pathtracer.face_coefficients
+  seed: 0
+  sigma: 1.0          # 0 = the mean face
+  num_shape: null     # only the first n shape / expression components (null = all)
+  num_expression: null
+  color_sigma: null
+camera:               # momoprt_torch.render.face_camera options (target: the face's centre)
+  distance: 600.0
+  field_of_view_mm: 260.0
+regions: [face]       # baked / regressed vertices; the error is over their pixels
+momo_prt:
+  checkpoint: null    # TransferRegression .safetensors; null = train a small one in-process (cached bakes)
+  # momoprt_torch.experiments.reconstruction.ensure_transfer options: 128 training shapes varying every
+  # coefficient, 512-ray matrix bakes (cached under paths.cache_dir); all coefficients drive the regression,
+  # as the synthetic head's shadows depend on more than the paper's first 3 shape + 3 expression ones.
+  train:
+    params: all
+    regions: ${regions}
+    workers: 1
+    bake:
+      bands: ${bands}
+      kind: matrix
+      num_rays: 512
+    dataset:
+      n: 128
+      k: 3
+      seed: 0
+      shard_size: 16
+      random_shape: 100
+      random_expression: 100
+    evaluation:
+      distances: [1.0, 2.0]
+      per_distance: 2
+      num_rays: 1024
+      lights: [side]
+      other_sigma: 1.0
+full_prt:             # bake of the exact shape (momoprt_torch.prt.bake_transfer) + per-pixel shading
+  kinds: [vector, matrix]
+  ray_counts: [64, 256, 1024, 4096]
+  workers: 1
+  seed: 0
+mitsuba:
+  spp: [1, 4, 16, 64, 256, 1024]
+  reference_spp: 4096         # ground truth (rendered as two independent halves to measure its noise)
+  threads: 1                  # Dr.Jit LLVM worker threads (same CPU budget as torch by default)
+  variant: llvm_ad_rgb
+  envmap_size: [128, 256]     # lat-long texels (height, width)
+  pixel_sampling: center      # center (like our rasterizer) | box (mi.render with a box filter)
+  emitter_samples: 1
+  bsdf_samples: 1
+  max_lanes: 4194304          # samples traced at once (memory bound)
+  seed: 0
+timing:
+  repeats: 7                  # at most this many timed frames per method (median reported)
+  budget_s: 20.0              # seconds of repeated frames per method (slow ones get fewer, at least 1)
+  clock: cpu                  # cpu (process CPU time, all threads: load-independent) | wall
+progress: true
