@@ -1,0 +1,41 @@
+"""Speed against error across the pipeline: every knob timed and scored against one ground truth.
+
+    python scripts/pareto.py experiment=pareto_synthetic
+    python scripts/pareto.py experiment=pareto_ict [model.path=...]
+
+Writes pareto.csv, pareto.md, pareto.png, recommendations.md and metrics.json to the Hydra run dir.
+"""
+
+import logging
+
+import hydra
+import torch
+from omegaconf import DictConfig, OmegaConf
+
+from momoprt_torch.experiments.pareto import run_pareto
+
+log = logging.getLogger("pareto")
+
+
+@hydra.main(config_path="../configs", config_name="pareto", version_base="1.3")
+def main(cfg: DictConfig) -> float:
+    model = hydra.utils.instantiate(cfg.model)
+    threads = torch.get_num_threads()
+    if cfg.threads:
+        torch.set_num_threads(int(cfg.threads))
+    try:
+        sections = {k: OmegaConf.to_container(cfg[k], resolve=True)
+                    for k in ("baseline", "training", "ground_truth", "evaluation", "camera", "knobs", "timing")}
+        metrics = run_pareto(model, cfg.paths.output_dir, cfg.paths.cache_dir,
+                             regions=list(cfg.regions) if cfg.regions else None,
+                             recommend_options=OmegaConf.to_container(cfg.recommend, resolve=True),
+                             workers=cfg.workers, progress=cfg.progress, **sections)
+    finally:
+        torch.set_num_threads(threads)
+    for use, pick in metrics["recommendations"].items():
+        log.info("%s: %s", use, pick["message"])
+    return float(metrics.get("baseline/error", float("nan")))
+
+
+if __name__ == "__main__":
+    main()
