@@ -7,6 +7,11 @@ defaults:
 
 dataset:
   n: 600
+  # The paper varies the driving components only (corners + random shapes over the first 3 + 3); random
+  # shapes over 10 + 10 components, the default set's, make the regression average over components it
+  # cannot see: on ICT 0.62 % / 1.01 % image error (side / ambient) instead of 0.13 % / 0.18 %.
+  random_shape: null
+  random_expression: null
   shard_size: 25
 bake:
   kind: matrix
