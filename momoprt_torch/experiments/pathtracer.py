@@ -39,6 +39,7 @@ from ..render import render, to_srgb
 from ..render.compare import difference_norm, model_camera, save_comparison_figure
 from ..timing import time_once, time_round_robin
 from .training import vertex_selection
+from ..plotting import save_figure
 
 log = logging.getLogger(__name__)
 
@@ -148,12 +149,7 @@ def plot_time_vs_error(rows: list[dict], path: str | Path, title: str = "", equa
     ax.legend(fontsize=8)
     if title:
         ax.set_title(title, fontsize=9)
-    fig.tight_layout()
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fig.savefig(path, dpi=110)
-    plt.close(fig)
-    return path
+    return save_figure(fig, path)
 
 
 def _machine() -> dict:

@@ -28,6 +28,7 @@ import torch
 
 from ..checks import check_tensor
 from ..io import linear_to_srgb, read_image, srgb_to_linear, write_image
+from ..plotting import save_figure
 
 __all__ = [
     "ASTRONAUT_LANDMARKS",
@@ -408,12 +409,7 @@ def comparison_figure(target: torch.Tensor, results: Mapping[str, Any], model, p
         ax.axis("off")
     if title:
         fig.suptitle(title, fontsize=10)
-    fig.tight_layout()
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fig.savefig(path, dpi=110)
-    plt.close(fig)
-    return path
+    return save_figure(fig, path)
 
 
 # --------------------------------------------------------------------------------------------- run

@@ -34,6 +34,7 @@ import torch
 
 from ..checks import check_shape, check_tensor
 from ..sh import irradiance, light_preset
+from ..plotting import save_figure
 
 __all__ = [
     "METRICS",
@@ -196,12 +197,7 @@ def paired_plot(rows: list[dict], path: str | Path, tests: dict[str, dict] | Non
         ax.set_title(title, fontsize=9)
         ax.grid(alpha=0.3)
     fig.suptitle("Per-face reconstruction errors (green: MoMo-PRT lower)", fontsize=10)
-    fig.tight_layout()
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fig.savefig(path, dpi=110)
-    plt.close(fig)
-    return path
+    return save_figure(fig, path)
 
 
 # --------------------------------------------------------------------------------------------- MoMo-PRT

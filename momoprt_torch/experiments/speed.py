@@ -55,6 +55,7 @@ from ..render.renderer import RenderOutput, expand_transfer, shade_fragments
 from ..sh import light_preset
 from ..timing import TimingStats, time_round_robin
 from .training import vertex_selection
+from ..plotting import save_figure
 
 log = logging.getLogger(__name__)
 
@@ -877,9 +878,4 @@ def plot_table1(metrics: Mapping[str, Any], path: str | Path) -> Path:
     ax2.set_xlim(0, 100)
     ax2.set_xlabel("share of the sample's time per stage (%)")
     ax2.legend(fontsize=7, ncol=3, loc="lower center", bbox_to_anchor=(0.5, 1.0))
-    fig.tight_layout()
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fig.savefig(path, dpi=110)
-    plt.close(fig)
-    return path
+    return save_figure(fig, path)

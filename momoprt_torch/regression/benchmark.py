@@ -31,6 +31,7 @@ import torch
 
 from ..timing import time_round_robin
 from ..transfer import TransferRegression, choose_shading_order, transfer_dim
+from ..plotting import save_figure
 
 __all__ = ["GOAL_RATIO", "benchmark_regression", "benchmark_table", "bytes_moved", "plot_benchmark", "run_benchmark"]
 
@@ -304,12 +305,7 @@ def plot_benchmark(result: dict, path) -> Path:
             ax.grid(True, which="both", alpha=0.3)
             if i == 0 and j == 0:
                 ax.legend(fontsize=7)
-    fig.tight_layout()
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fig.savefig(path, dpi=110)
-    plt.close(fig)
-    return path
+    return save_figure(fig, path)
 
 
 def run_benchmark(output_dir, threads: int | None = None, **kwargs) -> dict:
