@@ -14,12 +14,13 @@ Example:
 
 from __future__ import annotations
 
+import contextlib
 import statistics
 import time
 from dataclasses import asdict, dataclass, field
-from typing import Callable, Mapping
+from typing import Callable, Iterator, Mapping
 
-__all__ = ["TimingStats", "time_round_robin", "time_once", "CLOCKS"]
+__all__ = ["TimingStats", "time_round_robin", "time_once", "torch_threads", "CLOCKS"]
 
 #: ``wall``: elapsed time (what a user waits); ``cpu``: CPU time of this process (all its threads), far
 #: less sensitive to other jobs on the machine but blind to work done in child processes.
@@ -122,3 +123,21 @@ def time_round_robin(
             f()
             samples[k].append(now() - t)
     return {k: TimingStats.from_samples(v, clock) for k, v in samples.items()}
+
+
+@contextlib.contextmanager
+def torch_threads(threads: int | None) -> Iterator[None]:
+    """Run a block with ``threads`` torch intra-op threads (``None``/0: leave as is), restoring the count after.
+
+    The scripts default to one thread: on a shared 2-core machine two OpenMP threads competing with another
+    process make every op wait for a time slice, and the paper times MoMo-PRT on one thread.
+    """
+    import torch
+
+    before = torch.get_num_threads()
+    if threads:
+        torch.set_num_threads(int(threads))
+    try:
+        yield
+    finally:
+        torch.set_num_threads(before)

@@ -16,6 +16,7 @@ import torch
 from omegaconf import DictConfig, OmegaConf
 
 from momoprt_torch.experiments.pathtracer import run_mitsuba_comparison
+from momoprt_torch.timing import torch_threads
 
 log = logging.getLogger("mitsuba_compare")
 
@@ -23,10 +24,7 @@ log = logging.getLogger("mitsuba_compare")
 def run(cfg: DictConfig) -> dict:
     """The script's work on a composed config (tests may call this with Hydra's compose API)."""
     model = hydra.utils.instantiate(cfg.model)
-    threads = torch.get_num_threads()
-    if cfg.threads:
-        torch.set_num_threads(int(cfg.threads))
-    try:
+    with torch_threads(cfg.threads):
         c = lambda node: OmegaConf.to_container(node, resolve=True)
         return run_mitsuba_comparison(
             model,
@@ -46,8 +44,6 @@ def run(cfg: DictConfig) -> dict:
             timing=c(cfg.timing),
             progress=bool(cfg.progress),
         )
-    finally:
-        torch.set_num_threads(threads)
 
 
 @hydra.main(config_path="../configs", config_name="mitsuba", version_base="1.3")

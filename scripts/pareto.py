@@ -9,10 +9,10 @@ Writes pareto.csv, pareto.md, pareto.png, recommendations.md and metrics.json to
 import logging
 
 import hydra
-import torch
 from omegaconf import DictConfig, OmegaConf
 
 from momoprt_torch.experiments.pareto import run_pareto
+from momoprt_torch.timing import torch_threads
 
 log = logging.getLogger("pareto")
 
@@ -20,18 +20,13 @@ log = logging.getLogger("pareto")
 @hydra.main(config_path="../configs", config_name="pareto", version_base="1.3")
 def main(cfg: DictConfig) -> float:
     model = hydra.utils.instantiate(cfg.model)
-    threads = torch.get_num_threads()
-    if cfg.threads:
-        torch.set_num_threads(int(cfg.threads))
-    try:
+    with torch_threads(cfg.threads):
         sections = {k: OmegaConf.to_container(cfg[k], resolve=True)
                     for k in ("baseline", "training", "ground_truth", "evaluation", "camera", "knobs", "timing")}
         metrics = run_pareto(model, cfg.paths.output_dir, cfg.paths.cache_dir,
                              regions=list(cfg.regions) if cfg.regions else None,
                              recommend_options=OmegaConf.to_container(cfg.recommend, resolve=True),
                              workers=cfg.workers, progress=cfg.progress, **sections)
-    finally:
-        torch.set_num_threads(threads)
     for use, pick in metrics["recommendations"].items():
         log.info("%s: %s", use, pick["message"])
     return float(metrics.get("baseline/error", float("nan")))

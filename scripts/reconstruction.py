@@ -11,11 +11,11 @@ from __future__ import annotations
 import logging
 
 import hydra
-import torch
 from omegaconf import DictConfig, OmegaConf
 
 from momoprt_torch.experiments.reconstruction import run_reconstruction
 from momoprt_torch.fitting import Schedule
+from momoprt_torch.timing import torch_threads
 
 log = logging.getLogger("reconstruction")
 
@@ -23,13 +23,8 @@ log = logging.getLogger("reconstruction")
 def run(cfg: DictConfig) -> dict:
     """The script's work on a composed config (tests call this with Hydra's compose API)."""
     model = hydra.utils.instantiate(cfg.model)
-    threads = torch.get_num_threads()
-    if cfg.threads:
-        torch.set_num_threads(int(cfg.threads))
-    try:
+    with torch_threads(cfg.threads):
         return _run(cfg, model)
-    finally:
-        torch.set_num_threads(threads)
 
 
 def _run(cfg: DictConfig, model) -> dict:

@@ -15,8 +15,9 @@ import logging
 from pathlib import Path
 
 import hydra
-import torch
 from omegaconf import DictConfig, OmegaConf
+
+from momoprt_torch.timing import torch_threads
 
 log = logging.getLogger("table1")
 
@@ -27,10 +28,7 @@ def run(cfg: DictConfig) -> dict:
 
     model = hydra.utils.instantiate(cfg.model)
     light = hydra.utils.instantiate(cfg.light)
-    threads = torch.get_num_threads()
-    if cfg.threads:
-        torch.set_num_threads(int(cfg.threads))
-    try:
+    with torch_threads(cfg.threads):
         r = cfg.render
         metrics = run_table1(
             model,
@@ -58,8 +56,6 @@ def run(cfg: DictConfig) -> dict:
             save_images=bool(cfg.save_images),
             progress=bool(cfg.progress),
         )
-    finally:
-        torch.set_num_threads(threads)
     path = Path(cfg.paths.output_dir) / "metrics.json"
     path.write_text(json.dumps(metrics, indent=2, default=str))
     log.info("\n%s", (Path(cfg.paths.output_dir) / "table1.md").read_text())

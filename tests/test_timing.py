@@ -54,3 +54,20 @@ def test_bad_input(kwargs, match):
 def test_empty_samples_rejected():
     with pytest.raises(ValueError, match="at least one"):
         TimingStats.from_samples([])
+
+
+def test_torch_threads_restores_count_even_on_error():
+    import torch
+
+    from momoprt_torch.timing import torch_threads
+
+    before = torch.get_num_threads()
+    with torch_threads(1):
+        assert torch.get_num_threads() == 1
+    assert torch.get_num_threads() == before
+    with pytest.raises(RuntimeError):
+        with torch_threads(1):
+            raise RuntimeError("boom")
+    assert torch.get_num_threads() == before
+    with torch_threads(None):
+        assert torch.get_num_threads() == before
