@@ -167,7 +167,10 @@ def find_ict_folder(path: str | os.PathLike) -> Path:
         if (folder / "generic_neutral_mesh.obj").is_file():
             return folder
     if not path.exists():
-        raise FileNotFoundError(f"ICT-FaceKit folder not found: {path}")
+        raise FileNotFoundError(
+            f"ICT-FaceKit folder not found: {path} (resolved from {Path.cwd()}); pass its folder as model.path=... "
+            "or set MOMOPRT_ICT_PATH (it holds FaceXModel/ or generic_neutral_mesh.obj)"
+        )
     raise FileNotFoundError(
         f"{path}: no generic_neutral_mesh.obj here or in {path / 'FaceXModel'}; expected the FaceXModel "
         "folder of ICT-FaceKit (https://github.com/ICT-VGL/ICT-FaceKit) or the folder that contains it"
