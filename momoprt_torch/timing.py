@@ -20,7 +20,7 @@ import time
 from dataclasses import asdict, dataclass, field
 from typing import Callable, Iterator, Mapping
 
-__all__ = ["TimingStats", "time_round_robin", "time_once", "torch_threads", "CLOCKS"]
+__all__ = ["TimingStats", "time_round_robin", "time_once", "torch_threads", "machine_info", "CLOCKS"]
 
 #: ``wall``: elapsed time (what a user waits); ``cpu``: CPU time of this process (all its threads), far
 #: less sensitive to other jobs on the machine but blind to work done in child processes.
@@ -141,3 +141,17 @@ def torch_threads(threads: int | None) -> Iterator[None]:
         yield
     finally:
         torch.set_num_threads(before)
+
+
+def machine_info() -> dict:
+    """What a timing ran on: Python, torch and its threads, CPUs, processor, platform and the load average
+    (timings on a shared machine are only comparable with the load next to them)."""
+    import os
+    import platform
+
+    import torch
+
+    load = os.getloadavg() if hasattr(os, "getloadavg") else (float("nan"),) * 3
+    return {"python": platform.python_version(), "torch": torch.__version__, "torch_threads": torch.get_num_threads(),
+            "cpu_count": os.cpu_count(), "processor": platform.processor() or platform.machine(),
+            "platform": platform.platform(), "loadavg_1m": load[0], "loadavg_5m": load[1]}

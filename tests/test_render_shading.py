@@ -254,3 +254,15 @@ def test_expand_transfer_fills_unshadowed_rows():
         torch.testing.assert_close(full[:, others], free[:, others])
     with pytest.raises(ShapeError, match="rows for transfer_vertices"):
         expand_transfer(torch.zeros(3, 9), index, n)
+
+
+def test_masked_rms_weights_mask_empty_and_bad_input():
+    from momoprt_torch.render.compare import masked_rms
+
+    a, b = torch.zeros(2, 2, 3), torch.full((2, 2, 3), 0.2)
+    weights = torch.tensor([[0.0, 0.5], [0.0, 0.0]])  # non-zero weights count as mask
+    assert masked_rms(a, b, weights) == pytest.approx(0.2)
+    assert masked_rms(a, b, weights, white=0.5) == pytest.approx(0.4)
+    assert math.isnan(masked_rms(a, b, torch.zeros(2, 2, dtype=torch.bool)))
+    with pytest.raises(ShapeError, match="reference"):
+        masked_rms(a, b[:1], weights)

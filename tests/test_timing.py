@@ -71,3 +71,10 @@ def test_torch_threads_restores_count_even_on_error():
     assert torch.get_num_threads() == before
     with torch_threads(None):
         assert torch.get_num_threads() == before
+
+
+def test_machine_info_keys():
+    from momoprt_torch.timing import machine_info
+
+    info = machine_info()
+    assert {"python", "torch", "torch_threads", "cpu_count", "loadavg_1m"} <= set(info)

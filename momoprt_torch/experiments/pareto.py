@@ -54,8 +54,9 @@ from typing import Any
 import torch
 from tqdm.auto import tqdm
 
-from ..checks import ShapeError, check_shape
+from ..checks import ShapeError
 from ..morphable import MorphableModel
+from ..render.compare import masked_rms
 from ..sh import light_preset
 from ..timing import time_once, time_round_robin
 from .approximation import evaluation_shapes
@@ -172,22 +173,8 @@ def box_downsample(image: torch.Tensor, size: int) -> torch.Tensor:
     return image.reshape(size, f, w // f, f, *rest).mean(dim=(1, 3))
 
 
-def image_error(image: torch.Tensor, reference: torch.Tensor, mask: torch.Tensor, white: float = 1.0) -> float:
-    """RMS over the masked pixels and channels of ``image - reference`` ``(H, W, C)``, relative to ``white``
-    (NaN when the mask is empty).
-
-    Example:
-        >>> a = torch.zeros(2, 2, 3); b = torch.full((2, 2, 3), 0.1)
-        >>> round(image_error(a, b, torch.ones(2, 2, dtype=torch.bool)), 6)
-        0.1
-    """
-    sizes = check_shape(image, ("H", "W", "C"), "image")
-    check_shape(reference, ("H", "W", "C"), "reference", sizes)
-    check_shape(mask, ("H", "W"), "mask", sizes)
-    if not bool(mask.any()):
-        return float("nan")
-    d = image.double()[mask] - reference.double()[mask]
-    return float(d.square().mean().sqrt()) / white
+#: the README's image error (RMS over the region's pixels, relative to white)
+image_error = masked_rms
 
 
 def _name(row: Mapping) -> str:

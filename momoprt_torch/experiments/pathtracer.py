@@ -24,7 +24,7 @@ import csv
 import json
 import logging
 import math
-import platform
+import os
 import time
 from collections.abc import Sequence
 from pathlib import Path
@@ -36,10 +36,10 @@ from tqdm.auto import tqdm
 
 from ..io import write_image
 from ..render import render, to_srgb
-from ..render.compare import difference_norm, model_camera, save_comparison_figure
-from ..timing import time_once, time_round_robin
-from .training import vertex_selection
+from ..render.compare import difference_norm, masked_rms, model_camera, save_comparison_figure
 from ..plotting import save_figure
+from ..timing import machine_info, time_once, time_round_robin
+from .training import vertex_selection
 
 log = logging.getLogger(__name__)
 
@@ -57,12 +57,6 @@ def face_coefficients(model, seed: int = 0, sigma: float = 1.0, num_shape: int |
     cs = float(sigma if color_sigma is None else color_sigma)
     col = model.sample(torch.Generator().manual_seed(int(seed)), batch=1, sigma=cs)["color"]
     return {"shape": c["shape"], "expression": c["expression"], "color": col}
-
-
-def masked_rms(image: torch.Tensor, reference: torch.Tensor, mask: torch.Tensor) -> float:
-    """RMS over the ``mask`` pixels ``(H, W)`` and channels of ``image - reference`` ``(H, W, 3)``."""
-    d = (image.double() - reference.double())[mask]
-    return float(d.square().mean().sqrt()) if d.numel() else float("nan")
 
 
 def interpolate_loglog(x: Sequence[float], y: Sequence[float], y_target: float, slope: float | None = None
@@ -153,10 +147,7 @@ def plot_time_vs_error(rows: list[dict], path: str | Path, title: str = "", equa
 
 
 def _machine() -> dict:
-    import os
-
-    info = {"python": platform.python_version(), "torch": torch.__version__, "cpus": os.cpu_count(),
-            "torch_threads": torch.get_num_threads(), "platform": platform.platform()}
+    info = machine_info()
     try:
         import drjit as dr
         import mitsuba as mi

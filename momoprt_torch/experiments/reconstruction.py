@@ -32,9 +32,10 @@ from typing import Any
 
 import torch
 
-from ..checks import check_shape, check_tensor
-from ..sh import irradiance, light_preset
+from ..checks import check_tensor
 from ..plotting import save_figure
+from ..render.compare import masked_rms
+from ..sh import irradiance, light_preset
 
 __all__ = [
     "METRICS",
@@ -116,11 +117,8 @@ def sphere_light_error(light: torch.Tensor, reference: torch.Tensor, size: int =
 
 def image_error(image: torch.Tensor, target: torch.Tensor, mask: torch.Tensor) -> float:
     """RMS per-channel difference of ``(H, W, 3)`` images over the ``(H, W)`` mask."""
-    sizes = check_tensor(image, ("H", "W", 3), "image")
-    check_tensor(target, ("H", "W", 3), "target", sizes)
-    check_shape(mask, ("H", "W"), "mask", sizes)
-    d = (image.double() - target.double())[mask.bool()]
-    return float(d.square().mean().sqrt()) if d.numel() else float("nan")
+    check_tensor(image, ("H", "W", 3), "image")
+    return masked_rms(image, target, mask)
 
 
 # --------------------------------------------------------------------------------------------- statistics

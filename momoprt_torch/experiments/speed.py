@@ -34,8 +34,6 @@ import contextlib
 import json
 import logging
 import math
-import os
-import platform
 import time
 import warnings
 from collections.abc import Mapping, Sequence
@@ -48,14 +46,14 @@ from ..mesh import vertex_normals
 from ..render.antialias import antialias as antialias_image
 from ..render.antialias import edge_neighbours
 from ..render.camera import Camera
-from ..render.compare import model_camera
+from ..render.compare import masked_rms, model_camera
 from ..render.interpolation import scatter_pixels
 from ..render.rasterizer import rasterize
 from ..render.renderer import RenderOutput, expand_transfer, shade_fragments
 from ..sh import light_preset
-from ..timing import TimingStats, time_round_robin
-from .training import vertex_selection
 from ..plotting import save_figure
+from ..timing import TimingStats, machine_info, time_round_robin
+from .training import vertex_selection
 
 log = logging.getLogger(__name__)
 
@@ -450,20 +448,6 @@ def _regressions(model, kinds, checkpoint, train, cache_dir, vertex_index, bands
 
 
 # --------------------------------------------------------------------------------------- the experiment
-def _image_rmse(a: torch.Tensor, b: torch.Tensor, mask: torch.Tensor) -> float:
-    """RMS linear-RGB difference over the masked pixels, relative to white (as Fig. 3)."""
-    if not bool(mask.any()):
-        return float("nan")
-    return float(((a - b)[mask].double() ** 2).mean().sqrt())
-
-
-def _machine() -> dict:
-    load = os.getloadavg() if hasattr(os, "getloadavg") else (math.nan,) * 3
-    return {"python": platform.python_version(), "torch": torch.__version__, "torch_threads": torch.get_num_threads(),
-            "cpu_count": os.cpu_count(), "processor": platform.processor() or platform.machine(),
-            "loadavg_1m": load[0], "loadavg_5m": load[1]}
-
-
 def _stats_ms(s: TimingStats) -> dict:
     return {"median": 1e3 * s.median, "q1": 1e3 * s.q1, "q3": 1e3 * s.q3, "min": 1e3 * s.min, "repeats": s.repeats,
             "clock": s.clock}
@@ -544,7 +528,7 @@ def run_table1(
             raise ValueError(f"transfer kind: expected 'vector' or 'matrix', got {k!r}")
     if int(repeats) < 1 or int(fp["repeats"]) < 1:
         raise ValueError(f"repeats: expected >= 1, got {repeats} (local/MoMo) and {fp['repeats']} (full PRT)")
-    machine_start = _machine()
+    machine_start = machine_info()
     dtype = model.dtype
     vertex_index = vertex_selection(model, regions).cpu()
     lt = (light_preset(light, bands, dtype=dtype) if isinstance(light, str) else torch.as_tensor(light)).to(dtype)
@@ -612,9 +596,9 @@ def run_table1(
         region_px = (tid >= 0) & tri_baked[tid.clamp_min(0)]
         image_rmse = {}
         for kind in kinds:
-            image_rmse[f"momo_prt_{kind}_vs_full_prt"] = _image_rmse(images[f"momo_prt_{kind}"],
+            image_rmse[f"momo_prt_{kind}_vs_full_prt"] = masked_rms(images[f"momo_prt_{kind}"],
                                                                      images[f"full_prt_{kind}"], region_px)
-            image_rmse[f"local_vs_full_prt_{kind}"] = _image_rmse(images["local"], images[f"full_prt_{kind}"],
+            image_rmse[f"local_vs_full_prt_{kind}"] = masked_rms(images["local"], images[f"full_prt_{kind}"],
                                                                   region_px)
 
         # -- timing: local and MoMo-PRT side by side, round robin
@@ -639,7 +623,7 @@ def run_table1(
         stages.update({name: r.stage_medians(slow[name].repeats) for name, r in full.items()})
         full_cpu = {name: TimingStats.from_samples(r.cpu_seconds[-slow[name].repeats:], "cpu")
                     for name, r in full.items()}
-    machine_end = _machine()
+    machine_end = machine_info()
 
     timed: dict[str, TimingStats] = {**fast, **slow}
     ref_name = "full_prt"

@@ -18,13 +18,38 @@ from typing import Any
 import numpy as np
 import torch
 
+from ..checks import check_shape
 from ..io import write_image
 from .camera import Camera, face_camera, pose_matrix
 from .renderer import render, to_srgb
 
-__all__ = ["difference_norm", "model_camera", "render_shading_comparison", "save_comparison_figure"]
+__all__ = ["difference_norm", "masked_rms", "model_camera", "render_shading_comparison", "save_comparison_figure"]
 
 logger = logging.getLogger(__name__)
+
+
+def masked_rms(image: torch.Tensor, reference: torch.Tensor, mask: torch.Tensor, white: float = 1.0) -> float:
+    """RMS over the masked pixels and channels of ``image - reference`` ``(H, W, C)``, relative to ``white``:
+    the image error every experiment reports (NaN when the mask is empty). Accumulates in float64.
+
+    Args:
+        image, reference: ``(H, W, C)``.
+        mask: ``(H, W)``, boolean or weights (non-zero pixels count).
+        white: the value errors are relative to.
+
+    Example:
+        >>> a = torch.zeros(2, 2, 3); b = torch.full((2, 2, 3), 0.1)
+        >>> round(masked_rms(a, b, torch.ones(2, 2, dtype=torch.bool)), 6)
+        0.1
+    """
+    sizes = check_shape(image, ("H", "W", "C"), "image")
+    check_shape(reference, ("H", "W", "C"), "reference", sizes)
+    check_shape(mask, ("H", "W"), "mask", sizes)
+    mask = mask.bool()
+    if not bool(mask.any()):
+        return float("nan")
+    d = image.double()[mask] - reference.double()[mask]
+    return float(d.square().mean().sqrt()) / white
 
 
 def model_camera(vertices: torch.Tensor, width: int, height: int | None = None, **camera_kwargs) -> Camera:
