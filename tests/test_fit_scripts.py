@@ -23,8 +23,6 @@ from momoprt_torch.experiments.photo import (
 from momoprt_torch.fitting import read_landmarks, write_landmarks
 from momoprt_torch.fitting.fitter import default_camera
 from momoprt_torch.io import read_image, write_image
-from momoprt_torch.prt import bake_training_set
-from momoprt_torch.regression import fit_from_training_set
 
 ROOT = Path(__file__).resolve().parents[1]
 CONFIGS = ROOT / "configs"
@@ -34,30 +32,9 @@ PER_FIT = ["parameters.json", "reconstruction.png", "reconstruction.exr", "overl
            "error_map.exr", "mesh.ply", "mesh.obj", "loss_curve.png", "albedo_mean_shape.png", "albedo_mean_shape.exr"]
 
 
-@pytest.fixture(scope="module", autouse=True)
-def one_thread():
-    # One intra-op thread: much faster than two on a shared 2-core machine (the resolution-24 head's
-    # numbers, and so its hash, do not depend on the thread count).
-    old = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(old)
+pytestmark = pytest.mark.usefixtures("one_thread")
 
 
-@pytest.fixture(scope="module")
-def model():
-    return load_model("synthetic", resolution=24)
-
-
-@pytest.fixture(scope="module")
-def checkpoint(model, tmp_path_factory):
-    """A tiny trained MoMo-PRT checkpoint of the resolution-24 synthetic head."""
-    folder = tmp_path_factory.mktemp("ckpt")
-    ts = bake_training_set(model, folder / "set", kind="matrix", num_rays=32, n=4, k=1, shard_size=2,
-                           vertex_mask=model.region_mask(["face"]), progress=False)
-    reg, _ = fit_from_training_set(ts, params=["shape:0", "expression:0"], model=model, ridge=1e-3,
-                                   holdout_fraction=0.0, progress=False)
-    return reg.save(folder / "momoprt.safetensors")
 
 
 def _script(name):

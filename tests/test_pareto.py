@@ -31,13 +31,7 @@ ROOT = Path(__file__).resolve().parents[1]
 ICT = Path(__import__("os").environ.get("MOMOPRT_ICT_PATH", ROOT.parent / "shared" / "data" / "ict-facekit"))
 
 
-@pytest.fixture(autouse=True)
-def one_thread():
-    """As the script runs (threads: 1): two OpenMP threads stall on a busy 2-core machine."""
-    threads = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(threads)
+pytestmark = pytest.mark.usefixtures("one_thread")
 
 
 # ------------------------------------------------------------------------------------------ Pareto front

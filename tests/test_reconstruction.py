@@ -10,7 +10,6 @@ from pathlib import Path
 import pytest
 import torch
 
-from momoprt_torch import load_model
 from momoprt_torch.experiments.reconstruction import (
     METRICS,
     albedo_error,
@@ -24,37 +23,15 @@ from momoprt_torch.experiments.reconstruction import (
     wilcoxon_tests,
 )
 from momoprt_torch.fitting import Schedule, Stage
-from momoprt_torch.prt import bake_training_set
-from momoprt_torch.regression import fit_from_training_set
 from momoprt_torch.sh import ambient_light, side_light
 
 ROOT = Path(__file__).resolve().parents[1]
 TINY = Schedule(stages=[Stage("photometric", 10, ("shape", "expression", "color"), {"image": 1.0})])
 
 
-@pytest.fixture(scope="module", autouse=True)
-def one_thread():
-    # One intra-op thread: much faster than two on a shared 2-core machine (the resolution-24 head's
-    # numbers, and so its hash, do not depend on the thread count).
-    old = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(old)
+pytestmark = pytest.mark.usefixtures("one_thread")
 
 
-@pytest.fixture(scope="module")
-def model():
-    return load_model("synthetic", resolution=24)
-
-
-@pytest.fixture(scope="module")
-def checkpoint(model, tmp_path_factory):
-    folder = tmp_path_factory.mktemp("ckpt")
-    ts = bake_training_set(model, folder / "set", kind="matrix", num_rays=32, n=4, k=1, shard_size=2,
-                           vertex_mask=model.region_mask(["face"]), progress=False)
-    reg, _ = fit_from_training_set(ts, params=["shape:0", "expression:0"], model=model, ridge=1e-3,
-                                   holdout_fraction=0.0, progress=False)
-    return reg.save(folder / "momoprt.safetensors")
 
 
 def test_error_metrics_known_values():
