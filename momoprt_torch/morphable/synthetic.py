@@ -22,6 +22,7 @@ import math
 
 import torch
 
+from ..timing import torch_threads
 from .model import MorphableModel
 
 __all__ = ["synthetic_model", "synthetic_head_mesh", "SYNTHETIC_REGIONS"]
@@ -284,12 +285,8 @@ def synthetic_model(
         raise ValueError(f"resolution: expected at least 8 latitude rows, got {resolution}")
     # One thread: multi-threaded reductions change the last bits with the thread count, and the model
     # hash (which checkpoints and baked shards are checked against) must not depend on the machine.
-    threads = torch.get_num_threads()
-    torch.set_num_threads(1)
-    try:
+    with torch_threads(1):
         return _build(seed, resolution, num_shape, num_expression, num_color, population)
-    finally:
-        torch.set_num_threads(threads)
 
 
 def _build(seed: int, resolution: int, num_shape: int, num_expression: int, num_color: int,
