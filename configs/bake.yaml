@@ -13,7 +13,7 @@ defaults:
   - _self_
   - hydra: default
   - paths: default
-  - model: synthetic
+  - model: ict
   - bake: default
   - dataset: default
 

@@ -1,13 +1,13 @@
 # Rasterizer / renderer speed against embree's primary rays on the same camera (not a test).
-#   python scripts/benchmark_render.py                      # ICT (if present) + synthetic, 256 and 512
+#   python scripts/benchmark_render.py                      # ICT-FaceKit + synthetic, 256 and 512
 #   python scripts/benchmark_render.py resolutions=[256] repeats=5 threads=[1,2]
 defaults:
   - _self_
   - hydra: default
   - paths: default
 
-meshes: [ict, synthetic]        # ict is skipped (logged) when the data folder is missing
-ict_path: ${oc.env:MOMOPRT_ICT_PATH,../shared/data/ict-facekit}
+meshes: [ict, synthetic]
+ict_path: ${oc.env:MOMOPRT_ICT_PATH,null}   # null: the ICT-FaceKit model shipped with the package
 resolutions: [256, 512]
 threads: [1, 2]                 # torch intra-op threads; embree traces on one thread (embreex)
 repeats: 15                     # timed runs per figure (median reported), after 2 warm-ups

@@ -7,19 +7,14 @@
 defaults:
   - hydra: default
   - paths: default
-  - model: synthetic
-  - bake: default
-  - dataset: default
+  - model: ict
+  - bake: quick
+  - dataset: quick
   - _self_
 
 regions: [face]
 workers: 2
 progress: true
-dataset:
-  n: 128
-  shard_size: 16
-bake:
-  num_rays: 512
 evaluation:
   distances: [0.5, 1.0, 1.5, 2.0]
   per_distance: 4

@@ -14,7 +14,7 @@ defaults:
   - _self_
   - hydra: default
   - paths: default
-  - model: synthetic
+  - model: ict
   - experiment: null
 
 threads: 1            # torch intra-op threads (1 is fastest on a busy 2-core box)

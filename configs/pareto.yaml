@@ -10,7 +10,7 @@ defaults:
   - _self_
   - hydra: default
   - paths: default
-  - model: synthetic
+  - model: ict
   - experiment: null
 
 threads: 1            # torch intra-op threads (1: the timings; two threads stall on a shared 2-core box)

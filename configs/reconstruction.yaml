@@ -12,7 +12,7 @@ defaults:
   - _self_
   - hydra: default
   - paths: default
-  - model: synthetic
+  - model: ict
   - loss: default
   - fit: reconstruction
   - experiment: null

@@ -11,7 +11,7 @@ defaults:
   - _self_
   - hydra: default
   - paths: default
-  - model: synthetic
+  - model: ict
   - light: side
   - render: default
   - camera: frontal

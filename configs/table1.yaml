@@ -6,12 +6,12 @@
 #   python scripts/table1.py experiment=table1_ict          # ICT-FaceKit (face region shadowed)
 #   python scripts/table1.py experiment=table1_synthetic    # the paper's size: 50,248 vertices / 100,492 triangles
 #   python scripts/table1.py momo_prt.checkpoint=outputs/train/<date>/momoprt.safetensors
-#   python scripts/table1.py model.resolution=16 render.width=32 repeats=2 full_prt.repeats=1   # smoke test
+#   python scripts/table1.py model=synthetic model.resolution=16 render.width=32 repeats=2 full_prt.repeats=1   # smoke test
 defaults:
   - _self_
   - hydra: default
   - paths: default
-  - model: synthetic
+  - model: ict
   - light: side
   - render: default
   - camera: frontal

@@ -9,9 +9,9 @@
 defaults:
   - hydra: default
   - paths: default
-  - model: synthetic
-  - bake: default
-  - dataset: default
+  - model: ict
+  - bake: quick
+  - dataset: quick
   - regression: ridge
   - _self_
   - experiment: null
@@ -22,13 +22,9 @@ regions: [face]
 workers: 2
 progress: true
 
-# The default run is sized for < 10 minutes on 2 cores: 128 training shapes (the 64 corners of the
-# +/-2 sigma cube of 3 shape + 3 expression components, then 64 random) instead of the paper's 600.
-dataset:
-  n: 128
-  shard_size: 16
-bake:
-  num_rays: 512
+# The default run is sized for minutes on 2 cores (dataset=quick: 128 training shapes, bake=quick: 512 rays)
+# instead of the paper's 600 shapes x 1024 rays (experiment=fig3_ict). The sizes live in those group
+# files, so dataset=tiny / bake=fast on the command line replace them.
 
 evaluation:
   # Per-coefficient RMS of the driving coefficients of the held-out shapes (2 = training cube corners).

@@ -11,7 +11,7 @@ from typing import Sequence
 
 import torch
 
-__all__ = ["ShapeError", "check_shape", "check_finite", "check_tensor", "as_batch"]
+__all__ = ["ShapeError", "check_shape", "check_finite", "check_tensor", "as_batch", "name_list"]
 
 
 class ShapeError(ValueError):
@@ -104,3 +104,26 @@ def as_batch(x: torch.Tensor, ndim: int) -> tuple[torch.Tensor, bool]:
     if x.dim() == ndim - 1:
         return x.unsqueeze(0), True
     return x, False
+
+
+def name_list(value, what: str, allow_none: bool = True) -> list[str] | None:
+    """A list of names from a config value: ``"face"`` -> ``["face"]`` (not ``["f", "a", "c", "e"]``),
+    a list (or ``ListConfig``) -> a list of ``str``, ``None``/``"all"`` -> ``None`` (everything).
+
+    Raises:
+        ValueError: an empty list (say ``null`` for everything), or ``None`` when ``allow_none`` is false.
+        TypeError: a value that is neither a string nor a sequence of strings.
+    """
+    if value is None or (isinstance(value, str) and value.strip().lower() in ("all", "null", "none")):
+        if not allow_none:
+            raise ValueError(f"{what}: expected one or more names, got {value!r}")
+        return None
+    if isinstance(value, str):
+        return [value.strip()]
+    try:
+        names = [str(v) for v in value]
+    except TypeError:
+        raise TypeError(f"{what}: expected a name or a list of names, got {type(value).__name__}") from None
+    if not names:
+        raise ValueError(f"{what}: expected one or more names, got an empty list (use null for all)")
+    return names

@@ -75,24 +75,32 @@ class ModelMismatchError(ValueError):
 
 
 # ---------------------------------------------------------------------------------------------- coefficients
-def _parse_one(item: Any) -> tuple[str, int]:
+def _parse_one(item: Any, limits: dict[str, int | None] | None = None) -> list[tuple[str, int]]:
+    """One entry: ``("shape", i)``, ``"shape:i"``, a range ``"shape:0-5"`` or ``"shape:all"``."""
     if isinstance(item, str):
         part, sep, idx = item.partition(":")
         if not sep:
-            raise ValueError(f"coefficient {item!r}: expected 'shape:<i>' or 'expression:<i>'")
+            raise ValueError(f"coefficient {item!r}: expected 'shape:<i>', 'expression:<i>', 'shape:<i>-<j>', "
+                             "'shape:all' or 'all'")
         item = (part.strip(), idx.strip())
     if not isinstance(item, (tuple, list)) or len(item) != 2:
         raise ValueError(f"coefficient {item!r}: expected ('shape', i), ('expression', i) or 'shape:i'")
     part, idx = str(item[0]).strip().lower(), item[1]
     if part not in ("shape", "expression"):
         raise ValueError(f"coefficient {item!r}: expected the part to be 'shape' or 'expression', got {part!r}")
+    if idx == "all":
+        limit = (limits or {}).get(part)
+        if limit is None:
+            raise ValueError(f"coefficients: {part}:all needs the model's num_{part}")
+        return [(part, i) for i in range(limit)]
+    lo, dash, hi = str(idx).partition("-") if isinstance(idx, str) and not idx.startswith("-") else (idx, "", "")
     try:
-        i = int(idx)
+        first, last = int(lo), int(hi) if dash else int(lo)
     except (TypeError, ValueError):
-        raise ValueError(f"coefficient {item!r}: expected an integer index, got {idx!r}") from None
-    if i < 0:
-        raise ValueError(f"coefficient {item!r}: expected a non-negative index")
-    return part, i
+        raise ValueError(f"coefficient {item!r}: expected an integer index or range, got {idx!r}") from None
+    if first < 0 or last < first:
+        raise ValueError(f"coefficient {item!r}: expected a non-negative index (or range lo-hi with lo <= hi)")
+    return [(part, i) for i in range(first, last + 1)]
 
 
 def parse_coefficients(
@@ -101,11 +109,12 @@ def parse_coefficients(
     """Normalise a description of the driving coefficients to a list of ``(part, index)`` pairs.
 
     Args:
-        spec: ``None`` (the paper's default, :data:`DEFAULT_COEFFICIENTS`); a list of
-            ``("shape", i)`` / ``("expression", i)`` pairs or strings ``"shape:i"``; or a mapping
-            ``{"shape": n_or_indices, "expression": n_or_indices}`` where an int ``n`` means the first
-            ``n`` components and ``"all"`` (or ``-1``) means every component (needs ``num_shape`` /
-            ``num_expression``).
+        spec: ``None`` (the paper's default, :data:`DEFAULT_COEFFICIENTS`); ``"all"`` (every shape and
+            expression component); a list of ``("shape", i)`` / ``("expression", i)`` pairs or strings
+            ``"shape:i"``, ``"shape:i-j"`` (a range), ``"shape:all"``; the same strings joined by commas;
+            or a mapping ``{"shape": n_or_indices, "expression": n_or_indices}`` where an int ``n`` means
+            the first ``n`` components and ``"all"`` (or ``-1``) means every component. ``"all"`` needs
+            ``num_shape`` / ``num_expression``.
         num_shape, num_expression: sizes of the model, used to resolve ``"all"`` and to validate.
 
     Returns:
@@ -114,14 +123,18 @@ def parse_coefficients(
     Example:
         >>> parse_coefficients({"shape": 2, "expression": [4]})
         [('shape', 0), ('shape', 1), ('expression', 4)]
+        >>> parse_coefficients("shape:0-1,expression:all", num_shape=10, num_expression=2)
+        [('shape', 0), ('shape', 1), ('expression', 0), ('expression', 1)]
     """
+    limits = {"shape": num_shape, "expression": num_expression}
+    if isinstance(spec, str) and spec.strip().lower() == "all":
+        spec = {"shape": "all", "expression": "all"}
     if spec is None:
         out = list(DEFAULT_COEFFICIENTS)
     elif isinstance(spec, str):
-        out = [_parse_one(s) for s in spec.split(",") if s.strip()]
+        out = [pair for s in spec.split(",") if s.strip() for pair in _parse_one(s, limits)]
     elif hasattr(spec, "items"):
         out = []
-        limits = {"shape": num_shape, "expression": num_expression}
         for part, sel in spec.items():
             part = str(part).lower()
             if part not in limits:
@@ -133,7 +146,9 @@ def parse_coefficients(
             idx = range(int(sel)) if isinstance(sel, int) else [int(i) for i in sel]
             out += [(part, int(i)) for i in idx]
     else:
-        out = [_parse_one(s) for s in spec]
+        out = [pair for s in spec for pair in _parse_one(s, limits)]
+    if not out:
+        raise ValueError(f"coefficients: {spec!r} selects no driving coefficient")
     if len(set(out)) != len(out):
         raise ValueError(f"coefficients: duplicated entries in {coefficient_names(out)}")
     for part, i in out:

@@ -11,6 +11,7 @@ import hydra
 from omegaconf import DictConfig, OmegaConf
 
 from momoprt_torch.experiments.knobs import knob_sweep
+from momoprt_torch.checks import name_list
 
 log = logging.getLogger("knobs")
 
@@ -24,7 +25,7 @@ def main(cfg: DictConfig) -> None:
         cache_dir=cfg.paths.cache_dir,
         bake=OmegaConf.to_container(cfg.bake, resolve=True),
         dataset=OmegaConf.to_container(cfg.dataset, resolve=True),
-        regions=list(cfg.regions) if cfg.regions else None,
+        regions=name_list(cfg.regions, "regions"),
         evaluation=OmegaConf.to_container(cfg.evaluation, resolve=True),
         workers=cfg.workers,
         progress=cfg.progress,

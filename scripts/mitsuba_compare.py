@@ -17,6 +17,7 @@ from omegaconf import DictConfig, OmegaConf
 
 from momoprt_torch.experiments.pathtracer import run_mitsuba_comparison
 from momoprt_torch.timing import torch_threads
+from momoprt_torch.checks import name_list
 
 log = logging.getLogger("mitsuba_compare")
 
@@ -35,7 +36,7 @@ def run(cfg: DictConfig) -> dict:
             face=c(cfg.face),
             width=int(cfg.width),
             camera=c(cfg.camera),
-            regions=list(cfg.regions) if cfg.regions else None,
+            regions=name_list(cfg.regions, "regions"),
             checkpoint=cfg.momo_prt.checkpoint,
             train=c(cfg.momo_prt.train),
             cache_dir=cfg.paths.cache_dir,

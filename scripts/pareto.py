@@ -13,6 +13,7 @@ from omegaconf import DictConfig, OmegaConf
 
 from momoprt_torch.experiments.pareto import run_pareto
 from momoprt_torch.timing import torch_threads
+from momoprt_torch.checks import name_list
 
 log = logging.getLogger("pareto")
 
@@ -24,7 +25,7 @@ def main(cfg: DictConfig) -> float:
         sections = {k: OmegaConf.to_container(cfg[k], resolve=True)
                     for k in ("baseline", "training", "ground_truth", "evaluation", "camera", "knobs", "timing")}
         metrics = run_pareto(model, cfg.paths.output_dir, cfg.paths.cache_dir,
-                             regions=list(cfg.regions) if cfg.regions else None,
+                             regions=name_list(cfg.regions, "regions"),
                              recommend_options=OmegaConf.to_container(cfg.recommend, resolve=True),
                              workers=cfg.workers, progress=cfg.progress, **sections)
     for use, pick in metrics["recommendations"].items():

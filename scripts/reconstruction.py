@@ -16,6 +16,7 @@ from omegaconf import DictConfig, OmegaConf
 from momoprt_torch.experiments.reconstruction import run_reconstruction
 from momoprt_torch.fitting import Schedule
 from momoprt_torch.timing import torch_threads
+from momoprt_torch.checks import name_list
 
 log = logging.getLogger("reconstruction")
 
@@ -46,7 +47,7 @@ def _run(cfg: DictConfig, model) -> dict:
         fitter=fitter,
         use_landmarks=bool(cfg.use_landmarks),
         camera=OmegaConf.to_container(cfg.camera, resolve=True),
-        face_regions=list(cfg.face_regions),
+        face_regions=name_list(cfg.face_regions, "face_regions", allow_none=False),
         alpha=float(cfg.alpha),
         save_images=bool(cfg.save_images),
         progress=bool(cfg.progress),

@@ -2,7 +2,7 @@
 
     python scripts/table1.py experiment=table1_ict          # ICT-FaceKit, face region shadowed
     python scripts/table1.py experiment=table1_synthetic    # 50,248 vertices / 100,492 triangles
-    python scripts/table1.py model.resolution=16 render.width=32 repeats=2 full_prt.repeats=1   # smoke test
+    python scripts/table1.py model=synthetic model.resolution=16 render.width=32 repeats=2 full_prt.repeats=1   # smoke test
 
 Artefacts (``table1.json``, ``table1.md``, ``table1.png``, ``renders/``, ``metrics.json``) go to the Hydra
 run dir under ``outputs/table1/``.
@@ -18,6 +18,7 @@ import hydra
 from omegaconf import DictConfig, OmegaConf
 
 from momoprt_torch.timing import torch_threads
+from momoprt_torch.checks import name_list
 
 log = logging.getLogger("table1")
 
@@ -34,7 +35,7 @@ def run(cfg: DictConfig) -> dict:
             model,
             cfg.paths.output_dir,
             cache_dir=cfg.paths.cache_dir,
-            regions=None if cfg.regions is None else list(cfg.regions),
+            regions=name_list(cfg.regions, "regions"),
             bands=int(cfg.bands),
             light=light,
             width=int(r.width),

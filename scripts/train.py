@@ -9,6 +9,7 @@ import hydra
 from omegaconf import DictConfig, OmegaConf
 
 from momoprt_torch.experiments.training import run_training
+from momoprt_torch.checks import name_list
 
 log = logging.getLogger("train")
 
@@ -23,7 +24,7 @@ def main(cfg: DictConfig) -> float:
         fit=hydra.utils.instantiate(cfg.regression),
         bake=OmegaConf.to_container(cfg.bake, resolve=True),
         dataset=OmegaConf.to_container(cfg.dataset, resolve=True),
-        regions=list(cfg.regions) if cfg.regions else None,
+        regions=name_list(cfg.regions, "regions"),
         evaluation=OmegaConf.to_container(cfg.evaluation, resolve=True),
         compare_adam=cfg.compare_adam,
         adam=OmegaConf.to_container(cfg.adam, resolve=True),

@@ -50,3 +50,46 @@ def _group_cases():
 def test_every_group_option_composes(name, group, option):
     cfg = _compose(name, [f"{group}={option}"])
     assert cfg.hydra.runtime.choices[group] == option
+
+
+@pytest.mark.parametrize("name", PRIMARY)
+def test_group_options_chosen_on_the_command_line_take_effect(name):
+    """A primary config listing ``_self_`` after its groups must not set keys of those groups: its values
+    would silently win over ``group=option`` (``train dataset=tiny`` used to keep n=128)."""
+    defaults = OmegaConf.to_container(OmegaConf.load(CONFIGS / f"{name}.yaml")).get("defaults", [])
+    names = [d if isinstance(d, str) else next(iter(d)) for d in defaults]
+    if "_self_" not in names:
+        return
+    before = set(names[: names.index("_self_")]) - {"hydra", "paths"}
+    primary = OmegaConf.to_container(OmegaConf.load(CONFIGS / f"{name}.yaml"))
+    assert not before & set(primary), f"{name}.yaml sets {sorted(before & set(primary))} after choosing them"
+
+
+def test_train_dataset_and_bake_options_replace_the_defaults():
+    cfg = _compose("train", ["dataset=tiny", "bake=fast"])
+    assert (cfg.dataset.n, cfg.bake.num_rays) == (6, 128)
+    cfg = _compose("train")
+    assert (cfg.dataset.n, cfg.bake.num_rays) == (128, 512)
+
+
+@pytest.mark.parametrize("override,count", [("regression.params=all", 157),
+                                            ("regression.params={shape:all,expression:10}", 110),
+                                            ("regression.params=[shape:0,expression:1]", 2),
+                                            ('regression.params="shape:0-9,expression:all"', 67)])
+def test_regression_params_accept_every_form_from_the_command_line(override, count):
+    from momoprt_torch.transfer import parse_coefficients
+
+    cfg = _compose("train", [override])
+    spec = OmegaConf.to_container(cfg.regression, resolve=True)["params"]
+    assert len(parse_coefficients(spec, 100, 57)) == count
+
+
+def test_a_single_region_name_is_one_region():
+    from momoprt_torch.checks import name_list
+
+    cfg = _compose("train", ["regions=face"])
+    assert name_list(cfg.regions, "regions") == ["face"]
+    assert name_list(_compose("train", ["regions=[face,head_and_neck]"]).regions, "r") == ["face", "head_and_neck"]
+    assert name_list(_compose("train", ["regions=null"]).regions, "regions") is None
+    with pytest.raises(ValueError, match="regions: expected one or more names"):
+        name_list(_compose("train", ["regions=[]"]).regions, "regions")

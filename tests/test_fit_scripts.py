@@ -26,7 +26,7 @@ from momoprt_torch.io import read_image, write_image
 
 ROOT = Path(__file__).resolve().parents[1]
 CONFIGS = ROOT / "configs"
-TINY = ["model.resolution=24", "fit=fast", "width=32", "target.num_rays=32", "fitter.full_prt.num_rays=16",
+TINY = ["model=synthetic", "model.resolution=24", "fit=fast", "width=32", "target.num_rays=32", "fitter.full_prt.num_rays=16",
         "progress=false"]
 PER_FIT = ["parameters.json", "reconstruction.png", "reconstruction.exr", "overlay.png", "error_map.png",
            "error_map.exr", "mesh.ply", "mesh.obj", "loss_curve.png", "albedo_mean_shape.png", "albedo_mean_shape.exr"]

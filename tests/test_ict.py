@@ -25,7 +25,11 @@ from momoprt_torch.morphable.ict import (
     find_ict_folder,
     load_ict_facekit,
 )
+from momoprt_torch.morphable.ict_asset import GRID_MM
 from momoprt_torch.morphable.obj import read_obj, read_obj_vertices, triangulate_polygons
+
+# Mode deltas sit on a 1/256 mm grid (ict_asset.quantize_deltas): at most half a step off the source.
+GRID_TOL = GRID_MM / 2 + 1e-5
 
 # The shared data sits beside the checkout (shared/ next to the repository), or where MOMOPRT_ICT_DIR says.
 ICT_ROOT = Path(
@@ -193,11 +197,11 @@ def test_synthetic_ict_sizes_units_and_bases(synth, tmp_path):
         torch.testing.assert_close(
             m.shape_basis[..., k].double(),
             torch.from_numpy(deltas[f"identity{k:03d}"]) * 10,
-            atol=1e-4,
-            rtol=1e-4,
+            atol=GRID_TOL,
+            rtol=0,
         )
     torch.testing.assert_close(
-        m.expression_basis[..., 1].double(), torch.from_numpy(deltas["jawOpen"]) * 10, atol=1e-4, rtol=1e-4
+        m.expression_basis[..., 1].double(), torch.from_numpy(deltas["jawOpen"]) * 10, atol=GRID_TOL, rtol=0
     )
     info = json.loads((root / "FaceXModel" / "vertex_indices.json").read_text())
     assert m.landmarks.tolist() == info["idx_to_landmark_verts"]
@@ -223,7 +227,7 @@ def test_synthetic_ict_selection_and_errors(synth):
     assert m.num_shape == 2 and m.metadata["identity_indices"] == [2, 0] and m.expression_names == ["jawOpen"]
     with pytest.warns(UserWarning):
         assert load_ict_facekit(root, identities=1, expressions=0, cache=False).num_shape == 1
-    with pytest.raises(FileNotFoundError, match="identity files 3-4"):
+    with pytest.raises(FileNotFoundError, match="identity modes 3-4"):
         load_ict_facekit(root, identities=5, cache=False)
     with pytest.raises(FileNotFoundError, match="mouthPucker"):
         load_ict_facekit(root, expressions=["mouthPucker"], cache=False)
@@ -386,10 +390,11 @@ def test_real_ict_matches_reference_parser(ict_full):
     assert np.array_equal(ict_full.faces.numpy(), ref_f)
     np.testing.assert_allclose(ict_full.mean.numpy(), ref_v * 10, atol=1e-4)
     id0, _ = reference_obj(folder / "identity000.obj")
-    np.testing.assert_allclose(ict_full.shape_basis[..., 0].numpy(), (id0 - ref_v) * 10, atol=1e-4)
+    np.testing.assert_allclose(ict_full.shape_basis[..., 0].numpy(), (id0 - ref_v) * 10, atol=GRID_TOL, rtol=0)
     smile, _ = reference_obj(folder / "mouthSmile_L.obj")
     k = ict_full.expression_names.index("mouthSmile_L")
-    np.testing.assert_allclose(ict_full.expression_basis[..., k].numpy(), (smile - ref_v) * 10, atol=1e-4)
+    np.testing.assert_allclose(ict_full.expression_basis[..., k].numpy(), (smile - ref_v) * 10, atol=GRID_TOL,
+                               rtol=0)
 
 
 @needs_ict

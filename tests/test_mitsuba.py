@@ -367,7 +367,7 @@ def test_script_runs_and_writes_outputs(tmp_path, tiny_checkpoint):
     out = tmp_path / "run"
     cmd = [sys.executable, str(ROOT / "scripts" / "mitsuba_compare.py"), "width=32", "mitsuba.spp=[1,4]",
            "mitsuba.reference_spp=16", "full_prt.ray_counts=[16]", "full_prt.kinds=[vector]", "timing.repeats=1",
-           "timing.budget_s=0.05", "progress=false", "model.resolution=48", f"momo_prt.checkpoint={tiny_checkpoint}",
+           "timing.budget_s=0.05", "progress=false", "model=synthetic", "model.resolution=48", f"momo_prt.checkpoint={tiny_checkpoint}",
            f"paths.cache_dir={tmp_path / 'cache'}", f"hydra.run.dir={out}"]
     proc = subprocess.run(cmd, check=False, cwd=ROOT, capture_output=True, text=True, timeout=300,
                           env={**os.environ, "PYTHONWARNINGS": "ignore"})
@@ -396,7 +396,7 @@ def test_presets_compose():
         syn = compose("mitsuba", overrides=["experiment=mitsuba_synthetic"])
         ict = compose("mitsuba", overrides=["experiment=mitsuba_ict", "mitsuba.threads=2"])
     assert base.threads == 1 and base.mitsuba.threads == 1 and base.light.name == "lobe"
-    assert base.model.name_or_path == syn.model.name_or_path == "synthetic"
+    assert base.model.name_or_path == "ict" and syn.model.name_or_path == "synthetic"
     assert syn.mitsuba.reference_spp == 4096 and list(syn.mitsuba.spp) == [1, 4, 16, 64, 256, 1024]
     assert ict.model.name_or_path == "ict" and ict.face.num_shape == 3 and ict.mitsuba.threads == 2
     assert ict.momo_prt.train.params is None and ict.momo_prt.train.dataset.random_shape == 10

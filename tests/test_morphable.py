@@ -156,7 +156,7 @@ def test_bad_input(model):
     with pytest.raises(FileNotFoundError, match="no such file"):
         load_model("/nonexistent/model.h5")
     with pytest.raises(ValueError, match="needs a path"):
-        load_model("ict")
+        load_model("bfm2017")
     with pytest.raises(ValueError, match="num_shape"):
         synthetic_model(num_shape=500)
 

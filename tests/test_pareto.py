@@ -28,7 +28,6 @@ from momoprt_torch.experiments.pareto import (
 )
 
 ROOT = Path(__file__).resolve().parents[1]
-ICT = Path(__import__("os").environ.get("MOMOPRT_ICT_PATH", ROOT.parent / "shared" / "data" / "ict-facekit"))
 
 
 pytestmark = pytest.mark.usefixtures("one_thread")
@@ -232,7 +231,7 @@ def test_run_pareto_rejects_bad_settings(tmp_path):
         _tiny_run(tmp_path, timing={"repeat": 3})
 
 
-TINY = ["model.resolution=20", "baseline.n=8", "baseline.num_rays=16", "baseline.resolution=24", "training.k=1",
+TINY = ["model=synthetic", "model.resolution=20", "baseline.n=8", "baseline.num_rays=16", "baseline.resolution=24", "training.k=1",
         "training.shard_size=4", "ground_truth.num_rays=128", "ground_truth.resolution=48",
         "evaluation.distances=[1.0]", "evaluation.per_distance=1", "knobs.full_prt_rays=[8]",
         "knobs.full_prt_knob_rays=8",
@@ -273,17 +272,15 @@ def test_presets_compose(preset, model):
     assert cfg.model.name_or_path == model and cfg.threads == 1
     assert cfg.baseline.kind == "matrix" and cfg.baseline.bands == 3 and cfg.baseline.resolution == 256
     assert list(cfg.regions) == ["face"] and cfg.ground_truth.num_rays == 4096 and 5 in cfg.knobs.full_prt_bands
-    tiny = _compose([f"experiment={preset}", *TINY[1:]])
+    tiny = _compose([f"experiment={preset}", *TINY[2:]])
     assert tiny.baseline.n == 8 and list(tiny.knobs.resolutions) == [12, 24]
 
 
 @pytest.mark.slow
 def test_ict_preset_runs_tiny(tmp_path):
-    if not (ICT / "FaceXModel" / "generic_neutral_mesh.obj").exists():
-        pytest.skip(f"ICT-FaceKit data not found at {ICT}")
     run = tmp_path / "run"
-    cmd = [sys.executable, str(ROOT / "scripts" / "pareto.py"), "experiment=pareto_ict", f"model.path={ICT}",
-           *TINY[1:], f"hydra.run.dir={run}", f"paths.cache_dir={tmp_path / 'cache'}"]
+    cmd = [sys.executable, str(ROOT / "scripts" / "pareto.py"), "experiment=pareto_ict",
+           *TINY[2:], f"hydra.run.dir={run}", f"paths.cache_dir={tmp_path / 'cache'}"]
     out = subprocess.run(cmd, cwd=tmp_path, capture_output=True, text=True, timeout=900)
     assert out.returncode == 0, out.stderr[-3000:]
     flat = json.loads((run / "metrics.json").read_text())

@@ -367,17 +367,10 @@ def test_transfer_irradiance_shapes_and_errors():
 
 
 # ------------------------------------------------------------------------------------------ real face
-ICT = "/work/shared/data/ict-facekit"
-
-
 def test_real_face_bake_is_finite_shadowed_and_converges():
-    import os
-
-    if not os.path.isdir(ICT):
-        pytest.skip(f"ICT-FaceKit data not found at {ICT}")
     from momoprt_torch import load_model
 
-    model = load_model("ict", path=ICT)
+    model = load_model("ict", identities=0, expressions=0)  # the shipped ICT-FaceKit, mean face
     v = model.mean.double()
     mask = model.region_mask(["face"])
     coarse = bake_transfer(v, model.faces, num_rays=256, vertex_mask=mask, progress=False, seed=0)

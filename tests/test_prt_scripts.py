@@ -13,7 +13,7 @@ import torch
 from momoprt_torch.prt import TrainingSet
 
 ROOT = Path(__file__).resolve().parents[1]
-TINY = ["bake=fast", "bake.num_rays=32", "dataset=tiny", "model.resolution=12", "progress=false"]
+TINY = ["bake=fast", "bake.num_rays=32", "dataset=tiny", "model=synthetic", "model.resolution=12", "progress=false"]
 # Multirun jobs may run with another thread count than the parent (joblib's loky limits BLAS/OpenMP
 # threads), and the synthetic model build is not bit-stable across thread counts; pinning one thread
 # keeps the model identical in every process so that the sets can be compared bit for bit.

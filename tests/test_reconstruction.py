@@ -98,7 +98,7 @@ def test_reconstruction_script(model, checkpoint, tmp_path):
     GlobalHydra.instance().clear()
     with initialize_config_dir(config_dir=str(ROOT / "configs"), version_base="1.3"):
         cfg = compose(config_name="reconstruction", overrides=[
-            "model.resolution=24", "num_faces=2", "width=24", "fit=fast", "target_bake.num_rays=32",
+            "model=synthetic", "model.resolution=24", "num_faces=2", "width=24", "fit=fast", "target_bake.num_rays=32",
             "progress=false", "save_images=false", f"momo_prt.checkpoint={checkpoint}",
             f"paths.output_dir={tmp_path}"])
     spec = importlib.util.spec_from_file_location("_script_reconstruction", ROOT / "scripts" / "reconstruction.py")

@@ -257,7 +257,7 @@ _TINY_OVERRIDES = ["render.width=24", "repeats=2", "warmup=1", "cpu_clock=false"
 def test_table1_script(tmp_path):
     # the paper-size preset with a tiny mesh, through the script (spawned bake pool: the main guard)
     out = tmp_path / "run"
-    cmd = [sys.executable, str(REPO / "scripts" / "table1.py"), "experiment=table1_synthetic", "model.resolution=16",
+    cmd = [sys.executable, str(REPO / "scripts" / "table1.py"), "experiment=table1_synthetic", "model=synthetic", "model.resolution=16",
            *_TINY_OVERRIDES, "save_images=true", "full_prt.workers=2", f"paths.cache_dir={tmp_path / 'cache'}",
            f"hydra.run.dir={out}"]
     res = subprocess.run(cmd, check=False, cwd=REPO, capture_output=True, text=True, timeout=300)
@@ -275,14 +275,9 @@ def test_table1_script(tmp_path):
 def test_ict_preset_runs_tiny(tmp_path):
     cfg = _compose(["experiment=table1_ict", *_TINY_OVERRIDES, "full_prt.workers=1", "momo_prt.kinds=[matrix]",
                     "ray_selection.ray_counts=[8]", "repeats=1", f"paths.cache_dir={tmp_path / 'cache'}"])
-    path = Path(str(cfg.model.path))
-    path = path if path.is_absolute() else REPO / path
-    if not ((path / "FaceXModel").exists() or (path / "generic_neutral_mesh.obj").exists()):
-        pytest.skip(f"ICT-FaceKit data not found at {path}")
     from omegaconf import open_dict
 
     with open_dict(cfg):
-        cfg.model.path = str(path)
         cfg.paths.output_dir = str(tmp_path / "run")
     sys.path.insert(0, str(REPO / "scripts"))
     try:
@@ -310,6 +305,6 @@ def test_presets_compose():
     assert syn.model.name_or_path == "synthetic" and syn.model.resolution == 194 and syn.regions is None
     # 194 latitude rows is the paper's size: 50,248 vertices / 100,492 triangles (checked in the run's
     # metrics; building it takes seconds, so only a smaller one is built here)
-    base = _compose(["model.resolution=16", "render.width=24"])
+    base = _compose(["model=synthetic", "model.resolution=16", "render.width=24"])
     assert base.full_prt.kind == "matrix" and base.full_prt.workers == 2 and base.repeats >= 10
     assert base.ray_selection.tolerance == 0.01 and list(base.momo_prt.kinds) == ["vector", "matrix"]

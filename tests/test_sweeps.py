@@ -26,11 +26,10 @@ PRESETS = sorted(p.stem for p in (CONFIGS / "experiment").glob("*.yaml"))
 # preset name prefix -> primary config, when the preset has no "# primary: <name>" line
 PREFIX_PRIMARY = [("fig3_", "train"), ("sweep_fit", "fit"), ("sweep_", "train"), ("astronaut", "fit"),
                   ("table1_", "table1"), ("table2_", "reconstruction"), ("pareto_", "pareto"), ("mitsuba_", "mitsuba")]
-ICT = Path(os.environ.get("MOMOPRT_ICT_PATH", ROOT.parent / "shared" / "data" / "ict-facekit"))
-TINY_TRAIN = ["model.resolution=24", "dataset.k=1", "dataset.shard_size=4", "bake.num_rays=16",
+TINY_TRAIN = ["model=synthetic", "model.resolution=24", "dataset.k=1", "dataset.shard_size=4", "bake.num_rays=16",
               "evaluation.per_distance=1", "evaluation.distances=[1,2]", "evaluation.num_rays=16",
               "evaluation.image_size=0", "progress=false", "regression.progress=false"]
-TINY_FIT = ["model.resolution=24", "fit=fast", "width=32", "target.num_rays=32", "fitter.full_prt.num_rays=16",
+TINY_FIT = ["model=synthetic", "model.resolution=24", "fit=fast", "width=32", "target.num_rays=32", "fitter.full_prt.num_rays=16",
             "progress=false"]
 TINY_TRAINING_IN_PROCESS = ["momo_prt.train.bake.num_rays=8", "momo_prt.train.dataset.n=4",
                             "momo_prt.train.dataset.k=1", "momo_prt.train.dataset.shard_size=2",
@@ -165,7 +164,7 @@ def test_presets_run_in_process_with_tiny_overrides(tmp_path):
     assert cfg.bake.kind == "matrix" and cfg.evaluation.num_rays == 16  # preset, then the tiny overrides
     err = _script("train").main(cfg)
     assert 0 < err < 1 and (tmp_path / "fig3" / "metrics.json").is_file()
-    cfg = _compose("reconstruction", ["experiment=table2_synthetic", "model.resolution=24", *TINY_RECONSTRUCTION,
+    cfg = _compose("reconstruction", ["experiment=table2_synthetic", "model=synthetic", "model.resolution=24", *TINY_RECONSTRUCTION,
                                       f"paths.output_dir={tmp_path / 't2'}", f"paths.cache_dir={tmp_path / 'cache'}"],
                    hydra=False)
     out = _script("reconstruction").run(cfg)
@@ -178,11 +177,9 @@ def test_presets_run_in_process_with_tiny_overrides(tmp_path):
 @pytest.mark.slow
 @pytest.mark.parametrize("name", ["fig3_ict", "table2_ict"])
 def test_ict_presets_run_with_tiny_overrides(name, tmp_path):
-    if not (ICT / "FaceXModel").is_dir():
-        pytest.skip(f"ICT-FaceKit data not found at {ICT}")
-    common = [f"model.path={ICT}", f"paths.output_dir={tmp_path / 'run'}", f"paths.cache_dir={tmp_path / 'cache'}"]
+    common = [f"paths.output_dir={tmp_path / 'run'}", f"paths.cache_dir={tmp_path / 'cache'}"]
     if name == "fig3_ict":
-        cfg = _compose("train", [f"experiment={name}", *TINY_TRAIN[1:], "dataset.n=8", "compare_adam=false",
+        cfg = _compose("train", [f"experiment={name}", *TINY_TRAIN[2:], "dataset.n=8", "compare_adam=false",
                                  "workers=1", *common], hydra=False)
         assert 0 < _script("train").main(cfg) < 1
     else:

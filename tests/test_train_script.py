@@ -1,4 +1,5 @@
-"""The main job end to end with tiny settings, as a user runs it (subprocess, Hydra run dir in tmp_path)."""
+"""The main job end to end with tiny settings, as a user runs it (subprocess, Hydra run dir in tmp_path):
+on the default model, the shipped ICT-FaceKit."""
 
 import json
 import subprocess
@@ -28,7 +29,7 @@ def test_train_script_writes_checkpoint_metrics_report_and_plot(tmp_path):
     # the checkpoint loads against the same model and is usable as a plain module
     from momoprt_torch import TransferRegression, load_model
 
-    reg = TransferRegression.load(run / "momoprt.safetensors", model=load_model("synthetic"))
+    reg = TransferRegression.load(run / "momoprt.safetensors", model=load_model("ict"))  # the default model
     assert reg(torch.zeros(1, reg.num_params)).shape[1] == metrics["baked_vertices"]
     # artefacts only under the run dir and the cache: nothing else appeared in the working directory
     assert sorted(p.name for p in tmp_path.iterdir()) == ["cache", "run"]

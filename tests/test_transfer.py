@@ -128,9 +128,16 @@ def test_parse_coefficients_forms():
     assert parse_coefficients("shape:1, expression:0") == [("shape", 1), ("expression", 0)]
     assert parse_coefficients({"shape": 2, "expression": [3]}) == [("shape", 0), ("shape", 1), ("expression", 3)]
     assert len(parse_coefficients({"shape": "all", "expression": "all"}, 24, 8)) == 32
-    for bad in (["colour:0"], ["shape"], ["shape:x"], ["shape:0", "shape:0"], ["shape:-1"]):
+    # Command-line forms: "all", ranges, "part:all" (strings replace a list or mapping in a Hydra config).
+    assert len(parse_coefficients("all", 24, 8)) == 32
+    assert parse_coefficients("shape:0-2,expression:all", 24, 2) == [
+        ("shape", 0), ("shape", 1), ("shape", 2), ("expression", 0), ("expression", 1)]
+    assert parse_coefficients(["shape:3-4"]) == [("shape", 3), ("shape", 4)]
+    for bad in (["colour:0"], ["shape"], ["shape:x"], ["shape:0", "shape:0"], ["shape:-1"], ["shape:3-1"], [], ""):
         with pytest.raises(ValueError):
             parse_coefficients(bad)
+    with pytest.raises(ValueError, match="needs the model's num_shape"):
+        parse_coefficients("shape:all")
     with pytest.raises(ValueError, match="only 4 shape"):
         parse_coefficients(["shape:4"], num_shape=4)
 

@@ -4,7 +4,7 @@ _target_: momoprt_torch.regression.fit_from_training_set
 _partial_: true
 _convert_: all
 method: adam
-params: ["shape:0", "shape:1", "shape:2", "expression:0", "expression:1", "expression:2"]
+params: "shape:0-2,expression:0-2"
 kind: null
 holdout_fraction: 0.2
 holdout_shards: null

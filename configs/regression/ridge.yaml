@@ -6,8 +6,8 @@ _partial_: true
 _convert_: all
 method: ridge
 # Driving coefficients ("shape:i" / "expression:i"); the paper: the first 3 shape and 3 expression ones.
-# Also accepted: {shape: 3, expression: 3} (first n) or {shape: all, expression: all}.
-params: ["shape:0", "shape:1", "shape:2", "expression:0", "expression:1", "expression:2"]
+# Also accepted: "all", "shape:all,expression:0-9", a list ["shape:0", ...], {shape: 3, expression: all}.
+params: "shape:0-2,expression:0-2"
 # Transfer kind the regression expects (vector: K per vertex, matrix: K x K as in the paper); checked
 # against the training set's bake settings. null = take whatever the training set holds.
 kind: null

@@ -27,9 +27,7 @@ __all__ = ["run_training", "vertex_selection"]
 
 def vertex_selection(model: MorphableModel, regions: Sequence[str] | None) -> torch.Tensor:
     """Indices of the vertices that are baked and regressed (all geometry still occludes)."""
-    if not regions:
-        return torch.arange(model.num_vertices)
-    return torch.nonzero(model.region_mask(list(regions)).cpu()).squeeze(1)
+    return model.region_indices(regions).cpu()
 
 
 def _machine() -> dict:

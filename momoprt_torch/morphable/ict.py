@@ -1,6 +1,9 @@
-"""ICT-FaceKit ("ICT Face Model Light") loader: the OBJ folder -> :class:`MorphableModel` in mm.
+"""ICT-FaceKit ("ICT Face Model Light") loader: the shipped model or an OBJ folder -> :class:`MorphableModel` in mm.
 
-Layout (``FaceXModel/`` of https://github.com/ICT-VGL/ICT-FaceKit):
+``load_ict_facekit()`` with no path reads the copy shipped with the package
+(:mod:`~momoprt_torch.morphable.ict_asset`, MIT license of USC ICT in ``data/ict_facekit/LICENSE``).
+
+Layout of a user's folder (``FaceXModel/`` of https://github.com/ICT-VGL/ICT-FaceKit):
 
 - ``generic_neutral_mesh.obj``: 26,719 vertices, 26,384 polygons (25,836 quads + 548 triangles),
   centimetres, ``y`` up, the face looking along ``+z``, polygons counter-clockwise seen from outside.
@@ -30,8 +33,9 @@ import numpy as np
 import torch
 
 from ..io import srgb_to_linear
+from .ict_asset import CM_TO_MM, GRID_MM, ICT_ASSET, ICTGeometry, dequantize_deltas, read_ict_asset, read_ict_source
 from .model import NUM_LANDMARKS, MorphableModel
-from .obj import default_cache_dir, read_obj, read_obj_vertices
+from .obj import default_cache_dir, triangulate_polygons
 
 __all__ = [
     "ICT_DEFAULT_REGIONS",
@@ -48,7 +52,6 @@ logger = logging.getLogger(__name__)
 
 ICT_NUM_VERTICES = 26719
 ICT_NUM_IDENTITIES = 100
-CM_TO_MM = 10.0
 ICT_SKIN_ALBEDO_SRGB = (0.8, 0.62, 0.52)
 
 # Inclusive vertex ranges from the ICT-FaceKit README (geometry, face-area and eyeball tables).
@@ -169,7 +172,8 @@ def find_ict_folder(path: str | os.PathLike) -> Path:
     if not path.exists():
         raise FileNotFoundError(
             f"ICT-FaceKit folder not found: {path} (resolved from {Path.cwd()}); pass its folder as model.path=... "
-            "or set MOMOPRT_ICT_PATH (it holds FaceXModel/ or generic_neutral_mesh.obj)"
+            "or set MOMOPRT_ICT_PATH (it holds FaceXModel/ or generic_neutral_mesh.obj), or leave the path out to "
+            "load the model shipped with the package"
         )
     raise FileNotFoundError(
         f"{path}: no generic_neutral_mesh.obj here or in {path / 'FaceXModel'}; expected the FaceXModel "
@@ -190,36 +194,43 @@ def _ranges(indices: Sequence[int]) -> str:
     return ", ".join(out)
 
 
-def _select_identities(found: dict[int, Path], identities) -> list[int]:
-    if identities is None:
+def _is_count(x) -> bool:
+    return isinstance(x, (int, np.integer)) and not isinstance(x, bool)
+
+
+def _select_identities(found: Sequence[int], identities) -> list[int]:
+    if identities is None or identities == "all":
         return sorted(found)
-    if isinstance(identities, (int, np.integer)) and not isinstance(identities, bool):
+    if _is_count(identities):
         if identities < 0:
             raise ValueError(f"identities: expected a count >= 0, got {identities}")
         wanted = list(range(int(identities)))
     else:
         wanted = [int(i) for i in identities]
-    missing = [i for i in wanted if i not in found]
+    missing = [i for i in wanted if i not in set(found)]
     if missing:
         raise FileNotFoundError(
-            f"identities: identity files {_ranges(missing)} (identityNNN.obj) are not in the folder; "
+            f"identities: identity modes {_ranges(missing)} (identityNNN.obj) are not in the source; "
             f"found {len(found)} ({_ranges(list(found)) or 'none'})"
         )
     return wanted
 
 
-def _select_expressions(found: dict[str, Path], known: Sequence[str], expressions) -> list[str]:
-    if expressions is None:
-        return [n for n in known if n in found]
-    if isinstance(expressions, (int, np.integer)) and not isinstance(expressions, bool):
-        return [n for n in known if n in found][: int(expressions)]
+def _select_expressions(found: Sequence[str], expressions) -> list[str]:
+    """``found`` is in canonical order (ICT's blendshapes, then extras by name)."""
+    if expressions is None or expressions == "all":
+        return list(found)
+    if _is_count(expressions):
+        if expressions < 0:
+            raise ValueError(f"expressions: expected a count >= 0, got {expressions}")
+        return list(found)[: int(expressions)]
     if isinstance(expressions, str):
         expressions = [expressions]
     wanted = list(expressions)
-    missing = [n for n in wanted if n not in found]
+    missing = [n for n in wanted if n not in set(found)]
     if missing:
         raise FileNotFoundError(
-            f"expressions: {missing} not found as <name>.obj in the folder; found {sorted(found)}"
+            f"expressions: {missing} not found (as <name>.obj) in the source; found {sorted(found)}"
         )
     return wanted
 
@@ -229,51 +240,118 @@ def _resolve_regions(regions) -> list[str] | None:
         return None
     if isinstance(regions, str):
         regions = ICT_DEFAULT_REGIONS if regions == "default" else [regions]
-    return list(regions)
+    regions = list(regions)
+    if not regions:
+        raise ValueError("regions: expected region names, 'default' or 'all' (None); got an empty list")
+    return regions
+
+
+def _folder_contents(folder: Path, known: Sequence[str]) -> tuple[list[int], list[str]]:
+    """Identity mode numbers and expression names (canonical order) of an OBJ folder, from file names."""
+    ids = sorted(int(m.group(1)) for p in folder.iterdir() if (m := _IDENTITY_FILE.match(p.name)))
+    others = {p.stem for p in folder.glob("*.obj")} - {"generic_neutral_mesh"}
+    others = {n for n in others if not _IDENTITY_FILE.match(n + ".obj")}
+    return ids, [n for n in known if n in others] + sorted(others - set(known))
+
+
+def _triangles(polygons: np.ndarray, sizes: np.ndarray) -> np.ndarray:
+    """``(P, 4)`` corners of triangles and quads (``sizes`` 3 or 4) -> ``(F, 3)`` int64 (``abcd -> abc, acd``,
+    the winding kept); also for texture corners, with the sizes of the vertex polygons."""
+    corners = polygons[np.arange(4)[None, :] < sizes[:, None]]
+    return triangulate_polygons(corners, sizes)[0]
+
+
+def _geometry(path, identities, expressions, cache_dir) -> tuple[ICTGeometry, list[int], list[str], dict]:
+    """The geometry to build from (only the selected modes), the selection, and where it came from."""
+    if path is None or Path(path).suffix == ".npz":
+        geom = read_ict_asset(ICT_ASSET if path is None else path)
+        source = {"source": "embedded" if path is None else str(path), "asset": str(path or ICT_ASSET)}
+    else:
+        root = Path(path).expanduser()
+        if any((f / "ict_facekit_vertices.npz").is_file() for f in (root, root / "FaceXModel")):
+            geom = read_ict_source(root)
+            source = {"source": str(root)}
+        else:
+            folder = find_ict_folder(root)
+            index = folder / "vertex_indices.json"
+            info = json.loads(index.read_text()) if index.is_file() else {}
+            if not info:
+                warnings.warn(f"{index} not found: no landmarks, ICT's default expression list", stacklevel=3)
+            known = list(info.get("expressions", ICT_EXPRESSIONS))
+            found_ids, found_expr = _folder_contents(folder, known)
+            id_list = _select_identities(found_ids, identities)
+            expr_list = _select_expressions(found_expr, expressions)
+            missing = {"missing_identities": [i for i in range(ICT_NUM_IDENTITIES) if i not in found_ids],
+                       "missing_expressions": [n for n in known if n not in found_expr]}
+            if missing["missing_identities"] or missing["missing_expressions"]:
+                logger.info(
+                    "ICT-FaceKit at %s: %d/%d identity files (missing %s), %d/%d expression files (missing %s)",
+                    folder, len(found_ids), ICT_NUM_IDENTITIES, _ranges(missing["missing_identities"]) or "none",
+                    len(known) - len(missing["missing_expressions"]), len(known),
+                    ", ".join(missing["missing_expressions"]) or "none")
+            geom = read_ict_source(folder, identities=id_list, expressions=expr_list, cache_dir=cache_dir)
+            return geom, list(range(len(id_list))), list(range(len(expr_list))), {
+                "source": str(folder), "identity_indices": id_list, **missing,
+                "num_identity_files": len(found_ids), "num_expression_files": len(found_expr)}
+    found_ids = [int(n.removeprefix("identity")) for n in geom.identity_names]
+    id_list = _select_identities(found_ids, identities)
+    expr_list = _select_expressions(list(geom.expression_names), expressions)
+    source.update(identity_indices=id_list, missing_identities=[], missing_expressions=[],
+                  num_identity_files=len(found_ids), num_expression_files=len(geom.expression_names))
+    names = list(geom.expression_names)
+    return geom, [found_ids.index(i) for i in id_list], [names.index(n) for n in expr_list], source
 
 
 def load_ict_facekit(
-    path: str | os.PathLike,
+    path: str | os.PathLike | None = None,
     regions: str | Sequence[str] | None = "default",
-    identities: int | Sequence[int] | None = None,
-    expressions: int | Sequence[str] | None = None,
+    identities: int | Sequence[int] | str | None = None,
+    expressions: int | Sequence[str] | str | None = None,
     cache: bool | str | os.PathLike = True,
     albedo_srgb: Sequence[float] = ICT_SKIN_ALBEDO_SRGB,
 ) -> MorphableModel:
     """Load ICT-FaceKit's light face model as a :class:`MorphableModel` in millimetres (float32).
 
-    Whatever identity and expression files the folder holds are loaded; absent ones are listed in an
-    INFO log message and in ``metadata`` (``missing_identities``, ``missing_expressions``).
+    With no ``path`` the model shipped with the package is loaded (all 100 identity modes, all 57
+    expression OBJs, UVs; ~0.3 s, no OBJ parsing). A ``path`` loads a user's copy: an upstream
+    ``FaceXModel/`` folder (or the folder holding it) or the compact ``ict_facekit_vertices.npz``
+    re-encoding. Mode deltas from every source go through the same 1/256 mm grid
+    (:func:`~momoprt_torch.morphable.ict_asset.quantize_deltas`), so the same content gives the same model
+    and model hash. An OBJ folder may hold only some modes: absent ones are listed in an INFO log message
+    and in ``metadata`` (``missing_identities``, ``missing_expressions``).
 
     Args:
-        path: the ``FaceXModel`` folder or the folder that contains it.
+        path: ``None`` for the shipped model, a folder (see above), or a file written by
+            :func:`~momoprt_torch.morphable.ict_asset.write_ict_asset`.
         regions: regions to keep (see :data:`ICT_REGIONS`): ``"default"`` (:data:`ICT_DEFAULT_REGIONS`,
             the opaque skin and eyes), a list of names, or ``None``/``"all"`` for the whole mesh
             (26,719 vertices, 52,220 triangles). Every region stays available as a mask in the result.
-        identities: ``None`` for every ``identityNNN.obj`` present, a count ``n`` for modes
+        identities: ``None``/``"all"`` for every identity mode of the source, a count ``n`` for modes
             ``0..n-1``, or a list of mode numbers. Requested but absent modes raise.
-        expressions: ``None`` for every expression OBJ present (in ICT's order), a count for the first
-            ``n`` of those, or a list of names.
-        cache: ``True`` caches parsed OBJ arrays under ``$MOMOPRT_CACHE`` (default
+        expressions: ``None``/``"all"`` for every expression of the source (ICT's 53 blendshapes in its
+            order, then other expression OBJs by name), a count for the first ``n`` of those, or a list
+            of names.
+        cache: OBJ folders only: ``True`` caches parsed OBJ arrays under ``$MOMOPRT_CACHE`` (default
             ``~/.cache/momoprt_torch``), a path caches there, ``False`` parses every time.
         albedo_srgb: the constant sRGB skin colour; it is decoded to linear RGB.
 
     Returns:
         The model: ``shape_basis`` ``(V, 3, Ks)`` from the identity modes, ``expression_basis``
-        ``(V, 3, Ke)`` from the blendshapes (``expression_range = (0, 1)``), 68 landmarks, region
+        ``(V, 3, Ke)`` from the blendshapes (``expression_range = (0, 1)``), 68 landmarks, UVs, region
         masks for every name in :data:`ICT_REGIONS` plus ``fitting`` and ``rigid`` (from
         ``vertex_indices.json``).
 
     Raises:
         FileNotFoundError: no neutral mesh, or requested identity/expression files are missing.
         ValueError: an OBJ has a different vertex count than the neutral mesh; unknown region names.
+        ICTAssetError: the shipped file is missing, corrupt or of another version (the message gives
+            the rebuild command).
 
     Example:
-        >>> model = load_ict_facekit("/path/to/ICT-FaceKit", identities=10)  # doctest: +SKIP
-        >>> model(model.sample(batch=1)["shape"]).shape                     # doctest: +SKIP
+        >>> model = load_ict_facekit(identities=10)
+        >>> model(model.sample(batch=1)["shape"]).shape
         torch.Size([1, 15156, 3])
     """
-    folder = find_ict_folder(path)
     if cache is True:
         cache_dir = default_cache_dir()
     elif cache is False or cache is None:
@@ -287,59 +365,20 @@ def load_ict_facekit(
             raise ValueError(
                 f"regions: unknown ICT-FaceKit regions {unknown}; expected names from {list(ICT_REGIONS)}"
             )
+    albedo = srgb_to_linear(torch.tensor(albedo_srgb, dtype=torch.float64)).to(torch.float32)
+    if albedo.shape != (3,):
+        raise ValueError(f"albedo_srgb: expected 3 values (r, g, b), got {tuple(albedo.shape)}")
 
-    neutral = read_obj(folder / "generic_neutral_mesh.obj", cache_dir)
-    nv = neutral.vertices.shape[0]
-
-    index_file = folder / "vertex_indices.json"
-    info: dict = {}
-    if index_file.is_file():
-        info = json.loads(index_file.read_text())
-    else:
-        warnings.warn(f"{index_file} not found: no landmarks, ICT's default expression list", stacklevel=2)
-    known_expressions = list(info.get("expressions", ICT_EXPRESSIONS))
-
-    found_ids = {int(m.group(1)): p for p in folder.iterdir() if (m := _IDENTITY_FILE.match(p.name))}
-    found_expr = {n: folder / f"{n}.obj" for n in known_expressions if (folder / f"{n}.obj").is_file()}
-    id_list = _select_identities(found_ids, identities)
-    expr_list = _select_expressions(found_expr, known_expressions, expressions)
-    missing_ids = [i for i in range(ICT_NUM_IDENTITIES) if i not in found_ids]
-    missing_expr = [n for n in known_expressions if n not in found_expr]
-    if missing_ids or missing_expr:
-        logger.info(
-            "ICT-FaceKit at %s: %d/%d identity files (missing %s), %d/%d expression files (missing %s)",
-            folder,
-            len(found_ids),
-            ICT_NUM_IDENTITIES,
-            _ranges(missing_ids) or "none",
-            len(found_expr),
-            len(known_expressions),
-            ", ".join(missing_expr) or "none",
-        )
-
-    base = neutral.vertices.astype(np.float64)
-
-    def deltas(files: list[Path]) -> torch.Tensor:
-        out = np.empty((nv, 3, len(files)), dtype=np.float32)
-        for k, f in enumerate(files):
-            v = read_obj_vertices(f, cache_dir)
-            if v.shape != (nv, 3):
-                raise ValueError(
-                    f"{f}: expected {nv} vertices like generic_neutral_mesh.obj, got {v.shape[0]}"
-                )
-            out[:, :, k] = (v.astype(np.float64) - base) * CM_TO_MM
-        return torch.from_numpy(out)
-
-    shape_basis = deltas([found_ids[i] for i in id_list])
-    expression_basis = deltas([found_expr[n] for n in expr_list])
-
+    geom, id_idx, expr_idx, source = _geometry(path, identities, expressions, cache_dir)
+    info = geom.vertex_indices
+    nv = geom.num_vertices
     landmarks = torch.full((NUM_LANDMARKS,), -1, dtype=torch.int64)
     lm = info.get("idx_to_landmark_verts")
     if lm is not None:
         lm = torch.as_tensor(lm, dtype=torch.int64)
         if lm.shape != (NUM_LANDMARKS,) or int(lm.max()) >= nv or int(lm.min()) < 0:
             raise ValueError(
-                f"{index_file}: idx_to_landmark_verts: expected {NUM_LANDMARKS} vertex indices in [0, {nv})"
+                f"vertex_indices.json: idx_to_landmark_verts: expected {NUM_LANDMARKS} vertex indices in [0, {nv})"
             )
         landmarks = lm
 
@@ -351,8 +390,8 @@ def load_ict_facekit(
             region_masks[name] = m
     else:
         warnings.warn(
-            f"{folder}: {nv} vertices, not ICT-FaceKit's {ICT_NUM_VERTICES}; the region table does not apply "
-            "and only the 'fitting'/'rigid' sets of vertex_indices.json are available as regions",
+            f"{source['source']}: {nv} vertices, not ICT-FaceKit's {ICT_NUM_VERTICES}; the region table does not "
+            "apply and only the 'fitting'/'rigid' sets of vertex_indices.json are available as regions",
             stacklevel=2,
         )
         if keep is not None and regions == "default":
@@ -361,7 +400,7 @@ def load_ict_facekit(
         if key in info:
             idx = torch.as_tensor(info[key], dtype=torch.int64)
             if idx.numel() and (int(idx.max()) >= nv or int(idx.min()) < 0):
-                raise ValueError(f"{index_file}: {key}: vertex indices outside [0, {nv})")
+                raise ValueError(f"vertex_indices.json: {key}: vertex indices outside [0, {nv})")
             m = torch.zeros(nv, dtype=torch.bool)
             m[idx] = True
             region_masks[name] = m
@@ -372,38 +411,35 @@ def load_ict_facekit(
                 f"regions: {absent} not available for this mesh; available: {list(region_masks)}"
             )
 
-    albedo = srgb_to_linear(torch.tensor(albedo_srgb, dtype=torch.float64)).to(torch.float32)
-    if albedo.shape != (3,):
-        raise ValueError(f"albedo_srgb: expected 3 values (r, g, b), got {tuple(albedo.shape)}")
     metadata = {
         "format": "ict-facekit",
-        "source": str(folder),
+        **source,
         "units": "mm",
         "source_units": "cm",
         "scale_to_mm": CM_TO_MM,
-        "num_identity_files": len(found_ids),
-        "num_expression_files": len(found_expr),
-        "identity_indices": id_list,
-        "missing_identities": missing_ids,
-        "missing_expressions": missing_expr,
+        "delta_grid_mm": GRID_MM,
         "albedo": f"constant: sRGB {tuple(float(c) for c in albedo_srgb)} decoded to linear "
         "(ICT Light has no albedo model)",
         "triangulation": "quads abcd -> abc, acd (source winding kept: counter-clockwise from outside)",
         "jawline_landmarks": {k: list(v) for k, v in ICT_JAWLINE.items()} if nv == ICT_NUM_VERTICES else {},
         "rigid_landmark_idx": list(info.get("idx_to_rigid_landmark_idx", [])),
     }
+    expression_names = [geom.expression_names[i] for i in expr_idx]
+    sizes = 4 - (geom.polygons[:, 3] < 0).astype(np.int64)
     model = MorphableModel(
-        mean=torch.from_numpy((base * CM_TO_MM).astype(np.float32)),
-        shape_basis=shape_basis,
-        expression_basis=expression_basis,
-        faces=torch.from_numpy(neutral.faces),
+        mean=torch.from_numpy((geom.neutral.astype(np.float64) * CM_TO_MM).astype(np.float32)),
+        shape_basis=torch.from_numpy(dequantize_deltas(geom.identity[id_idx])),
+        expression_basis=torch.from_numpy(dequantize_deltas(geom.expression[expr_idx])),
+        faces=torch.from_numpy(_triangles(geom.polygons, sizes)),
         albedo_mean=albedo.expand(nv, 3).clone(),
         albedo_basis=torch.zeros(nv, 3, 0),
         landmarks=landmarks,
         regions=region_masks,
         name="ict-facekit",
-        expression_names=expr_list,
+        expression_names=expression_names,
         expression_range=(0.0, 1.0),
+        uv=torch.from_numpy(geom.uv),
+        face_uv=torch.from_numpy(_triangles(geom.polygon_uv, sizes)) if geom.uv.size else None,
         metadata=metadata,
     )
     if keep is not None:

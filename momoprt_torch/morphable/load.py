@@ -16,8 +16,9 @@ MODEL_FORMATS = ("synthetic", "ict", "bfm2017", "bfm2009")
 
 def _detect(path: Path) -> str:
     if path.is_dir():
-        if (path / "generic_neutral_mesh.obj").exists() or (path / "FaceXModel" / "generic_neutral_mesh.obj").exists():
-            return "ict"
+        for folder in (path, path / "FaceXModel"):
+            if (folder / "generic_neutral_mesh.obj").exists() or (folder / "ict_facekit_vertices.npz").exists():
+                return "ict"
         raise FileNotFoundError(
             f"{path}: expected an ICT-FaceKit folder (with FaceXModel/generic_neutral_mesh.obj) "
             "or a BFM file (.h5 or .mat)"
@@ -27,11 +28,14 @@ def _detect(path: Path) -> str:
         return "bfm2017"
     if suffix == ".mat":
         return "bfm2009"
-    raise ValueError(f"{path}: cannot tell the model format; expected a folder, .h5 (BFM 2017/2019) or .mat (BFM 2009)")
+    if suffix == ".npz":
+        return "ict"
+    raise ValueError(f"{path}: cannot tell the model format; expected a folder, .h5 (BFM 2017/2019), .mat (BFM 2009) "
+                     "or .npz (an ICT-FaceKit model file)")
 
 
 def load_model(
-    name_or_path: str | os.PathLike = "synthetic",
+    name_or_path: str | os.PathLike = "ict",
     *,
     format: str | None = None,
     path: str | os.PathLike | None = None,
@@ -42,8 +46,9 @@ def load_model(
     """Build or load a morphable model.
 
     Args:
-        name_or_path: ``"synthetic"`` (built in, needs no files), a format name (``"ict"``,
-            ``"bfm2017"``, ``"bfm2009"``, with ``path=``), or a path: an ICT-FaceKit folder, a BFM
+        name_or_path: ``"ict"`` (the default: ICT-FaceKit, shipped with the package, or a copy of it with
+            ``path=``), ``"synthetic"`` (a built-in procedural head for tests and quick looks), a format
+            name with ``path=`` (``"bfm2017"``, ``"bfm2009"``), or a path: an ICT-FaceKit folder, a BFM
             2017/2019 ``.h5`` or a BFM 2009 ``.mat`` file.
         format: force a format instead of detecting it from the path.
         path: the file or folder when ``name_or_path`` names a format.
@@ -57,6 +62,8 @@ def load_model(
         A :class:`MorphableModel` in millimetres.
 
     Example:
+        >>> load_model().num_shape          # ICT-FaceKit, shipped with the package
+        100
         >>> model = load_model("synthetic", seed=0)
         >>> model.num_vertices > 10000
         True
@@ -76,7 +83,7 @@ def load_model(
         path = name_or_path
     if format not in MODEL_FORMATS:
         raise ValueError(f"format: expected one of {MODEL_FORMATS}, got {format!r}")
-    if format != "synthetic" and path is None:
+    if format not in ("synthetic", "ict") and path is None:
         raise ValueError(f"model format {format!r} needs a path (load_model({format!r}, path=...))")
 
     if format == "synthetic":

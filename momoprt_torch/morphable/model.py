@@ -10,7 +10,7 @@ import numpy as np
 import torch
 from torch import nn
 
-from ..checks import ShapeError, check_shape, check_tensor
+from ..checks import ShapeError, check_shape, check_tensor, name_list
 from ..mesh import check_faces, vertex_normals
 
 __all__ = ["MorphableModel", "linear_combination", "NUM_LANDMARKS"]
@@ -52,7 +52,9 @@ class MorphableModel(nn.Module):
         mean ``(V, 3)``, shape_basis ``(V, 3, Ks)``, expression_basis ``(V, 3, Ke)``,
         albedo_mean ``(V, 3)`` and albedo_basis ``(V, 3, Kc)`` in linear RGB, faces ``(F, 3)`` int64
         (counter-clockwise from outside), landmarks ``(68,)`` int64 vertex indices (-1 where missing),
-        region_masks ``(R, V)`` bool, one row per name in ``region_names``.
+        region_masks ``(R, V)`` bool, one row per name in ``region_names``; texture coordinates
+        uv ``(T, 2)`` and face_uv ``(F, 3)`` int64 indices into them (``T = 0`` and ``(0, 3)`` when the
+        model has none).
 
     Example:
         >>> from momoprt_torch import load_model
@@ -76,6 +78,8 @@ class MorphableModel(nn.Module):
         expression_names: Sequence[str] | None = None,
         expression_range: tuple[float, float] | None = None,
         metadata: dict | None = None,
+        uv: torch.Tensor | None = None,
+        face_uv: torch.Tensor | None = None,
     ) -> None:
         super().__init__()
         sizes = check_tensor(mean, ("V", 3), "mean")
@@ -96,6 +100,14 @@ class MorphableModel(nn.Module):
         check_shape(landmarks, (NUM_LANDMARKS,), "landmarks")
         if int(landmarks.max()) >= nv or int(landmarks.min()) < -1:
             raise ShapeError(f"landmarks: expected vertex indices in [0, {nv}) or -1 for missing")
+        if uv is None or face_uv is None:
+            uv, face_uv = torch.zeros(0, 2, dtype=dtype), torch.zeros(0, 3, dtype=torch.int64)
+        else:
+            check_tensor(uv, ("T", 2), "uv")
+            face_uv = torch.as_tensor(face_uv, dtype=torch.int64)
+            check_shape(face_uv, (faces.shape[0], 3), "face_uv")
+            if face_uv.numel() and (int(face_uv.max()) >= uv.shape[0] or int(face_uv.min()) < -1):
+                raise ShapeError(f"face_uv: expected indices into uv ({uv.shape[0]} rows) or -1 for none")
         regions = dict(regions or {})
         masks = []
         for rname, sel in regions.items():
@@ -121,6 +133,8 @@ class MorphableModel(nn.Module):
         self.register_buffer("albedo_basis", albedo_basis.to(dtype).contiguous())
         self.register_buffer("faces", faces.long().contiguous())
         self.register_buffer("landmarks", landmarks.contiguous())
+        self.register_buffer("uv", uv.to(dtype).contiguous())
+        self.register_buffer("face_uv", face_uv.contiguous())
         self.register_buffer(
             "region_masks", torch.stack(masks) if masks else torch.zeros(0, nv, dtype=torch.bool)
         )
@@ -247,12 +261,27 @@ class MorphableModel(nn.Module):
             raise KeyError(f"region {name!r} not in this model; expected one of {self.region_names}")
         return self.region_masks[self.region_names.index(name)]
 
-    def region_mask(self, regions: Iterable[str]) -> torch.Tensor:
-        """Union of named regions as a bool vertex mask ``(V,)``."""
+    def region_mask(self, regions: str | Iterable[str]) -> torch.Tensor:
+        """Union of named regions as a bool vertex mask ``(V,)`` (a single name is one region)."""
+        names = name_list(regions, "regions", allow_none=False)
         mask = torch.zeros(self.num_vertices, dtype=torch.bool, device=self.device)
-        for r in regions:
+        for r in names:
             mask |= self.region(r)
         return mask
+
+    def region_indices(self, regions: str | Iterable[str] | None) -> torch.Tensor:
+        """Sorted indices ``(M,)`` int64 of the vertices in the named regions; ``None``/``"all"``: every vertex.
+
+        Example:
+            >>> from momoprt_torch import load_model
+            >>> model = load_model("ict")
+            >>> model.region_indices("face").shape, model.region_indices(None).shape
+            (torch.Size([9409]), torch.Size([15156]))
+        """
+        names = name_list(regions, "regions")
+        if names is None:
+            return torch.arange(self.num_vertices, device=self.device)
+        return torch.nonzero(self.region_mask(names)).squeeze(1)
 
     def subset(
         self,
@@ -314,6 +343,8 @@ class MorphableModel(nn.Module):
             expression_names=self.expression_names,
             expression_range=self.expression_range,
             metadata=meta,
+            uv=self.uv if self.uv.shape[0] else None,
+            face_uv=self.face_uv[face_keep] if self.uv.shape[0] else None,
         ).to(self.device)
 
     # ------------------------------------------------------------------ identity

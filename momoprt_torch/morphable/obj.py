@@ -5,8 +5,8 @@ hundreds of files), so a line-by-line Python parser would dominate load time. He
 located in contiguous runs with two C-level regex searches per run and converted by a single
 ``np.fromstring`` call; ``f`` lines are parsed the same way and fan-triangulated with numpy.
 
-Only positions (``v``) and polygon corners (``f``, the vertex index before any ``/``) are read;
-texture coordinates, normals, groups and materials are ignored. Negative (relative) face indices are
+Positions (``v``), texture coordinates (``vt``) and polygon corners (``f``: the vertex index and, when
+given, the texture index after the first ``/``) are read; normals, groups and materials are ignored. Negative (relative) face indices are
 resolved against the total vertex count, which is exact for the usual layout where every ``v`` line
 precedes the ``f`` lines.
 
@@ -33,11 +33,13 @@ __all__ = ["ObjMesh", "default_cache_dir", "read_obj", "read_obj_vertices", "tri
 logger = logging.getLogger(__name__)
 
 # Bump when the parser's output changes so old cache entries are ignored.
-_CACHE_VERSION = 1
+_CACHE_VERSION = 2
 
-_RUN_START = {kind: re.compile(rb"^" + kind + rb"[ \t]", re.MULTILINE) for kind in (b"v", b"f")}
-_RUN_END = {kind: re.compile(rb"\n(?!" + kind + rb"[ \t])") for kind in (b"v", b"f")}
+_RUN_START = {kind: re.compile(rb"^" + kind + rb"[ \t]", re.MULTILINE) for kind in (b"v", b"vt", b"f")}
+_RUN_END = {kind: re.compile(rb"\n(?!" + kind + rb"[ \t])") for kind in (b"v", b"vt", b"f")}
 _SLASH_SUFFIX = re.compile(rb"/[^\s]*")
+# "v/t" and "v/t/n" corners: keep t.
+_TEXTURE_INDEX = re.compile(rb"-?\d+/(-?\d+)(?:/-?\d*)?")
 _SPACES = re.compile(rb"[ \t]+")
 _TRAILING = re.compile(rb"[ \t]+(?=\n|$)")
 
@@ -51,12 +53,20 @@ class ObjMesh:
         faces: ``(F, 3)`` int64, 0-based, each polygon fan-triangulated in its own winding order.
         polygon: ``(F,)`` int64: the index of the source polygon of each triangle.
         polygon_sizes: ``(P,)`` int64: corners of each source polygon.
+        texcoords: ``(T, 2)`` float32 ``vt`` coordinates (``T = 0`` when the file has none).
+        face_texcoords: ``(F, 3)`` int64 0-based texture index of each triangle corner, -1 where the
+            corner has none.
     """
 
     vertices: np.ndarray
     faces: np.ndarray
     polygon: np.ndarray
     polygon_sizes: np.ndarray
+    texcoords: np.ndarray
+    face_texcoords: np.ndarray
+
+
+_MESH_FIELDS = ("vertices", "faces", "polygon", "polygon_sizes", "texcoords", "face_texcoords")
 
 
 def default_cache_dir() -> Path:
@@ -109,6 +119,21 @@ def _parse_vertices(data: bytes, path: Path) -> np.ndarray:
     return np.concatenate(parts).astype(np.float32)
 
 
+def _parse_texcoords(data: bytes, path: Path) -> np.ndarray:
+    parts = []
+    for block in _runs(data, b"vt"):
+        values, lines = _block_numbers(block, b"vt", np.float64, path)
+        if values.size % lines or values.size // lines not in (2, 3):
+            raise ValueError(
+                f"{path}: could not parse the 'vt' lines: {values.size} numbers on {lines} lines "
+                "(expected 2 or 3 numbers on every line)"
+            )
+        parts.append(values.reshape(lines, -1)[:, :2])
+    if not parts:
+        return np.zeros((0, 2), dtype=np.float32)
+    return np.concatenate(parts).astype(np.float32)
+
+
 def triangulate_polygons(corners: np.ndarray, sizes: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """Fan-triangulate polygons given as a flat corner list.
 
@@ -139,32 +164,52 @@ def triangulate_polygons(corners: np.ndarray, sizes: np.ndarray) -> tuple[np.nda
     return faces, polygon
 
 
-def _parse_faces(data: bytes, num_vertices: int, path: Path) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    all_corners, all_sizes = [], []
+def _face_tokens(block: bytes) -> tuple[bytes, np.ndarray]:
+    """A run of ``f`` lines normalised to single spaces, and the corner count of each line."""
+    block = _TRAILING.sub(b"", _SPACES.sub(b" ", block.replace(b"\r", b"")))
+    raw = np.frombuffer(block, dtype=np.uint8)
+    is_space = (raw == ord(" ")) | (raw == ord("\n"))
+    # A token starts at a non-blank whose predecessor is blank; the first token of a line is "f".
+    starts = ~is_space & np.concatenate([[True], is_space[:-1]])
+    line = np.cumsum(raw == ord("\n")) - (raw == ord("\n"))
+    nlines = block.count(b"\n") + 1
+    return block, np.bincount(line[starts], minlength=nlines) - 1
+
+
+def _resolve_indices(idx: np.ndarray, count: int, what: str, path: Path) -> np.ndarray:
+    idx = np.where(idx < 0, idx + count, idx - 1)  # 1-based; negatives are relative
+    if idx.size and (int(idx.min()) < 0 or int(idx.max()) >= count):
+        raise ValueError(f"{path}: face {what} indices outside [1, {count}]")
+    return idx
+
+
+def _parse_faces(data: bytes, num_vertices: int, num_texcoords: int, path: Path):
+    all_corners, all_tex, all_sizes = [], [], []
     for block in _runs(data, b"f"):
-        block = _SLASH_SUFFIX.sub(b"", block.replace(b"\r", b""))
-        block = _TRAILING.sub(b"", _SPACES.sub(b" ", block))
-        raw = np.frombuffer(block, dtype=np.uint8)
-        is_space = (raw == ord(" ")) | (raw == ord("\n"))
-        # A token starts at a non-blank whose predecessor is blank; the first token of a line is "f".
-        starts = ~is_space & np.concatenate([[True], is_space[:-1]])
-        line = np.cumsum(raw == ord("\n")) - (raw == ord("\n"))
-        nlines = block.count(b"\n") + 1
-        sizes = np.bincount(line[starts], minlength=nlines) - 1
-        corners, _ = _block_numbers(block, b"f", np.int64, path)
+        block, sizes = _face_tokens(block)
+        corners, _ = _block_numbers(_SLASH_SUFFIX.sub(b"", block), b"f", np.int64, path)
         if corners.size != int(sizes.sum()):
             raise ValueError(f"{path}: could not parse the 'f' lines (non-integer vertex indices?)")
+        tex = np.zeros(corners.size, dtype=np.int64)  # 0 = no texture index (1-based in the file)
+        if num_texcoords:
+            body, found = _TEXTURE_INDEX.subn(rb"\1", block.replace(b"f ", b" "))
+            if found == corners.size:  # every corner has one; otherwise the run has none
+                tex = np.fromstring(body, dtype=np.int64, sep=" ")
+        all_tex.append(tex)
         all_corners.append(corners)
         all_sizes.append(sizes)
     if not all_sizes:
         raise ValueError(f"{path}: no face ('f') lines found")
-    corners = np.concatenate(all_corners)
+    corners = _resolve_indices(np.concatenate(all_corners), num_vertices, "vertex", path)
     sizes = np.concatenate(all_sizes)
-    corners = np.where(corners < 0, corners + num_vertices, corners - 1)  # 1-based; negatives are relative
-    if corners.size and (int(corners.min()) < 0 or int(corners.max()) >= num_vertices):
-        raise ValueError(f"{path}: face indices outside [1, {num_vertices}]")
     faces, polygon = triangulate_polygons(corners, sizes)
-    return faces, polygon, sizes
+    tex = np.concatenate(all_tex)
+    missing = tex == 0
+    if not missing.all():
+        tex = _resolve_indices(np.where(missing, 1, tex), num_texcoords, "texture", path)
+    tex = np.where(missing, -1, tex)
+    face_tex, _ = triangulate_polygons(tex, sizes)
+    return faces, polygon, sizes, face_tex
 
 
 def _cache_file(path: Path, cache_dir: Path, what: str) -> Path:
@@ -248,10 +293,11 @@ def read_obj(path: str | os.PathLike, cache_dir: str | os.PathLike | None = None
         raise FileNotFoundError(f"OBJ file not found: {path}")
     cached, f = _load_cached(path, None if cache_dir is None else Path(cache_dir), "vf")
     if cached is not None:
-        return ObjMesh(cached["vertices"], cached["faces"], cached["polygon"], cached["polygon_sizes"])
+        return ObjMesh(**{k: cached[k] for k in _MESH_FIELDS})
     data = path.read_bytes()
     vertices = _parse_vertices(data, path)
-    faces, polygon, sizes = _parse_faces(data, vertices.shape[0], path)
-    mesh = ObjMesh(vertices, faces, polygon, sizes)
-    _store_cached(f, {"vertices": vertices, "faces": faces, "polygon": polygon, "polygon_sizes": sizes})
+    texcoords = _parse_texcoords(data, path)
+    faces, polygon, sizes, face_tex = _parse_faces(data, vertices.shape[0], texcoords.shape[0], path)
+    mesh = ObjMesh(vertices, faces, polygon, sizes, texcoords, face_tex)
+    _store_cached(f, {k: getattr(mesh, k) for k in _MESH_FIELDS})
     return mesh

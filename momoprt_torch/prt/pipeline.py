@@ -13,6 +13,8 @@ from pathlib import Path
 
 import torch
 
+from ..checks import name_list
+
 logger = logging.getLogger(__name__)
 
 __all__ = ["bake_from_config", "benchmark_from_config", "resolve_path"]
@@ -40,8 +42,9 @@ def _model_and_mask(cfg):
 
     model = instantiate(cfg.model)
     mask = None
-    if cfg.get("vertex_regions"):
-        mask = model.region_mask(list(cfg.vertex_regions))
+    vertex_regions = name_list(cfg.get("vertex_regions"), "vertex_regions")
+    if vertex_regions:
+        mask = model.region_mask(vertex_regions)
     return model, mask
 
 
@@ -118,7 +121,7 @@ def benchmark_from_config(cfg) -> dict:
     normals = vertex_normals(verts, faces)
     index = torch.arange(model.num_vertices) if mask is None else torch.nonzero(mask.cpu()).squeeze(1)
     result = {"mesh": {"name": model.name, "hash": model.model_hash(), "vertices": int(index.numel()),
-                       "faces": int(faces.shape[0]), "vertex_regions": list(cfg.vertex_regions) if cfg.get("vertex_regions") else None},
+                       "faces": int(faces.shape[0]), "vertex_regions": name_list(cfg.get("vertex_regions"), "vertex_regions")},
               "cpu_count": os.cpu_count(), "load_average_before": list(os.getloadavg()),
               "throughput": [], "scaling": [], "convergence": []}
     for kind in c.kinds:

@@ -53,15 +53,12 @@ def embree_primary_rays(vertices: torch.Tensor, faces: torch.Tensor, camera: Cam
     return lambda: scene.run(o, d)
 
 
-def _load(name: str, ict_path: str):
+def _load(name: str, ict_path: str | None):
     from ..morphable import load_model
 
     if name == "ict":
-        folder = Path(ict_path)
-        if not ((folder / "FaceXModel" / "generic_neutral_mesh.obj").exists() or (folder / "generic_neutral_mesh.obj").exists()):
-            return None, f"ICT-FaceKit data not found at {folder}"
         # the whole mesh (26,719 vertices, 52,220 triangles), 20 identity + 10 expression components
-        return load_model("ict", path=folder, regions=None, identities=20, expressions=10), None
+        return load_model("ict", path=ict_path, regions=None, identities=20, expressions=10), None
     if name == "synthetic":
         return load_model("synthetic"), None
     return None, f"unknown mesh {name!r}"
@@ -117,7 +114,7 @@ def _fit_step(model, reg, light, camera, height, cull, shading="momo_prt"):
 
 def run_benchmark(
     meshes=("ict", "synthetic"),
-    ict_path: str = "../shared/data/ict-facekit",
+    ict_path: str | None = None,
     resolutions=(256, 512),
     threads=(1, 2),
     repeats: int = 15,
