@@ -6,6 +6,20 @@ from momoprt_torch import load_model
 from momoprt_torch.timing import torch_threads
 
 
+def pytest_addoption(parser):
+    parser.addoption("--slow", action="store_true", help="also run the tests marked slow (long runs)")
+
+
+def pytest_collection_modifyitems(config, items):
+    """Long runs are deselected unless ``--slow`` adds them or a ``-m`` expression chooses for itself."""
+    if config.getoption("--slow") or config.option.markexpr:
+        return
+    slow = [item for item in items if item.get_closest_marker("slow")]
+    if slow:
+        config.hook.pytest_deselected(items=slow)
+        items[:] = [item for item in items if not item.get_closest_marker("slow")]
+
+
 @pytest.fixture(scope="module")
 def one_thread():
     """One intra-op thread, as the scripts run: much faster than two on a shared 2-core machine (the

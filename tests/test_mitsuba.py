@@ -29,6 +29,12 @@ AVAILABLE, REASON = mb.mitsuba_available()
 needs_mitsuba = pytest.mark.skipif(not AVAILABLE, reason=f"mitsuba unavailable: {REASON}")
 
 
+def test_mitsuba_is_installed_where_required():
+    """CI sets MOMOPRT_REQUIRE_MITSUBA=1 (.ci/run installs the extra and LLVM): there the cross-checks must run."""
+    if os.environ.get("MOMOPRT_REQUIRE_MITSUBA") == "1":
+        assert AVAILABLE, f"mitsuba unavailable: {REASON}"
+
+
 @pytest.fixture(scope="module")
 def mi():
     if not AVAILABLE:
