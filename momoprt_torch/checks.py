@@ -7,11 +7,11 @@ Every public function of the package validates its tensors with these helpers in
 
 from __future__ import annotations
 
-from typing import Sequence
+from collections.abc import Sequence
 
 import torch
 
-__all__ = ["ShapeError", "check_shape", "check_finite", "check_tensor", "as_batch", "name_list"]
+__all__ = ["ShapeError", "as_batch", "check_finite", "check_shape", "check_tensor", "name_list"]
 
 
 class ShapeError(ValueError):

@@ -29,8 +29,9 @@ from __future__ import annotations
 import json
 import math
 import os
+from collections.abc import Sequence
 from pathlib import Path
-from typing import Any, Sequence
+from typing import Any
 
 import torch
 from torch import nn
@@ -40,21 +41,21 @@ from .radiance import TRANSFER_KINDS, transfer_dim, transfer_irradiance, unshado
 from .sh import bands_from_coeffs, lambert_coefficients, num_coeffs, sh_basis
 
 __all__ = [
-    "TransferRegression",
-    "ModelMismatchError",
     "DEFAULT_COEFFICIENTS",
     "TRANSFER_KINDS",
-    "parse_coefficients",
+    "ModelMismatchError",
+    "TransferRegression",
+    "choose_shading_order",
     "coefficient_names",
+    "linear_transfer",
+    "local_transfer",
+    "pack_basis",
+    "parse_coefficients",
+    "regression_irradiance",
+    "shading_cost",
     "theta_from_coefficients",
     "transfer_dim",
-    "linear_transfer",
-    "pack_basis",
-    "local_transfer",
     "transfer_irradiance",
-    "regression_irradiance",
-    "choose_shading_order",
-    "shading_cost",
 ]
 
 FORMAT_NAME = "momoprt-torch/transfer-regression"
@@ -505,6 +506,7 @@ class TransferRegression(nn.Module):
         basis: torch.Tensor | None = None,
         dtype: torch.dtype | None = None,
         device: torch.device | str | None = None,
+        mixing: torch.Tensor | None = None,
     ) -> None:
         super().__init__()
         if int(num_vertices) < 1:
@@ -513,6 +515,9 @@ class TransferRegression(nn.Module):
         d = transfer_dim(bands, kind)
         coeffs = parse_coefficients(coefficients)
         p = len(coeffs)
+        if mixing is not None:
+            check_tensor(mixing, (None, p), "mixing")
+            p = mixing.shape[0]  # the basis holds one row per code, not per coefficient
         given = basis if basis is not None else weight if weight is not None else offset
         if dtype is None:
             dtype = given.dtype if given is not None and given.is_floating_point() else torch.get_default_dtype()
@@ -548,6 +553,10 @@ class TransferRegression(nn.Module):
         self.metadata: dict = dict(metadata or {})
         self.basis = nn.Parameter(basis, requires_grad=trainable)
         self.register_buffer("vertex_index", vertex_index.to(device).contiguous())
+        # (R, P) low-rank code of a compressed regression (see compress); empty = none, and then not in the
+        # state_dict, which stays {basis, vertex_index} as for every uncompressed checkpoint.
+        mix = torch.zeros(0, len(coeffs)) if mixing is None else mixing.detach()
+        self.register_buffer("mixing", mix.to(device=device, dtype=dtype).contiguous(), persistent=mixing is not None)
 
     # ------------------------------------------------------------------ sizes and views
     @property
@@ -557,7 +566,16 @@ class TransferRegression(nn.Module):
     @property
     def num_params(self) -> int:
         """``P``, the number of driving coefficients."""
+        return len(self.coefficients)
+
+    @property
+    def rank(self) -> int:
+        """Rows of weights in the basis: ``P``, or ``R < P`` for a :meth:`compress`-ed regression."""
         return self.basis.shape[0] - 1
+
+    @property
+    def compressed(self) -> bool:
+        return self.mixing.shape[0] > 0
 
     @property
     def num_coeffs(self) -> int:
@@ -575,7 +593,7 @@ class TransferRegression(nn.Module):
 
     @property
     def weight(self) -> torch.Tensor:
-        """The weights ``(P, V, D)`` (a view of :attr:`basis`)."""
+        """The weights ``(P, V, D)`` (a view of :attr:`basis`; ``(R, V, D)`` codes when compressed)."""
         return self.basis[:-1]
 
     @property
@@ -585,7 +603,9 @@ class TransferRegression(nn.Module):
 
     @property
     def W(self) -> torch.Tensor:  # the paper's name
-        """The weights as ``(V, D, P)`` (a view of :attr:`basis`)."""
+        """The weights as ``(V, D, P)`` (a view of :attr:`basis`; expanded from the codes when compressed)."""
+        if self.compressed:
+            return torch.einsum("rvd,rp->vdp", self.basis[:-1], self.mixing)
         return self.basis[:-1].permute(1, 2, 0)
 
     @property
@@ -611,7 +631,8 @@ class TransferRegression(nn.Module):
                              f"{self.coefficient_names}, got {tuple(theta.shape)}")
         if not theta.is_floating_point():
             raise TypeError(f"theta: expected a floating point tensor, got dtype {theta.dtype}")
-        return theta.to(self.dtype)
+        theta = theta.to(self.dtype)
+        return theta @ self.mixing.T if self.compressed else theta
 
     # ------------------------------------------------------------------ evaluation
     def theta_from_coefficients(
@@ -638,6 +659,41 @@ class TransferRegression(nn.Module):
     def transfer(self, shape: torch.Tensor | None = None, expression: torch.Tensor | None = None) -> torch.Tensor:
         """``forward(theta_from_coefficients(shape, expression))``."""
         return self(self.theta_from_coefficients(shape, expression))
+
+    def transferred_light(self, theta: torch.Tensor, light: torch.Tensor) -> torch.Tensor:
+        """``T(theta) l`` for every row: ``(B, V, K, 3)`` (matrix transfer; the renderer shades it with the
+        current normals), without forming ``T(theta)`` when it can.
+
+        With one light ``(K, 3)`` and no gradient wanted with respect to it or the basis (rendering a given
+        light), the light is contracted into the basis once and cached: each call then reads ``(R + 1) V K 3``
+        numbers instead of ``(R + 1) V K K``, a third. Otherwise ``T(theta)`` is formed and multiplied.
+        Differentiable in ``theta`` either way.
+        """
+        self._need_matrix("transferred_light")
+        th = self._theta(theta)
+        k = self.num_coeffs
+        if light.dim() == 3 and th.shape[0] == 1:  # one shape under several lights
+            th = th.expand(light.shape[0], -1)
+        lt = _check_light(light, k, th.shape[0]).to(self.dtype)
+        needs_grad = torch.is_grad_enabled() and (lt.requires_grad or self.basis.requires_grad)
+        if lt.shape[0] == 1 and not needs_grad:
+            wl = self._light_contraction(lt[0])  # (R + 1, V * K * 3)
+            x = None if th.shape[0] == 1 else _augment(th)
+            return _affine(th, x, wl).view(th.shape[0], self.num_vertices, k, 3)
+        t = linear_transfer(th, self.basis).view(th.shape[0], self.num_vertices, k, k)
+        return t @ lt.unsqueeze(1)
+
+    def _light_contraction(self, light: torch.Tensor) -> torch.Tensor:
+        """``W l`` ``(R + 1, V K 3)`` for one light ``(K, 3)``, cached for the last light and basis seen."""
+        key = (tuple(light.flatten().tolist()), self.basis.data_ptr(), self.basis._version, self.basis.dtype)
+        cache = self.__dict__.get("_light_cache")
+        if cache is None or cache[0] != key:
+            k = self.num_coeffs
+            with torch.no_grad():
+                wl = torch.matmul(self.basis.detach().view(-1, self.num_vertices * k, k), light)
+            cache = (key, wl.reshape(self.basis.shape[0], -1))
+            self.__dict__["_light_cache"] = cache
+        return cache[1]
 
     def irradiance(
         self,
@@ -706,8 +762,130 @@ class TransferRegression(nn.Module):
         return TransferRegression(
             sel.numel(), self.bands, self.kind, self.coefficients, basis=self.basis.detach()[:, sel],
             vertex_index=self.vertex_index[sel], model_hash=self.model_hash, metadata=self.metadata,
-            trainable=self.basis.requires_grad,
+            trainable=self.basis.requires_grad, mixing=self.mixing if self.compressed else None,
         )
+
+    def compress(self, rank: int, scale: torch.Tensor | Sequence[float] | None = None) -> TransferRegression:
+        """A low-rank copy: ``W theta ~= U (M theta)`` with ``R = rank`` shared transfer modes ``U``
+        ``(R, V, D)`` and a code ``M`` ``(R, P)`` (:attr:`mixing`), the truncated SVD of the weights.
+
+        Evaluation then reads ``(R + 1) V D`` numbers instead of ``(P + 1) V D``: an all-component
+        regression (``P`` in the hundreds) costs what an ``R``-coefficient one does. The truncation is
+        optimal for coefficients of RMS ``scale`` (default 1 for every coefficient: the model's standard
+        deviations; blendshape weights live in [0, 1]). Time and error against rank: ``scripts/transfer_limit.py``.
+
+        Args:
+            rank: ``R``, ``1 <= R`` (``R >= P`` returns an uncompressed copy).
+            scale: ``(P,)`` RMS of each driving coefficient, weighting the truncation.
+
+        Example:
+            >>> reg = TransferRegression(50, 2, "vector", {"shape": 6})
+            >>> _ = reg.basis.data.normal_()
+            >>> small = reg.compress(2)
+            >>> small.rank, small.num_params, small(torch.zeros(1, 6)).shape
+            (2, 6, torch.Size([1, 50, 4]))
+        """
+        rank = int(rank)
+        if rank < 1:
+            raise ValueError(f"rank: expected an integer >= 1, got {rank}")
+        w = self.W.permute(2, 0, 1).reshape(self.num_params, -1).to(torch.float64)  # (P, V*D)
+        s = torch.ones(self.num_params, dtype=torch.float64) if scale is None else torch.as_tensor(
+            scale, dtype=torch.float64).reshape(-1)
+        if s.shape != (self.num_params,) or not bool((s > 0).all()) or not bool(torch.isfinite(s).all()):
+            raise ValueError(f"scale: expected {self.num_params} positive finite values, got {tuple(s.shape)}")
+        if rank >= self.num_params:
+            u, mix = w, torch.eye(self.num_params, dtype=torch.float64)
+        else:
+            ws = w * s[:, None]
+            # SVD through the (P, P) Gram matrix: P is small, V*D is not.
+            evals, evecs = torch.linalg.eigh(ws @ ws.T)
+            top = torch.argsort(evals, descending=True)[:rank]
+            sv = evals[top].clamp_min(0).sqrt()
+            keep = sv > sv[0] * 1e-12
+            vt = evecs[:, top].T[keep]  # (R, P), orthonormal rows
+            sv = sv[keep]
+            u = (vt @ ws) / sv[:, None]  # (R, V*D), orthonormal rows
+            mix = sv[:, None] * vt / s[None, :]  # W ~= u^T mix
+        basis = torch.cat([u.to(self.dtype).view(-1, self.num_vertices, self.dim), self.offset.detach()[None]])
+        meta = {**self.metadata, "compressed": {"rank": int(basis.shape[0] - 1), "from_params": self.num_params}}
+        return TransferRegression(
+            self.num_vertices, self.bands, self.kind, self.coefficients, basis=basis, vertex_index=self.vertex_index,
+            model_hash=self.model_hash, metadata=meta, mixing=mix.to(self.dtype), dtype=self.dtype,
+            device=self.device,
+        )
+
+    def shadow_bound(self, ranges: torch.Tensor | Sequence[float] | float = 3.0) -> torch.Tensor:
+        """Per row, an upper bound on ``max |T_i(theta) - I|`` (entries, matrix transfer) over
+        ``|theta_p| <= ranges_p``: ``max |T0_i - I| + sum_p ranges_p |W_ip|`` ``(V,)``.
+
+        Exact but pessimistic when many coefficients drive the transfer (the worst case adds every
+        weight); :meth:`shadow_deviation` measures it on coefficient samples instead.
+        """
+        self._need_matrix("shadow_bound")
+        r = torch.as_tensor(ranges, dtype=self.dtype, device=self.device).expand(self.num_params)
+        with torch.no_grad():
+            dev = (self.offset - self._identity()).abs()  # (V, D)
+            if self.compressed:
+                code = (self.mixing.abs() * r).sum(1)  # (R,) a looser but cheap bound through the codes
+                dev = dev + torch.einsum("rvd,r->vd", self.basis[:-1].abs(), code)
+            else:
+                dev = dev + torch.einsum("pvd,p->vd", self.basis[:-1].abs(), r)
+            return dev.amax(1)
+
+    def shadow_deviation(self, theta: torch.Tensor, batch: int = 16) -> torch.Tensor:
+        """Per row, ``max |T_i(theta) - I|`` (entries, matrix transfer) over the samples ``theta (N, P)``
+        ``(V,)``: how far from unshadowed each vertex gets on faces drawn as they occur."""
+        self._need_matrix("shadow_deviation")
+        eye = self._identity()
+        out = torch.zeros(self.num_vertices, dtype=self.dtype, device=self.device)
+        with torch.no_grad():
+            for s in range(0, theta.shape[0], batch):
+                dev = (self(theta[s:s + batch]).flatten(2) - eye).abs().amax(2).amax(0)
+                out = torch.maximum(out, dev)
+        return out
+
+    def _need_matrix(self, what: str) -> None:
+        if self.kind != "matrix":
+            raise ValueError(f"{what}: matrix transfer only (a vector transfer carries the normal, which the "
+                             "regression does not see)")
+
+    def _identity(self) -> torch.Tensor:
+        return torch.eye(self.num_coeffs, dtype=self.dtype, device=self.device).reshape(-1)
+
+    def coefficient_ranges(self, model: Any = None, sigma: float = 3.0) -> torch.Tensor:
+        """``(P,)`` bound on ``|theta_p|``: ``sigma`` standard deviations, or the largest blendshape weight of
+        ``model.expression_range`` (e.g. 1 for ICT-FaceKit) for its expression coefficients."""
+        expr = getattr(model, "expression_range", None)
+        top = max(abs(float(expr[0])), abs(float(expr[1]))) if expr is not None else float(sigma)
+        return torch.tensor([top if part == "expression" else float(sigma) for part, _ in self.coefficients],
+                            dtype=self.dtype, device=self.device)
+
+    def prune(self, tolerance: float, ranges: torch.Tensor | Sequence[float] | float = 3.0,
+              theta: torch.Tensor | None = None) -> TransferRegression:
+        """Keep only the rows that get shadowed: deviation from ``T = I`` above ``tolerance`` (matrix transfer).
+
+        The deviation is :meth:`shadow_deviation` on coefficient samples ``theta (N, P)`` when given (faces as
+        they occur), else the worst-case :meth:`shadow_bound` over ``ranges`` (default +-3 standard
+        deviations; :meth:`coefficient_ranges` gives 1 for blendshape weights in [0, 1]). The dropped
+        vertices are shaded by the local model wherever the transfer is used (:func:`~momoprt_torch.render.render`,
+        the fitter), so a scene pays for shadows only where they are. Time and error against ``tolerance``:
+        ``scripts/transfer_limit.py``.
+        """
+        if not tolerance >= 0:
+            raise ValueError(f"tolerance: expected a number >= 0, got {tolerance}")
+        dev = self.shadow_bound(ranges) if theta is None else self.shadow_deviation(self._theta_in(theta))
+        keep = dev > tolerance
+        if not bool(keep.any()):
+            keep[0] = True  # keep one row: an empty module has no shape
+        out = self.subset(keep)
+        out.metadata = {**self.metadata, "pruned": {"tolerance": float(tolerance), "kept": int(keep.sum()),
+                                                    "of": self.num_vertices,
+                                                    "by": "bound" if theta is None else f"{theta.shape[0]} samples"}}
+        return out
+
+    def _theta_in(self, theta: torch.Tensor) -> torch.Tensor:
+        check_tensor(theta, (None, self.num_params), "theta")
+        return theta.to(self.dtype)
 
     # ------------------------------------------------------------------ model identity
     def check_model(self, model: Any) -> None:
@@ -764,6 +942,8 @@ class TransferRegression(nn.Module):
             "basis": self.basis.detach().cpu().contiguous(),
             "vertex_index": self.vertex_index.cpu().contiguous(),
         }
+        if self.compressed:
+            tensors["mixing"] = self.mixing.detach().cpu().contiguous()
         path = Path(path)
         path.parent.mkdir(parents=True, exist_ok=True)
         save_file(tensors, str(path), metadata=header)
@@ -828,7 +1008,7 @@ class TransferRegression(nn.Module):
             meta["num_vertices"], meta["bands"], meta["kind"], meta["coefficients"],
             basis=tensors["basis"], vertex_index=tensors["vertex_index"],
             model_hash=meta["model_hash"], metadata=meta["metadata"], trainable=trainable,
-            dtype=dtype, device=device,
+            dtype=dtype, device=device, mixing=tensors.get("mixing"),
         )
         if model is not None:
             if out.model_hash is None:
@@ -841,5 +1021,6 @@ class TransferRegression(nn.Module):
         return out
 
     def extra_repr(self) -> str:
+        rank = f", rank={self.rank}" if self.compressed else ""
         return (f"num_vertices={self.num_vertices}, bands={self.bands}, kind={self.kind!r}, "
-                f"coefficients={self.coefficient_names}, model_hash={self.model_hash!r}")
+                f"coefficients={self.coefficient_names}{rank}, model_hash={self.model_hash!r}")

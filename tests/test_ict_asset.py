@@ -15,7 +15,12 @@ import pytest
 import torch
 
 from momoprt_torch import load_model
-from momoprt_torch.morphable.ict import ICT_DEFAULT_REGIONS, ICT_EXPRESSIONS, ICT_NUM_VERTICES, load_ict_facekit
+from momoprt_torch.morphable.ict import (
+    ICT_DEFAULT_REGIONS,
+    ICT_EXPRESSIONS,
+    ICT_NUM_VERTICES,
+    load_ict_facekit,
+)
 from momoprt_torch.morphable.ict_asset import (
     GRID_MM,
     ICT_ASSET,

@@ -33,7 +33,15 @@ import numpy as np
 import torch
 
 from ..io import srgb_to_linear
-from .ict_asset import CM_TO_MM, GRID_MM, ICT_ASSET, ICTGeometry, dequantize_deltas, read_ict_asset, read_ict_source
+from .ict_asset import (
+    CM_TO_MM,
+    GRID_MM,
+    ICT_ASSET,
+    ICTGeometry,
+    dequantize_deltas,
+    read_ict_asset,
+    read_ict_source,
+)
 from .model import NUM_LANDMARKS, MorphableModel
 from .obj import default_cache_dir, triangulate_polygons
 

@@ -38,6 +38,7 @@ Rules (all documented behaviour, all tested):
 
 from __future__ import annotations
 
+import dataclasses
 import functools
 from dataclasses import dataclass
 
@@ -119,6 +120,14 @@ class Fragments:
     @property
     def num_covered(self) -> int:
         return int(self.pixel_index.numel())
+
+    def select(self, index: torch.Tensor) -> Fragments:
+        """The same fragments restricted to some covered pixels: ``index`` (bool ``(P,)`` or positions into
+        the per-pixel tensors). ``triangle_id`` is kept whole (it still describes the full image)."""
+        return dataclasses.replace(
+            self, pixel_index=self.pixel_index[index], pixel_bary=self.pixel_bary[index],
+            pixel_faces=self.pixel_faces[index], pixel_batch=self.pixel_batch[index],
+            pixel_vertices=self.pixel_vertices[index], pixel_depth=self.pixel_depth[index])
 
     @property
     def is_empty(self) -> bool:

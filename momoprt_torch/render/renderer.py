@@ -11,6 +11,7 @@ from torch import nn
 
 from ..checks import ShapeError, check_tensor
 from ..mesh import check_faces, safe_normalize, vertex_normals
+from ..sh import lambert_coefficients, sh_basis
 from .antialias import antialias as antialias_image
 from .antialias import edge_neighbours
 from .camera import Camera
@@ -22,7 +23,6 @@ from .shading import (
     _batch_light,
     irradiance_from_transferred,
     lambertian,
-    local_irradiance,
     resolve_transfer,
     transfer_kind,
     transferred_light,
@@ -70,24 +70,46 @@ def shade_fragments(
     light: torch.Tensor,
     transfer: torch.Tensor | None = None,
     per_pixel: bool = True,
+    transfer_vertices: torch.Tensor | None = None,
+    transferred: torch.Tensor | None = None,
+    shadow_per_pixel: bool = True,
 ) -> tuple[torch.Tensor, torch.Tensor | None]:
     """Radiance of the covered pixels ``(P, 3)`` (and their irradiance ``(P, 3)`` in per-pixel mode).
 
     Per vertex (Gouraud): shade the vertices, interpolate the colours. Per pixel (the paper's choice):
     interpolate the normals (renormalised), albedo and transfer (``T l`` for matrices, ``t . l`` for
     vectors, which is the same as interpolating ``t`` by linearity), then shade every pixel.
+
+    A matrix transfer of some vertices only (``transfer_vertices``, the others unshadowed: ``T = I``), or its
+    ``T l`` (``transferred`` ``(B, S, K, 3)``, e.g. from :meth:`TransferRegression.transferred_light`), is
+    shaded as the local model plus the shadow term ``A_l Y(n)^T (T - I) l``, evaluated only at the pixels
+    whose triangle touches a transferred vertex: the same numbers as expanding the transfer to every vertex
+    (``shadow_per_pixel=True``), or, cheaper, with the shadow term evaluated at the vertices and interpolated
+    (``shadow_per_pixel=False``; the unshadowed part stays per pixel).
     """
     bsz = fragments.triangle_id.shape[0]
     light = _batch_light(light, bsz)
     nv = normals.shape[1]
+    partial = transfer is not None and transfer_vertices is not None
+    if partial and (not per_pixel or transfer_kind(transfer, transfer_vertices.numel(), light.shape[1]) == "vector"):
+        transfer = expand_transfer(transfer, transfer_vertices, normals)
+        transfer_vertices = None
     if not per_pixel:
+        if transferred is not None:
+            raise ValueError("transferred: per-pixel shading only (pass the transfer itself for per_pixel=False)")
         e_v = vertex_irradiance(normals, light, transfer)
         return interpolate_pixels(lambertian(albedo, e_v), fragments), None
     alb = interpolate_pixels(albedo, fragments)
     pb = fragments.pixel_batch
-    if transfer is None:
+    bands = math.isqrt(light.shape[1])
+    if transfer_vertices is not None and (transferred is not None or transfer is not None):
+        if transferred is None:
+            t = transfer if transfer.dim() == 4 else transfer.unsqueeze(0)
+            transferred = transferred_light(t.expand(bsz, -1, -1, -1).to(normals.dtype), light)
+        e = _pixel_shadow_residual(fragments, normals, light, transferred, transfer_vertices, bands,
+                                   shadow_per_pixel)
+    elif transfer is None:
         n = safe_normalize(interpolate_pixels(normals, fragments))
-        bands = math.isqrt(light.shape[1])
         e = _pixel_local(n, light, pb, bands)
     elif transfer_kind(transfer, nv, light.shape[1]) == "vector":
         t = transfer if transfer.dim() == 3 else transfer.unsqueeze(0)
@@ -102,13 +124,54 @@ def shade_fragments(
     return lambertian(alb, e), e
 
 
-def _pixel_local(n: torch.Tensor, light: torch.Tensor, pixel_batch: torch.Tensor, bands: int) -> torch.Tensor:
-    if light.shape[0] == 1:
-        return local_irradiance(n.unsqueeze(0), light).squeeze(0)
-    from ..sh import lambert_coefficients, sh_basis
+def _pixel_shadow_residual(fragments: Fragments, normals: torch.Tensor, light: torch.Tensor, tl: torch.Tensor,
+                           index: torch.Tensor, bands: int, per_pixel: bool = True) -> torch.Tensor:
+    """Per-pixel irradiance ``(P, 3)`` with ``T l`` ``(B, S, K, 3)`` on the rows ``index`` and ``T = I``
+    elsewhere. Where most pixels touch those rows, ``T l`` is interpolated everywhere (as for a full
+    transfer); otherwise the image is shaded as local plus the shadow term on the touched pixels alone."""
+    bsz, nv = normals.shape[:2]
+    if tl.dim() != 4 or tl.shape[1] != index.numel() or tl.shape[0] not in (1, bsz):
+        raise ShapeError(f"transferred: expected shape (B, {index.numel()}, K, 3) for the transfer rows, got "
+                         f"{tuple(tl.shape)}")
+    lt = light.to(normals.dtype)
+    tl = tl.to(normals.dtype).expand(bsz, -1, -1, -1)
+    k = tl.shape[2]
+    n = safe_normalize(interpolate_pixels(normals, fragments))
+    carries = torch.zeros(nv, dtype=torch.bool, device=normals.device)
+    carries[index] = True
+    touched = torch.nonzero(carries[fragments.pixel_vertices].any(1)).squeeze(1)
+    if per_pixel and touched.numel() > 0.75 * n.shape[0]:  # most pixels: one pass over T l
+        full = lt[:, None].expand(bsz, nv, k, 3).reshape(bsz, nv, k * 3).contiguous()
+        full = full.index_copy(1, index, tl.reshape(bsz, -1, k * 3))
+        return irradiance_from_transferred(n, interpolate_pixels(full, fragments).view(-1, k, 3))
+    lobe = sh_basis(n, bands) * lambert_coefficients(bands, n.dtype, n.device)  # (P, K), shared by both terms
+    e = _lobe_times_light(lobe, lt, fragments.pixel_batch)
+    if touched.numel() == 0:
+        return e
+    residual = tl - lt[:, None]  # (B, S, K, 3): the shadow, zero where unoccluded
+    sub = fragments.select(touched)
+    if per_pixel:
+        full = normals.new_zeros(bsz, nv, k * 3).index_copy(1, index, residual.reshape(bsz, -1, k * 3))
+        r = interpolate_pixels(full, sub).view(-1, k, 3)
+        shadow = torch.bmm(lobe.index_select(0, touched).unsqueeze(1), r).squeeze(1)
+    else:  # the shadow term at the vertices (their own normals), interpolated like a colour
+        n_rows = normals.index_select(1, index)
+        lobe_v = sh_basis(n_rows, bands) * lambert_coefficients(bands, n.dtype, n.device)  # (B, S, K)
+        shadow_v = (lobe_v.unsqueeze(-2) @ residual).squeeze(-2)  # (B, S, 3)
+        shadow = interpolate_pixels(normals.new_zeros(bsz, nv, 3).index_copy(1, index, shadow_v), sub)
+    return e.index_add(0, touched, shadow)
 
-    y = sh_basis(n, bands) * lambert_coefficients(bands, n.dtype, n.device)
-    return (y.unsqueeze(-1) * light.to(n.dtype).index_select(0, pixel_batch)).sum(1)
+
+def _lobe_times_light(lobe: torch.Tensor, light: torch.Tensor, pixel_batch: torch.Tensor) -> torch.Tensor:
+    """``sum_k lobe_pk l_k`` ``(P, 3)`` with one light ``(1, K, 3)`` or one per batch element ``(B, K, 3)``."""
+    if light.shape[0] == 1:
+        return lobe @ light[0]
+    return torch.bmm(lobe.unsqueeze(1), light.index_select(0, pixel_batch)).squeeze(1)
+
+
+def _pixel_local(n: torch.Tensor, light: torch.Tensor, pixel_batch: torch.Tensor, bands: int) -> torch.Tensor:
+    lobe = sh_basis(n, bands) * lambert_coefficients(bands, n.dtype, n.device)
+    return _lobe_times_light(lobe, light.to(n.dtype), pixel_batch)
 
 
 def render(
@@ -130,6 +193,7 @@ def render(
     neighbours: torch.Tensor | None = None,
     chunk_size: int = _DEFAULT_CHUNK,
     transfer_vertices: torch.Tensor | None = None,
+    shadow_per_pixel: bool = True,
 ) -> RenderOutput:
     """Render shaded meshes.
 
@@ -156,7 +220,11 @@ def render(
         chunk_size: rasterizer memory bound.
         transfer_vertices: ``(V_t,)`` mesh vertex ids of the transfer rows when the transfer covers
             only some vertices (default: a callable's ``vertex_index`` if its rows are fewer than the
-            mesh's); the other vertices are shaded unshadowed (local).
+            mesh's); the other vertices are shaded unshadowed (local), and shadows cost only where the
+            image touches the rows (a matrix :class:`~momoprt_torch.TransferRegression` also forms ``T l``
+            directly, the light contracted into its basis once for a given light).
+        shadow_per_pixel: per-pixel shading evaluates the shadow term ``A_l Y(n)^T (T - I) l`` per pixel
+            (exact, the paper) or at the vertices, interpolated (cheaper; error: ``scripts/transfer_limit.py``).
 
     Returns:
         :class:`RenderOutput`.
@@ -183,28 +251,33 @@ def render(
     check_tensor(albedo, (None, vertices.shape[1], 3), "albedo")
     if albedo.shape[0] not in (1, bsz):
         raise ShapeError(f"albedo: expected batch 1 or {bsz}, got {tuple(albedo.shape)}")
-    if shading == "local":
-        t = None
-    else:
+    t = tl = None
+    if shading != "local":
         if transfer is None:
             raise ValueError(
                 f"shading={shading!r} needs transfer: a (B, V, K) or (B, V, K, K) tensor or a callable "
                 "(TransferRegression for momo_prt, a bake for full_prt)"
             )
-        if transfer_vertices is None and not isinstance(transfer, torch.Tensor):
-            index = getattr(transfer, "vertex_index", None)
-            if isinstance(index, torch.Tensor) and index.numel() != vertices.shape[1]:
-                transfer_vertices = index
-        t = resolve_transfer(transfer, theta)
+        index = None if isinstance(transfer, torch.Tensor) else getattr(transfer, "vertex_index", None)
+        if transfer_vertices is None and isinstance(index, torch.Tensor) and index.numel() != vertices.shape[1]:
+            transfer_vertices = index
+        if per_pixel and getattr(transfer, "kind", None) == "matrix" and hasattr(transfer, "transferred_light"):
+            if theta is None:
+                raise ValueError("theta: a TransferRegression transfer needs its driving coefficients (B, P)")
+            tl = transfer.transferred_light(theta, light)
+            transfer_vertices = index if transfer_vertices is None else transfer_vertices
+        else:
+            t = resolve_transfer(transfer, theta)
     if normals is None:
         normals = vertex_normals(vertices, faces)
     if normals.dim() == 2:
         normals = normals.unsqueeze(0)
     normals = normals.expand(bsz, -1, -1)
-    if t is not None and transfer_vertices is not None:
-        t = expand_transfer(t, transfer_vertices.to(device=t.device, dtype=torch.int64), normals)
+    if transfer_vertices is not None:
+        transfer_vertices = transfer_vertices.to(device=vertices.device, dtype=torch.int64)
     frags = rasterize(vertices, faces, camera, cull_backfaces=cull_backfaces, chunk_size=chunk_size)
-    radiance, e = shade_fragments(frags, normals, albedo.expand(bsz, -1, -1), light, t, per_pixel)
+    radiance, e = shade_fragments(frags, normals, albedo.expand(bsz, -1, -1), light, t, per_pixel, transfer_vertices,
+                                  transferred=tl, shadow_per_pixel=shadow_per_pixel)
     image = scatter_pixels(radiance, frags, background)
     if antialias:
         image = antialias_image(image, frags, vertices, faces, camera, neighbours)
