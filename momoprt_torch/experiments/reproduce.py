@@ -1,0 +1,310 @@
+"""Regenerate every published result: run each experiment, then write ``docs/results.md``, ``docs/figures/``
+and the README's results summary from the runs' own outputs.
+
+``python scripts/reproduce.py`` runs the experiments listed in ``configs/reproduce.yaml`` one after the other,
+each as its own script invocation (``python scripts/<script>.py <overrides> hydra.run.dir=<run>/<name>``), so
+every run has its Hydra config, log and ``metrics.json`` as if typed by hand. Then, for every experiment,
+``docs/results.md`` gets a section with the exact command, the run's machine line and the experiment's own
+markdown report (which the experiment code writes from its metrics); its figures are copied to
+``docs/figures/<name>_<file>``; and the README block between ``<!-- results:begin -->`` and
+``<!-- results:end -->`` is rewritten from the listed metrics. Nothing in these places is typed by hand.
+
+A rerun skips experiments whose run finished (``metrics.json`` present and ``job_status.json`` completed),
+so a crashed reproduction resumes. ``quick=true`` (or ``--quick``) runs every experiment with tiny settings
+and writes the documents into the run dir instead of ``docs/`` (CI runs it so the pipeline cannot rot).
+"""
+
+from __future__ import annotations
+
+import json
+import logging
+import os
+import re
+import shlex
+import shutil
+import subprocess
+import sys
+import time
+from collections.abc import Mapping, Sequence
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+from tqdm.auto import tqdm
+
+from ..timing import machine_info
+from .collect import METRICS_FILES, STATUS_FILE, flatten_metrics
+
+log = logging.getLogger(__name__)
+
+__all__ = ["Experiment", "README_BEGIN", "README_END", "environment", "experiment_command", "read_run",
+           "results_markdown", "run_experiment", "run_reproduction", "summary_markdown", "update_readme"]
+
+README_BEGIN = "<!-- results:begin -->"
+README_END = "<!-- results:end -->"
+REPO = Path(__file__).resolve().parents[2]
+
+
+@dataclass
+class Experiment:
+    """One published experiment (an entry of ``configs/reproduce.yaml``).
+
+    Attributes:
+        name: its key; also the run folder's and the figures' prefix.
+        title: the section heading in ``docs/results.md``.
+        script: ``scripts/<script>.py``.
+        overrides: the command line of the published run.
+        quick: extra overrides for ``quick=true`` (tiny sizes), appended after ``overrides``.
+        report: the markdown file the experiment writes into its run dir (included in the section).
+        figures: files of the run dir copied to ``docs/figures/<name>_<file>``.
+        summary: README rows: ``{label: dotted metrics key}`` (see :func:`~.collect.flatten_metrics`).
+        about: a sentence on what the experiment measures and how (shown above the report).
+    """
+
+    name: str
+    title: str
+    script: str
+    overrides: Sequence[str] = ()
+    quick: Sequence[str] = ()
+    report: str = "report.md"
+    figures: Sequence[str] = ()
+    summary: Mapping[str, str] = field(default_factory=dict)
+    about: str = ""
+
+
+def experiment_command(exp: Experiment, quick: bool = False) -> list[str]:
+    """The command line (without the run dir) of an experiment."""
+    return ["python", f"scripts/{exp.script}.py", *exp.overrides, *(exp.quick if quick else ())]
+
+
+def _metrics_file(run_dir: Path, script: str) -> Path | None:
+    for name in METRICS_FILES:
+        f = run_dir / name.format(job=script)
+        if f.is_file():
+            return f
+    return None
+
+
+def _finished(run_dir: Path, script: str) -> bool:
+    status = run_dir / STATUS_FILE
+    if _metrics_file(run_dir, script) is None or not status.is_file():
+        return False
+    try:
+        return json.loads(status.read_text()).get("status") == "completed"
+    except ValueError:
+        return False
+
+
+def run_experiment(exp: Experiment, run_dir: Path, quick: bool = False, timeout_s: float | None = None,
+                   env: Mapping[str, str] | None = None) -> dict:
+    """Run one experiment as a subprocess into ``run_dir`` (skipped when it already finished there).
+
+    Returns ``{"name", "status" (ok | skipped | failed), "seconds", "command", "error"}``.
+    """
+    cmd = [c.replace("{runs}", str(run_dir.parent)) for c in experiment_command(exp, quick)]
+    record = {"name": exp.name, "command": " ".join(shlex.quote(c) for c in cmd), "run_dir": str(run_dir)}
+    if _finished(run_dir, exp.script):
+        return {**record, "status": "skipped", "seconds": 0.0, "error": ""}
+    run_dir.mkdir(parents=True, exist_ok=True)
+    full = [sys.executable, str(REPO / "scripts" / f"{exp.script}.py"), *cmd[2:], f"hydra.run.dir={run_dir}"]
+    t0 = time.perf_counter()
+    with open(run_dir / "reproduce.log", "w") as logfile:
+        try:
+            proc = subprocess.run(full, cwd=REPO, stdout=logfile, stderr=subprocess.STDOUT, timeout=timeout_s,
+                                  env={**os.environ, **(env or {})}, check=False)
+            code, error = proc.returncode, ""
+        except subprocess.TimeoutExpired:
+            code, error = -1, f"timed out after {timeout_s} s"
+    seconds = time.perf_counter() - t0
+    if code != 0 and not error:
+        tail = (run_dir / "reproduce.log").read_text(errors="replace").strip().splitlines()[-3:]
+        error = f"exit status {code}: " + " | ".join(tail)
+    ok = code == 0 and _metrics_file(run_dir, exp.script) is not None
+    if code == 0 and not ok:
+        error = "finished without writing its metrics"
+    return {**record, "status": "ok" if ok else "failed", "seconds": seconds, "error": error}
+
+
+def read_run(run_dir: Path, script: str) -> dict:
+    """The run's metrics, nested and flattened; ``{}`` when it has none."""
+    metrics_file = _metrics_file(run_dir, script)
+    if metrics_file is None:
+        return {}
+    metrics = json.loads(metrics_file.read_text())
+    return {"metrics": metrics, "flat": flatten_metrics(metrics, max_list=64)}
+
+
+def environment() -> dict:
+    """Machine, versions, threads, load, commit and date of a reproduction (the header of the results)."""
+    import importlib.metadata as md
+
+    versions = {}
+    for pkg in ("torch", "numpy", "embreex", "kornia", "mitsuba", "drjit", "hydra-core", "trimesh", "OpenImageIO"):
+        try:
+            versions[pkg] = md.version(pkg)
+        except md.PackageNotFoundError:
+            versions[pkg] = "absent"
+    commit = _git("rev-parse", "HEAD")
+    dirty = bool(_git("status", "--porcelain", "--untracked-files=no"))
+    return {"machine": machine_info(), "versions": versions, "commit": commit + ("+dirty" if dirty else ""),
+            "date": time.strftime("%Y-%m-%d %H:%M:%S %Z")}
+
+
+def _git(*args: str) -> str:
+    try:
+        return subprocess.run(["git", *args], cwd=REPO, capture_output=True, text=True, check=False).stdout.strip()
+    except OSError:
+        return "unknown"
+
+
+def _format(value: Any) -> str:
+    if isinstance(value, bool) or value is None:
+        return str(value)
+    if isinstance(value, (int, float)):
+        return f"{value:.4g}"
+    return str(value)
+
+
+_IMAGE = re.compile(r"!\[([^\]]*)\]\(([^)\s]+)\)")
+
+
+def _section(exp: Experiment, run: dict, record: dict, run_dir: Path, figure_prefix: str) -> list[str]:
+    lines = [f"## {exp.title}", "", f"Command: `{record['command']}`", ""]
+    if exp.about:
+        lines += [exp.about, ""]
+    if not run:
+        return [*lines, f"**Not available**: {record.get('status')} ({record.get('error') or 'no metrics'}).", ""]
+    machine = run["metrics"].get("machine") if isinstance(run["metrics"], Mapping) else None
+    if isinstance(machine, Mapping):
+        lines += ["Run on: " + ", ".join(f"{k} {_format(v)}" for k, v in machine.items()), ""]
+    report = run_dir / exp.report
+    if report.is_file():
+        text = report.read_text()
+        # the report's own title is replaced by the section heading; its images point at docs/figures
+        text = re.sub(r"\A#[^\n]*\n", "", text).strip()
+        text = re.sub(r"^(#+)", r"#\1", text, flags=re.MULTILINE)
+        text = _IMAGE.sub(lambda m: f"![{m.group(1)}]({figure_prefix}{exp.name}_{Path(m.group(2)).name})", text)
+        lines += [text, ""]
+    for fig in exp.figures:
+        if fig not in (report.read_text() if report.is_file() else ""):
+            lines += [f"![{exp.title}]({figure_prefix}{exp.name}_{Path(fig).name})", ""]
+    return lines
+
+
+def summary_markdown(experiments: Sequence[Experiment], runs: Mapping[str, dict]) -> str:
+    """The README's results table: one row per listed metric, with the experiment it comes from."""
+    rows = ["| result | value | experiment |", "|---|---|---|"]
+    for exp in experiments:
+        flat = runs.get(exp.name, {}).get("flat", {})
+        for label, key in exp.summary.items():
+            value = flat.get(key, "not run")
+            rows.append(f"| {label} | {_format(value)} | [{exp.title}](docs/results.md#{_anchor(exp.title)}) |")
+    return "\n".join(rows)
+
+
+def _anchor(title: str) -> str:
+    return re.sub(r"[^a-z0-9 -]", "", title.lower()).replace(" ", "-")
+
+
+def results_markdown(experiments: Sequence[Experiment], runs: Mapping[str, dict], records: Mapping[str, dict],
+                     run_root: Path, env: dict, quick: bool, figure_prefix: str = "figures/") -> str:
+    """``docs/results.md``: the environment, then one section per experiment."""
+    m = env["machine"]
+    head = [
+        "# Results", "",
+        "Written by `python scripts/reproduce.py`" + (" (quick: tiny settings, not the published numbers)"
+                                                      if quick else "") + "; do not edit by hand.", "",
+        f"- commit {env['commit']}, {env['date']}",
+        f"- machine: {m.get('cpu_count')} CPUs ({m.get('processor')}), {m.get('platform')}; torch threads "
+        f"{m.get('torch_threads')}; load average at the start {_format(m.get('loadavg_1m'))} (1 min)",
+        "- versions: " + ", ".join(f"{k} {v}" for k, v in env["versions"].items()),
+        f"- runs: `{run_root}`", "",
+        "| experiment | status | minutes |", "|---|---|---|",
+    ]
+    for exp in experiments:
+        rec = records.get(exp.name, {})
+        head.append(f"| [{exp.title}](#{_anchor(exp.title)}) | {rec.get('status', 'not run')} | "
+                    f"{rec.get('seconds', 0.0) / 60:.1f} |")
+    body: list[str] = [""]
+    for exp in experiments:
+        body += _section(exp, runs.get(exp.name, {}), records.get(exp.name, {"command": " ".join(
+            experiment_command(exp, quick))}), run_root / exp.name, figure_prefix)
+    return "\n".join(head + body) + "\n"
+
+
+def update_readme(readme: Path, table: str) -> bool:
+    """Replace the block between the results markers of ``readme``; returns whether it was found."""
+    text = readme.read_text()
+    if README_BEGIN not in text or README_END not in text:
+        return False
+    start, end = text.index(README_BEGIN) + len(README_BEGIN), text.index(README_END)
+    readme.write_text(text[:start] + "\n" + table + "\n" + text[end:])
+    return True
+
+
+def _copy_figures(exp: Experiment, run_dir: Path, figures_dir: Path) -> list[str]:
+    copied = []
+    report = run_dir / exp.report
+    linked = [Path(m.group(2)).name for m in _IMAGE.finditer(report.read_text())] if report.is_file() else []
+    for name in dict.fromkeys([*exp.figures, *linked]):
+        src = run_dir / name
+        if src.is_file():
+            figures_dir.mkdir(parents=True, exist_ok=True)
+            shutil.copyfile(src, figures_dir / f"{exp.name}_{Path(name).name}")
+            copied.append(str(figures_dir / f"{exp.name}_{Path(name).name}"))
+    return copied
+
+
+def run_reproduction(experiments: Sequence[Experiment], run_root: str | Path, *, quick: bool = False,
+                     docs_dir: str | Path | None = None, readme: str | Path | None = None,
+                     only: Sequence[str] | None = None, force: Sequence[str] = (), timeout_s: float | None = None,
+                     progress: bool = True) -> dict:
+    """Run the experiments (all, or ``only`` these names) and write the documents.
+
+    Args:
+        experiments: what to run, in order.
+        run_root: one run folder per experiment below it (reused by a rerun: finished runs are skipped).
+        quick: tiny settings (each experiment's ``quick`` overrides).
+        docs_dir: where ``results.md`` and ``figures/`` go (default: ``run_root/docs``).
+        readme: a README whose results block is rewritten (``None``: none).
+        only: names to run (the others still get their sections from earlier runs in ``run_root``).
+        force: names to run again even when their run finished.
+        timeout_s: per experiment.
+
+    Returns:
+        ``{"records", "failed", "results", "figures", "readme_updated", "environment"}``.
+    """
+    run_root = Path(run_root)
+    docs = Path(docs_dir) if docs_dir is not None else run_root / "docs"
+    names = [e.name for e in experiments]
+    unknown = sorted((set(only or ()) | set(force)) - set(names))
+    if unknown:
+        raise ValueError(f"only: unknown experiments {unknown}; expected names from {names}")
+    env = environment()
+    records: dict[str, dict] = {}
+    todo = [e for e in experiments if not only or e.name in only]
+    for exp in todo:
+        if exp.name in force and (run_root / exp.name / STATUS_FILE).is_file():
+            (run_root / exp.name / STATUS_FILE).unlink()  # not finished any more: it runs again
+    for exp in tqdm(todo, desc="reproduce", disable=not progress):
+        log.info("%s: %s", exp.name, " ".join(experiment_command(exp, quick)))
+        records[exp.name] = run_experiment(exp, run_root / exp.name, quick, timeout_s)
+        log.info("%s: %s in %.1f min %s", exp.name, records[exp.name]["status"], records[exp.name]["seconds"] / 60,
+                 records[exp.name]["error"])
+    for exp in experiments:
+        if exp.name not in records:
+            done = _finished(run_root / exp.name, exp.script)
+            records[exp.name] = {"name": exp.name, "status": "ok (earlier run)" if done else "not run",
+                                 "seconds": 0.0, "error": "",
+                                 "command": " ".join(shlex.quote(c) for c in experiment_command(exp, quick))}
+    runs = {e.name: read_run(run_root / e.name, e.script) for e in experiments}
+    figures = [f for e in experiments for f in _copy_figures(e, run_root / e.name, docs / "figures")]
+    docs.mkdir(parents=True, exist_ok=True)
+    results = docs / "results.md"
+    results.write_text(results_markdown(experiments, runs, records, run_root, env, quick))
+    updated = update_readme(Path(readme), summary_markdown(experiments, runs)) if readme else False
+    failed = [n for n, r in records.items() if r["status"] == "failed"]
+    summary = {"records": records, "failed": failed, "results": str(results), "figures": figures,
+               "readme_updated": updated, "environment": env}
+    (run_root / "metrics.json").write_text(json.dumps(summary, indent=1, default=str))
+    return summary

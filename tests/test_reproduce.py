@@ -1,0 +1,72 @@
+"""scripts/reproduce.py: every published experiment runs (tiny, --quick) and the documents are written from
+the runs; a rerun resumes; failures are reported, not hidden."""
+
+from __future__ import annotations
+
+import json
+import subprocess
+import sys
+from pathlib import Path
+
+from omegaconf import OmegaConf
+
+from momoprt_torch.experiments.reproduce import (
+    README_BEGIN,
+    README_END,
+    Experiment,
+    run_reproduction,
+    summary_markdown,
+    update_readme,
+)
+
+ROOT = Path(__file__).resolve().parents[1]
+CONFIG = OmegaConf.load(ROOT / "configs" / "reproduce.yaml")
+
+
+def test_quick_reproduction_runs_every_experiment_and_resumes(tmp_path):
+    run = tmp_path / "quick"
+    cmd = [sys.executable, str(ROOT / "scripts" / "reproduce.py"), "--quick", "progress=false", f"hydra.run.dir={run}"]
+    out = subprocess.run(cmd, cwd=tmp_path, capture_output=True, text=True, timeout=1200)
+    assert out.returncode == 0, out.stderr[-3000:]
+    summary = json.loads((run / "metrics.json").read_text())
+    names = list(CONFIG.experiments)
+    assert [summary["records"][n]["status"] for n in names] == ["ok"] * len(names)
+    results = (run / "docs" / "results.md").read_text()
+    for name, spec in CONFIG.experiments.items():
+        assert f"## {spec.title}" in results, name
+        assert (run / name / spec.report).is_file(), name
+    assert "Not available" not in results and "quick: tiny settings" in results
+    figures = sorted(p.name for p in (run / "docs" / "figures").iterdir())
+    assert "train_error_vs_distance.png" in figures and "table1_ict_table1.png" in figures
+    for link in [line for line in results.splitlines() if line.startswith("![")]:
+        assert (run / "docs" / link.split("](")[1].rstrip(")")).is_file(), link
+    again = subprocess.run(cmd, cwd=tmp_path, capture_output=True, text=True, timeout=600)
+    assert again.returncode == 0, again.stderr[-3000:]
+    resumed = json.loads((run / "metrics.json").read_text())
+    assert {r["status"] for r in resumed["records"].values()} == {"skipped"}
+
+
+def test_a_failing_experiment_is_reported_and_fails_the_run(tmp_path):
+    good = Experiment("cost", "Regression cost", "benchmark_regression", quick=["vertices=[100]", "params=[2]",
+                      "batch=[1]", "kinds=[vector]", "repeats=1", "warmup=0", "min_time=0"],
+                      report="benchmark_regression.md", summary={"rows": "rows.len"})
+    bad = Experiment("broken", "A broken one", "benchmark_regression", quick=["no_such_key=1"])
+    summary = run_reproduction([good, bad], tmp_path, quick=True, progress=False)
+    assert summary["failed"] == ["broken"] and summary["records"]["cost"]["status"] == "ok"
+    assert "exit status" in summary["records"]["broken"]["error"]
+    text = Path(summary["results"]).read_text()
+    assert "## A broken one" in text and "**Not available**: failed" in text and "| kind | V | P | B |" in text
+
+
+def test_readme_block_is_rewritten_between_the_markers(tmp_path):
+    readme = tmp_path / "README.md"
+    readme.write_text(f"intro\n{README_BEGIN}\nold numbers\n{README_END}\nafter\n")
+    exp = Experiment("train", "Main job", "train", summary={"side error": "a.b"})
+    table = summary_markdown([exp], {"train": {"flat": {"a.b": 0.123456}}})
+    assert update_readme(readme, table)
+    text = readme.read_text()
+    assert "old numbers" not in text and "| side error | 0.1235 | [Main job](docs/results.md#main-job) |" in text
+    assert text.startswith("intro\n") and text.endswith(f"{README_END}\nafter\n")
+    plain = tmp_path / "plain.md"
+    plain.write_text("no markers\n")
+    assert not update_readme(plain, table) and plain.read_text() == "no markers\n"
