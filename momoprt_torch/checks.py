@@ -7,11 +7,26 @@ Every public function of the package validates its tensors with these helpers in
 
 from __future__ import annotations
 
-from typing import Sequence
+import hashlib
+import math
+from collections.abc import Iterable, Mapping, Sequence
+from typing import Any
 
+import numpy as np
 import torch
 
-__all__ = ["ShapeError", "check_shape", "check_finite", "check_tensor", "as_batch"]
+__all__ = [
+    "ShapeError",
+    "as_batch",
+    "as_tensor",
+    "check_finite",
+    "check_keys",
+    "check_number",
+    "check_shape",
+    "check_tensor",
+    "check_unit_vectors",
+    "tensor_checksum",
+]
 
 
 class ShapeError(ValueError):
@@ -104,3 +119,85 @@ def as_batch(x: torch.Tensor, ndim: int) -> tuple[torch.Tensor, bool]:
     if x.dim() == ndim - 1:
         return x.unsqueeze(0), True
     return x, False
+
+
+def as_tensor(x: Any, name: str, dtype: torch.dtype | None = None, device=None) -> torch.Tensor:
+    """``x`` as a tensor: tensors pass (cast to ``dtype``/``device`` when given), lists, tuples, numbers
+    and numpy arrays are converted; anything else raises ``TypeError`` naming ``name``."""
+    if isinstance(x, torch.Tensor):
+        return x if dtype is None and device is None else x.to(device=device, dtype=dtype)
+    if isinstance(x, (list, tuple, int, float, np.ndarray, np.number)) and not isinstance(x, bool):
+        try:
+            return torch.as_tensor(np.asarray(x, dtype=np.float64), dtype=dtype or torch.get_default_dtype(),
+                                   device=device)
+        except (TypeError, ValueError) as err:
+            raise TypeError(f"{name}: expected numbers (a tensor, list or numpy array), got {x!r}") from err
+    raise TypeError(f"{name}: expected a torch.Tensor (or a list / numpy array of numbers), got {type(x).__name__}")
+
+
+def check_number(
+    value: Any,
+    name: str,
+    *,
+    minimum: float | None = None,
+    strict: bool = False,
+    maximum: float | None = None,
+    integer: bool = False,
+    allow_none: bool = False,
+) -> float | int | None:
+    """A finite real number (an ``int`` with ``integer``) ``>= minimum`` (``> minimum`` with ``strict``) and
+    ``<= maximum``; returns it as ``float`` / ``int``. Raises ``TypeError`` / ``ValueError`` naming ``name``."""
+    if value is None and allow_none:
+        return None
+    what = "an int" if integer else "a number"
+    bounds = []
+    if minimum is not None:
+        bounds.append(f"{'>' if strict else '>='} {minimum:g}")
+    if maximum is not None:
+        bounds.append(f"<= {maximum:g}")
+    want = f"{what}{' ' + ' and '.join(bounds) if bounds else ''}{' or None' if allow_none else ''}"
+    if isinstance(value, bool) or not isinstance(value, (int, float, np.integer, np.floating)):
+        raise TypeError(f"{name}: expected {want}, got {value!r}")
+    if integer and not float(value).is_integer():
+        raise TypeError(f"{name}: expected {want}, got {value!r}")
+    v = int(value) if integer else float(value)
+    if not math.isfinite(v) or (minimum is not None and (v <= minimum if strict else v < minimum)) or (
+            maximum is not None and v > maximum):
+        raise ValueError(f"{name}: expected {want}, got {value!r}")
+    return v
+
+
+def check_keys(options: Mapping[str, Any], allowed: Iterable[str], name: str) -> None:
+    """Raise ``ValueError`` naming the unknown keys of ``options`` (a misspelt option must not be
+    silently ignored)."""
+    allowed = set(allowed)
+    unknown = sorted(str(k) for k in options if k not in allowed)
+    if unknown:
+        raise ValueError(f"{name}: unknown option(s) {unknown}; expected keys from {sorted(allowed)}")
+
+
+def check_unit_vectors(x: torch.Tensor, name: str, tol: float = 1e-2) -> None:
+    """Raise ``ValueError`` unless every ``(..., 3)`` row of ``x`` is finite with unit length (squared length
+    within ``tol`` of 1). Zero or NaN normals would otherwise shade as a constant or as NaN."""
+    with torch.no_grad():
+        sq = (x * x).sum(-1)
+        bad = ~((sq - 1).abs() <= tol)  # NaN compares False: counted as bad
+        if bool(bad.any()):
+            first = tuple(int(i) for i in torch.nonzero(bad)[0])
+            nonfinite = int((~torch.isfinite(sq) & bad).sum())
+            raise ValueError(
+                f"{name}: expected unit vectors, found {int(bad.sum())} that are not ({nonfinite} NaN/inf, "
+                f"{int((sq[bad & torch.isfinite(sq)] < 0.5).sum())} (near) zero; first at index {first}); "
+                "compute them with momoprt_torch.mesh.vertex_normals or normalise them"
+            )
+
+
+def tensor_checksum(tensors: Mapping[str, torch.Tensor]) -> str:
+    """sha256 (hex) over the names, dtypes, shapes and bytes of ``tensors`` (in name order): the integrity
+    check of training-set shards and transfer checkpoints."""
+    h = hashlib.sha256()
+    for name in sorted(tensors):
+        t = tensors[name].detach().cpu().contiguous()
+        h.update(f"{name}:{t.dtype}:{tuple(t.shape)};".encode())
+        h.update(t.reshape(-1).view(torch.uint8).numpy().tobytes())  # the raw bytes, for any dtype
+    return h.hexdigest()
