@@ -6,7 +6,7 @@ import torch
 
 from .checks import ShapeError, check_shape
 
-__all__ = ["face_normals", "triangle_areas", "vertex_normals", "safe_normalize", "check_faces"]
+__all__ = ["check_faces", "face_normals", "safe_normalize", "triangle_areas", "vertex_normals"]
 
 
 def check_faces(faces: torch.Tensor, num_vertices: int, name: str = "faces") -> None:
@@ -67,7 +67,8 @@ def vertex_normals(vertices: torch.Tensor, faces: torch.Tensor) -> torch.Tensor:
         faces: ``(F, 3)`` int64, counter-clockwise seen from outside.
 
     Returns:
-        Unit normals with the shape of ``vertices``.
+        Unit normals with the shape and dtype of ``vertices`` (computed in float32 for half-precision
+        inputs, whose squared lengths under- and overflow).
 
     Example:
         >>> v = torch.tensor([[0., 0, 0], [1, 0, 0], [0, 1, 0]])
@@ -77,6 +78,9 @@ def vertex_normals(vertices: torch.Tensor, faces: torch.Tensor) -> torch.Tensor:
     check_shape(vertices, ("...", None, 3), "vertices")
     check_faces(faces, vertices.shape[-2])
     faces = faces.long()
+    out_dtype = vertices.dtype
+    if vertices.is_floating_point() and torch.finfo(vertices.dtype).bits < 32:
+        vertices = vertices.float()  # fp16 squares of mm-scale lengths overflow (and tiny ones underflow)
     lead = vertices.shape[:-2]
     v = vertices.shape[-2]
     flat = vertices.reshape(-1, 3)  # (B*V, 3): gathers and scatters on dim 0 are much faster on CPU
@@ -92,4 +96,4 @@ def vertex_normals(vertices: torch.Tensor, faces: torch.Tensor) -> torch.Tensor:
     # Relative threshold: a vertex whose accumulated normal is tiny compared with the mesh scale is
     # treated as isolated.
     scale = (vertices.detach().abs().amax() ** 2).clamp_min(1e-30)
-    return safe_normalize(acc, eps=float(scale.sqrt()) * 1e-12).reshape(*lead, v, 3)
+    return safe_normalize(acc, eps=float(scale.sqrt()) * 1e-12).reshape(*lead, v, 3).to(out_dtype)

@@ -74,7 +74,7 @@ from typing import Any
 import torch
 from torch import nn
 
-from ..checks import ShapeError, check_shape, check_tensor
+from ..checks import ShapeError, check_keys, check_number, check_shape, check_tensor
 from ..mesh import safe_normalize, vertex_normals
 from ..render import (
     Camera,
@@ -553,9 +553,11 @@ class Fitter(nn.Module):
             raise ValueError(f"expression_mode: expected one of {EXPRESSION_MODES}, got {expression_mode!r}")
         if not isinstance(camera, Camera):
             raise TypeError(f"camera: expected a momoprt_torch.render.Camera, got {type(camera).__name__}")
-        b = int(batch_size)
-        if b < 1:
-            raise ValueError(f"batch_size: expected >= 1, got {batch_size}")
+        if model.dtype not in (torch.float32, torch.float64):
+            # Adam's epsilon (1e-8) and the squared moments underflow in half precision: the first step is NaN.
+            raise TypeError(f"model: fitting needs a float32 or float64 model, got {model.dtype}; "
+                            "convert it with model.float()")
+        b = check_number(batch_size, "batch_size", minimum=1, integer=True)
         if camera.batch_size not in (1, b):
             raise ShapeError(f"camera: expected 1 or {b} cameras, got {camera.batch_size}")
         self.model = model
