@@ -134,6 +134,43 @@ _DEFAULT_ILLUMINATION = {"prior_weight": 1e-4, "prior_std": None, "saturation": 
                          "differentiable": True, "max_pixels": 8192}
 
 
+def _illumination_options(options: Mapping[str, Any] | None, num_unknowns: int) -> dict[str, Any]:
+    """The closed-form light options over their defaults, validated (a misspelt key is an error)."""
+    opts = dict(options or {})
+    check_keys(opts, _DEFAULT_ILLUMINATION, "illumination")
+    opts = {**_DEFAULT_ILLUMINATION, **opts}
+    check_number(opts["prior_weight"], "illumination.prior_weight", minimum=0)
+    std = opts["prior_std"]
+    for i, v in enumerate([] if std is None else [std] if isinstance(std, (int, float)) else list(std)):
+        check_number(v, f"illumination.prior_std[{i}]", minimum=0, strict=True)
+    check_number(opts["saturation"], "illumination.saturation", minimum=0, strict=True, allow_none=True)
+    if not isinstance(opts["differentiable"], bool):
+        raise TypeError(f"illumination.differentiable: expected a bool, got {opts['differentiable']!r}")
+    # the light has num_unknowns coefficients per channel: fewer pixels leave the solve to the prior alone
+    opts["max_pixels"] = check_number(opts["max_pixels"], "illumination.max_pixels", minimum=num_unknowns,
+                                      integer=True, allow_none=True)
+    return opts
+
+
+def _full_prt_options(options: Mapping[str, Any] | None) -> dict[str, Any]:
+    """The full-PRT bake options over their defaults, validated."""
+    from ..prt.sampling import KINDS
+
+    opts = dict(options or {})
+    check_keys(opts, _DEFAULT_FULL_PRT, "full_prt")
+    opts = {**_DEFAULT_FULL_PRT, **opts}
+    if opts["kind"] not in KINDS:
+        raise ValueError(f"full_prt.kind: expected one of {KINDS}, got {opts['kind']!r}")
+    opts["num_rays"] = check_number(opts["num_rays"], "full_prt.num_rays", minimum=1, integer=True)
+    opts["rebake_every"] = check_number(opts["rebake_every"], "full_prt.rebake_every", minimum=1, integer=True)
+    opts["workers"] = check_number(opts["workers"], "full_prt.workers", integer=True)
+    opts["seed"] = check_number(opts["seed"], "full_prt.seed", minimum=0, integer=True)
+    opts["offset_scale"] = check_number(opts["offset_scale"], "full_prt.offset_scale", minimum=0)
+    if opts["regions"] is not None and not list(opts["regions"]):
+        raise ValueError("full_prt.regions: expected region names, or None to bake every vertex; got an empty list")
+    return opts
+
+
 # --------------------------------------------------------------------------------------------- schedule
 @dataclass
 class Stage:
@@ -166,10 +203,11 @@ class Stage:
         if bad:
             raise ValueError(f"stage {self.name!r}: unknown loss terms {sorted(bad)}; expected names from "
                              f"{sorted(DEFAULT_LOSS_WEIGHTS)}")
-        self.weights = {k: float(v) for k, v in self.weights.items()}
-        if int(self.iterations) < 0:
-            raise ValueError(f"stage {self.name!r}: iterations must be >= 0, got {self.iterations}")
-        self.iterations = int(self.iterations)
+        self.weights = {k: check_number(v, f"stage {self.name!r}: weights.{k}") for k, v in self.weights.items()}
+        self.iterations = check_number(self.iterations, f"stage {self.name!r}: iterations", minimum=0, integer=True)
+        self.lr_scale = check_number(self.lr_scale, f"stage {self.name!r}: lr_scale", minimum=0, strict=True)
+        self.tolerance = check_number(self.tolerance, f"stage {self.name!r}: tolerance", minimum=0,
+                                      allow_none=True)
 
 
 @dataclass
@@ -207,10 +245,14 @@ class Schedule:
         unknown = set(self.lr) - set(lr)
         if unknown:
             raise ValueError(f"lr: unknown parameter groups {sorted(unknown)}; expected {PARAMETER_GROUPS}")
-        lr.update({k: float(v) for k, v in self.lr.items()})
+        lr.update({k: check_number(v, f"lr.{k}", minimum=0, strict=True) for k, v in self.lr.items()})
         self.lr = lr
-        if not 0 < float(self.lr_decay) <= 1:
-            raise ValueError(f"lr_decay: expected a value in (0, 1], got {self.lr_decay}")
+        self.lr_decay = check_number(self.lr_decay, "lr_decay", minimum=0, strict=True, maximum=1)
+        self.tolerance = check_number(self.tolerance, "tolerance", minimum=0)
+        self.window = check_number(self.window, "window", minimum=1, integer=True)
+        self.min_iterations = check_number(self.min_iterations, "min_iterations", minimum=0, integer=True)
+        if self.lbfgs is not None and "lr" in self.lbfgs:
+            check_number(self.lbfgs["lr"], "lbfgs.lr", minimum=0, strict=True)
 
     @classmethod
     def from_dict(cls, config: Mapping[str, Any]) -> Schedule:
@@ -566,17 +608,23 @@ class Fitter(nn.Module):
         self.batch_size = b
         self.shading = shading
         self.light_mode = light_mode
-        self.bands = int(bands)
+        self.bands = check_number(bands, "bands", minimum=1, integer=True)
         self.per_pixel = bool(per_pixel)
         self.antialias = bool(antialias)
         self.cull_backfaces = bool(cull_backfaces)
         self.optimise_focal = bool(optimise_focal)
         self.expression_mode = expression_mode
-        self.coefficient_bound = None if coefficient_bound is None else float(coefficient_bound)
+        self.coefficient_bound = check_number(coefficient_bound, "coefficient_bound", minimum=0, strict=True,
+                                              allow_none=True)
         self.loss = loss if loss is not None else FitLoss(bands=self.bands)
-        self.illumination = {**_DEFAULT_ILLUMINATION, **dict(illumination or {})}
-        self.full_prt = {**_DEFAULT_FULL_PRT, **dict(full_prt or {})}
-        self.image_regions = list(image_regions) if image_regions else None
+        self.illumination = _illumination_options(illumination, num_coeffs(self.bands))
+        self.full_prt = _full_prt_options(full_prt)
+        if image_regions is not None and not list(image_regions):
+            raise ValueError("image_regions: expected region names, or None for every covered pixel; got an "
+                             "empty list")
+        self.image_regions = list(image_regions) if image_regions is not None else None
+        if self.full_prt["regions"] is not None and shading == "full_prt":
+            model.region_mask(list(self.full_prt["regions"]))  # unknown names fail here, not at the first bake
 
         def count(n, total, what):
             n = total if n is None else int(n)
