@@ -2,14 +2,31 @@
 naming the argument, or a correct result. ``docs/robustness.md`` lists every case with its test here."""
 
 import copy
+import dataclasses
+import importlib.util
+from pathlib import Path
 
 import pytest
 import torch
 
-from momoprt_torch.fitting import Fitter, Schedule
+from momoprt_torch.checks import ShapeError
+from momoprt_torch.fitting import (
+    FitError,
+    Fitter,
+    LandmarkError,
+    Schedule,
+    Stage,
+    fit,
+    pose_from_landmarks,
+    write_landmarks,
+)
 from momoprt_torch.fitting.fitter import default_camera
+from momoprt_torch.io import write_image
 from momoprt_torch.mesh import vertex_normals
+from momoprt_torch.render import Camera, render
+from momoprt_torch.sh import side_light
 
+ROOT = Path(__file__).resolve().parents[1]
 pytestmark = pytest.mark.usefixtures("one_thread")
 
 
@@ -58,3 +75,99 @@ def test_fitter_options_are_validated_up_front(model, options, match):
 def test_schedule_options_are_validated(kwargs, match):
     with pytest.raises(ValueError, match=match):
         Schedule(**{"stages": [], **kwargs})
+
+
+# ------------------------------------------------------------------------------------------ landmarks (#14.6)
+@pytest.fixture(scope="module")
+def scene(model):
+    cam = default_camera(model, 32)
+    c = model.sample(torch.Generator().manual_seed(0), sigma=0.5)
+    verts = model(c["shape"], c["expression"])
+    target = render(verts, model.faces, model.albedo(c["color"]), side_light(), cam).image
+    lm = cam.project_points(verts[:, model.landmarks])[0]
+    return {"camera": cam, "target": target, "landmarks": lm}
+
+
+@pytest.mark.parametrize("case, match", [
+    ("zeros", "collapsed landmarks"),
+    ("point", "collapsed landmarks"),
+    ("outside", r"0 of the 68 given points lie inside the 32x32 image"),
+])
+def test_failed_detector_landmarks_are_refused_before_fitting(model, scene, case, match):
+    lm = {"zeros": torch.zeros(68, 2), "point": torch.full((68, 2), 16.0),
+          "outside": scene["landmarks"] + 1000.0}[case]
+    # before the fix: POSIT put the face at a depth of 1e12 mm and the fit returned a black image
+    with pytest.raises(LandmarkError, match=match):
+        fit(scene["target"], model, scene["camera"], lm, schedule="fast", progress=False)
+    with pytest.raises(LandmarkError, match=match):
+        fit(scene["target"], model, scene["camera"], lm, schedule="fast", init_pose="none", progress=False)
+    with pytest.raises(LandmarkError, match=match):
+        pose_from_landmarks(model.mean[model.landmarks], lm, scene["camera"])
+
+
+def test_pose_behind_the_camera_is_refused(model, scene):
+    # an orthographic camera keeps the current depth: here the head is 1 m behind it
+    ortho = Camera.create(0.12, translation=[0.0, 0.0, -1000.0], width=32, height=32, orthographic=True)
+    pts = model.mean[model.landmarks]
+    with pytest.raises(LandmarkError, match="no pose in front of the camera"):
+        pose_from_landmarks(pts, scene["landmarks"], ortho)
+
+
+def test_wrong_number_of_visibility_flags(model, scene):
+    with pytest.raises(ShapeError, match=r"landmarks_visible: expected shape \(\.\.\., 68\), got \(67,\)"):
+        fit(scene["target"], model, scene["camera"], scene["landmarks"], torch.ones(67, dtype=torch.bool),
+            schedule="fast", progress=False)
+
+
+def test_all_missing_landmarks_still_mean_no_landmarks(model, scene):
+    with pytest.warns(UserWarning, match="no pose from the landmarks"):
+        res = fit(scene["target"], model, scene["camera"], torch.full((68, 2), float("nan")),
+                  schedule=Schedule(stages=[Stage("p", 2, ("color",), {"image": 1.0})]), progress=False)
+    res.check()
+
+
+def test_a_fit_that_loses_the_face_raises(model, scene):
+    res = fit(scene["target"], model, scene["camera"], init={"translation": [5000.0, 0.0, 0.0]},
+              init_pose="none", schedule=Schedule(stages=[Stage("p", 1, ("color",), {"image": 1.0})]),
+              progress=False)
+    assert int(res.mask.sum()) == 0  # the face is out of view: a black image
+    with pytest.raises(FitError, match=r"no face pixel left in the fitted image of batch element\(s\) \[0\]"):
+        res.check()
+    bad = dataclasses.replace(res, translation=torch.full_like(res.translation, float("nan")))
+    with pytest.raises(FitError, match=r"non-finite parameters \['translation'\]"):
+        bad.check(require_face=False)
+
+
+def _fit_config(tmp_path, *overrides):
+    from hydra import compose, initialize_config_dir
+    from hydra.core.global_hydra import GlobalHydra
+
+    GlobalHydra.instance().clear()
+    with initialize_config_dir(config_dir=str(ROOT / "configs"), version_base="1.3"):
+        return compose(config_name="fit", overrides=["model.resolution=24", "fit=fast", "target.num_rays=32",
+                                                     "progress=false", f"paths.output_dir={tmp_path}",
+                                                     *overrides])
+
+
+def _fit_script():
+    spec = importlib.util.spec_from_file_location("_fit_script", ROOT / "scripts" / "fit.py")
+    mod = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(mod)
+    return mod
+
+
+def test_fit_script_refuses_width_0(tmp_path):
+    with pytest.raises(ValueError, match="width: expected an int >= 1 or None, got 0"):
+        _fit_script().run(_fit_config(tmp_path, "width=0", "shadings=[local]"))
+    assert not (tmp_path / "local").exists()
+
+
+def test_fit_script_refuses_collapsed_landmarks_before_any_work(tmp_path, scene):
+    write_image(tmp_path / "photo.png", scene["target"][0])
+    write_landmarks(tmp_path / "photo.json", torch.zeros(68, 2))
+    # the missing checkpoint would fail first if the landmarks were checked after loading the transfer
+    cfg = _fit_config(tmp_path / "out", "width=32", "shadings=[momo_prt]", f"target.image={tmp_path / 'photo.png'}",
+                      f"target.landmarks={tmp_path / 'photo.json'}", f"momo_prt.checkpoint={tmp_path / 'none.st'}")
+    with pytest.raises(LandmarkError, match="collapsed landmarks"):
+        _fit_script().run(cfg)
+    assert not (tmp_path / "out" / "momo_prt").exists()

@@ -26,7 +26,7 @@ from typing import Any
 
 import torch
 
-from ..checks import check_tensor
+from ..checks import check_number, check_tensor
 from ..io import linear_to_srgb, read_image, srgb_to_linear, write_image
 from ..plotting import save_figure
 
@@ -123,8 +123,9 @@ def resize_target(image: torch.Tensor, landmarks: torch.Tensor | None, width: in
     the image size exactly.
     """
     check_tensor(image, ("H", "W", 3), "image")
+    width = check_number(width, "width", minimum=1, integer=True, allow_none=True)
     h, w = image.shape[:2]
-    if width is None or int(width) == w:
+    if width is None or width == w:
         return image, landmarks
     import kornia.geometry.transform as kt
 
@@ -460,23 +461,25 @@ def run_fit(
     Returns:
         ``{"target": ..., "fits": {shading: metrics}, "outputs": [...]}``.
     """
-    from ..fitting import fit
+    from ..fitting import check_landmarks, fit
     from ..fitting.fitter import default_camera
     from ..render import face_camera
+    from ..render.shading import SHADING_MODES
     from .reconstruction import ensure_transfer
 
     t0 = time.perf_counter()
+    width = check_number(width, "width", minimum=1, integer=True, allow_none=True)  # before any bake or fit
     out = Path(output_dir)
     out.mkdir(parents=True, exist_ok=True)
     tcfg = dict(target or {})
     ccfg = {k: v for k, v in dict(camera or {}).items() if v is not None}
     fitter = dict(fitter or {})
     shadings = list(shadings)
+    unknown = [s for s in shadings if s not in SHADING_MODES]
+    if unknown or not shadings:
+        raise ValueError(f"shadings: expected a non-empty list of {SHADING_MODES}, got {shadings}")
     transfer = None
     transfer_info = None
-    if "momo_prt" in shadings or (tcfg.get("shading") == "momo_prt" and not (tcfg.get("image") or tcfg.get("name"))):
-        mp = dict(momo_prt or {})
-        transfer, transfer_info = ensure_transfer(model, mp.get("checkpoint"), out, cache_dir, mp.get("train"), progress)
 
     truth = None
     if tcfg.get("name") == "astronaut":
@@ -504,7 +507,12 @@ def run_fit(
                              {"field_of_view_mm": float(ccfg.get("field_of_view_mm", 300.0))}))
         visible = tgt["visible"]
         init: dict = {}
-    else:
+        if lms is not None:  # bad landmarks fail here, before any training or fitting
+            check_landmarks(lms, (h, w), visible)
+    if "momo_prt" in shadings or (tgt is None and tcfg.get("shading") == "momo_prt"):
+        mp = dict(momo_prt or {})
+        transfer, transfer_info = ensure_transfer(model, mp.get("checkpoint"), out, cache_dir, mp.get("train"), progress)
+    if tgt is None:
         size = int(width or 256)
         cam = default_camera(model, size, **{k: float(v) for k, v in ccfg.items()})
         tgt = synthetic_target(model, cam, seed=int(tcfg.get("seed", 1)), sigma=float(tcfg.get("sigma", 1.0)),
@@ -527,6 +535,7 @@ def run_fit(
         res = fit(image, model, cam, lms, visible, shading=shading, transfer=transfer if shading == "momo_prt" else None,
                   schedule=schedule, loss=loss, optimizer=optimizer, init=init, init_pose=pose_mode,
                   progress=progress, seed=seed, **fitter)
+        res.check()  # a fit that lost the face raises here instead of writing a black image
         results[shading] = res
         fits[shading] = write_fit_outputs(res, model, image, out / shading, target_landmarks=lms, truth=truth,
                                           title=f"{tgt['name']}: {shading}")

@@ -17,6 +17,7 @@ top-level ``momoprt_torch.fit`` is the function, not a module.
 from __future__ import annotations
 
 from .fitter import (
+    FitError,
     FitResult,
     FitStep,
     Fitter,
@@ -37,6 +38,8 @@ from .illumination import (
 from .landmarks import (
     IBUG_68_GROUPS,
     NUM_IBUG_LANDMARKS,
+    LandmarkError,
+    check_landmarks,
     convert_landmark_convention,
     landmark_group_mask,
     read_landmarks,
@@ -59,15 +62,18 @@ __all__ = [
     "IBUG_68_GROUPS",
     "ILLUMINATION_KINDS",
     "NUM_IBUG_LANDMARKS",
+    "FitError",
     "FitLoss",
     "FitResult",
     "FitStep",
     "Fitter",
     "IlluminationEstimator",
     "ImageLoss",
+    "LandmarkError",
     "LandmarkLoss",
     "Schedule",
     "Stage",
+    "check_landmarks",
     "coefficient_prior_loss",
     "convert_landmark_convention",
     "default_camera",

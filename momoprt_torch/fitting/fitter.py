@@ -90,6 +90,7 @@ from ..render.renderer import expand_transfer
 from ..render.shading import SHADING_MODES, transfer_kind, unshadowed_transfer
 from ..sh import num_coeffs
 from .illumination import estimate_illumination, saturation_weights
+from .landmarks import LandmarkError, check_landmarks
 from .losses import DEFAULT_LOSS_WEIGHTS, FitLoss
 
 __all__ = [
@@ -98,6 +99,7 @@ __all__ = [
     "LIGHT_MODES",
     "OPTIMIZERS",
     "PARAMETER_GROUPS",
+    "FitError",
     "FitResult",
     "FitStep",
     "Fitter",
@@ -306,6 +308,11 @@ class Schedule:
 
 
 # --------------------------------------------------------------------------------------------- results
+class FitError(RuntimeError):
+    """A fit ended in a state that must not be written as a result: non-finite parameters, or no face
+    pixel left in the image (the face left the view)."""
+
+
 @dataclass
 class FitStep:
     """One evaluation of the fitting objective (:meth:`Fitter.forward`).
@@ -388,6 +395,25 @@ class FitResult:
                 out[k] = vals[-1]
         return out
 
+    def check(self, require_face: bool = True) -> FitResult:
+        """Raise :class:`FitError` if a parameter is not finite or (``require_face``) an image of the batch
+        has no face pixel (``image_weight > 0.5``); returns ``self``."""
+        params = {"shape": self.shape, "expression": self.expression, "color": self.color,
+                  "axis_angle": self.axis_angle, "translation": self.translation, "light": self.light,
+                  "focal": self.focal}
+        bad = [k for k, v in params.items() if not bool(torch.isfinite(v).all())]
+        if bad:
+            raise FitError(f"fit ({self.shading}): the fit ended with non-finite parameters {bad}")
+        if require_face:
+            pixels = (self.image_weight > 0.5).flatten(1).sum(1)
+            empty = torch.nonzero(pixels == 0).flatten().tolist()
+            if empty:
+                raise FitError(
+                    f"fit ({self.shading}): no face pixel left in the fitted image of batch element(s) {empty} "
+                    f"(translation {self.translation[empty[0]].tolist()} mm): the face left the view; check "
+                    "the landmarks, the initial pose and the camera")
+        return self
+
     def to_dict(self) -> dict[str, Any]:
         """JSON-serialisable parameters, settings and timings (no images or meshes)."""
         def lst(x):
@@ -448,6 +474,11 @@ def pose_from_landmarks(
 
     Returns:
         ``axis_angle (3,)``, ``translation (3,)``.
+
+    Raises:
+        LandmarkError: the image points are collapsed or outside the image (:func:`check_landmarks`), or
+            the solve does not put the face at a finite depth in front of the camera.
+        ValueError: fewer than 4 rows are usable (e.g. the model has too few landmarks).
     """
     from kornia.geometry.conversions import rotation_matrix_to_axis_angle
 
@@ -458,9 +489,7 @@ def pose_from_landmarks(
     dt = torch.float64
     x3 = model_points.detach().to(dt)
     x2 = image_points.detach().to(dt)
-    ok = torch.isfinite(x3).all(-1) & torch.isfinite(x2).all(-1)
-    if valid is not None:
-        ok = ok & valid.to(ok.device).bool()
+    ok = check_landmarks(x2, camera.image_size, valid, "image_points") & torch.isfinite(x3).all(-1)
     if int(ok.sum()) < 4:
         raise ValueError(f"pose_from_landmarks: need at least 4 valid landmarks, got {int(ok.sum())}")
     x3, x2 = x3[ok], x2[ok]
@@ -492,6 +521,10 @@ def pose_from_landmarks(
     else:
         depth = 1.0 / max(scale, 1e-12)
         centre = torch.stack([um[0] * depth, um[1] * depth, torch.tensor(depth, dtype=dt)])
+    if not (math.isfinite(depth) and depth > (0.0 if camera.orthographic else camera.near)
+            and bool(torch.isfinite(r_cam).all())):
+        raise LandmarkError(f"pose_from_landmarks: the landmarks give no pose in front of the camera (depth "
+                            f"{depth:.4g}, near {camera.near:g}); check the landmarks against the image")
     t_cam = centre - r_cam @ x3m
     r_p = rc.T @ r_cam
     t_p = rc.T @ (t_cam - tc)
@@ -1057,6 +1090,7 @@ class Fitter(nn.Module):
                 raise ValueError("target: expected finite pixel values (replace NaN/inf before fitting)")
         if landmarks is not None:
             landmarks = landmarks.to(device=self.shape.device, dtype=self.shape.dtype)
+            check_landmarks(landmarks, self.base_camera.image_size, landmarks_visible)
         history: dict[str, list[float]] = {"stage": [], "seconds": []}
         stages_out: list[dict] = []
         iteration = 0
@@ -1177,7 +1211,8 @@ class Fitter(nn.Module):
             "bake_s": self.bake_seconds,
             "bakes": self.num_bakes,
         }
-        return self._result(final, history, stages_out, timings, schedule.optimizer)
+        # non-finite parameters are never a result; an empty face is checked by callers that need one
+        return self._result(final, history, stages_out, timings, schedule.optimizer).check(require_face=False)
 
     @torch.no_grad()
     def _initial_light(self, target: torch.Tensor) -> torch.Tensor | None:
@@ -1281,6 +1316,7 @@ def fit(
         lm = landmarks if landmarks.dim() == 3 else landmarks.unsqueeze(0)
         check_shape(lm, (None, 68, 2), "landmarks")
         bsz = max(bsz, lm.shape[0])
+        check_landmarks(lm, camera.image_size, landmarks_visible)  # before any work, and before the pose
     bsz = max(bsz, camera.batch_size)
     fitter = Fitter(model, camera, batch_size=bsz, shading=shading, transfer=transfer, loss=loss,
                     light_mode=light_mode, **options)
@@ -1295,7 +1331,9 @@ def fit(
     elif landmarks is not None and init_pose == "auto" and not has_pose:
         try:
             fitter.initialise_pose_from_landmarks(landmarks.to(model.dtype), landmarks_visible)
-        except ValueError as e:  # too few usable landmarks: keep the camera's default pose
+        except LandmarkError:
+            raise  # bad target landmarks: fitting them would push the face out of view
+        except ValueError as e:  # too few landmarks on the model: keep the camera's default pose
             warnings.warn(f"fit: no pose from the landmarks ({e}); starting from the initial pose", stacklevel=2)
     elif init_pose == "landmarks":
         raise ValueError("init_pose='landmarks' needs landmarks")

@@ -35,8 +35,11 @@ __all__ = [
     "CONVENTIONS",
     "IBUG_68_AGGREGATES",
     "IBUG_68_GROUPS",
+    "MIN_LANDMARK_EXTENT",
     "NUM_IBUG_LANDMARKS",
+    "LandmarkError",
     "LandmarkFileError",
+    "check_landmarks",
     "convert_landmark_convention",
     "landmark_group_indices",
     "landmark_group_mask",
@@ -92,6 +95,15 @@ class LandmarkFileError(ValueError):
     """A landmark file is malformed (the message names the file and, where possible, the line)."""
 
 
+class LandmarkError(ValueError):
+    """Target landmarks that cannot place a face: collapsed to a point or all outside the image (what a
+    failed detector gives), or a pose solve that does not put the face in front of the camera."""
+
+
+#: Smallest extent of usable target landmarks, as a fraction of the image's smaller side.
+MIN_LANDMARK_EXTENT = 0.02
+
+
 def landmark_group_indices(groups: str | Iterable[str]) -> list[int]:
     """Sorted unique 0-based indices of iBUG groups or aggregates (``"eyes"``, ``"inner"``, ...)."""
     names = [groups] if isinstance(groups, str) else list(groups)
@@ -141,6 +153,60 @@ def landmarks_in_image(points: torch.Tensor, image_size: tuple[int, int]) -> tor
     x, y = points[..., 0], points[..., 1]
     finite = torch.isfinite(points).all(-1)
     return finite & (x >= 0) & (x <= w) & (y >= 0) & (y <= h)
+
+
+def check_landmarks(
+    points: torch.Tensor,
+    image_size: tuple[int, int],
+    visible: torch.Tensor | None = None,
+    name: str = "landmarks",
+    min_points: int = 4,
+) -> torch.Tensor:
+    """Usable target landmarks (finite, visible, inside the image), or a :class:`LandmarkError` for a set
+    that cannot place a face.
+
+    A set with no finite visible point is "no landmarks" and passes (all False). Otherwise at least
+    ``min_points`` must lie inside the image and span at least :data:`MIN_LANDMARK_EXTENT` of its smaller
+    side: all-zero or collapsed points, or points of another image, would send the pose far away.
+
+    Args:
+        points: ``(..., N, 2)`` ``"center"``-convention pixels.
+        image_size: ``(H, W)``.
+        visible: ``(..., N)`` bool (broadcast against the points), or ``None``.
+        name: the argument name used in errors.
+        min_points: usable points needed (4 for a pose).
+
+    Returns:
+        ``(..., N)`` bool.
+    """
+    check_shape(points, ("...", "N", 2), name)
+    given = torch.isfinite(points).all(-1)
+    if visible is not None:
+        check_shape(visible, ("...", points.shape[-2]), f"{name}_visible")
+        given = given & visible.to(given.device).bool()
+    ok = given & landmarks_in_image(points, image_size)
+    h, w = image_size
+    big = torch.tensor(float("inf"), dtype=points.dtype, device=points.device)
+    p = points.detach()
+    lo = torch.where(ok[..., None], p, big).amin(-2)
+    hi = torch.where(ok[..., None], p, -big).amax(-2)
+    extent = (hi - lo).amax(-1)  # (...,): -inf where nothing is usable
+    count = ok.sum(-1)
+    need = min_points if min_points else 1
+    bad = (given.any(-1) & ((count < need) | ~(extent >= MIN_LANDMARK_EXTENT * min(h, w))))
+    if bool(bad.any()):
+        i = tuple(int(j) for j in torch.nonzero(bad)[0])
+        at = f"{name}[{', '.join(map(str, i))}]" if i else name
+        n_given, n_ok = int(given[i].sum()), int(count[i])
+        if n_ok < need:
+            raise LandmarkError(
+                f"{at}: {n_ok} of the {n_given} given points lie inside the {w}x{h} image, need at least "
+                f"{need} to place the face; are they pixels of this image (after any crop or resize)?")
+        raise LandmarkError(
+            f"{at}: the {n_ok} points inside the image span {float(extent[i]):.3g} px, less than "
+            f"{MIN_LANDMARK_EXTENT:g} of the image's smaller side ({min(h, w)} px): collapsed landmarks, as a "
+            "failed detector gives; check the landmark file or the detection")
+    return ok
 
 
 def _finish(
