@@ -29,32 +29,33 @@ from __future__ import annotations
 import json
 import math
 import os
+from collections.abc import Sequence
 from pathlib import Path
-from typing import Any, Sequence
+from typing import Any
 
 import torch
 from torch import nn
 
-from .checks import ShapeError, check_shape, check_tensor
+from .checks import ShapeError, as_tensor, check_finite, check_shape, check_tensor, check_unit_vectors
 from .radiance import TRANSFER_KINDS, transfer_dim, transfer_irradiance, unshadowed_transfer
 from .sh import bands_from_coeffs, lambert_coefficients, num_coeffs, sh_basis
 
 __all__ = [
-    "TransferRegression",
-    "ModelMismatchError",
     "DEFAULT_COEFFICIENTS",
     "TRANSFER_KINDS",
-    "parse_coefficients",
+    "ModelMismatchError",
+    "TransferRegression",
+    "choose_shading_order",
     "coefficient_names",
+    "linear_transfer",
+    "local_transfer",
+    "pack_basis",
+    "parse_coefficients",
+    "regression_irradiance",
+    "shading_cost",
     "theta_from_coefficients",
     "transfer_dim",
-    "linear_transfer",
-    "pack_basis",
-    "local_transfer",
     "transfer_irradiance",
-    "regression_irradiance",
-    "choose_shading_order",
-    "shading_cost",
 ]
 
 FORMAT_NAME = "momoprt-torch/transfer-regression"
@@ -169,6 +170,8 @@ def theta_from_coefficients(
         >>> theta_from_coefficients(torch.tensor([[1.0, 2.0]]), None, [("shape", 1), ("expression", 0)])
         tensor([[2., 0.]])
     """
+    shape = None if shape is None else as_tensor(shape, "shape")
+    expression = None if expression is None else as_tensor(expression, "expression")
     ref = shape if shape is not None else expression
     if ref is None:
         raise ValueError("theta_from_coefficients: expected at least one of shape / expression")
@@ -196,6 +199,13 @@ def pack_basis(weight: torch.Tensor, offset: torch.Tensor) -> torch.Tensor:
     sizes = check_tensor(weight, ("P", "V", "D"), "weight")
     check_tensor(offset, ("V", "D"), "offset", sizes)
     return torch.cat([weight, offset.unsqueeze(0).to(weight.dtype)], dim=0)
+
+
+def _check_theta(theta: torch.Tensor, num_params: int) -> None:
+    """``theta`` is a finite ``(B, P)`` batch with ``B >= 1`` (one cheap reduction)."""
+    if theta.dim() != 2 or theta.shape[1] != num_params or theta.shape[0] == 0:
+        raise ShapeError(f"theta: expected shape (B, {num_params}) with B >= 1, got {tuple(theta.shape)}")
+    check_finite(theta, "theta")
 
 
 def _augment(theta: torch.Tensor) -> torch.Tensor:
@@ -230,8 +240,7 @@ def linear_transfer(theta: torch.Tensor, basis: torch.Tensor) -> torch.Tensor:
         tensor([7., 7., 7.])
     """
     p1, v, d = basis.shape
-    if theta.dim() != 2 or theta.shape[1] != p1 - 1:
-        raise ShapeError(f"theta: expected shape (B, {p1 - 1}), got {tuple(theta.shape)}")
+    _check_theta(theta, p1 - 1)
     theta = theta.to(basis.dtype)
     x = None if theta.shape[0] == 1 else _augment(theta)
     return _affine(theta, x, basis.view(p1, v * d)).view(-1, v, d)
@@ -266,9 +275,9 @@ def _normal_weights(normals: torch.Tensor, bands: int) -> torch.Tensor:
 def _check_light(light: torch.Tensor, k: int, batch: int) -> torch.Tensor:
     """Light as ``(1, K, 3)`` (shared) or ``(B, K, 3)``."""
     if light.dim() == 2:
-        check_tensor(light, (k, 3), "light", finite=False)
+        check_tensor(light, (k, 3), "light")
         return light.unsqueeze(0)
-    check_tensor(light, (None, k, 3), "light", finite=False)
+    check_tensor(light, (None, k, 3), "light")
     if light.shape[0] not in (1, batch):
         raise ShapeError(f"light: expected shape ({k}, 3), (1, {k}, 3) or ({batch}, {k}, 3), got {tuple(light.shape)}")
     return light
@@ -354,8 +363,7 @@ def regression_irradiance(
         raise ValueError(f"kind: expected one of {TRANSFER_KINDS}, got {kind!r}")
     check_shape(basis, (None, "V", "D"), "basis")
     p1, nv, d = basis.shape
-    if theta.dim() != 2 or theta.shape[1] != p1 - 1:
-        raise ShapeError(f"theta: expected shape (B, {p1 - 1}), got {tuple(theta.shape)}")
+    _check_theta(theta, p1 - 1)
     b = theta.shape[0]
     dtype = basis.dtype
     k = d if kind == "vector" else math.isqrt(d)
@@ -371,6 +379,7 @@ def regression_irradiance(
         if normals is None:
             raise ValueError("regression_irradiance: matrix transfer needs normals (B, V, 3) of the current shape")
         check_tensor(normals, (b, nv, 3), "normals", finite=False)
+        check_unit_vectors(normals, "normals")  # zero normals would shade as a constant, NaN ones as NaN
         u = _normal_weights(normals.to(dtype), bands)  # (B, V, K)
     if order == "auto":
         order = choose_shading_order(b, p1 - 1, nv, bands, kind, shared)
@@ -526,6 +535,9 @@ class TransferRegression(nn.Module):
             vertex_index = torch.arange(nv)
         vertex_index = torch.as_tensor(vertex_index, dtype=torch.int64)
         check_shape(vertex_index, (nv,), "vertex_index")
+        if int(vertex_index.min()) < 0:
+            raise ValueError(f"vertex_index: expected model vertex ids >= 0, got {int((vertex_index < 0).sum())} "
+                             f"negative (min {int(vertex_index.min())})")
         self.bands = int(bands)
         self.kind = kind
         self.coefficients: list[tuple[str, int]] = coeffs
@@ -587,12 +599,11 @@ class TransferRegression(nn.Module):
         return self.basis.device
 
     def _theta(self, theta: torch.Tensor) -> torch.Tensor:
-        if not isinstance(theta, torch.Tensor):
-            raise TypeError(f"theta: expected a torch.Tensor of shape (B, {self.num_params}), got {type(theta).__name__}")
+        theta = as_tensor(theta, "theta", None if isinstance(theta, torch.Tensor) else self.dtype, self.device)
         if theta.dim() == 1:
             theta = theta.unsqueeze(0)
-        if theta.dim() != 2 or theta.shape[1] != self.num_params:
-            raise ShapeError(f"theta: expected shape (B, {self.num_params}) for coefficients "
+        if theta.dim() != 2 or theta.shape[1] != self.num_params or theta.shape[0] == 0:
+            raise ShapeError(f"theta: expected shape (B, {self.num_params}) with B >= 1 for coefficients "
                              f"{self.coefficient_names}, got {tuple(theta.shape)}")
         if not theta.is_floating_point():
             raise TypeError(f"theta: expected a floating point tensor, got dtype {theta.dtype}")

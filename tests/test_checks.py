@@ -48,3 +48,12 @@ def test_numbers_keys_unit_vectors_and_tensors():
     a = {"x": torch.arange(4.0), "y": torch.zeros(2, dtype=torch.int64)}
     b = {"x": torch.tensor([0.0, 1, 2, 3.0000002]), "y": a["y"]}
     assert tensor_checksum(a) == tensor_checksum(dict(a)) != tensor_checksum(b)
+
+
+def test_check_finite_fast_path_is_exact():
+    # the check sums first: a finite tensor whose sum overflows must pass, one inf among many must not
+    check_tensor(torch.full((4,), 3e38), (4,), "x")
+    x = torch.zeros(10**5)
+    x[-1] = float("-inf")
+    with pytest.raises(ValueError, match="x: expected finite values, found 1 NaN/inf"):
+        check_tensor(x, (None,), "x")

@@ -6,6 +6,7 @@ import dataclasses
 import importlib.util
 from pathlib import Path
 
+import numpy as np
 import pytest
 import torch
 
@@ -25,6 +26,7 @@ from momoprt_torch.io import write_image
 from momoprt_torch.mesh import vertex_normals
 from momoprt_torch.render import Camera, render
 from momoprt_torch.sh import side_light
+from momoprt_torch.transfer import TransferRegression
 
 ROOT = Path(__file__).resolve().parents[1]
 pytestmark = pytest.mark.usefixtures("one_thread")
@@ -171,3 +173,87 @@ def test_fit_script_refuses_collapsed_landmarks_before_any_work(tmp_path, scene)
     with pytest.raises(LandmarkError, match="collapsed landmarks"):
         _fit_script().run(cfg)
     assert not (tmp_path / "out" / "momo_prt").exists()
+
+
+# ------------------------------------------------------------------------------------------ NaN / degenerate inputs
+@pytest.fixture(scope="module")
+def regression(model):
+    g = torch.Generator().manual_seed(0)
+    basis = 0.01 * torch.randn(3, model.num_vertices, 81, generator=g)
+    basis[-1] += torch.eye(9).reshape(81)
+    return TransferRegression(model.num_vertices, 3, "matrix", [("shape", 0), ("expression", 0)], basis=basis)
+
+
+def _with(x, index, value):
+    x = x.clone()
+    x[index] = value
+    return x
+
+
+NAN = float("nan")
+
+
+def test_transfer_regression_refuses_nan_theta_normals_and_light(model, regression):
+    n = model.vertex_normals(model.mean).unsqueeze(0)
+    ok = torch.zeros(1, 2)
+    light = side_light()
+    with pytest.raises(ValueError, match="theta: expected finite values, found 1 NaN/inf"):
+        regression(torch.tensor([[NAN, 0.0]]))
+    with pytest.raises(ValueError, match="theta: expected finite values"):
+        regression.irradiance(torch.tensor([[0.0, NAN]]), light, n)
+    with pytest.raises(ValueError, match=r"normals: expected unit vectors, found 1 .*1 NaN/inf"):
+        regression.irradiance(ok, light, _with(n, (0, 5, 1), NAN))
+    # zero normals shaded every vertex with the same constant before
+    with pytest.raises(ValueError, match=rf"normals: expected unit vectors, found {model.num_vertices} .*zero"):
+        regression.irradiance(ok, light, torch.zeros_like(n))
+    with pytest.raises(ValueError, match="light: expected finite values"):
+        regression.irradiance(ok, _with(light, (4, 0), NAN), n)
+    with pytest.raises(ShapeError, match=r"theta: expected shape \(B, 2\) with B >= 1"):
+        regression(torch.zeros(0, 2))
+
+
+def test_render_refuses_nan_transfer_and_bad_normals(model, regression):
+    cam = default_camera(model, 24)
+    alb = model.albedo()
+    t = regression(torch.zeros(1, 2)).detach()
+    with pytest.raises(ValueError, match="transfer: expected finite values"):
+        render(model.mean, model.faces, alb, side_light(), cam, shading="full_prt", transfer=_with(t, (0, 0), NAN))
+    with pytest.raises(ValueError, match="theta: expected finite values"):
+        render(model.mean, model.faces, alb, side_light(), cam, shading="momo_prt", transfer=regression,
+               theta=torch.tensor([[NAN, 0.0]]))
+    n = model.vertex_normals(model.mean)
+    for bad in (torch.zeros_like(n), _with(n, (3, 0), NAN)):  # silently shaded as +z before
+        with pytest.raises(ValueError, match="normals: expected unit vectors"):
+            render(model.mean, model.faces, alb, side_light(), cam, normals=bad)
+
+
+@pytest.mark.parametrize("field, value, match", [
+    ("translation", torch.full((1, 3), NAN), "translation: expected finite values"),
+    ("rotation", torch.zeros(1, 3, 3), r"rotation: expected proper rotation matrices"),
+    ("rotation", torch.diag(torch.tensor([1.0, 1.0, -1.0])).unsqueeze(0), r"rotation: expected proper rotation"),
+    ("focal", torch.full((1, 2), NAN), "focal: expected finite values"),
+    ("near", NAN, r"near: expected a finite value > 0"),
+])
+def test_degenerate_cameras_are_refused(model, field, value, match):
+    cam = default_camera(model, 16)  # each of these rendered an all-black image before
+    with pytest.raises(ValueError, match=match):
+        dataclasses.replace(cam, **{field: value})
+
+
+def test_render_batch_mismatches(model, regression):
+    cam = default_camera(model, 16)
+    with pytest.raises(ShapeError, match=r"transfer: got a batch of 2 transfers \(e.g. 2 thetas\) for 1 mesh"):
+        render(model.mean, model.faces, model.albedo(), side_light(), cam, shading="momo_prt", transfer=regression,
+               theta=torch.zeros(2, 2))
+    with pytest.raises(ShapeError, match=r"vertices: expected at least one mesh \(B >= 1\)"):
+        render(model.mean.expand(0, -1, -1), model.faces, model.albedo(), side_light(), cam)
+    with pytest.raises(ShapeError, match=r"transfer_vertices: expected mesh vertex ids in \[0, "):
+        render(model.mean, model.faces, model.albedo(), side_light(), cam, shading="full_prt",
+               transfer=torch.eye(9).expand(2, 9, 9), transfer_vertices=torch.tensor([-1, 0]))
+
+
+def test_regression_coefficient_types_and_negative_vertex_index(model, regression):
+    assert torch.equal(regression([0.1, 0.2]), regression(torch.tensor([[0.1, 0.2]])))
+    assert torch.equal(regression.theta_from_coefficients([0.1], np.array([0.2])), torch.tensor([[0.1, 0.2]]))
+    with pytest.raises(ValueError, match=r"vertex_index: expected model vertex ids >= 0, got 1 negative"):
+        TransferRegression(3, 3, "vector", vertex_index=torch.tensor([4, -1, 2]))

@@ -22,7 +22,10 @@ import torch
 
 from ..checks import ShapeError, check_shape, check_tensor
 
-__all__ = ["Camera", "apply_pose", "face_camera", "look_at", "pose_matrix"]
+__all__ = ["ROTATION_TOLERANCE", "Camera", "apply_pose", "face_camera", "look_at", "pose_matrix"]
+
+#: Largest ``|R R^T - I|`` entry a camera rotation may have (loose enough for float16 cameras).
+ROTATION_TOLERANCE = 1e-2
 
 
 def _as_tensor(x, batch: int | None, shape: tuple[int, ...], name: str, dtype, device) -> torch.Tensor:
@@ -69,17 +72,23 @@ class Camera:
     near: float = 1.0
 
     def __post_init__(self) -> None:
-        sizes = check_tensor(self.focal, ("B", 2), "focal", finite=False)
-        check_tensor(self.principal, ("B", 2), "principal", sizes, finite=False)
-        check_tensor(self.rotation, ("B", 3, 3), "rotation", sizes, finite=False)
-        check_tensor(self.translation, ("B", 3), "translation", sizes, finite=False)
+        # NaN or degenerate parameters would render an all-background image without complaint.
+        sizes = check_tensor(self.focal, ("B", 2), "focal")
+        check_tensor(self.principal, ("B", 2), "principal", sizes)
+        check_tensor(self.rotation, ("B", 3, 3), "rotation", sizes)
+        check_tensor(self.translation, ("B", 3), "translation", sizes)
         if int(self.width) <= 0 or int(self.height) <= 0:
             raise ValueError(f"width, height: expected positive image size, got {self.width}x{self.height}")
-        if self.near < 0 or (not self.orthographic and self.near <= 0):
-            raise ValueError(f"near: expected > 0 (perspective) or >= 0 (orthographic), got {self.near}")
+        if not (math.isfinite(self.near) and self.near >= 0 and (self.orthographic or self.near > 0)):
+            raise ValueError(f"near: expected a finite value > 0 (perspective) or >= 0 (orthographic), got {self.near}")
         with torch.no_grad():
             if not bool((self.focal > 0).all()):
                 raise ValueError("focal: expected positive fx, fy (mirror the image afterwards if needed)")
+            r = self.rotation.double()
+            err = (r @ r.transpose(-1, -2) - torch.eye(3, dtype=r.dtype, device=r.device)).abs().amax()
+            if not float(err) <= ROTATION_TOLERANCE or not bool((torch.linalg.det(r) > 0).all()):
+                raise ValueError(f"rotation: expected proper rotation matrices (R R^T = I within "
+                                 f"{ROTATION_TOLERANCE:g}, det R = +1), got |R R^T - I| = {float(err):.3g}")
 
     # ------------------------------------------------------------------ construction
     @classmethod

@@ -9,7 +9,7 @@ from dataclasses import dataclass
 import torch
 from torch import nn
 
-from ..checks import ShapeError, check_tensor
+from ..checks import ShapeError, check_finite, check_tensor, check_unit_vectors
 from ..mesh import check_faces, safe_normalize, vertex_normals
 from .antialias import antialias as antialias_image
 from .antialias import edge_neighbours
@@ -175,6 +175,8 @@ def render(
     if vertices.dim() == 2:
         vertices = vertices.unsqueeze(0)
     check_tensor(vertices, (None, None, 3), "vertices")
+    if vertices.shape[0] == 0:
+        raise ShapeError(f"vertices: expected at least one mesh (B >= 1), got {tuple(vertices.shape)}")
     check_faces(faces, vertices.shape[1])
     faces = faces.to(device=vertices.device, dtype=torch.int64)
     bsz = max(vertices.shape[0], camera.batch_size)
@@ -196,8 +198,17 @@ def render(
             if isinstance(index, torch.Tensor) and index.numel() != vertices.shape[1]:
                 transfer_vertices = index
         t = resolve_transfer(transfer, theta)
+        check_finite(t, "transfer")  # one reduction; NaN transfer would render NaN pixels
+        rows = vertices.shape[1] if transfer_vertices is None else transfer_vertices.numel()
+        matrix = t.dim() == 4 or (t.dim() == 3 and t.shape[-1] == t.shape[-2] and t.shape[0] == rows)
+        tb = t.shape[0] if t.dim() == (4 if matrix else 3) else 1
+        if tb not in (1, bsz):
+            raise ShapeError(f"transfer: got a batch of {tb} transfers (e.g. {tb} thetas) for {bsz} mesh(es) and "
+                             f"camera(s); pass one theta per mesh, or expand the vertices to the batch")
     if normals is None:
         normals = vertex_normals(vertices, faces)
+    else:
+        check_unit_vectors(normals, "normals")  # zero / NaN normals would silently shade as +z
     if normals.dim() == 2:
         normals = normals.unsqueeze(0)
     normals = normals.expand(bsz, -1, -1)
@@ -237,6 +248,10 @@ def expand_transfer(t: torch.Tensor, index: torch.Tensor, normals: torch.Tensor)
         t = t.unsqueeze(0)
     if t.shape[1] != index.numel():
         raise ShapeError(f"transfer: expected {index.numel()} rows for transfer_vertices, got {tuple(t.shape)}")
+    nv = normals.shape[1]
+    if index.numel() and (int(index.min()) < 0 or int(index.max()) >= nv):
+        raise ShapeError(f"transfer_vertices: expected mesh vertex ids in [0, {nv}), got range "
+                         f"[{int(index.min())}, {int(index.max())}]")
     k = t.shape[2]
     bands = math.isqrt(k)
     full = unshadowed_transfer(normals.to(t.dtype), bands, "matrix" if matrix else "vector")
