@@ -252,8 +252,23 @@ def test_render_batch_mismatches(model, regression):
                transfer=torch.eye(9).expand(2, 9, 9), transfer_vertices=torch.tensor([-1, 0]))
 
 
+def test_model_sample_and_coefficient_types(model):
+    for kw, match in (({"sigma": NAN}, "sigma: expected a number >= 0, got nan"), ({"sigma": -1.0}, "sigma"),
+                      ({"batch": 0}, "batch: expected an int >= 1, got 0")):
+        with pytest.raises(ValueError, match=match):
+            model.sample(torch.Generator().manual_seed(0), **kw)
+    # lists and numpy arrays are converted (they raised AttributeError: 'list' object has no attribute 'dim')
+    ref = model(torch.tensor([[0.5, -0.2]]), torch.tensor([[0.3]]))
+    assert torch.equal(model([0.5, -0.2], np.array([0.3])), ref)
+    assert torch.equal(model.albedo([0.1, 0.2]), model.albedo(torch.tensor([[0.1, 0.2]])))
+    with pytest.raises(TypeError, match="shape: expected a torch.Tensor"):
+        model("0.5")
+
+
 def test_regression_coefficient_types_and_negative_vertex_index(model, regression):
     assert torch.equal(regression([0.1, 0.2]), regression(torch.tensor([[0.1, 0.2]])))
     assert torch.equal(regression.theta_from_coefficients([0.1], np.array([0.2])), torch.tensor([[0.1, 0.2]]))
     with pytest.raises(ValueError, match=r"vertex_index: expected model vertex ids >= 0, got 1 negative"):
         TransferRegression(3, 3, "vector", vertex_index=torch.tensor([4, -1, 2]))
+    with pytest.raises(ShapeError, match=r"vertices: expected indices in \[0, "):
+        model.subset(vertices=torch.tensor([-1, 0, 1]))  # -1 silently meant the last vertex

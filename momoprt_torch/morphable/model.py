@@ -4,16 +4,16 @@ from __future__ import annotations
 
 import hashlib
 import warnings
-from typing import Iterable, Sequence
+from collections.abc import Iterable, Sequence
 
 import numpy as np
 import torch
 from torch import nn
 
-from ..checks import ShapeError, check_shape, check_tensor
+from ..checks import ShapeError, as_tensor, check_number, check_shape, check_tensor
 from ..mesh import check_faces, vertex_normals
 
-__all__ = ["MorphableModel", "linear_combination", "NUM_LANDMARKS"]
+__all__ = ["NUM_LANDMARKS", "MorphableModel", "linear_combination"]
 
 NUM_LANDMARKS = 68
 
@@ -163,6 +163,7 @@ class MorphableModel(nn.Module):
     def _coeffs(self, c: torch.Tensor | None, k: int, what: str, batch: int | None) -> torch.Tensor | None:
         if c is None:
             return None
+        c = as_tensor(c, what, None if isinstance(c, torch.Tensor) else self.dtype, self.device)
         if c.dim() == 1:
             c = c.unsqueeze(0)
         check_tensor(c, ("B", None), what)
@@ -177,7 +178,8 @@ class MorphableModel(nn.Module):
 
         Args:
             shape: ``(B, Ks')`` with ``Ks' <= num_shape``; missing trailing coefficients are zero.
-                ``(Ks',)`` is taken as a batch of one. ``None`` means the mean.
+                ``(Ks',)`` is taken as a batch of one. ``None`` means the mean. Lists and numpy arrays
+                are converted to the model's dtype.
             expression: ``(B, Ke')`` likewise.
 
         Returns:
@@ -219,6 +221,8 @@ class MorphableModel(nn.Module):
         ``|N(0, (sigma / 2)^2)|`` clipped to the range, so ``sigma = 1`` gives moderate expressions.
         ``num_*`` limit how many leading coefficients are non-zero.
         """
+        batch = check_number(batch, "batch", minimum=1, integer=True)
+        sigma = check_number(sigma, "sigma", minimum=0)
         ks = self.num_shape if num_shape is None else num_shape
         ke = self.num_expression if num_expression is None else num_expression
         kc = self.num_color if num_color is None else num_color
@@ -259,7 +263,7 @@ class MorphableModel(nn.Module):
         regions: Iterable[str] | None = None,
         vertices: torch.Tensor | None = None,
         warn_missing_landmarks: bool = True,
-    ) -> "MorphableModel":
+    ) -> MorphableModel:
         """A model restricted to chosen regions and/or vertices, so a scene models only what it needs.
 
         Faces are kept when all three corners are kept, and re-indexed; vertices left in no kept face
@@ -281,8 +285,12 @@ class MorphableModel(nn.Module):
                 check_shape(vertices, (self.num_vertices,), "vertices")
                 keep &= vertices
             else:
+                vertices = vertices.long().reshape(-1)
+                if vertices.numel() and (int(vertices.min()) < 0 or int(vertices.max()) >= self.num_vertices):
+                    raise ShapeError(f"vertices: expected indices in [0, {self.num_vertices}), got range "
+                                     f"[{int(vertices.min())}, {int(vertices.max())}]")
                 m = torch.zeros_like(keep)
-                m[vertices.long()] = True
+                m[vertices] = True
                 keep &= m
         face_keep = keep[self.faces].all(dim=1)
         faces = self.faces[face_keep]
