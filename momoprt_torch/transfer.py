@@ -29,6 +29,7 @@ from __future__ import annotations
 import json
 import math
 import os
+import warnings
 from collections.abc import Sequence
 from pathlib import Path
 from typing import Any
@@ -36,13 +37,22 @@ from typing import Any
 import torch
 from torch import nn
 
-from .checks import ShapeError, as_tensor, check_finite, check_shape, check_tensor, check_unit_vectors
+from .checks import (
+    ShapeError,
+    as_tensor,
+    check_finite,
+    check_shape,
+    check_tensor,
+    check_unit_vectors,
+    tensor_checksum,
+)
 from .radiance import TRANSFER_KINDS, transfer_dim, transfer_irradiance, unshadowed_transfer
 from .sh import bands_from_coeffs, lambert_coefficients, num_coeffs, sh_basis
 
 __all__ = [
     "DEFAULT_COEFFICIENTS",
     "TRANSFER_KINDS",
+    "CheckpointError",
     "ModelMismatchError",
     "TransferRegression",
     "choose_shading_order",
@@ -73,6 +83,10 @@ _CHUNK_ELEMENTS = 1 << 20
 
 class ModelMismatchError(ValueError):
     """A transfer checkpoint is used with a morphable model other than the one it was trained for."""
+
+
+class CheckpointError(ValueError):
+    """A transfer checkpoint is corrupt: its tensors do not match the checksum in its header."""
 
 
 # ---------------------------------------------------------------------------------------------- coefficients
@@ -732,7 +746,8 @@ class TransferRegression(nn.Module):
 
         The header metadata holds the format name and version, ``model_hash``, ``coefficients``,
         ``bands``, ``kind``, ``num_vertices``, ``dtype``, ``metadata`` (this module's dict updated with
-        the argument: training settings, report...) and library versions.
+        the argument: training settings, report...), library versions and ``checksum`` (sha256 of the
+        tensors, :func:`~momoprt_torch.checks.tensor_checksum`, verified by :meth:`load`).
         """
         import safetensors
         from safetensors.torch import save_file
@@ -760,6 +775,7 @@ class TransferRegression(nn.Module):
             "basis": self.basis.detach().cpu().contiguous(),
             "vertex_index": self.vertex_index.cpu().contiguous(),
         }
+        header["checksum"] = tensor_checksum(tensors)
         path = Path(path)
         path.parent.mkdir(parents=True, exist_ok=True)
         save_file(tensors, str(path), metadata=header)
@@ -768,10 +784,13 @@ class TransferRegression(nn.Module):
     @staticmethod
     def read_metadata(path: str | os.PathLike) -> dict:
         """The decoded header of a checkpoint (without loading the tensors)."""
-        from safetensors import safe_open
+        from safetensors import SafetensorError, safe_open
 
-        with safe_open(str(path), framework="pt") as f:
-            raw = f.metadata() or {}
+        try:
+            with safe_open(str(path), framework="pt") as f:
+                raw = f.metadata() or {}
+        except SafetensorError as err:
+            raise CheckpointError(f"{path}: unreadable checkpoint ({err})") from err
         if raw.get("format") != FORMAT_NAME:
             raise ValueError(f"{path}: not a {FORMAT_NAME} checkpoint (format={raw.get('format')!r})")
         out: dict[str, Any] = dict(raw)
@@ -801,9 +820,15 @@ class TransferRegression(nn.Module):
             device, dtype: where to put the basis (default: CPU, the saved dtype).
             trainable: ``requires_grad`` of the basis.
 
+        Raises:
+            CheckpointError: the tensors do not match the header's checksum (a corrupt file); a
+                checkpoint written before checksums existed loads with a warning.
+            ModelMismatchError: ``model`` is not the model the checkpoint was trained for.
+
         Example:
             >>> reg = TransferRegression.load("outputs/train/.../transfer.safetensors", model=model)  # doctest: +SKIP
         """
+        from safetensors import SafetensorError
         from safetensors.torch import load_file
 
         meta = cls.read_metadata(path)
@@ -819,7 +844,17 @@ class TransferRegression(nn.Module):
                     f"has hash {other}; retrain it for this model (python scripts/train.py model=...) or load "
                     "the model it was trained on"
                 )
-        tensors = load_file(str(path), device=str(device))
+        try:
+            tensors = load_file(str(path))  # on the CPU, as written: the checksum is over these bytes
+        except SafetensorError as err:
+            raise CheckpointError(f"{path}: unreadable checkpoint ({err})") from err
+        if meta.get("checksum"):
+            if tensor_checksum(tensors) != meta["checksum"]:
+                raise CheckpointError(f"{path}: checksum mismatch: the checkpoint's tensors are corrupt (a "
+                                      "changed or truncated file); retrain it or restore a good copy")
+        else:
+            warnings.warn(f"{path}: checkpoint has no checksum (written by an older version), so its integrity "
+                          "cannot be verified; save it again to add one", stacklevel=2)
         out = cls(
             meta["num_vertices"], meta["bands"], meta["kind"], meta["coefficients"],
             basis=tensors["basis"], vertex_index=tensors["vertex_index"],
@@ -828,8 +863,6 @@ class TransferRegression(nn.Module):
         )
         if model is not None:
             if out.model_hash is None:
-                import warnings
-
                 warnings.warn(f"{path}: checkpoint records no model hash; cannot check it against the model",
                               stacklevel=2)
             else:

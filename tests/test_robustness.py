@@ -4,6 +4,7 @@ naming the argument, or a correct result. ``docs/robustness.md`` lists every cas
 import copy
 import dataclasses
 import importlib.util
+import json
 from pathlib import Path
 
 import numpy as np
@@ -26,7 +27,7 @@ from momoprt_torch.io import write_image
 from momoprt_torch.mesh import vertex_normals
 from momoprt_torch.render import Camera, render
 from momoprt_torch.sh import side_light
-from momoprt_torch.transfer import TransferRegression
+from momoprt_torch.transfer import CheckpointError, TransferRegression
 
 ROOT = Path(__file__).resolve().parents[1]
 pytestmark = pytest.mark.usefixtures("one_thread")
@@ -272,3 +273,30 @@ def test_regression_coefficient_types_and_negative_vertex_index(model, regressio
         TransferRegression(3, 3, "vector", vertex_index=torch.tensor([4, -1, 2]))
     with pytest.raises(ShapeError, match=r"vertices: expected indices in \[0, "):
         model.subset(vertices=torch.tensor([-1, 0, 1]))  # -1 silently meant the last vertex
+
+
+# ------------------------------------------------------------------------------------------ checkpoints
+def test_checkpoint_bit_flip_is_detected_and_old_checkpoints_warn(checkpoint, model, tmp_path):
+    from safetensors import safe_open
+    from safetensors.torch import save_file
+
+    reg = TransferRegression.load(checkpoint, model=model)  # a fresh checkpoint verifies silently
+    data = bytearray(checkpoint.read_bytes())
+    n = int.from_bytes(data[:8], "little")  # safetensors: header length, JSON header, then the tensor bytes
+    start = 8 + n + json.loads(data[8:8 + n])["basis"]["data_offsets"][0]
+    data[start + 1001] ^= 0x10  # one bit of one basis weight: it loaded as a wrong weight before
+    bad = tmp_path / "flipped.safetensors"
+    bad.write_bytes(bytes(data))
+    with pytest.raises(CheckpointError, match=r"flipped.safetensors: checksum mismatch"):
+        TransferRegression.load(bad, model=model)
+    with safe_open(str(checkpoint), "pt") as f:
+        header = {k: v for k, v in f.metadata().items() if k != "checksum"}
+    old = tmp_path / "old.safetensors"
+    save_file({"basis": reg.basis.detach(), "vertex_index": reg.vertex_index}, str(old), metadata=header)
+    with pytest.warns(UserWarning, match=r"old.safetensors: checkpoint has no checksum"):
+        again = TransferRegression.load(old, model=model)
+    assert torch.equal(again.basis, reg.basis)
+    truncated = tmp_path / "truncated.safetensors"
+    truncated.write_bytes(checkpoint.read_bytes()[:200])
+    with pytest.raises(CheckpointError, match=r"truncated.safetensors: unreadable checkpoint"):
+        TransferRegression.load(truncated)

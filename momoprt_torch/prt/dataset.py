@@ -51,6 +51,7 @@ from pathlib import Path
 import numpy as np
 import torch
 
+from ..checks import tensor_checksum
 from .bake import (
     DEFAULT_NUM_RAYS,
     DEFAULT_OFFSET_SCALE,
@@ -350,15 +351,6 @@ def _versions() -> dict:
             "python": platform.python_version()}
 
 
-def _checksum(tensors: dict[str, torch.Tensor]) -> str:
-    h = hashlib.sha256()
-    for name in sorted(tensors):
-        t = tensors[name].contiguous()
-        h.update(f"{name}:{t.dtype}:{tuple(t.shape)};".encode())
-        h.update(t.numpy().tobytes())
-    return h.hexdigest()
-
-
 def _fsync_dir(path: Path) -> None:
     try:
         fd = os.open(path, os.O_RDONLY)
@@ -387,7 +379,7 @@ def _write_shard(path: Path, tensors: dict[str, torch.Tensor], settings: dict, s
     from safetensors.torch import save_file
 
     meta = {"format": FORMAT, "settings": _canonical(settings), "shard": str(shard),
-            "versions": json.dumps(_versions(), sort_keys=True), "checksum": _checksum(tensors)}
+            "versions": json.dumps(_versions(), sort_keys=True), "checksum": tensor_checksum(tensors)}
     tmp = path.with_name(f".{path.name}.tmp.{os.getpid()}.{uuid.uuid4().hex[:8]}")
     save_file({k: v.contiguous() for k, v in tensors.items()}, str(tmp), metadata=meta)
     os.chmod(tmp, _FILE_MODE)
@@ -607,7 +599,7 @@ def _validate(tensors: dict, meta: dict, settings: dict, shard: int, verify: boo
     expected_index = torch.arange(shard * settings["shard_size"], shard * settings["shard_size"] + n)
     if not torch.equal(tensors["index"], expected_index):
         return "sample indices do not match the shard"
-    if verify and meta.get("checksum") != _checksum({k: tensors[k] for k in tensors}):
+    if verify and meta.get("checksum") != tensor_checksum(tensors):
         return "checksum mismatch (corrupt file)"
     return None
 
