@@ -25,6 +25,7 @@ from momoprt_torch.fitting import (
 from momoprt_torch.fitting.fitter import default_camera
 from momoprt_torch.io import write_image
 from momoprt_torch.mesh import vertex_normals
+from momoprt_torch.prt import bake_transfer
 from momoprt_torch.render import Camera, render
 from momoprt_torch.sh import side_light
 from momoprt_torch.transfer import CheckpointError, TransferRegression
@@ -300,3 +301,15 @@ def test_checkpoint_bit_flip_is_detected_and_old_checkpoints_warn(checkpoint, mo
     truncated.write_bytes(checkpoint.read_bytes()[:200])
     with pytest.raises(CheckpointError, match=r"truncated.safetensors: unreadable checkpoint"):
         TransferRegression.load(truncated)
+
+
+# ------------------------------------------------------------------------------------------ bake
+def test_stray_unreferenced_vertex_does_not_change_the_bake(model):
+    face = torch.nonzero(model.region_mask(["face"])).squeeze(1)
+    clean = bake_transfer(model.mean, model.faces, num_rays=64, vertex_mask=face, progress=False)
+    stray = torch.cat([model.mean, torch.tensor([[1e7, 0.0, 0.0]])])  # in no triangle
+    res = bake_transfer(stray, model.faces, num_rays=64, vertex_mask=face, progress=False)
+    assert float(clean.ao.min()) < 0.95  # the face is shadowed somewhere: the offset matters
+    # before: the 1e7 bounding box moved every ray origin 1 m off the surface (the AO of a far point)
+    assert res.settings.offset == clean.settings.offset
+    assert torch.equal(res.ao, clean.ao) and torch.equal(res.transfer, clean.transfer)

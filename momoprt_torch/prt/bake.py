@@ -25,9 +25,10 @@ a Fibonacci lattice in the vertex's frame under a random rotation about the norm
 accumulated against the SH basis of the *local* directions (one matrix product per chunk, in float64) and
 rotated to world space with the vertex's ``K x K`` SH rotation.
 
-Ray origins are moved along the normal by ``offset`` (default ``offset_scale`` x the bounding-box diagonal)
-so that rays do not hit the triangles around their own vertex. Work is split in chunks of vertices
-(bounded memory at any mesh size and ray count) and, with ``workers > 1``, spread over processes
+Ray origins are moved along the normal by ``offset`` (default ``offset_scale`` x the bounding-box diagonal of
+the vertices the triangles use) so that rays do not hit the triangles around their own vertex. Work is
+split in chunks of vertices (bounded memory at any mesh size and ray count) and, with ``workers > 1``,
+spread over processes
 (embreex holds the GIL, so threads would not help); results do not depend on the number of processes.
 """
 
@@ -43,6 +44,7 @@ from concurrent.futures import ProcessPoolExecutor
 from dataclasses import asdict, dataclass
 from functools import lru_cache
 from multiprocessing import get_context
+from typing import TYPE_CHECKING
 
 import numpy as np
 import torch
@@ -53,6 +55,9 @@ from ..mesh import check_faces
 from ..sh import bands_from_coeffs, lambert_coefficients, num_coeffs, sphere_quadrature
 from . import _trace
 from .sampling import KINDS, local_directions, vertex_rotations_np
+
+if TYPE_CHECKING:
+    from typing_extensions import Self
 
 __all__ = [
     "DEFAULT_NUM_RAYS",
@@ -202,7 +207,7 @@ class BakePool:
         self.workers = resolve_workers(workers)
         self._executor: ProcessPoolExecutor | None = None
 
-    def __enter__(self) -> BakePool:
+    def __enter__(self) -> Self:
         self.start()
         return self
 
@@ -345,8 +350,8 @@ def bake_transfer(
         vertex_mask: bake only these vertices (bool ``(V,)`` or int indices); all triangles still occlude.
         seed: seeds the per-vertex lattice rotations (a vertex's rays depend only on ``(seed, index)``).
         workers: processes (1 = in this process; 0/-1 = all cores).
-        offset: ray origin offset along the normal in mesh units; default ``offset_scale`` x bounding-box
-            diagonal.
+        offset: ray origin offset along the normal in mesh units; default ``offset_scale`` x the
+            bounding-box diagonal of the vertices the triangles use.
         chunk_size: vertices per work item; default ``max(1, 2**20 // num_rays)`` (bounded memory).
         progress: show a tqdm progress bar.
         return_ao: also return ambient occlusion.
@@ -407,10 +412,14 @@ def bake_transfer(
                              f"(first at vertex {int(np.flatnonzero(bad)[0])})")
         nrm_np = nrm_np / length[:, None]
 
+    index = _check_mask(vertex_mask, nv)
     if offset is None:
         if not (math.isfinite(offset_scale) and offset_scale >= 0):
             raise ValueError(f"offset_scale: expected a finite non-negative number, got {offset_scale!r}")
-        diag = float(np.linalg.norm(pos_np.max(0) - pos_np.min(0))) if nv else 0.0
+        # The scene's scale is that of its triangles (else the baked vertices): one stray unreferenced
+        # vertex far away must not move every ray origin.
+        used = np.unique(faces_np) if faces_np.size else index.numpy()
+        diag = float(np.linalg.norm(pos_np[used].max(0) - pos_np[used].min(0))) if used.size else 0.0
         offset_used = offset_scale * (diag if diag > 0 else 1.0)
     else:
         offset = float(offset)
@@ -418,7 +427,6 @@ def bake_transfer(
             raise ValueError(f"offset: expected a finite non-negative number, got {offset!r}")
         offset_used, offset_scale = offset, None
 
-    index = _check_mask(vertex_mask, nv)
     m = index.numel()
     settings = BakeSettings(bands=bands, kind=kind, num_rays=num_rays, seed=int(seed), offset=offset_used,
                             offset_scale=offset_scale, chunk_size=chunk_size, robust=bool(robust))
