@@ -5,6 +5,12 @@ import copy
 import dataclasses
 import importlib.util
 import json
+import os
+import signal
+import subprocess
+import sys
+import textwrap
+import time
 from pathlib import Path
 
 import numpy as np
@@ -313,3 +319,76 @@ def test_stray_unreferenced_vertex_does_not_change_the_bake(model):
     # before: the 1e7 bounding box moved every ray origin 1 m off the surface (the AO of a far point)
     assert res.settings.offset == clean.settings.offset
     assert torch.equal(res.ao, clean.ao) and torch.equal(res.transfer, clean.transfer)
+
+
+def _children(pid: int) -> list[int]:
+    out = []
+    for stat in Path("/proc").glob("[0-9]*/stat"):
+        try:
+            fields = stat.read_text().rsplit(")", 1)[1].split()
+        except OSError:
+            continue
+        if int(fields[1]) == pid:
+            out.append(int(stat.parent.name))
+    return out
+
+
+def _alive(pid: int) -> bool:
+    try:
+        return Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()[0] != "Z"  # zombies are dead
+    except OSError:
+        return False
+
+
+@pytest.mark.skipif(not Path("/proc/self/stat").exists(), reason="reads the process table from /proc")
+def test_bake_workers_exit_when_the_parent_is_killed(tmp_path):
+    script = tmp_path / "parent.py"
+    script.write_text(textwrap.dedent("""
+        import time
+
+        if __name__ == "__main__":  # the imports inside: spawned workers re-run this file without torch
+            import torch
+            import trimesh
+            from momoprt_torch.prt.bake import BakePool, bake_transfer
+
+            s = trimesh.creation.icosphere(subdivisions=4)
+            v = torch.tensor(s.vertices) * torch.tensor([1.0, 1.0, 0.2])  # a flat, self-shadowing shape
+            with BakePool(2) as pool:
+                print("ready", flush=True)
+                # seconds of work in chunks of ~82 KB of results, more than a pipe holds: a worker
+                # of a dead parent blocked on writing one forever
+                bake_transfer(v, torch.tensor(s.faces), kind="matrix", num_rays=1 << 13, chunk_size=256,
+                              pool=pool, progress=False)
+    """))
+    parent = subprocess.Popen([sys.executable, str(script)], stdout=subprocess.PIPE, text=True, cwd=tmp_path)
+    try:
+        assert parent.stdout.readline().strip() == "ready"
+        workers = _children(parent.pid)
+        assert len(workers) >= 2  # the two bake workers (and multiprocessing's resource tracker)
+        time.sleep(0.5)  # killed while the workers are tracing
+        os.kill(parent.pid, signal.SIGKILL)
+        parent.wait(timeout=10)
+        deadline = time.monotonic() + 10
+        while any(_alive(p) for p in workers) and time.monotonic() < deadline:
+            time.sleep(0.1)
+        left = [p for p in workers if _alive(p)]
+        for p in left:  # orphans before the fix: clean them up, then fail
+            os.kill(p, signal.SIGKILL)
+        assert not left, f"bake workers {left} outlived their SIGKILLed parent"
+    finally:
+        parent.kill()
+
+
+def test_workers_from_stdin_script_fail_with_what_to_do(tmp_path):
+    code = textwrap.dedent("""
+        import torch
+        from momoprt_torch import bake_transfer
+        v = torch.tensor([[0.0, 0, 0], [1, 0, 0], [0, 1, 0], [0, 0, 1]])
+        f = torch.tensor([[0, 2, 1], [0, 1, 3], [0, 3, 2], [1, 2, 3]])
+        bake_transfer(v, f, num_rays=8, workers=2, chunk_size=1, progress=False)
+    """)
+    proc = subprocess.run([sys.executable, "-"], input=code, capture_output=True, text=True, cwd=tmp_path,
+                          timeout=120, check=False)
+    assert proc.returncode != 0
+    assert "BrokenProcessPool" not in proc.stderr  # what it failed with before
+    assert "cannot be re-imported" in proc.stderr and "workers=1" in proc.stderr

@@ -11,6 +11,7 @@ import contextlib
 import ctypes
 import math
 import os
+import threading
 import time
 from functools import cache
 
@@ -18,7 +19,7 @@ import numpy as np
 
 __all__ = [
     "bake_chunk", "build_scene", "chunk_rays", "finish_chunk", "occluded", "ping", "sh_basis_np", "sh_rotations_np",
-    "trace_chunk", "worker_bake_chunk",
+    "trace_chunk", "watch_parent", "worker_bake_chunk",
 ]
 
 # Bytes of working memory per ray in trace_chunk: origins + directions (float32 x 3 each), the embree
@@ -184,6 +185,23 @@ def worker_bake_chunk(key: str, vertices, faces, robust, *chunk_args):
 def ping(_: int) -> int:
     """No-op task used to start the worker processes eagerly."""
     return os.getpid()
+
+
+def watch_parent(parent_pid: int, interval: float = 0.2) -> None:
+    """Worker initializer: exit when the parent process is gone (even SIGKILLed, which runs no cleanup).
+
+    A worker blocked on the task queue never sees EOF (it holds a write end of that pipe itself), so it
+    would live on as an orphan; a daemon thread polls the parent id instead (portable, and unlike
+    ``PR_SET_PDEATHSIG`` not tied to the thread that started the pool).
+    """
+    def watch() -> None:
+        while os.getppid() == parent_pid:
+            time.sleep(interval)
+        os._exit(1)
+
+    if os.getppid() != parent_pid:
+        os._exit(1)
+    threading.Thread(target=watch, name="bake-parent-watch", daemon=True).start()
 
 
 # ---------------------------------------------------------------- SH bookkeeping (numpy, torch-free)

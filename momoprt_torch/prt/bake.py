@@ -37,6 +37,7 @@ from __future__ import annotations
 import contextlib
 import math
 import os
+import sys
 import time
 import uuid
 import warnings
@@ -44,6 +45,7 @@ from concurrent.futures import ProcessPoolExecutor
 from dataclasses import asdict, dataclass
 from functools import lru_cache
 from multiprocessing import get_context
+from multiprocessing import process as mp_process
 from typing import TYPE_CHECKING
 
 import numpy as np
@@ -67,6 +69,7 @@ __all__ = [
     "BakeResult",
     "BakeSettings",
     "bake_transfer",
+    "check_spawnable_main",
     "resolve_workers",
     "transfer_irradiance",
 ]
@@ -191,6 +194,22 @@ def _single_threaded_children():
                 os.environ[k] = v
 
 
+def check_spawnable_main(workers: int) -> None:
+    """Raise ``RuntimeError`` when worker processes cannot start: the spawn start method re-imports the
+    main script in every worker, and a script read from stdin (``python -``) cannot be re-imported (the
+    workers died at start and the bake failed with ``BrokenProcessPool``)."""
+    main = sys.modules.get("__main__")
+    path = getattr(main, "__file__", None)
+    if getattr(getattr(main, "__spec__", None), "name", None) is not None or path is None:
+        return  # python -m / an interactive session / a notebook: nothing to re-import by path
+    if not os.path.isfile(os.path.join(mp_process.ORIGINAL_DIR or "", path)):
+        raise RuntimeError(
+            f"workers={workers}: bake worker processes are started with 'spawn', which re-imports the main "
+            f"script, but __main__ is {path!r} (e.g. code piped into 'python -'), which cannot be re-imported. "
+            "Save the code to a file, put the work under 'if __name__ == \"__main__\":' and run the file, "
+            "or use workers=1.")
+
+
 class BakePool:
     """A pool of bake worker processes, reusable across :func:`bake_transfer` calls.
 
@@ -217,8 +236,11 @@ class BakePool:
     def start(self) -> None:
         if self._executor is not None:
             return
+        check_spawnable_main(self.workers)
         with _single_threaded_children():
-            self._executor = ProcessPoolExecutor(max_workers=self.workers, mp_context=get_context("spawn"))
+            # watch_parent: workers exit when this process dies, even by SIGKILL
+            self._executor = ProcessPoolExecutor(max_workers=self.workers, mp_context=get_context("spawn"),
+                                                 initializer=_trace.watch_parent, initargs=(os.getpid(),))
             # Submitting one no-op per worker spawns them all now, while the environment is set.
             list(self._executor.map(_trace.ping, range(self.workers)))
 
