@@ -1,14 +1,19 @@
 """Bad inputs found by the probe of issue #15 (item 4) and #14 (item 6): each gets a clear, early error
 naming the argument, or a correct result. ``docs/robustness.md`` lists every case with its test here."""
 
+import contextlib
 import copy
 import dataclasses
 import importlib.util
 import json
 import os
+import pwd
+import resource
+import shutil
 import signal
 import subprocess
 import sys
+import tempfile
 import textwrap
 import time
 from pathlib import Path
@@ -16,6 +21,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 import torch
+from safetensors import SafetensorError
 
 from momoprt_torch.checks import ShapeError
 from momoprt_torch.fitting import (
@@ -31,7 +37,7 @@ from momoprt_torch.fitting import (
 from momoprt_torch.fitting.fitter import default_camera
 from momoprt_torch.io import write_image
 from momoprt_torch.mesh import vertex_normals
-from momoprt_torch.prt import bake_transfer
+from momoprt_torch.prt import TrainingSetError, bake_training_set, bake_transfer
 from momoprt_torch.render import Camera, render
 from momoprt_torch.sh import side_light
 from momoprt_torch.transfer import CheckpointError, TransferRegression
@@ -392,3 +398,88 @@ def test_workers_from_stdin_script_fail_with_what_to_do(tmp_path):
     assert proc.returncode != 0
     assert "BrokenProcessPool" not in proc.stderr  # what it failed with before
     assert "cannot be re-imported" in proc.stderr and "workers=1" in proc.stderr
+
+
+# ------------------------------------------------------------------------------------------ training sets
+TINY_SET = {"kind": "vector", "num_rays": 16, "n": 2, "k": 0, "shard_size": 1, "progress": False}
+
+
+@contextlib.contextmanager
+def _read_only(folder: Path):
+    """``folder`` read-only for this process: its mode, and as root (which ignores modes) the effective
+    user of a shared cache's reader, nobody."""
+    mode = folder.stat().st_mode
+    folder.chmod(0o555)
+    try:
+        if os.geteuid() == 0:
+            os.seteuid(pwd.getpwnam("nobody").pw_uid)
+            try:
+                yield
+            finally:
+                os.seteuid(0)
+        else:
+            yield
+    finally:
+        folder.chmod(mode)
+
+
+@pytest.fixture
+def shared_dir():
+    """A folder others may read (pytest's tmp_path is private to its user)."""
+    d = Path(tempfile.mkdtemp(prefix="momoprt-shared-"))
+    d.chmod(0o755)
+    yield d
+    shutil.rmtree(d, ignore_errors=True)
+
+
+@pytest.mark.skipif(not hasattr(os, "geteuid"), reason="POSIX permissions")
+def test_complete_read_only_set_with_a_stale_temporary_is_reused(model, shared_dir):
+    out = shared_dir / "set"
+    bake_training_set(model, out, **TINY_SET)
+    (out / ".shard_00000.safetensors.tmp.123.deadbeef").write_bytes(b"partial")  # a crash left it
+    for f in out.iterdir():
+        f.chmod(0o644)
+    with _read_only(out), pytest.warns(UserWarning, match=r"cannot remove this stale temporary file"):
+        ts = bake_training_set(model, out, **TINY_SET)  # PermissionError before
+    assert ts.complete and len(ts) == 2
+    (out / "shard_00001.safetensors").unlink()
+    with _read_only(out), pytest.warns(UserWarning, match="cannot remove"), pytest.raises(
+            TrainingSetError, match=r"shards 1 of 2 are missing or corrupt but the folder is not writable"):
+        bake_training_set(model, out, **TINY_SET)  # before baking it, not at the write
+
+
+@contextlib.contextmanager
+def _file_size_limit(nbytes: int):
+    """Writes past ``nbytes`` fail with EFBIG, as on a full disk (SIGXFSZ ignored so the process lives)."""
+    old_limit = resource.getrlimit(resource.RLIMIT_FSIZE)
+    old_handler = signal.signal(signal.SIGXFSZ, signal.SIG_IGN)
+    resource.setrlimit(resource.RLIMIT_FSIZE, (nbytes, old_limit[1]))
+    try:
+        yield
+    finally:
+        resource.setrlimit(resource.RLIMIT_FSIZE, old_limit)
+        signal.signal(signal.SIGXFSZ, old_handler)
+
+
+def test_failed_writes_leave_no_temporary(model, tmp_path):
+    with _file_size_limit(64), pytest.raises(OSError):
+        bake_training_set(model, tmp_path / "a", **TINY_SET)  # the manifest does not fit
+    assert sorted(p.name for p in (tmp_path / "a").iterdir()) == []  # a 0-byte .manifest.json.tmp before
+
+    limit = contextlib.ExitStack()
+
+    def fill_disk(event, **info):  # the disk fills up while the first shard is written
+        if event == "sample_done":
+            limit.enter_context(_file_size_limit(4096))
+
+    with limit, pytest.raises(SafetensorError, match="File too large"):
+        bake_training_set(model, tmp_path / "b", callback=fill_disk, **TINY_SET)
+    assert sorted(p.name for p in (tmp_path / "b").iterdir()) == ["manifest.json"]
+
+
+@pytest.mark.parametrize("kw, match", [({"n": -1}, r"n: expected an int >= 1, got -1"),
+                                       ({"n": 0}, r"n: expected an int >= 1"), ({"k": -1}, r"k: expected an int >= 0")])
+def test_training_set_sizes_are_checked_before_baking(model, tmp_path, kw, match):
+    with pytest.raises(ValueError, match=match):
+        bake_training_set(model, tmp_path / "set", **{**TINY_SET, **kw})
+    assert not (tmp_path / "set").exists()

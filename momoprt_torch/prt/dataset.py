@@ -51,7 +51,7 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from ..checks import tensor_checksum
+from ..checks import check_number, tensor_checksum
 from .bake import (
     DEFAULT_NUM_RAYS,
     DEFAULT_OFFSET_SCALE,
@@ -90,6 +90,7 @@ _umask = os.umask(0o022)
 os.umask(_umask)
 _FILE_MODE = 0o666 & ~_umask  # what open() would give: safetensors creates its files 0600
 _TENSORS = ("shape", "expression", "transfer", "ao", "index", "vertex_index", "sample_type")
+_EFFECTIVE_IDS = {"effective_ids": True} if os.access in os.supports_effective_ids else {}
 
 
 class TrainingSetError(RuntimeError):
@@ -268,6 +269,8 @@ def training_set_settings(
     """
     if kind not in KINDS:
         raise ValueError(f"kind: expected one of {KINDS}, got {kind!r}")
+    n = check_number(n, "n", minimum=1, integer=True)  # dataset.n < 0 planned a set of no shard
+    k = check_number(k, "k", minimum=0, integer=True)
     if not isinstance(shard_size, int) or shard_size < 1:
         raise ValueError(f"shard_size: expected a positive int, got {shard_size!r}")
     if not isinstance(num_rays, int) or num_rays < 1:
@@ -364,13 +367,28 @@ def _fsync_dir(path: Path) -> None:
         os.close(fd)
 
 
+def _temporary(path: Path) -> Path:
+    return path.with_name(f".{path.name}.tmp.{os.getpid()}.{uuid.uuid4().hex[:8]}")
+
+
+def _remove_quietly(path: Path) -> None:
+    try:
+        path.unlink(missing_ok=True)
+    except OSError:
+        pass
+
+
 def _atomic_write_bytes(path: Path, data: bytes) -> None:
-    tmp = path.with_name(f".{path.name}.tmp.{os.getpid()}.{uuid.uuid4().hex[:8]}")
-    with open(tmp, "wb") as f:
-        f.write(data)
-        f.flush()
-        os.fsync(f.fileno())
-    os.replace(tmp, path)
+    tmp = _temporary(path)
+    try:
+        with open(tmp, "wb") as f:
+            f.write(data)
+            f.flush()
+            os.fsync(f.fileno())
+        os.replace(tmp, path)
+    except BaseException:
+        _remove_quietly(tmp)  # a full disk must not leave a 0-byte temporary behind
+        raise
     _fsync_dir(path.parent)
 
 
@@ -380,11 +398,15 @@ def _write_shard(path: Path, tensors: dict[str, torch.Tensor], settings: dict, s
 
     meta = {"format": FORMAT, "settings": _canonical(settings), "shard": str(shard),
             "versions": json.dumps(_versions(), sort_keys=True), "checksum": tensor_checksum(tensors)}
-    tmp = path.with_name(f".{path.name}.tmp.{os.getpid()}.{uuid.uuid4().hex[:8]}")
-    save_file({k: v.contiguous() for k, v in tensors.items()}, str(tmp), metadata=meta)
-    os.chmod(tmp, _FILE_MODE)
-    with open(tmp, "rb+") as f:
-        os.fsync(f.fileno())
+    tmp = _temporary(path)
+    try:
+        save_file({k: v.contiguous() for k, v in tensors.items()}, str(tmp), metadata=meta)
+        os.chmod(tmp, _FILE_MODE)
+        with open(tmp, "rb+") as f:
+            os.fsync(f.fileno())
+    except BaseException:
+        _remove_quietly(tmp)  # a failed write (a full disk) leaves no partial temporary
+        raise
     if callback is not None:
         callback("shard_tmp_written", shard=shard, path=str(tmp))
     os.replace(tmp, path)
@@ -724,7 +746,11 @@ def bake_training_set(
     for i in mine:
         for stale in glob.glob(str(out / f".{shard_name(i)}.tmp.*")):
             logger.info("removing stale temporary file %s", stale)
-            os.remove(stale)
+            try:
+                os.remove(stale)
+            except OSError as err:  # e.g. a read-only cache: a finished set is still usable
+                warnings.warn(f"{stale}: cannot remove this stale temporary file ({err.strerror}); ignoring it",
+                              stacklevel=2)
         status = _shard_status(out / shard_name(i), settings, i)
         if status == "done":
             logger.info("shard %d already baked, skipping", i)
@@ -735,6 +761,9 @@ def bake_training_set(
             warnings.warn(f"{out / shard_name(i)}: {status[9:]}; baking it again", stacklevel=2)
         todo.append(i)
 
+    if todo and not os.access(out, os.W_OK | os.X_OK, **_EFFECTIVE_IDS):
+        raise TrainingSetError(f"{out}: shards {_ranges(todo)} of {settings['num_shards']} are missing or corrupt "
+                               "but the folder is not writable; bake into a folder you can write (out_dir=...)")
     if todo:
         index = _vertex_index(model, vertex_mask)
         sample_kw = {key: sample_options[key] for key in (
