@@ -24,7 +24,7 @@ def main(cfg: DictConfig) -> None:
         cache_dir=cfg.paths.cache_dir,
         bake=OmegaConf.to_container(cfg.bake, resolve=True),
         dataset=OmegaConf.to_container(cfg.dataset, resolve=True),
-        regions=list(cfg.regions) if cfg.regions else None,
+        regions=None if cfg.regions is None else list(cfg.regions),
         evaluation=OmegaConf.to_container(cfg.evaluation, resolve=True),
         workers=cfg.workers,
         progress=cfg.progress,

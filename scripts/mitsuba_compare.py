@@ -35,7 +35,7 @@ def run(cfg: DictConfig) -> dict:
             face=c(cfg.face),
             width=int(cfg.width),
             camera=c(cfg.camera),
-            regions=list(cfg.regions) if cfg.regions else None,
+            regions=None if cfg.regions is None else list(cfg.regions),
             checkpoint=cfg.momo_prt.checkpoint,
             train=c(cfg.momo_prt.train),
             cache_dir=cfg.paths.cache_dir,

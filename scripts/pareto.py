@@ -24,7 +24,7 @@ def main(cfg: DictConfig) -> float:
         sections = {k: OmegaConf.to_container(cfg[k], resolve=True)
                     for k in ("baseline", "training", "ground_truth", "evaluation", "camera", "knobs", "timing")}
         metrics = run_pareto(model, cfg.paths.output_dir, cfg.paths.cache_dir,
-                             regions=list(cfg.regions) if cfg.regions else None,
+                             regions=None if cfg.regions is None else list(cfg.regions),
                              recommend_options=OmegaConf.to_container(cfg.recommend, resolve=True),
                              workers=cfg.workers, progress=cfg.progress, **sections)
     for use, pick in metrics["recommendations"].items():

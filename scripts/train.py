@@ -23,7 +23,7 @@ def main(cfg: DictConfig) -> float:
         fit=hydra.utils.instantiate(cfg.regression),
         bake=OmegaConf.to_container(cfg.bake, resolve=True),
         dataset=OmegaConf.to_container(cfg.dataset, resolve=True),
-        regions=list(cfg.regions) if cfg.regions else None,
+        regions=None if cfg.regions is None else list(cfg.regions),
         evaluation=OmegaConf.to_container(cfg.evaluation, resolve=True),
         compare_adam=cfg.compare_adam,
         adam=OmegaConf.to_container(cfg.adam, resolve=True),

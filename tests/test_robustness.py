@@ -483,3 +483,37 @@ def test_training_set_sizes_are_checked_before_baking(model, tmp_path, kw, match
     with pytest.raises(ValueError, match=match):
         bake_training_set(model, tmp_path / "set", **{**TINY_SET, **kw})
     assert not (tmp_path / "set").exists()
+
+
+# ------------------------------------------------------------------------------------------ training job
+@pytest.mark.parametrize("kw, match", [
+    ({"evaluation": {"distances": []}}, r"evaluation.distances: expected a non-empty list"),
+    ({"evaluation": {"distances": [1.0, NAN]}}, r"evaluation.distances\[1\]: expected a number >= 0"),
+    ({"evaluation": {"per_distance": 0}}, r"evaluation.per_distance: expected an int >= 1"),
+    ({"evaluation": {"lights": ["sun"]}}, r"sun"),
+    ({"evaluation": {"distance": [1.0]}}, r"evaluation: unknown option\(s\) \['distance'\]"),
+    ({"regions": []}, r"regions: expected a non-empty list of region names"),
+    ({"dataset": {"n": -3}}, r"n: expected an int >= 1, got -3"),
+])
+def test_training_job_options_fail_before_baking(model, tmp_path, kw, match):
+    from momoprt_torch.experiments.training import run_training
+
+    with pytest.raises(ValueError, match=match):  # evaluation.distances=[] failed only after training
+        run_training(model, tmp_path / "out", tmp_path / "cache", **{
+            "bake": {"num_rays": 16}, "dataset": {"n": 2, "k": 0}, "compare_adam": False, "progress": False, **kw})
+    assert not (tmp_path / "cache").exists()
+
+
+def test_train_script_passes_empty_regions_through(tmp_path):
+    from hydra import compose, initialize_config_dir
+    from hydra.core.global_hydra import GlobalHydra
+
+    GlobalHydra.instance().clear()
+    with initialize_config_dir(config_dir=str(ROOT / "configs"), version_base="1.3"):
+        cfg = compose(config_name="train", overrides=["regions=[]", "model.resolution=12", "progress=false",
+                                                      f"paths.output_dir={tmp_path}", f"paths.cache_dir={tmp_path}/c"])
+    spec = importlib.util.spec_from_file_location("_train_script", ROOT / "scripts" / "train.py")
+    mod = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(mod)
+    with pytest.raises(ValueError, match="regions: expected a non-empty list"):  # silently 'all vertices' before
+        mod.main(cfg)

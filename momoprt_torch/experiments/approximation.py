@@ -16,21 +16,30 @@ from __future__ import annotations
 import logging
 import math
 import time
+from collections.abc import Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Sequence
 
 import torch
 from tqdm.auto import tqdm
 
+from ..checks import check_number
 from ..morphable import MorphableModel
 from ..radiance import lambertian_radiance, transfer_irradiance
 from ..sh import irradiance
 
 log = logging.getLogger(__name__)
 
-__all__ = ["EvaluationShapes", "evaluation_shapes", "radiance_error", "reference_transfers", "evaluate_approximation",
-           "summarise_by_distance", "plot_error_vs_distance"]
+__all__ = [
+    "EvaluationShapes",
+    "check_distances",
+    "evaluate_approximation",
+    "evaluation_shapes",
+    "plot_error_vs_distance",
+    "radiance_error",
+    "reference_transfers",
+    "summarise_by_distance",
+]
 
 
 @dataclass
@@ -40,6 +49,16 @@ class EvaluationShapes:
     distance: torch.Tensor
     shape: torch.Tensor
     expression: torch.Tensor
+
+
+def check_distances(distances: Sequence[float], per_distance: int, name: str = "evaluation") -> list[float]:
+    """The evaluation distances as a non-empty list of finite numbers >= 0, and ``per_distance >= 1``."""
+    if isinstance(distances, (str, bytes)) or not hasattr(distances, "__len__") or len(distances) == 0:
+        raise ValueError(f"{name}.distances: expected a non-empty list of distances (e.g. [0.5, 1, 2]), "
+                         f"got {distances!r}")
+    out = [check_number(d, f"{name}.distances[{i}]", minimum=0) for i, d in enumerate(distances)]
+    check_number(per_distance, f"{name}.per_distance", minimum=1, integer=True)
+    return out
 
 
 def evaluation_shapes(
@@ -61,6 +80,7 @@ def evaluation_shapes(
         other_sigma: standard deviation of the coefficients that do not drive the regression (0: they stay
             at the mean, which isolates the regression's own error).
     """
+    distances = check_distances(distances, per_distance)
     g = torch.Generator().manual_seed(int(seed))
     p = len(parameters)
     n = len(distances) * per_distance
@@ -160,7 +180,7 @@ def evaluate_approximation(
     Returns:
         Per-shape errors and the median time per shape of the MoMo-PRT transfer and of local shading.
     """
-    bands, kind = regression.bands, regression.kind
+    kind = regression.kind
     idx = regression.vertex_index.long().cpu()
     alb_full = (model.albedo_mean if albedo is None else albedo).detach().cpu()
     alb = alb_full[idx].double()
@@ -192,7 +212,7 @@ def evaluate_approximation(
     if image_size:
         _image_errors(model, regression, shapes, lights, references, alb_full, idx, image_size, per)
     result.errors = {k: torch.tensor(v) for k, v in per.items()}
-    med = lambda xs: sorted(xs)[len(xs) // 2] if xs else 0.0  # noqa: E731
+    med = lambda xs: sorted(xs)[len(xs) // 2] if xs else 0.0
     result.seconds = {"momo_prt_transfer": med(t_momo), "local_shading": med(t_local)}
     return result
 

@@ -10,26 +10,64 @@ import json
 import logging
 import platform
 import time
+from collections.abc import Callable, Sequence
 from pathlib import Path
-from typing import Any, Callable, Sequence
+from typing import Any
 
 import torch
 
+from ..checks import check_keys, check_number
 from ..morphable import MorphableModel
 from ..sh import light_preset
-from .approximation import (evaluate_approximation, evaluation_shapes, plot_error_vs_distance,
-                            reference_transfers, summarise_by_distance)
+from .approximation import (
+    check_distances,
+    evaluate_approximation,
+    evaluation_shapes,
+    plot_error_vs_distance,
+    reference_transfers,
+    summarise_by_distance,
+)
 
 log = logging.getLogger(__name__)
 
-__all__ = ["run_training", "vertex_selection"]
+__all__ = ["EVALUATION_KEYS", "check_evaluation", "run_training", "vertex_selection"]
+
+DEFAULT_DISTANCES = (0.5, 1, 1.5, 2, 2.5, 3, 3.5, 4)
+
+
+#: The options of ``run_training(evaluation=...)``.
+EVALUATION_KEYS = ("distances", "per_distance", "seed", "num_rays", "lights", "other_sigma", "image_size")
 
 
 def vertex_selection(model: MorphableModel, regions: Sequence[str] | None) -> torch.Tensor:
-    """Indices of the vertices that are baked and regressed (all geometry still occludes)."""
-    if not regions:
+    """Indices of the vertices that are baked and regressed (all geometry still occludes); ``None`` means
+    every vertex, an empty list is refused (it used to mean every vertex too)."""
+    if regions is None:
         return torch.arange(model.num_vertices)
-    return torch.nonzero(model.region_mask(list(regions)).cpu()).squeeze(1)
+    if isinstance(regions, str) or not list(regions):
+        raise ValueError(f"regions: expected a non-empty list of region names (of {model.region_names}) or None "
+                         f"for every vertex, got {regions!r}")
+    index = torch.nonzero(model.region_mask(list(regions)).cpu()).squeeze(1)
+    if index.numel() == 0:
+        raise ValueError(f"regions {list(regions)}: the regions select no vertex")
+    return index
+
+
+def check_evaluation(evaluation: dict, bands: int) -> dict:
+    """The evaluation options validated before any bake (they were used only after training), with the
+    lights built: ``{"lights": {name: (K, 3)}, ...}``."""
+    check_keys(evaluation, EVALUATION_KEYS, "evaluation")
+    ev = dict(evaluation)
+    check_distances(ev.get("distances", DEFAULT_DISTANCES), ev.get("per_distance", 3))
+    for key, kw in (("seed", {"minimum": 0, "integer": True}), ("num_rays", {"minimum": 1, "integer": True}),
+                    ("other_sigma", {"minimum": 0}), ("image_size", {"minimum": 0, "integer": True})):
+        if ev.get(key) is not None:
+            check_number(ev[key], f"evaluation.{key}", **kw)
+    names = ev.get("lights", ["ambient", "side"])
+    if isinstance(names, str) or not list(names):
+        raise ValueError(f"evaluation.lights: expected a non-empty list of light presets, got {names!r}")
+    ev["lights"] = {name: light_preset(name, bands=bands, dtype=torch.float64) for name in names}
+    return ev
 
 
 def _machine() -> dict:
@@ -86,8 +124,8 @@ def run_training(
     output_dir.mkdir(parents=True, exist_ok=True)
     bake = dict(bake or {})
     dataset = dict(dataset or {})
-    evaluation = dict(evaluation or {})
     bands, kind = int(bake.get("bands", 3)), str(bake.get("kind", "matrix"))
+    evaluation = check_evaluation(dict(evaluation or {}), bands)
     timings: dict[str, float] = {}
     vertex_index = vertex_selection(model, regions)
     mask = torch.zeros(model.num_vertices, dtype=torch.bool)
@@ -114,10 +152,9 @@ def run_training(
         reports["adam"] = adam_report
     ckpt = reg.save(output_dir / "momoprt.safetensors", metadata={"report": fit_report})
 
-    lights = {name: light_preset(name, bands=bands, dtype=torch.float64)
-              for name in evaluation.get("lights", ["ambient", "side"])}
+    lights = evaluation["lights"]
     shapes = evaluation_shapes(
-        model, reg.coefficients, distances=evaluation.get("distances", (0.5, 1, 1.5, 2, 2.5, 3, 3.5, 4)),
+        model, reg.coefficients, distances=evaluation.get("distances", DEFAULT_DISTANCES),
         per_distance=int(evaluation.get("per_distance", 3)), seed=int(evaluation.get("seed", 1000)),
         other_sigma=float(evaluation.get("other_sigma", 0.0)))
     ref_bake = {k: v for k, v in bake.items() if k not in ("bands", "kind")}
@@ -169,8 +206,8 @@ def _report(m: dict) -> str:
     lines = [
         f"# MoMo-PRT training report: {m['model']['name']}",
         "",
-        f"Model `{m['model']['hash']}`: {m['model']['vertices']} vertices, {m['baked_vertices']} baked; "
-        f"{m['kind']} transfer, {m['bands']} bands; driving coefficients {', '.join(m['coefficients'])}.",
+        (f"Model `{m['model']['hash']}`: {m['model']['vertices']} vertices, {m['baked_vertices']} baked; "
+         f"{m['kind']} transfer, {m['bands']} bands; driving coefficients {', '.join(m['coefficients'])}."),
         f"Training set: {m['training_set']['samples']} baked shapes.",
         "",
         "## Error against full PRT (RMS outgoing radiance, % of white)",
