@@ -517,3 +517,22 @@ def test_train_script_passes_empty_regions_through(tmp_path):
     spec.loader.exec_module(mod)
     with pytest.raises(ValueError, match="regions: expected a non-empty list"):  # silently 'all vertices' before
         mod.main(cfg)
+
+
+# ------------------------------------------------------------------------------------------ model files
+def test_negative_bfm_variances_are_refused(tmp_path):
+    from _bfm_files import bfm2009_arrays, tiny_model, write_bfm2009, write_bfm2017
+
+    from momoprt_torch.morphable.bfm import load_bfm2009, load_bfm2017
+
+    truth = tiny_model()
+    truth.shape_var[2] = -5.0  # clipped to 0 before: a component that silently vanished
+    with pytest.raises(ValueError, match=r"m.h5: shape/model/pcaVariance: expected finite variances >= 0, found 1 "
+                                         r"negative \(components \[2\]"):
+        load_bfm2017(write_bfm2017(tmp_path / "m.h5", truth))
+    truth.shape_var[2] = -1e-9  # PCA round-off is still clipped
+    assert load_bfm2017(write_bfm2017(tmp_path / "ok.h5", truth)).num_shape == truth.shape_var.size
+    ev = bfm2009_arrays(tiny_model())["shapeEV"].copy()
+    ev[1] = -3.0
+    with pytest.raises(ValueError, match=r"shapeEV: expected finite standard deviations >= 0, found 1 .*\[1\]"):
+        load_bfm2009(write_bfm2009(tmp_path / "m.mat", tiny_model(), shapeEV=ev))
