@@ -55,6 +55,14 @@ def test_fp16_vertex_normals_match_float32(model):
     assert float((n16.float() - n32).norm(dim=-1).max()) < 1e-2
 
 
+def test_fp16_render_matches_float32(model):
+    cam = default_camera(model, 32)
+    ref = render(model.mean, model.faces, model.albedo(), side_light(), cam).image
+    half = render(model.mean.half(), model.faces, model.albedo().half(), side_light().half(),
+                  cam.to(dtype=torch.float16)).image
+    assert half.dtype == torch.float16 and float((half.float() - ref).abs().max()) < 1e-2
+
+
 def test_fit_refuses_a_half_precision_model(model):
     with pytest.raises(TypeError, match="model: fitting needs a float32 or float64 model, got torch.float16"):
         Fitter(copy.deepcopy(model).half(), default_camera(model, 16))
@@ -316,6 +324,15 @@ def test_checkpoint_bit_flip_is_detected_and_old_checkpoints_warn(checkpoint, mo
 
 
 # ------------------------------------------------------------------------------------------ bake
+def test_bake_refuses_zero_or_nan_normals(model):  # already handled before this change
+    n = model.vertex_normals(model.mean)
+    cases = ((_with(n, 7, 0.0), r"normals: expected non-zero vectors, found 1 zero normals \(first at vertex 7\)"),
+             (_with(n, (7, 0), NAN), "normals: expected finite values"))
+    for bad, match in cases:
+        with pytest.raises(ValueError, match=match):
+            bake_transfer(model.mean, model.faces, normals=bad, num_rays=8, progress=False)
+
+
 def test_stray_unreferenced_vertex_does_not_change_the_bake(model):
     face = torch.nonzero(model.region_mask(["face"])).squeeze(1)
     clean = bake_transfer(model.mean, model.faces, num_rays=64, vertex_mask=face, progress=False)
