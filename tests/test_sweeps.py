@@ -199,7 +199,8 @@ def test_train_multirun_partial_sweep_is_collected(tmp_path):
     sweep = tmp_path / "sweep"
     proc = _multirun("train", "experiment=sweep_training_size", "dataset.n=6,0", *TINY_TRAIN, "hydra/launcher=basic",
                      f"hydra.sweep.dir={sweep}", f"paths.cache_dir={tmp_path / 'cache'}", cwd=tmp_path, ok=False)
-    assert proc.returncode != 0 and "training set has no shards" in proc.stderr  # Hydra re-raises the failure
+    # dataset.n=0 fails before baking; Hydra re-raises the failure
+    assert proc.returncode != 0 and "n: expected an int >= 1, got 0" in proc.stderr
     assert sorted(p.name for p in tmp_path.iterdir()) == ["cache", "sweep"]  # nothing else written
     c = collect_runs(sweep)
     assert [(r.num, r.status) for r in c.runs] == [(0, "ok"), (1, "failed")]
@@ -207,14 +208,14 @@ def test_train_multirun_partial_sweep_is_collected(tmp_path):
     ok, failed = c.runs
     assert ok.params["dataset.n"] == "6" and ok.metrics["training_set.samples"] == 6
     assert ok.experiment == "sweep_training_size" and ok.name == "train"
-    assert failed.reason == "ValueError: training set has no shards"
+    assert failed.reason == "ValueError: n: expected an int >= 1, got 0"
     assert "Traceback" in (sweep / "1" / "train.log").read_text()  # the callback logged it in the job's log
     assert json.loads((sweep / "0" / "job_status.json").read_text())["status"] == "completed"
     out = write_collection(c, tmp_path / "report", y=["error_within_2sigma.momo_prt/side"])
     assert out["x"] == "dataset.n" and [p.name for p in out["plots"]] == [
         "error_within_2sigma.momo_prt_side_vs_dataset.n.png"]
     md = out["markdown"].read_text()
-    assert md.count("| ok |") == 1 and "sweep/1 [failed] dataset.n=0: ValueError: training set has no shards" in md
+    assert md.count("| ok |") == 1 and "sweep/1 [failed] dataset.n=0: ValueError: n: expected an int >= 1, got 0" in md
 
 
 def test_train_multirun_joblib_runs_the_presets_own_job_list(tmp_path):

@@ -35,9 +35,9 @@ import torch
 from tqdm.auto import tqdm
 
 from ..io import write_image
+from ..plotting import save_figure
 from ..render import render, to_srgb
 from ..render.compare import difference_norm, masked_rms, model_camera, save_comparison_figure
-from ..plotting import save_figure
 from ..timing import machine_info, time_once, time_round_robin
 from .training import vertex_selection
 
@@ -248,7 +248,7 @@ def run_mitsuba_comparison(
     light_sh = mb.clamped_light(light) if negative == "clamp" and neg["fraction"] > 0 else light
     light_ours = light_sh.to(dtype)
 
-    vertex_index = vertex_selection(model, list(regions) if regions else None)
+    vertex_index = vertex_selection(model, None if regions is None else list(regions))
     vmask = torch.zeros(model.num_vertices, dtype=torch.bool)
     vmask[vertex_index] = True
     inside = vmask[faces].all(1)  # triangles of the region
