@@ -20,7 +20,7 @@ from dataclasses import dataclass, replace
 
 import torch
 
-from ..checks import ShapeError, check_shape, check_tensor
+from ..checks import ShapeError, check_finite, check_shape, check_tensor
 
 __all__ = ["ROTATION_TOLERANCE", "Camera", "apply_pose", "face_camera", "look_at", "pose_matrix"]
 
@@ -72,23 +72,32 @@ class Camera:
     near: float = 1.0
 
     def __post_init__(self) -> None:
-        # NaN or degenerate parameters would render an all-background image without complaint.
-        sizes = check_tensor(self.focal, ("B", 2), "focal")
-        check_tensor(self.principal, ("B", 2), "principal", sizes)
-        check_tensor(self.rotation, ("B", 3, 3), "rotation", sizes)
-        check_tensor(self.translation, ("B", 3), "translation", sizes)
+        sizes = check_tensor(self.focal, ("B", 2), "focal", finite=False)
+        check_tensor(self.principal, ("B", 2), "principal", sizes, finite=False)
+        check_tensor(self.rotation, ("B", 3, 3), "rotation", sizes, finite=False)
+        check_tensor(self.translation, ("B", 3), "translation", sizes, finite=False)
         if int(self.width) <= 0 or int(self.height) <= 0:
             raise ValueError(f"width, height: expected positive image size, got {self.width}x{self.height}")
         if not (math.isfinite(self.near) and self.near >= 0 and (self.orthographic or self.near > 0)):
             raise ValueError(f"near: expected a finite value > 0 (perspective) or >= 0 (orthographic), got {self.near}")
+        # NaN or degenerate parameters would render an all-background image without complaint. Every camera
+        # of a fit passes here (with_pose), so the value checks are fused into one host sync; the detailed
+        # checks below run only to word the error.
+        if self.focal.is_meta:
+            return
         with torch.no_grad():
+            r = self.rotation
+            err = (r @ r.transpose(-1, -2) - torch.eye(3, dtype=r.dtype, device=r.device)).abs().amax()
+            det = (torch.linalg.cross(r[..., 0, :], r[..., 1, :], dim=-1) * r[..., 2, :]).sum(-1).amin()
+            total = self.focal.sum() + self.principal.sum() + r.sum() + self.translation.sum()
+            if bool(torch.isfinite(total) & (err <= ROTATION_TOLERANCE) & (det > 0) & (self.focal > 0).all()):
+                return
+            for name in ("focal", "principal", "rotation", "translation"):
+                check_finite(getattr(self, name), name)
             if not bool((self.focal > 0).all()):
                 raise ValueError("focal: expected positive fx, fy (mirror the image afterwards if needed)")
-            r = self.rotation.double()
-            err = (r @ r.transpose(-1, -2) - torch.eye(3, dtype=r.dtype, device=r.device)).abs().amax()
-            if not float(err) <= ROTATION_TOLERANCE or not bool((torch.linalg.det(r) > 0).all()):
-                raise ValueError(f"rotation: expected proper rotation matrices (R R^T = I within "
-                                 f"{ROTATION_TOLERANCE:g}, det R = +1), got |R R^T - I| = {float(err):.3g}")
+            raise ValueError(f"rotation: expected proper rotation matrices (R R^T = I within {ROTATION_TOLERANCE:g}, "
+                             f"det R = +1), got max |R R^T - I| = {float(err):.3g}, min det R = {float(det):.3g}")
 
     # ------------------------------------------------------------------ construction
     @classmethod
