@@ -150,6 +150,14 @@ def test_all_missing_landmarks_still_mean_no_landmarks(model, scene):
     res.check()
 
 
+def test_a_model_with_too_few_landmarks_still_only_warns(model, scene):
+    few = copy.deepcopy(model)
+    few.landmarks[3:] = -1  # three landmarks on the model: no pose, but the targets are fine
+    with pytest.warns(UserWarning, match="need at least 4 valid landmarks, got 3"):
+        fit(scene["target"], few, scene["camera"], scene["landmarks"],
+            schedule=Schedule(stages=[Stage("p", 1, ("color",), {"image": 1.0})]), progress=False)
+
+
 def test_a_fit_that_loses_the_face_raises(model, scene):
     res = fit(scene["target"], model, scene["camera"], init={"translation": [5000.0, 0.0, 0.0]},
               init_pose="none", schedule=Schedule(stages=[Stage("p", 1, ("color",), {"image": 1.0})]),

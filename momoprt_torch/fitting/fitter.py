@@ -489,7 +489,8 @@ def pose_from_landmarks(
     dt = torch.float64
     x3 = model_points.detach().to(dt)
     x2 = image_points.detach().to(dt)
-    ok = check_landmarks(x2, camera.image_size, valid, "image_points") & torch.isfinite(x3).all(-1)
+    # min_points=1: too few rows (a model with few landmarks) is the ValueError below, not a LandmarkError
+    ok = check_landmarks(x2, camera.image_size, valid, "image_points", min_points=1) & torch.isfinite(x3).all(-1)
     if int(ok.sum()) < 4:
         raise ValueError(f"pose_from_landmarks: need at least 4 valid landmarks, got {int(ok.sum())}")
     x3, x2 = x3[ok], x2[ok]
