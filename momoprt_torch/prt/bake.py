@@ -28,8 +28,8 @@ rotated to world space with the vertex's ``K x K`` SH rotation.
 Ray origins are moved along the normal by ``offset`` (default ``offset_scale`` x the bounding-box diagonal of
 the vertices the triangles use) so that rays do not hit the triangles around their own vertex. Work is
 split in chunks of vertices (bounded memory at any mesh size and ray count) and, with ``workers > 1``,
-spread over processes
-(embreex holds the GIL, so threads would not help); results do not depend on the number of processes.
+spread over processes (embreex holds the GIL, so threads would not help); results do not depend on the
+number of processes.
 """
 
 from __future__ import annotations
