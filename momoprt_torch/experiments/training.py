@@ -32,11 +32,9 @@ log = logging.getLogger(__name__)
 
 __all__ = ["EVALUATION_KEYS", "check_evaluation", "run_training", "vertex_selection"]
 
-DEFAULT_DISTANCES = (0.5, 1, 1.5, 2, 2.5, 3, 3.5, 4)
-
-
-#: The options of ``run_training(evaluation=...)``.
+#: The options of ``run_training(evaluation=...)``, and the default held-out distances.
 EVALUATION_KEYS = ("distances", "per_distance", "seed", "num_rays", "lights", "other_sigma", "image_size")
+DEFAULT_DISTANCES = (0.5, 1, 1.5, 2, 2.5, 3, 3.5, 4)
 
 
 def vertex_selection(model: MorphableModel, regions: Sequence[str] | None) -> torch.Tensor:
