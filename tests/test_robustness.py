@@ -125,7 +125,9 @@ def test_failed_detector_landmarks_are_refused_before_fitting(model, scene, case
         fit(scene["target"], model, scene["camera"], lm, schedule="fast", progress=False)
     with pytest.raises(LandmarkError, match=match):
         fit(scene["target"], model, scene["camera"], lm, schedule="fast", init_pose="none", progress=False)
-    with pytest.raises(LandmarkError, match=match):
+    # the pose solve alone: collapsed points are a LandmarkError, points outside the image are not usable
+    with pytest.raises(ValueError, match="collapsed landmarks" if case != "outside" else
+                       r"need at least 4 valid landmarks \(finite, on the model, visible, inside the 32x32 image\)"):
         pose_from_landmarks(model.mean[model.landmarks], lm, scene["camera"])
 
 
@@ -153,7 +155,7 @@ def test_all_missing_landmarks_still_mean_no_landmarks(model, scene):
 def test_a_model_with_too_few_landmarks_still_only_warns(model, scene):
     few = copy.deepcopy(model)
     few.landmarks[3:] = -1  # three landmarks on the model: no pose, but the targets are fine
-    with pytest.warns(UserWarning, match="need at least 4 valid landmarks, got 3"):
+    with pytest.warns(UserWarning, match=r"need at least 4 valid landmarks \(.*\), got 3"):
         fit(scene["target"], few, scene["camera"], scene["landmarks"],
             schedule=Schedule(stages=[Stage("p", 1, ("color",), {"image": 1.0})]), progress=False)
 

@@ -90,7 +90,7 @@ from ..render.renderer import expand_transfer
 from ..render.shading import SHADING_MODES, transfer_kind, unshadowed_transfer
 from ..sh import num_coeffs
 from .illumination import estimate_illumination, saturation_weights
-from .landmarks import LandmarkError, check_landmarks
+from .landmarks import LandmarkError, check_landmarks, landmarks_in_image
 from .losses import DEFAULT_LOSS_WEIGHTS, FitLoss
 
 __all__ = [
@@ -476,9 +476,10 @@ def pose_from_landmarks(
         ``axis_angle (3,)``, ``translation (3,)``.
 
     Raises:
-        LandmarkError: the image points are collapsed or outside the image (:func:`check_landmarks`), or
-            the solve does not put the face at a finite depth in front of the camera.
-        ValueError: fewer than 4 rows are usable (e.g. the model has too few landmarks).
+        ValueError: fewer than 4 rows are usable (e.g. the model has too few landmarks, or the points lie
+            outside the image).
+        LandmarkError: the usable image points are collapsed (:func:`check_landmarks`), or the solve does
+            not put the face at a finite depth in front of the camera.
     """
     from kornia.geometry.conversions import rotation_matrix_to_axis_angle
 
@@ -489,10 +490,15 @@ def pose_from_landmarks(
     dt = torch.float64
     x3 = model_points.detach().to(dt)
     x2 = image_points.detach().to(dt)
-    # min_points=1: too few rows (a model with few landmarks) is the ValueError below, not a LandmarkError
-    ok = check_landmarks(x2, camera.image_size, valid, "image_points", min_points=1) & torch.isfinite(x3).all(-1)
-    if int(ok.sum()) < 4:
-        raise ValueError(f"pose_from_landmarks: need at least 4 valid landmarks, got {int(ok.sum())}")
+    # Points outside the image are ignored, as the landmark loss ignores them.
+    ok = torch.isfinite(x3).all(-1) & landmarks_in_image(x2, camera.image_size)
+    if valid is not None:
+        ok = ok & valid.to(ok.device).bool()
+    if int(ok.sum()) < 4:  # e.g. a model with few landmarks: fit(init_pose="auto") warns and goes on
+        h, w = camera.image_size
+        raise ValueError(f"pose_from_landmarks: need at least 4 valid landmarks (finite, on the model, visible, "
+                         f"inside the {w}x{h} image), got {int(ok.sum())}")
+    check_landmarks(x2, camera.image_size, ok, "image_points")  # collapsed points: LandmarkError
     x3, x2 = x3[ok], x2[ok]
     f = camera.focal[0].detach().to(dt)
     c = camera.principal[0].detach().to(dt)
