@@ -94,10 +94,14 @@ def check_finite(x: torch.Tensor, name: str) -> None:
     tensors have no values and pass)."""
     if not x.is_floating_point() or x.is_meta:
         return
+    # A few values (theta, a light): plain Python, no tensor temporaries; measured, tiny torch ops just
+    # before a forward pass's large GEMM slowed it by ~10 % (allocator / cache effects).
+    if x.numel() <= 64 and all(map(math.isfinite, x.detach().reshape(-1).tolist())):
+        return
     with torch.no_grad():
         # The sum is non-finite whenever an entry is, and ~30x cheaper than isfinite(x).all() on CPU; the
         # exact count runs only then (a finite sum that overflowed passes there).
-        if not bool(torch.isfinite(x.sum())):
+        if x.numel() <= 64 or not bool(torch.isfinite(x.sum())):
             bad = int((~torch.isfinite(x)).sum())
             if bad:
                 raise ValueError(f"{name}: expected finite values, found {bad} NaN/inf entries")
