@@ -29,6 +29,7 @@ from __future__ import annotations
 import json
 import math
 import os
+import warnings
 from collections.abc import Sequence
 from pathlib import Path
 from typing import Any
@@ -36,13 +37,22 @@ from typing import Any
 import torch
 from torch import nn
 
-from .checks import ShapeError, check_shape, check_tensor
+from .checks import (
+    ShapeError,
+    as_tensor,
+    check_finite,
+    check_shape,
+    check_tensor,
+    check_unit_vectors,
+    tensor_checksum,
+)
 from .radiance import TRANSFER_KINDS, transfer_dim, transfer_irradiance, unshadowed_transfer
 from .sh import bands_from_coeffs, lambert_coefficients, num_coeffs, sh_basis
 
 __all__ = [
     "DEFAULT_COEFFICIENTS",
     "TRANSFER_KINDS",
+    "CheckpointError",
     "ModelMismatchError",
     "TransferRegression",
     "choose_shading_order",
@@ -73,6 +83,10 @@ _CHUNK_ELEMENTS = 1 << 20
 
 class ModelMismatchError(ValueError):
     """A transfer checkpoint is used with a morphable model other than the one it was trained for."""
+
+
+class CheckpointError(ValueError):
+    """A transfer checkpoint is corrupt: its tensors do not match the checksum in its header."""
 
 
 # ---------------------------------------------------------------------------------------------- coefficients
@@ -185,6 +199,8 @@ def theta_from_coefficients(
         >>> theta_from_coefficients(torch.tensor([[1.0, 2.0]]), None, [("shape", 1), ("expression", 0)])
         tensor([[2., 0.]])
     """
+    shape = None if shape is None else as_tensor(shape, "shape")
+    expression = None if expression is None else as_tensor(expression, "expression")
     ref = shape if shape is not None else expression
     if ref is None:
         raise ValueError("theta_from_coefficients: expected at least one of shape / expression")
@@ -212,6 +228,13 @@ def pack_basis(weight: torch.Tensor, offset: torch.Tensor) -> torch.Tensor:
     sizes = check_tensor(weight, ("P", "V", "D"), "weight")
     check_tensor(offset, ("V", "D"), "offset", sizes)
     return torch.cat([weight, offset.unsqueeze(0).to(weight.dtype)], dim=0)
+
+
+def _check_theta(theta: torch.Tensor, num_params: int) -> None:
+    """``theta`` is a finite ``(B, P)`` batch with ``B >= 1`` (one cheap reduction)."""
+    if theta.dim() != 2 or theta.shape[1] != num_params or theta.shape[0] == 0:
+        raise ShapeError(f"theta: expected shape (B, {num_params}) with B >= 1, got {tuple(theta.shape)}")
+    check_finite(theta, "theta")
 
 
 def _augment(theta: torch.Tensor) -> torch.Tensor:
@@ -246,8 +269,7 @@ def linear_transfer(theta: torch.Tensor, basis: torch.Tensor) -> torch.Tensor:
         tensor([7., 7., 7.])
     """
     p1, v, d = basis.shape
-    if theta.dim() != 2 or theta.shape[1] != p1 - 1:
-        raise ShapeError(f"theta: expected shape (B, {p1 - 1}), got {tuple(theta.shape)}")
+    _check_theta(theta, p1 - 1)
     theta = theta.to(basis.dtype)
     x = None if theta.shape[0] == 1 else _augment(theta)
     return _affine(theta, x, basis.view(p1, v * d)).view(-1, v, d)
@@ -282,9 +304,9 @@ def _normal_weights(normals: torch.Tensor, bands: int) -> torch.Tensor:
 def _check_light(light: torch.Tensor, k: int, batch: int) -> torch.Tensor:
     """Light as ``(1, K, 3)`` (shared) or ``(B, K, 3)``."""
     if light.dim() == 2:
-        check_tensor(light, (k, 3), "light", finite=False)
+        check_tensor(light, (k, 3), "light")
         return light.unsqueeze(0)
-    check_tensor(light, (None, k, 3), "light", finite=False)
+    check_tensor(light, (None, k, 3), "light")
     if light.shape[0] not in (1, batch):
         raise ShapeError(f"light: expected shape ({k}, 3), (1, {k}, 3) or ({batch}, {k}, 3), got {tuple(light.shape)}")
     return light
@@ -370,8 +392,7 @@ def regression_irradiance(
         raise ValueError(f"kind: expected one of {TRANSFER_KINDS}, got {kind!r}")
     check_shape(basis, (None, "V", "D"), "basis")
     p1, nv, d = basis.shape
-    if theta.dim() != 2 or theta.shape[1] != p1 - 1:
-        raise ShapeError(f"theta: expected shape (B, {p1 - 1}), got {tuple(theta.shape)}")
+    _check_theta(theta, p1 - 1)
     b = theta.shape[0]
     dtype = basis.dtype
     k = d if kind == "vector" else math.isqrt(d)
@@ -387,6 +408,7 @@ def regression_irradiance(
         if normals is None:
             raise ValueError("regression_irradiance: matrix transfer needs normals (B, V, 3) of the current shape")
         check_tensor(normals, (b, nv, 3), "normals", finite=False)
+        check_unit_vectors(normals, "normals")  # zero normals would shade as a constant, NaN ones as NaN
         u = _normal_weights(normals.to(dtype), bands)  # (B, V, K)
     if order == "auto":
         order = choose_shading_order(b, p1 - 1, nv, bands, kind, shared)
@@ -546,6 +568,9 @@ class TransferRegression(nn.Module):
             vertex_index = torch.arange(nv)
         vertex_index = torch.as_tensor(vertex_index, dtype=torch.int64)
         check_shape(vertex_index, (nv,), "vertex_index")
+        if int(vertex_index.min()) < 0:
+            raise ValueError(f"vertex_index: expected model vertex ids >= 0, got {int((vertex_index < 0).sum())} "
+                             f"negative (min {int(vertex_index.min())})")
         self.bands = int(bands)
         self.kind = kind
         self.coefficients: list[tuple[str, int]] = coeffs
@@ -622,12 +647,11 @@ class TransferRegression(nn.Module):
         return self.basis.device
 
     def _theta(self, theta: torch.Tensor) -> torch.Tensor:
-        if not isinstance(theta, torch.Tensor):
-            raise TypeError(f"theta: expected a torch.Tensor of shape (B, {self.num_params}), got {type(theta).__name__}")
+        theta = as_tensor(theta, "theta", None if isinstance(theta, torch.Tensor) else self.dtype, self.device)
         if theta.dim() == 1:
             theta = theta.unsqueeze(0)
-        if theta.dim() != 2 or theta.shape[1] != self.num_params:
-            raise ShapeError(f"theta: expected shape (B, {self.num_params}) for coefficients "
+        if theta.dim() != 2 or theta.shape[1] != self.num_params or theta.shape[0] == 0:
+            raise ShapeError(f"theta: expected shape (B, {self.num_params}) with B >= 1 for coefficients "
                              f"{self.coefficient_names}, got {tuple(theta.shape)}")
         if not theta.is_floating_point():
             raise TypeError(f"theta: expected a floating point tensor, got dtype {theta.dtype}")
@@ -671,6 +695,7 @@ class TransferRegression(nn.Module):
         """
         self._need_matrix("transferred_light")
         th = self._theta(theta)
+        check_finite(th, "theta")
         k = self.num_coeffs
         if light.dim() == 3 and th.shape[0] == 1:  # one shape under several lights
             th = th.expand(light.shape[0], -1)
@@ -914,7 +939,8 @@ class TransferRegression(nn.Module):
 
         The header metadata holds the format name and version, ``model_hash``, ``coefficients``,
         ``bands``, ``kind``, ``num_vertices``, ``dtype``, ``metadata`` (this module's dict updated with
-        the argument: training settings, report...) and library versions.
+        the argument: training settings, report...), library versions and ``checksum`` (sha256 of the
+        tensors, :func:`~momoprt_torch.checks.tensor_checksum`, verified by :meth:`load`).
         """
         import safetensors
         from safetensors.torch import save_file
@@ -944,6 +970,7 @@ class TransferRegression(nn.Module):
         }
         if self.compressed:
             tensors["mixing"] = self.mixing.detach().cpu().contiguous()
+        header["checksum"] = tensor_checksum(tensors)
         path = Path(path)
         path.parent.mkdir(parents=True, exist_ok=True)
         save_file(tensors, str(path), metadata=header)
@@ -952,10 +979,13 @@ class TransferRegression(nn.Module):
     @staticmethod
     def read_metadata(path: str | os.PathLike) -> dict:
         """The decoded header of a checkpoint (without loading the tensors)."""
-        from safetensors import safe_open
+        from safetensors import SafetensorError, safe_open
 
-        with safe_open(str(path), framework="pt") as f:
-            raw = f.metadata() or {}
+        try:
+            with safe_open(str(path), framework="pt") as f:
+                raw = f.metadata() or {}
+        except SafetensorError as err:
+            raise CheckpointError(f"{path}: unreadable checkpoint ({err})") from err
         if raw.get("format") != FORMAT_NAME:
             raise ValueError(f"{path}: not a {FORMAT_NAME} checkpoint (format={raw.get('format')!r})")
         out: dict[str, Any] = dict(raw)
@@ -985,9 +1015,15 @@ class TransferRegression(nn.Module):
             device, dtype: where to put the basis (default: CPU, the saved dtype).
             trainable: ``requires_grad`` of the basis.
 
+        Raises:
+            CheckpointError: the tensors do not match the header's checksum (a corrupt file); a
+                checkpoint written before checksums existed loads with a warning.
+            ModelMismatchError: ``model`` is not the model the checkpoint was trained for.
+
         Example:
             >>> reg = TransferRegression.load("outputs/train/.../transfer.safetensors", model=model)  # doctest: +SKIP
         """
+        from safetensors import SafetensorError
         from safetensors.torch import load_file
 
         meta = cls.read_metadata(path)
@@ -1003,7 +1039,17 @@ class TransferRegression(nn.Module):
                     f"has hash {other}; retrain it for this model (python scripts/train.py model=...) or load "
                     "the model it was trained on"
                 )
-        tensors = load_file(str(path), device=str(device))
+        try:
+            tensors = load_file(str(path))  # on the CPU, as written: the checksum is over these bytes
+        except SafetensorError as err:
+            raise CheckpointError(f"{path}: unreadable checkpoint ({err})") from err
+        if meta.get("checksum"):
+            if tensor_checksum(tensors) != meta["checksum"]:
+                raise CheckpointError(f"{path}: checksum mismatch: the checkpoint's tensors are corrupt (a "
+                                      "changed or truncated file); retrain it or restore a good copy")
+        else:
+            warnings.warn(f"{path}: checkpoint has no checksum (written by an older version), so its integrity "
+                          "cannot be verified; save it again to add one", stacklevel=2)
         out = cls(
             meta["num_vertices"], meta["bands"], meta["kind"], meta["coefficients"],
             basis=tensors["basis"], vertex_index=tensors["vertex_index"],
@@ -1012,8 +1058,6 @@ class TransferRegression(nn.Module):
         )
         if model is not None:
             if out.model_hash is None:
-                import warnings
-
                 warnings.warn(f"{path}: checkpoint records no model hash; cannot check it against the model",
                               stacklevel=2)
             else:

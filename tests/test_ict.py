@@ -398,14 +398,15 @@ def test_real_ict_matches_reference_parser(ict_full):
 
 
 @needs_ict
-def test_real_ict_load_time(tmp_path):
-    t0 = time.perf_counter()
+def test_real_ict_load_time(tmp_path, one_thread):
+    # CPU time (a loaded machine stretches wall time several-fold): measured 1.4 s cold, 0.07 s warm.
+    t0 = time.process_time()
     load_ict_facekit(ICT_ROOT, cache=tmp_path)  # cold: parses and fills the cache
-    cold = time.perf_counter() - t0
-    t0 = time.perf_counter()
+    cold = time.process_time() - t0
+    t0 = time.process_time()
     warm_model = load_ict_facekit(ICT_ROOT, cache=tmp_path)
-    warm = time.perf_counter() - t0
-    assert cold < 5.0 and warm < 5.0
+    warm = time.process_time() - t0
+    assert cold < 3.0 and warm < 0.5
     assert warm < cold
     assert warm_model.num_shape == 20
 

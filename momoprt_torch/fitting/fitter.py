@@ -74,7 +74,7 @@ from typing import Any
 import torch
 from torch import nn
 
-from ..checks import ShapeError, check_shape, check_tensor
+from ..checks import ShapeError, check_keys, check_number, check_shape, check_tensor
 from ..mesh import safe_normalize, vertex_normals
 from ..render import (
     Camera,
@@ -90,6 +90,7 @@ from ..render.renderer import expand_transfer
 from ..render.shading import SHADING_MODES, transfer_kind, unshadowed_transfer
 from ..sh import num_coeffs
 from .illumination import estimate_illumination, saturation_weights
+from .landmarks import LandmarkError, check_landmarks, landmarks_in_image
 from .losses import DEFAULT_LOSS_WEIGHTS, FitLoss
 
 __all__ = [
@@ -98,6 +99,7 @@ __all__ = [
     "LIGHT_MODES",
     "OPTIMIZERS",
     "PARAMETER_GROUPS",
+    "FitError",
     "FitResult",
     "FitStep",
     "Fitter",
@@ -134,6 +136,43 @@ _DEFAULT_ILLUMINATION = {"prior_weight": 1e-4, "prior_std": None, "saturation": 
                          "differentiable": True, "max_pixels": 8192}
 
 
+def _illumination_options(options: Mapping[str, Any] | None, num_unknowns: int) -> dict[str, Any]:
+    """The closed-form light options over their defaults, validated (a misspelt key is an error)."""
+    opts = dict(options or {})
+    check_keys(opts, _DEFAULT_ILLUMINATION, "illumination")
+    opts = {**_DEFAULT_ILLUMINATION, **opts}
+    check_number(opts["prior_weight"], "illumination.prior_weight", minimum=0)
+    std = opts["prior_std"]
+    for i, v in enumerate([] if std is None else [std] if isinstance(std, (int, float)) else list(std)):
+        check_number(v, f"illumination.prior_std[{i}]", minimum=0, strict=True)
+    check_number(opts["saturation"], "illumination.saturation", minimum=0, strict=True, allow_none=True)
+    if not isinstance(opts["differentiable"], bool):
+        raise TypeError(f"illumination.differentiable: expected a bool, got {opts['differentiable']!r}")
+    # the light has num_unknowns coefficients per channel: fewer pixels leave the solve to the prior alone
+    opts["max_pixels"] = check_number(opts["max_pixels"], "illumination.max_pixels", minimum=num_unknowns,
+                                      integer=True, allow_none=True)
+    return opts
+
+
+def _full_prt_options(options: Mapping[str, Any] | None) -> dict[str, Any]:
+    """The full-PRT bake options over their defaults, validated."""
+    from ..prt.sampling import KINDS
+
+    opts = dict(options or {})
+    check_keys(opts, _DEFAULT_FULL_PRT, "full_prt")
+    opts = {**_DEFAULT_FULL_PRT, **opts}
+    if opts["kind"] not in KINDS:
+        raise ValueError(f"full_prt.kind: expected one of {KINDS}, got {opts['kind']!r}")
+    opts["num_rays"] = check_number(opts["num_rays"], "full_prt.num_rays", minimum=1, integer=True)
+    opts["rebake_every"] = check_number(opts["rebake_every"], "full_prt.rebake_every", minimum=1, integer=True)
+    opts["workers"] = check_number(opts["workers"], "full_prt.workers", integer=True)
+    opts["seed"] = check_number(opts["seed"], "full_prt.seed", minimum=0, integer=True)
+    opts["offset_scale"] = check_number(opts["offset_scale"], "full_prt.offset_scale", minimum=0)
+    if opts["regions"] is not None and not list(opts["regions"]):
+        raise ValueError("full_prt.regions: expected region names, or None to bake every vertex; got an empty list")
+    return opts
+
+
 # --------------------------------------------------------------------------------------------- schedule
 @dataclass
 class Stage:
@@ -166,10 +205,11 @@ class Stage:
         if bad:
             raise ValueError(f"stage {self.name!r}: unknown loss terms {sorted(bad)}; expected names from "
                              f"{sorted(DEFAULT_LOSS_WEIGHTS)}")
-        self.weights = {k: float(v) for k, v in self.weights.items()}
-        if int(self.iterations) < 0:
-            raise ValueError(f"stage {self.name!r}: iterations must be >= 0, got {self.iterations}")
-        self.iterations = int(self.iterations)
+        self.weights = {k: check_number(v, f"stage {self.name!r}: weights.{k}") for k, v in self.weights.items()}
+        self.iterations = check_number(self.iterations, f"stage {self.name!r}: iterations", minimum=0, integer=True)
+        self.lr_scale = check_number(self.lr_scale, f"stage {self.name!r}: lr_scale", minimum=0, strict=True)
+        self.tolerance = check_number(self.tolerance, f"stage {self.name!r}: tolerance", minimum=0,
+                                      allow_none=True)
 
 
 @dataclass
@@ -207,10 +247,14 @@ class Schedule:
         unknown = set(self.lr) - set(lr)
         if unknown:
             raise ValueError(f"lr: unknown parameter groups {sorted(unknown)}; expected {PARAMETER_GROUPS}")
-        lr.update({k: float(v) for k, v in self.lr.items()})
+        lr.update({k: check_number(v, f"lr.{k}", minimum=0, strict=True) for k, v in self.lr.items()})
         self.lr = lr
-        if not 0 < float(self.lr_decay) <= 1:
-            raise ValueError(f"lr_decay: expected a value in (0, 1], got {self.lr_decay}")
+        self.lr_decay = check_number(self.lr_decay, "lr_decay", minimum=0, strict=True, maximum=1)
+        self.tolerance = check_number(self.tolerance, "tolerance", minimum=0)
+        self.window = check_number(self.window, "window", minimum=1, integer=True)
+        self.min_iterations = check_number(self.min_iterations, "min_iterations", minimum=0, integer=True)
+        if self.lbfgs is not None and "lr" in self.lbfgs:
+            check_number(self.lbfgs["lr"], "lbfgs.lr", minimum=0, strict=True)
 
     @classmethod
     def from_dict(cls, config: Mapping[str, Any]) -> Schedule:
@@ -264,6 +308,11 @@ class Schedule:
 
 
 # --------------------------------------------------------------------------------------------- results
+class FitError(RuntimeError):
+    """A fit ended in a state that must not be written as a result: non-finite parameters, or no face
+    pixel left in the image (the face left the view)."""
+
+
 @dataclass
 class FitStep:
     """One evaluation of the fitting objective (:meth:`Fitter.forward`).
@@ -346,6 +395,25 @@ class FitResult:
                 out[k] = vals[-1]
         return out
 
+    def check(self, require_face: bool = True) -> FitResult:
+        """Raise :class:`FitError` if a parameter is not finite or (``require_face``) an image of the batch
+        has no face pixel (``image_weight > 0.5``); returns ``self``."""
+        params = {"shape": self.shape, "expression": self.expression, "color": self.color,
+                  "axis_angle": self.axis_angle, "translation": self.translation, "light": self.light,
+                  "focal": self.focal}
+        bad = [k for k, v in params.items() if not bool(torch.isfinite(v).all())]
+        if bad:
+            raise FitError(f"fit ({self.shading}): the fit ended with non-finite parameters {bad}")
+        if require_face:
+            pixels = (self.image_weight > 0.5).flatten(1).sum(1)
+            empty = torch.nonzero(pixels == 0).flatten().tolist()
+            if empty:
+                raise FitError(
+                    f"fit ({self.shading}): no face pixel left in the fitted image of batch element(s) {empty} "
+                    f"(translation {self.translation[empty[0]].tolist()} mm): the face left the view; check "
+                    "the landmarks, the initial pose and the camera")
+        return self
+
     def to_dict(self) -> dict[str, Any]:
         """JSON-serialisable parameters, settings and timings (no images or meshes)."""
         def lst(x):
@@ -406,6 +474,12 @@ def pose_from_landmarks(
 
     Returns:
         ``axis_angle (3,)``, ``translation (3,)``.
+
+    Raises:
+        ValueError: fewer than 4 rows are usable (e.g. the model has too few landmarks, or the points lie
+            outside the image).
+        LandmarkError: the usable image points are collapsed (:func:`check_landmarks`), or the solve does
+            not put the face at a finite depth in front of the camera.
     """
     from kornia.geometry.conversions import rotation_matrix_to_axis_angle
 
@@ -416,11 +490,15 @@ def pose_from_landmarks(
     dt = torch.float64
     x3 = model_points.detach().to(dt)
     x2 = image_points.detach().to(dt)
-    ok = torch.isfinite(x3).all(-1) & torch.isfinite(x2).all(-1)
+    # Points outside the image are ignored, as the landmark loss ignores them.
+    ok = torch.isfinite(x3).all(-1) & landmarks_in_image(x2, camera.image_size)
     if valid is not None:
         ok = ok & valid.to(ok.device).bool()
-    if int(ok.sum()) < 4:
-        raise ValueError(f"pose_from_landmarks: need at least 4 valid landmarks, got {int(ok.sum())}")
+    if int(ok.sum()) < 4:  # e.g. a model with few landmarks: fit(init_pose="auto") warns and goes on
+        h, w = camera.image_size
+        raise ValueError(f"pose_from_landmarks: need at least 4 valid landmarks (finite, on the model, visible, "
+                         f"inside the {w}x{h} image), got {int(ok.sum())}")
+    check_landmarks(x2, camera.image_size, ok, "image_points")  # collapsed points: LandmarkError
     x3, x2 = x3[ok], x2[ok]
     f = camera.focal[0].detach().to(dt)
     c = camera.principal[0].detach().to(dt)
@@ -450,6 +528,10 @@ def pose_from_landmarks(
     else:
         depth = 1.0 / max(scale, 1e-12)
         centre = torch.stack([um[0] * depth, um[1] * depth, torch.tensor(depth, dtype=dt)])
+    if not (math.isfinite(depth) and depth > (0.0 if camera.orthographic else camera.near)
+            and bool(torch.isfinite(r_cam).all())):
+        raise LandmarkError(f"pose_from_landmarks: the landmarks give no pose in front of the camera (depth "
+                            f"{depth:.4g}, near {camera.near:g}); check the landmarks against the image")
     t_cam = centre - r_cam @ x3m
     r_p = rc.T @ r_cam
     t_p = rc.T @ (t_cam - tc)
@@ -553,9 +635,11 @@ class Fitter(nn.Module):
             raise ValueError(f"expression_mode: expected one of {EXPRESSION_MODES}, got {expression_mode!r}")
         if not isinstance(camera, Camera):
             raise TypeError(f"camera: expected a momoprt_torch.render.Camera, got {type(camera).__name__}")
-        b = int(batch_size)
-        if b < 1:
-            raise ValueError(f"batch_size: expected >= 1, got {batch_size}")
+        if model.dtype not in (torch.float32, torch.float64):
+            # Adam's epsilon (1e-8) and the squared moments underflow in half precision: the first step is NaN.
+            raise TypeError(f"model: fitting needs a float32 or float64 model, got {model.dtype}; "
+                            "convert it with model.float()")
+        b = check_number(batch_size, "batch_size", minimum=1, integer=True)
         if camera.batch_size not in (1, b):
             raise ShapeError(f"camera: expected 1 or {b} cameras, got {camera.batch_size}")
         self.model = model
@@ -564,17 +648,23 @@ class Fitter(nn.Module):
         self.batch_size = b
         self.shading = shading
         self.light_mode = light_mode
-        self.bands = int(bands)
+        self.bands = check_number(bands, "bands", minimum=1, integer=True)
         self.per_pixel = bool(per_pixel)
         self.antialias = bool(antialias)
         self.cull_backfaces = bool(cull_backfaces)
         self.optimise_focal = bool(optimise_focal)
         self.expression_mode = expression_mode
-        self.coefficient_bound = None if coefficient_bound is None else float(coefficient_bound)
+        self.coefficient_bound = check_number(coefficient_bound, "coefficient_bound", minimum=0, strict=True,
+                                              allow_none=True)
         self.loss = loss if loss is not None else FitLoss(bands=self.bands)
-        self.illumination = {**_DEFAULT_ILLUMINATION, **dict(illumination or {})}
-        self.full_prt = {**_DEFAULT_FULL_PRT, **dict(full_prt or {})}
-        self.image_regions = list(image_regions) if image_regions else None
+        self.illumination = _illumination_options(illumination, num_coeffs(self.bands))
+        self.full_prt = _full_prt_options(full_prt)
+        if image_regions is not None and not list(image_regions):
+            raise ValueError("image_regions: expected region names, or None for every covered pixel; got an "
+                             "empty list")
+        self.image_regions = list(image_regions) if image_regions is not None else None
+        if self.full_prt["regions"] is not None and shading == "full_prt":
+            model.region_mask(list(self.full_prt["regions"]))  # unknown names fail here, not at the first bake
 
         def count(n, total, what):
             n = total if n is None else int(n)
@@ -1007,6 +1097,7 @@ class Fitter(nn.Module):
                 raise ValueError("target: expected finite pixel values (replace NaN/inf before fitting)")
         if landmarks is not None:
             landmarks = landmarks.to(device=self.shape.device, dtype=self.shape.dtype)
+            check_landmarks(landmarks, self.base_camera.image_size, landmarks_visible)
         history: dict[str, list[float]] = {"stage": [], "seconds": []}
         stages_out: list[dict] = []
         iteration = 0
@@ -1127,7 +1218,8 @@ class Fitter(nn.Module):
             "bake_s": self.bake_seconds,
             "bakes": self.num_bakes,
         }
-        return self._result(final, history, stages_out, timings, schedule.optimizer)
+        # non-finite parameters are never a result; an empty face is checked by callers that need one
+        return self._result(final, history, stages_out, timings, schedule.optimizer).check(require_face=False)
 
     @torch.no_grad()
     def _initial_light(self, target: torch.Tensor) -> torch.Tensor | None:
@@ -1231,6 +1323,7 @@ def fit(
         lm = landmarks if landmarks.dim() == 3 else landmarks.unsqueeze(0)
         check_shape(lm, (None, 68, 2), "landmarks")
         bsz = max(bsz, lm.shape[0])
+        check_landmarks(lm, camera.image_size, landmarks_visible)  # before any work, and before the pose
     bsz = max(bsz, camera.batch_size)
     fitter = Fitter(model, camera, batch_size=bsz, shading=shading, transfer=transfer, loss=loss,
                     light_mode=light_mode, **options)
@@ -1245,7 +1338,9 @@ def fit(
     elif landmarks is not None and init_pose == "auto" and not has_pose:
         try:
             fitter.initialise_pose_from_landmarks(landmarks.to(model.dtype), landmarks_visible)
-        except ValueError as e:  # too few usable landmarks: keep the camera's default pose
+        except LandmarkError:
+            raise  # bad target landmarks: fitting them would push the face out of view
+        except ValueError as e:  # too few landmarks on the model: keep the camera's default pose
             warnings.warn(f"fit: no pose from the landmarks ({e}); starting from the initial pose", stacklevel=2)
     elif init_pose == "landmarks":
         raise ValueError("init_pose='landmarks' needs landmarks")

@@ -38,8 +38,6 @@ _CACHE_VERSION = 2
 _RUN_START = {kind: re.compile(rb"^" + kind + rb"[ \t]", re.MULTILINE) for kind in (b"v", b"vt", b"f")}
 _RUN_END = {kind: re.compile(rb"\n(?!" + kind + rb"[ \t])") for kind in (b"v", b"vt", b"f")}
 _SLASH_SUFFIX = re.compile(rb"/[^\s]*")
-# "v/t" and "v/t/n" corners: keep t.
-_TEXTURE_INDEX = re.compile(rb"-?\d+/(-?\d+)(?:/-?\d*)?")
 _SPACES = re.compile(rb"[ \t]+")
 _TRAILING = re.compile(rb"[ \t]+(?=\n|$)")
 
@@ -191,10 +189,12 @@ def _parse_faces(data: bytes, num_vertices: int, num_texcoords: int, path: Path)
         if corners.size != int(sizes.sum()):
             raise ValueError(f"{path}: could not parse the 'f' lines (non-integer vertex indices?)")
         tex = np.zeros(corners.size, dtype=np.int64)  # 0 = no texture index (1-based in the file)
-        if num_texcoords:
-            body, found = _TEXTURE_INDEX.subn(rb"\1", block.replace(b"f ", b" "))
-            if found == corners.size:  # every corner has one; otherwise the run has none
-                tex = np.fromstring(body, dtype=np.int64, sep=" ")
+        if num_texcoords and b"//" not in block:
+            # "v/t" or "v/t/n" everywhere: every corner has the same count of numbers, the texture index second
+            nums, _ = _block_numbers(block.replace(b"/", b" "), b"f", np.int64, path)
+            fields = nums.size // max(corners.size, 1)
+            if fields in (2, 3) and nums.size == fields * corners.size:
+                tex = nums[1::fields]
         all_tex.append(tex)
         all_corners.append(corners)
         all_sizes.append(sizes)
