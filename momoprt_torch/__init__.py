@@ -36,6 +36,7 @@ _EXPORTS = {
     # fitting
     "estimate_illumination": "momoprt_torch.fitting",
     "fit": "momoprt_torch.fitting",
+    "detect_landmarks": "momoprt_torch.fitting",
 }
 
 __all__ = ["__version__", *_EXPORTS]

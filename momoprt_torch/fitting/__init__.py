@@ -6,6 +6,7 @@ Building blocks:
 * :mod:`.losses`: kornia image loss, landmark reprojection loss, coefficient and light priors,
   :class:`FitLoss` (weights from ``configs/loss``).
 * :mod:`.landmarks`: 68-point iBUG landmarks from JSON / ``.pts`` files, index groups, pixel conventions.
+* :mod:`.detect`: :func:`detect_landmarks`, 68 iBUG landmarks from a photograph (dlib; the ``photo`` extra).
 
 * :mod:`.fitter`: the analysis-by-synthesis fitter: :func:`fit`, :class:`Fitter`, :class:`FitResult`,
   :class:`Schedule` / :class:`Stage`.
@@ -16,6 +17,7 @@ top-level ``momoprt_torch.fit`` is the function, not a module.
 
 from __future__ import annotations
 
+from .detect import NoFaceError, PhotoExtraMissing, detect_landmarks
 from .fitter import (
     FitResult,
     FitStep,
@@ -66,11 +68,14 @@ __all__ = [
     "IlluminationEstimator",
     "ImageLoss",
     "LandmarkLoss",
+    "NoFaceError",
+    "PhotoExtraMissing",
     "Schedule",
     "Stage",
     "coefficient_prior_loss",
     "convert_landmark_convention",
     "default_camera",
+    "detect_landmarks",
     "estimate_illumination",
     "fit",
     "illumination_rows",
