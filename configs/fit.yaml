@@ -30,9 +30,13 @@ figure: null           # also copy comparison.png to this path
 target:
   name: null           # "astronaut": skimage.data.astronaut() with the shipped landmarks
   image: null          # any OpenImageIO format (8/16-bit: sRGB decoded; EXR/HDR: linear)
-  landmarks: null      # .json or iBUG .pts (68 points)
+  images: null         # a folder run: a glob ('photos/*.jpg') or a directory; see `folder` below
+  landmarks: null      # .json or iBUG .pts (68 points); null = detected (dlib, the photo extra)
+  face: null           # detected faces: null (the largest) | an index (largest first) | all (folder runs)
+  detector: hog        # hog (dlib's frontal HOG, fast) | cnn (MMOD, more pose-robust, ~10 s per image)
+  upsample: 1          # image doublings before detection (1 finds faces down to ~40 px)
   linear: null         # force (true) / skip (false) sRGB decoding; null = by format
-  crop: null           # auto (square around the landmarks) | [x0, y0, x1, y1] | null (whole image)
+  crop: null           # auto (square around the landmarks) | [x0, y0, x1, y1] | none | null (auto when detected, else none)
   crop_margin: 0.6     # crop=auto: margin around the landmarks' extent, as a fraction of it
   # A synthetic target when neither name nor image is given: a model sample rendered at `width`.
   seed: 1
@@ -50,6 +54,19 @@ camera:                # the initial camera (intrinsics fixed unless fitter.opti
   distance: 600.0
   fov_degrees: null    # photographs: angle spanned by the smaller side (null: field_of_view_mm)
   field_of_view_mm: null   # null: 1.1 x the model's extent (synthetic) / 300 mm (photographs)
+layers:                # per fit: <shading>/layers/*.{exr,png}, mesh.obj (+ texture), mesh.ply (+ ao)
+  enabled: true
+  envmap_height: 64    # the fitted light as a lat-long map (width 2x), README's env-map convention
+  sphere_size: 128     # ... and as a unit-albedo sphere
+  texture_size: 512    # pixels per UDIM tile of the OBJ's albedo texture (used tiles packed in one row)
+  ao_rays: 256         # embree rays per vertex for the PLY's ambient occlusion (0: none)
+albedo:                # de-lit albedo from the photo (momoprt_torch.fitting.albedo.delit_albedo)
+  delight: true
+  regions: null        # vertices whose pixels count; null = fitter.image_regions
+  smoothness: 0.3      # Laplacian weight, relative to a seen vertex's data weight
+  prior_weight: 0.01   # pull toward the seen skin mean (and, where unseen, the mirrored side)
+  mirror: true         # mirrored fill of unseen vertices from their mirror image across x = 0
+  mirror_weight: 1.0
 momo_prt:
   checkpoint: null     # TransferRegression .safetensors; null = train one in-process (training set cached)
   train:               # in-process training (momoprt_torch.experiments.reconstruction.ensure_transfer)

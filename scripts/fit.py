@@ -45,6 +45,8 @@ def _run(cfg: DictConfig, model) -> dict:
         seed=int(cfg.seed),
         progress=bool(cfg.progress),
         figure=cfg.figure,
+        layers=OmegaConf.to_container(cfg.layers, resolve=True),
+        albedo=OmegaConf.to_container(cfg.albedo, resolve=True),
     )
     for shading, m in metrics["fits"].items():
         log.info("%s: %s", shading, {k: round(v, 5) for k, v in m.items() if isinstance(v, float)})

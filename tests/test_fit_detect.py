@@ -7,6 +7,7 @@ import numpy as np
 import pytest
 import torch
 
+from momoprt_torch.experiments.photo import ASTRONAUT_LANDMARKS
 from momoprt_torch.fitting import NoFaceError, detect_landmarks, read_landmarks
 from momoprt_torch.fitting.detect import (
     INSTALL_HINT,
@@ -17,7 +18,6 @@ from momoprt_torch.fitting.detect import (
     predict_landmarks,
     select_faces,
 )
-from momoprt_torch.experiments.photo import ASTRONAUT_LANDMARKS
 
 AVAILABLE, REASON = photo_extra_available()
 needs_photo = pytest.mark.skipif(not AVAILABLE, reason=f"photo extra not installed: {REASON}")
@@ -86,7 +86,7 @@ def test_astronaut_detection_against_hand_placed_landmarks(astronaut):
     assert float(d.median()) < 3.0
     assert float(d.max()) < 10.0
     # the detector's box holds the inner face
-    x0, y0, x1, y1 = boxes[0].tolist()
+    x0, y0, x1, _ = boxes[0].tolist()
     inner = hand[17:]
     assert (inner[:, 0] > x0).all() and (inner[:, 0] < x1).all() and (inner[:, 1] > y0).all()
 
@@ -133,9 +133,9 @@ def test_two_faces_largest_first(astronaut):
     assert p_all.shape[0] >= 2 and v_all.shape == p_all.shape[:2]
     areas = (b_all[:, 2] - b_all[:, 0]) * (b_all[:, 3] - b_all[:, 1])
     assert (areas[:-1] >= areas[1:]).all()
-    p0, _, b0 = detect_landmarks(canvas, upsample=2)
+    _, _, b0 = detect_landmarks(canvas, upsample=2)
     assert torch.equal(b0[0], b_all[0]) and b0[0, 2] <= 512            # the full-size face
     centres = (b_all[:, :2] + b_all[:, 2:]) / 2
     assert ((centres[:, 0] > 512) & (centres[:, 1] < 256)).any()       # the half-size copy is found too
-    p1, _, b1 = detect_landmarks(canvas, face=1, upsample=2)
+    _, _, b1 = detect_landmarks(canvas, face=1, upsample=2)
     assert torch.equal(b1[0], b_all[1])

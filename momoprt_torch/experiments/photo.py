@@ -37,15 +37,22 @@ __all__ = [
     "comparison_figure",
     "crop_box",
     "crop_target",
+    "landmark_error",
+    "layers_figure",
     "load_photo",
+    "photo_camera",
+    "prepare_photo",
     "resize_target",
     "run_fit",
     "synthetic_target",
     "write_fit_outputs",
+    "write_layers",
 ]
 
 log = logging.getLogger(__name__)
 
+SHADING_NAMES = {"local": "local illumination", "momo_prt": "MoMo-PRT (self-shadowing)", "full_prt": "full PRT"}
+SHADING_SHORT = {"local": "local", "momo_prt": "MoMo-PRT", "full_prt": "full PRT"}
 ASTRONAUT_LANDMARKS = Path(__file__).resolve().parents[1] / "data" / "astronaut_landmarks.json"
 
 
@@ -135,6 +142,62 @@ def resize_target(image: torch.Tensor, landmarks: torch.Tensor | None, width: in
         scale = torch.tensor([nw / w, nh / h], dtype=landmarks.dtype)
         landmarks = landmarks * scale
     return out.clamp_min(0.0).contiguous(), landmarks
+
+
+def prepare_photo(
+    tgt: Mapping[str, Any],
+    *,
+    width: int | None = 256,
+    crop: str | Sequence[int] | None = None,
+    crop_margin: float = 0.6,
+    face: int | str | None = None,
+    detector: str = "hog",
+    upsample: int = 1,
+) -> dict:
+    """A photograph ready to fit: landmarks (the given ones, else detected), crop and resize.
+
+    Args:
+        tgt: ``{"image": (H, W, 3) linear, "landmarks": (68, 2) | None, "visible", "name"}`` (as
+            :func:`load_photo` returns).
+        width: fitting resolution (columns after the crop).
+        crop: ``"auto"`` (a square around the landmarks), ``[x0, y0, x1, y1]``, ``"none"``, or ``None``:
+            auto when the landmarks were detected, the whole image when they were given.
+        crop_margin: margin of the auto crop, as a fraction of the landmarks' extent.
+        face, detector, upsample: :func:`~momoprt_torch.fitting.detect_landmarks` options (one face;
+            ``face="all"`` is a folder run's business).
+
+    Returns:
+        ``image``, ``landmarks``, ``visible`` (fitting resolution), ``name``, ``detected`` (bool),
+        ``box`` (detector box, original pixels, or ``None``), ``crop`` (``[x0, y0, x1, y1]`` or
+        ``None``), ``scale`` (fitting pixels per original pixel), ``original_landmarks``.
+
+    Raises:
+        NoFaceError: no landmarks given and no face found.
+    """
+    from ..fitting import detect_landmarks
+
+    image, lms, vis = tgt["image"], tgt.get("landmarks"), tgt.get("visible")
+    detected, box = False, None
+    if lms is None:
+        if face == "all":
+            raise ValueError("face='all': fit every face with a folder run (target.images) or pick one face")
+        pts, vis_d, boxes = detect_landmarks(image, face=face, detector=detector, upsample=upsample)
+        lms, vis, box, detected = pts[0], vis_d[0], boxes[0].tolist(), True
+    original = lms.clone()
+    if crop is None:
+        crop = "auto" if detected else None
+    if crop == "auto":
+        crop = crop_box(lms, tuple(image.shape[:2]), float(crop_margin))
+    elif crop == "none":
+        crop = None
+    if crop:
+        crop = [int(v) for v in crop]
+        image, lms = crop_target(image, lms, crop)
+    cols = image.shape[1]
+    image, lms = resize_target(image, lms, width)
+    return {"image": image, "landmarks": lms, "visible": vis, "name": tgt.get("name", "photo"),
+            "detected": detected, "box": box, "crop": crop, "scale": image.shape[1] / cols,
+            "original_landmarks": original}
 
 
 def synthetic_target(
@@ -347,14 +410,95 @@ def fit_metrics(result, target: torch.Tensor, truth: Mapping[str, Any] | None = 
     return out
 
 
+def write_layers(out_dir: str | Path, result, model, target: torch.Tensor, *, transfer=None,
+                 layers: Mapping[str, Any] | None = None, albedo: Mapping[str, Any] | None = None,
+                 full_prt: Mapping[str, Any] | None = None, image_regions: Sequence[str] | None = None) -> dict:
+    """The layers of one fit (``out_dir/layers/``, each as linear EXR and sRGB PNG), the de-lit albedo, and
+    the meshes ``mesh.obj`` (UVs + packed albedo texture when the model has UVs) and ``mesh.ply`` (sRGB
+    vertex colours + per-vertex ``ao``).
+
+    Args:
+        result: a single-image :class:`~momoprt_torch.fitting.FitResult`.
+        transfer: the TransferRegression of a ``momo_prt`` fit.
+        layers: ``enabled``, ``envmap_height``, ``sphere_size``, ``texture_size`` (px per UDIM tile),
+            ``ao_rays`` (embree rays per vertex for the PLY's AO; 0 = none).
+        albedo: de-lit albedo options: ``delight`` (bool), ``regions``, ``smoothness``, ``prior_weight``,
+            ``mirror``, ``mirror_weight`` (see :func:`~momoprt_torch.fitting.albedo.delit_albedo`).
+        full_prt: bake options of a ``full_prt`` fit's transfer (the fitter's).
+
+    Returns:
+        ``{"delit": bool, "delit_pixels": int, "seen_vertices": int, "albedo": (V, 3) used for the meshes,
+        "delit_albedo": (V, 3) | None, "ao": (V,) | None}`` (tensors are not written to JSON).
+    """
+    from ..fitting.albedo import delit_albedo, mirror_vertices
+    from ..fitting.export import albedo_texture, write_obj, write_ply
+    from ..fitting.layers import fit_transfer, light_envmap, light_sphere, shading_layers, vertex_ao
+    from ..mesh import vertex_normals
+
+    lo = dict(layers or {})
+    ao_opts = dict(albedo or {})
+    out = Path(out_dir)
+    ldir = out / "layers"
+    ldir.mkdir(parents=True, exist_ok=True)
+    verts, alb, light = result.vertices[:1], result.albedo[:1], result.light[0]
+    t = fit_transfer(model, result.shape[:1], result.expression[:1], result.shading, transfer, verts, full_prt)
+    lay = shading_layers(verts, model.faces, alb, light, result.camera, t)
+    info: dict[str, Any] = {"delit": False, "delit_albedo": None}
+    if ao_opts.get("delight", True):
+        regions = ao_opts.get("regions") or image_regions
+        r = delit_albedo(target.to(verts.dtype), verts[0], model.faces, result.camera, light, t,
+                         vertex_weight=None if not regions else model.region_mask(list(regions)).to(verts.dtype),
+                         smoothness=float(ao_opts.get("smoothness", 0.3)),
+                         prior_weight=float(ao_opts.get("prior_weight", 0.01)),
+                         mirror=mirror_vertices(model.mean) if ao_opts.get("mirror", True) else None,
+                         mirror_weight=float(ao_opts.get("mirror_weight", 1.0)))
+        delit = r["albedo"]
+        dl = shading_layers(verts, model.faces, delit, light, result.camera, t)
+        lay["albedo_delit"], lay["render_delit"] = dl["albedo"], dl["render"]
+        info.update(delit=True, delit_pixels=int(r["pixels"]), seen_vertices=int((r["confidence"] > 0.5).sum()),
+                    delit_albedo=delit)
+    for name, img in lay.items():
+        if name == "mask":
+            continue
+        write_image(ldir / f"{name}.png", img[0])
+        write_image(ldir / f"{name}.exr", img[0])
+    sphere = light_sphere(light, int(lo.get("sphere_size", 128)))
+    env = light_envmap(light, int(lo.get("envmap_height", 64)))
+    for name, img in (("light_sphere", sphere), ("light_envmap", env)):
+        write_image(ldir / f"{name}.png", img)
+        write_image(ldir / f"{name}.exr", img)
+    mesh_albedo = info["delit_albedo"] if info["delit"] else alb[0]
+    ao = vertex_ao(verts[0], model.faces, int(lo["ao_rays"])) if int(lo.get("ao_rays", 256)) > 0 else None
+    write_ply(out / "mesh.ply", verts[0], model.faces, mesh_albedo, ao, vertex_normals(verts, model.faces)[0])
+    has_uv = model.uv.shape[0] > 0 and bool((model.face_uv >= 0).all())
+    if has_uv:
+        tex, packed, tiles = albedo_texture(mesh_albedo, model.faces, model.uv, model.face_uv,
+                                            int(lo.get("texture_size", 512)))
+        write_obj(out / "mesh.obj", verts[0], model.faces, packed, model.face_uv, tex)
+        info["texture_tiles"] = tiles
+    else:
+        write_obj(out / "mesh.obj", verts[0], model.faces, albedo=mesh_albedo)
+    info.update(albedo=mesh_albedo, ao=ao)
+    return info
+
+
 def write_fit_outputs(result, model, target: torch.Tensor, out_dir: str | Path, *,
                       target_landmarks: torch.Tensor | None = None, truth: Mapping[str, Any] | None = None,
-                      title: str = "") -> dict:
-    """Write every artefact of one fit into ``out_dir``; returns its metrics (also in ``parameters.json``).
+                      title: str = "", transfer=None, layers: Mapping[str, Any] | None = None,
+                      albedo: Mapping[str, Any] | None = None, full_prt: Mapping[str, Any] | None = None,
+                      image_regions: Sequence[str] | None = None) -> dict:
+    """Write every artefact of one fit into ``out_dir``; returns ``(metrics, info)``: the metrics (also in
+    ``parameters.json``) and :func:`write_layers`' info (the de-lit albedo, the AO).
 
     Files: ``parameters.json``, ``reconstruction.png/.exr``, ``overlay.png``, ``error_map.png/.exr``,
-    ``mesh.ply``, ``mesh.obj``, ``loss_curve.png``, ``albedo_mean_shape.png/.exr`` (Fig. 5 view).
+    ``mesh.ply`` (vertex colours + ``ao``), ``mesh.obj`` (UVs + ``mesh_albedo.png`` texture, or vertex
+    colours), ``loss_curve.png``, ``albedo_mean_shape.png/.exr`` (Fig. 5 view), and ``layers/`` (see
+    :func:`write_layers`; skipped with ``layers={"enabled": False}``, then the meshes carry the fitted
+    albedo and no AO). The de-lit albedo, when computed, is also shown on the mean shape
+    (``albedo_delit_mean_shape.png/.exr``) and is what the meshes carry.
     """
+    from ..fitting.export import write_obj, write_ply
+
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
     title = title or result.shading
@@ -366,32 +510,60 @@ def write_fit_outputs(result, model, target: torch.Tensor, out_dir: str | Path, 
     valid = result.mask[0] | (truth["face_pixels"] if truth is not None else torch.zeros_like(result.mask[0]))
     _error_plot(err, valid, out / "error_map.png", f"{title}: error (covered pixels)")
     write_image(out / "error_map.exr", torch.where(valid, err, torch.zeros_like(err)).unsqueeze(-1))
-    write_mesh(out / "mesh.ply", result.vertices[0], model.faces, result.albedo[0])
-    write_mesh(out / "mesh.obj", result.vertices[0], model.faces, result.albedo[0])
+    info: dict[str, Any] = {"delit": False, "delit_albedo": None}
+    if dict(layers or {}).get("enabled", True):
+        info = write_layers(out, result, model, target, transfer=transfer, layers=layers, albedo=albedo,
+                            full_prt=full_prt, image_regions=image_regions)
+    else:
+        write_ply(out / "mesh.ply", result.vertices[0], model.faces, result.albedo[0])
+        write_obj(out / "mesh.obj", result.vertices[0], model.faces, albedo=result.albedo[0])
     _loss_plot(result.history, result.stages, out / "loss_curve.png", f"{title}: loss terms")
     view = albedo_view(model, result.albedo[0], target.shape[1], target.shape[0])
     write_image(out / "albedo_mean_shape.png", view)
     write_image(out / "albedo_mean_shape.exr", view)
+    if info["delit"]:
+        view = albedo_view(model, info["delit_albedo"], target.shape[1], target.shape[0])
+        write_image(out / "albedo_delit_mean_shape.png", view)
+        write_image(out / "albedo_delit_mean_shape.exr", view)
     metrics = fit_metrics(result, target, truth)
+    metrics["landmark_error_px"] = landmark_error(result.landmarks[0], target_landmarks)
+    if info["delit"]:
+        metrics.update(delit_pixels=info["delit_pixels"], delit_seen_vertices=info["seen_vertices"])
+        if truth is not None:
+            from .reconstruction import albedo_error
+
+            metrics["delit_texture_rms"] = albedo_error(info["delit_albedo"], truth["albedo"], truth["face_vertices"])
     params = {**result.to_dict(), "metrics": metrics}
     (out / "parameters.json").write_text(json.dumps(params, indent=1, default=float))
-    return metrics
+    return metrics, info
+
+
+def landmark_error(fitted: torch.Tensor, target: torch.Tensor | None) -> float | None:
+    """Mean pixel distance between the fitted model's projected landmarks ``(68, 2)`` and the target's
+    (finite pairs only; ``None`` without targets)."""
+    if target is None:
+        return None
+    d = (fitted.detach().cpu().double() - target.detach().cpu().double()).norm(dim=-1)
+    d = d[torch.isfinite(d)]
+    return float(d.mean()) if d.numel() else None
 
 
 def comparison_figure(target: torch.Tensor, results: Mapping[str, Any], model, path: str | Path,
-                      target_landmarks: torch.Tensor | None = None, title: str = "") -> Path:
+                      target_landmarks: torch.Tensor | None = None, title: str = "",
+                      delit: Mapping[str, torch.Tensor | None] | None = None) -> Path:
     """The paper's Fig. 4 / 5 side by side: top row the target and each fit (composited over the target
-    on the fitted face), bottom row the landmarks and each fit's albedo on the mean shape (Fig. 5)."""
+    on the fitted face), second row the landmarks and each fit's albedo on the mean shape (Fig. 5), and,
+    given ``delit`` (``{shading: (V, 3)}``), a third row with each fit's de-lit albedo on the mean shape."""
     import matplotlib
 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    names = {"local": "local illumination", "momo_prt": "MoMo-PRT (self-shadowing)", "full_prt": "full PRT"}
-    short = {"local": "local", "momo_prt": "MoMo-PRT", "full_prt": "full PRT"}
+    delit = {k: v for k, v in dict(delit or {}).items() if v is not None}
+    rows = 3 if delit else 2
     n = 1 + len(results)
     h, w = target.shape[:2]
-    fig, axes = plt.subplots(2, n, figsize=(3.2 * n, 2 * 3.2 * h / w + 0.6), squeeze=False)
+    fig, axes = plt.subplots(rows, n, figsize=(3.2 * n, rows * 3.2 * h / w + 0.6), squeeze=False)
     axes[0][0].imshow(_srgb_np(target))
     axes[0][0].set_title("target", fontsize=9)
     axes[1][0].imshow(_srgb_np(target))
@@ -402,9 +574,12 @@ def comparison_figure(target: torch.Tensor, results: Mapping[str, Any], model, p
     for j, (name, res) in enumerate(results.items(), start=1):
         comp = _composite(target, res.image[0], res.image_weight[0])
         axes[0][j].imshow(_srgb_np(comp))
-        axes[0][j].set_title(f"fit: {names.get(name, name)}", fontsize=9)
+        axes[0][j].set_title(f"fit: {SHADING_NAMES.get(name, name)}", fontsize=9)
         axes[1][j].imshow(_srgb_np(albedo_view(model, res.albedo[0], w, h)))
-        axes[1][j].set_title(f"albedo on mean shape ({short.get(name, name)})", fontsize=9)
+        axes[1][j].set_title(f"albedo on mean shape ({SHADING_SHORT.get(name, name)})", fontsize=9)
+        if name in delit:
+            axes[2][j].imshow(_srgb_np(albedo_view(model, delit[name], w, h)))
+            axes[2][j].set_title(f"de-lit albedo ({SHADING_SHORT.get(name, name)})", fontsize=9)
     for ax in axes.flat:
         ax.axis("off")
     if title:
@@ -412,7 +587,60 @@ def comparison_figure(target: torch.Tensor, results: Mapping[str, Any], model, p
     return save_figure(fig, path)
 
 
+def layers_figure(run_dir: str | Path, shadings: Sequence[str], path: str | Path, title: str = "") -> Path:
+    """One row per fit of a run dir: the fit over the target, the layers (albedo, shading without and
+    with self-shadowing, self-shadowing, de-lit albedo in the image and on the mean shape) and the light
+    (sphere, environment map), read from the written ``<shading>/layers/*.exr``."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    run = Path(run_dir)
+    cols = [("render", "fit (render)"), ("albedo_delit", "de-lit albedo"), ("shading_unshadowed", "shading, unshadowed"),
+            ("shadowing", "self-shadowing"), ("shading", "shading (shadowed)"),
+            ("../albedo_delit_mean_shape", "de-lit albedo, mean shape"), ("light_sphere", "light (sphere)"),
+            ("light_envmap", "light (env map)")]
+    target = read_image(run / "target.exr")
+    fig, axes = plt.subplots(len(shadings), len(cols) + 1, figsize=(2.1 * (len(cols) + 1), 2.3 * len(shadings) + 0.4),
+                             squeeze=False)
+    for i, sh_name in enumerate(shadings):
+        axes[i][0].imshow(_srgb_np(target))
+        axes[i][0].set_title("target", fontsize=8)
+        axes[i][0].text(-0.08, 0.5, SHADING_SHORT.get(sh_name, sh_name), transform=axes[i][0].transAxes,
+                        rotation=90, va="center", ha="right", fontsize=10)
+        for j, (name, label) in enumerate(cols, start=1):
+            f = run / sh_name / "layers" / f"{name}.exr"
+            if f.is_file():
+                img = read_image(f)[..., :3]
+                if name == "shadowing":
+                    axes[i][j].imshow(img[..., 0].clamp(0, 1).numpy(), cmap="gray", vmin=0, vmax=1)
+                else:
+                    axes[i][j].imshow(_srgb_np(img))
+            axes[i][j].set_title(label, fontsize=8)
+    for ax in axes.flat:
+        ax.set_xticks([])
+        ax.set_yticks([])
+        for sp in ax.spines.values():
+            sp.set_visible(False)
+    if title:
+        fig.suptitle(title, fontsize=10)
+    return save_figure(fig, path)
+
+
 # --------------------------------------------------------------------------------------------- run
+def photo_camera(model, width: int, height: int, camera: Mapping[str, Any] | None = None):
+    """The initial camera for a photograph: on the model's ``+z`` axis, ``distance`` (600 mm) from the
+    centre of the mean shape, with ``fov_degrees`` or ``field_of_view_mm`` (default 300 mm)."""
+    from ..render import face_camera
+
+    ccfg = {k: v for k, v in dict(camera or {}).items() if v is not None}
+    fov = ({"fov_degrees": float(ccfg["fov_degrees"])} if "fov_degrees" in ccfg else
+           {"field_of_view_mm": float(ccfg.get("field_of_view_mm", 300.0))})
+    return face_camera(width, height, target=((model.mean.amin(0) + model.mean.amax(0)) / 2).tolist(),
+                       dtype=model.dtype, distance=float(ccfg.get("distance", 600.0)), **fov)
+
+
 def run_fit(
     model,
     output_dir: str | Path,
@@ -431,6 +659,8 @@ def run_fit(
     seed: int = 0,
     progress: bool = True,
     figure: str | Path | None = None,
+    layers: Mapping[str, Any] | None = None,
+    albedo: Mapping[str, Any] | None = None,
 ) -> dict:
     """Load or render the target, fit it with every shading mode, write all artefacts; return metrics.
 
@@ -439,7 +669,8 @@ def run_fit(
         output_dir: artefacts (Hydra's run dir): ``target.png``, ``comparison.png``, ``metrics.json``,
             and one folder per shading mode (see :func:`write_fit_outputs`).
         cache_dir: training-set cache (in-process MoMo-PRT training).
-        target: ``name`` (``"astronaut"``), or ``image`` (+ ``landmarks``, ``linear``, ``crop``: ``"auto"``
+        target: ``name`` (``"astronaut"``), or ``image`` (+ ``landmarks``: detected when absent, see
+            :func:`prepare_photo` for ``face``, ``detector``, ``upsample``; ``linear``; ``crop``: ``"auto"``
             (a square around the landmarks, ``crop_margin``) or ``[x0, y0, x1, y1]``), or neither for a
             synthetic target (``seed``, ``sigma``, ``shading``, ``light``, ``num_rays``, ``kind``,
             ``noise``, ``pose``, ``use_landmarks``).
@@ -456,52 +687,47 @@ def run_fit(
         seed: passed to :func:`~momoprt_torch.fitting.fit`.
         progress: progress bars.
         figure: also copy ``comparison.png`` there (e.g. for a README).
+        layers, albedo: per-fit layers and de-lit albedo options (:func:`write_layers`).
 
     Returns:
         ``{"target": ..., "fits": {shading: metrics}, "outputs": [...]}``.
     """
     from ..fitting import fit
     from ..fitting.fitter import default_camera
-    from ..render import face_camera
     from .reconstruction import ensure_transfer
 
     t0 = time.perf_counter()
     out = Path(output_dir)
-    out.mkdir(parents=True, exist_ok=True)
     tcfg = dict(target or {})
     ccfg = {k: v for k, v in dict(camera or {}).items() if v is not None}
     fitter = dict(fitter or {})
     shadings = list(shadings)
+    # A photograph is read, detected and cropped before anything is trained or written: a bad image
+    # (unreadable, no face) fails here and leaves no half-written outputs.
+    photo = None
+    if tcfg.get("name") == "astronaut":
+        photo = astronaut_target()
+    elif tcfg.get("name"):
+        raise ValueError(f"target.name: expected 'astronaut' or null, got {tcfg['name']!r}")
+    elif tcfg.get("image"):
+        photo = load_photo(tcfg["image"], tcfg.get("landmarks"), tcfg.get("linear"))
+    if photo is not None:
+        photo = prepare_photo(photo, width=width, crop=tcfg.get("crop"), crop_margin=float(tcfg.get("crop_margin", 0.6)),
+                              face=tcfg.get("face"), detector=str(tcfg.get("detector", "hog")),
+                              upsample=int(tcfg.get("upsample", 1)))
+    out.mkdir(parents=True, exist_ok=True)
     transfer = None
     transfer_info = None
-    if "momo_prt" in shadings or (tcfg.get("shading") == "momo_prt" and not (tcfg.get("image") or tcfg.get("name"))):
+    if "momo_prt" in shadings or (tcfg.get("shading") == "momo_prt" and photo is None):
         mp = dict(momo_prt or {})
         transfer, transfer_info = ensure_transfer(model, mp.get("checkpoint"), out, cache_dir, mp.get("train"), progress)
 
     truth = None
-    if tcfg.get("name") == "astronaut":
-        tgt = astronaut_target()
-    elif tcfg.get("name"):
-        raise ValueError(f"target.name: expected 'astronaut' or null, got {tcfg['name']!r}")
-    elif tcfg.get("image"):
-        tgt = load_photo(tcfg["image"], tcfg.get("landmarks"), tcfg.get("linear"))
-    else:
-        tgt = None
+    tgt = photo
     if tgt is not None:
         image, lms = tgt["image"], tgt["landmarks"]
-        crop = tcfg.get("crop")
-        if crop == "auto":
-            if lms is None:
-                raise ValueError("target.crop=auto needs landmarks")
-            crop = crop_box(lms, tuple(image.shape[:2]), float(tcfg.get("crop_margin", 0.6)))
-        if crop:
-            image, lms = crop_target(image, lms, crop)
-        image, lms = resize_target(image, lms, width)
         h, w = image.shape[:2]
-        cam = face_camera(w, h, target=((model.mean.amin(0) + model.mean.amax(0)) / 2).tolist(), dtype=model.dtype,
-                          distance=float(ccfg.get("distance", 600.0)),
-                          **({"fov_degrees": float(ccfg["fov_degrees"])} if "fov_degrees" in ccfg else
-                             {"field_of_view_mm": float(ccfg.get("field_of_view_mm", 300.0))}))
+        cam = photo_camera(model, w, h, ccfg)
         visible = tgt["visible"]
         init: dict = {}
     else:
@@ -521,25 +747,31 @@ def run_fit(
     write_image(out / "target.png", image)
     write_image(out / "target.exr", image)
     pose_mode = "none" if init_pose == "truth" else init_pose
-    results, fits = {}, {}
+    results, fits, delit = {}, {}, {}
     for shading in shadings:
         log.info("fitting %s with %s shading", tgt["name"], shading)
         res = fit(image, model, cam, lms, visible, shading=shading, transfer=transfer if shading == "momo_prt" else None,
                   schedule=schedule, loss=loss, optimizer=optimizer, init=init, init_pose=pose_mode,
                   progress=progress, seed=seed, **fitter)
         results[shading] = res
-        fits[shading] = write_fit_outputs(res, model, image, out / shading, target_landmarks=lms, truth=truth,
-                                          title=f"{tgt['name']}: {shading}")
+        fits[shading], info = write_fit_outputs(
+            res, model, image, out / shading, target_landmarks=lms, truth=truth, title=f"{tgt['name']}: {shading}",
+            transfer=transfer if shading == "momo_prt" else None, layers=layers, albedo=albedo,
+            full_prt=fitter.get("full_prt"), image_regions=fitter.get("image_regions"))
+        delit[shading] = info["delit_albedo"]
         log.info("%s: %s", shading, {k: round(v, 5) for k, v in fits[shading].items() if isinstance(v, float)})
-    comp = comparison_figure(image, results, model, out / "comparison.png", lms,
+    comp = comparison_figure(image, results, model, out / "comparison.png", lms, delit=delit,
                              title=f"{tgt['name']} ({model.name}): target, fits, and albedo on the mean shape")
+    if dict(layers or {}).get("enabled", True):
+        layers_figure(out, shadings, out / "layers.png", title=f"{tgt['name']} ({model.name}): layers of each fit")
     if figure:
         import shutil
 
         Path(figure).parent.mkdir(parents=True, exist_ok=True)
         shutil.copyfile(comp, figure)
     metrics = {"target": {"name": tgt["name"], "size": list(image.shape[:2]),
-                          "landmarks": None if lms is None else int(torch.isfinite(lms).all(-1).sum())},
+                          "landmarks": None if lms is None else int(torch.isfinite(lms).all(-1).sum()),
+                          **({k: tgt[k] for k in ("detected", "box", "crop", "scale")} if photo else {})},
                "model": model.summary(), "transfer": transfer_info, "fits": fits,
                "seconds": time.perf_counter() - t0,
                "outputs": sorted(str(p.relative_to(out)) for p in out.rglob("*") if p.is_file())}
