@@ -6,6 +6,8 @@
 #
 #   python scripts/fit.py                                          # synthetic full-PRT target, both models
 #   python scripts/fit.py target.image=face.jpg target.landmarks=face.pts
+#   python scripts/fit.py target.image=face.jpg                   # landmarks detected (pip install ".[photo]")
+#   python scripts/fit.py target.images='photos/*.jpg'           # a folder: summary.csv/json, contact_sheet.png
 #   python scripts/fit.py experiment=astronaut                     # skimage's astronaut portrait
 #   python scripts/fit.py shadings=[local] fit=fast width=64       # quick look
 #   python scripts/fit.py momo_prt.checkpoint=outputs/train/<date>/momoprt.safetensors
@@ -31,7 +33,7 @@ target:
   name: null           # "astronaut": skimage.data.astronaut() with the shipped landmarks
   image: null          # any OpenImageIO format (8/16-bit: sRGB decoded; EXR/HDR: linear)
   images: null         # a folder run: a glob ('photos/*.jpg') or a directory; see `folder` below
-  landmarks: null      # .json or iBUG .pts (68 points); null = detected (dlib, the photo extra)
+  landmarks: null      # .json or iBUG .pts (68 points); null = detected (dlib, the photo extra); detect = always detect
   face: null           # detected faces: null (the largest) | an index (largest first) | all (folder runs)
   detector: hog        # hog (dlib's frontal HOG, fast) | cnn (MMOD, more pose-robust, ~10 s per image)
   upsample: 1          # image doublings before detection (1 finds faces down to ~40 px)
@@ -54,6 +56,9 @@ camera:                # the initial camera (intrinsics fixed unless fitter.opti
   distance: 600.0
   fov_degrees: null    # photographs: angle spanned by the smaller side (null: field_of_view_mm)
   field_of_view_mm: null   # null: 1.1 x the model's extent (synthetic) / 300 mm (photographs)
+folder:                # target.images runs (momoprt_torch.experiments.folder.run_folder)
+  batch_size: 4        # images of equal size fitted at once by the batched Fitter
+  skip_done: true      # skip images whose <name>/result.json exists (rerun with the same hydra.run.dir)
 layers:                # per fit: <shading>/layers/*.{exr,png}, mesh.obj (+ texture), mesh.ply (+ ao)
   enabled: true
   envmap_height: 64    # the fitted light as a lat-long map (width 2x), README's env-map convention

@@ -1,6 +1,7 @@
 """Fit a morphable model to an image (or a synthetic target) with the local model and / or MoMo-PRT.
 
-    python scripts/fit.py [target.image=face.jpg target.landmarks=face.pts] [experiment=astronaut]
+    python scripts/fit.py [target.image=face.jpg [target.landmarks=face.pts]] [experiment=astronaut]
+    python scripts/fit.py target.images='photos/*.jpg' [folder.batch_size=4]     # a folder run
                           [shadings=[local,momo_prt]] [momo_prt.checkpoint=...] [fit=fast] [key=value ...]
 
 Artefacts go to the Hydra run dir (``outputs/fit/<time>/``), see ``configs/fit.yaml``.
@@ -13,6 +14,7 @@ import logging
 import hydra
 from omegaconf import DictConfig, OmegaConf
 
+from momoprt_torch.experiments.folder import run_folder
 from momoprt_torch.experiments.photo import run_fit
 from momoprt_torch.fitting import Schedule
 from momoprt_torch.timing import torch_threads
@@ -28,6 +30,8 @@ def run(cfg: DictConfig) -> dict:
 
 
 def _run(cfg: DictConfig, model) -> dict:
+    if cfg.target.images or (cfg.target.image and cfg.target.face == "all"):
+        return _run_folder(cfg, model)
     metrics = run_fit(
         model,
         cfg.paths.output_dir,
@@ -51,6 +55,39 @@ def _run(cfg: DictConfig, model) -> dict:
     for shading, m in metrics["fits"].items():
         log.info("%s: %s", shading, {k: round(v, 5) for k, v in m.items() if isinstance(v, float)})
     return metrics
+
+
+def _run_folder(cfg: DictConfig, model) -> dict:
+    target = OmegaConf.to_container(cfg.target, resolve=True)
+    target["images"] = target["images"] or target["image"]
+    summary = run_folder(
+        model,
+        cfg.paths.output_dir,
+        cfg.paths.cache_dir,
+        target=target,
+        shadings=list(cfg.shadings),
+        momo_prt=OmegaConf.to_container(cfg.momo_prt, resolve=True),
+        width=None if cfg.width is None else int(cfg.width),
+        camera=OmegaConf.to_container(cfg.camera, resolve=True),
+        fitter=OmegaConf.to_container(cfg.fitter, resolve=True),
+        fit_options={"schedule": Schedule.from_dict(OmegaConf.to_container(cfg.fit, resolve=True)),
+                     "loss": hydra.utils.instantiate(cfg.loss), "optimizer": cfg.optimizer,
+                     "init_pose": str(cfg.init_pose), "seed": int(cfg.seed)},
+        batch_size=int(cfg.folder.batch_size),
+        skip_done=bool(cfg.folder.skip_done),
+        layers=OmegaConf.to_container(cfg.layers, resolve=True),
+        albedo=OmegaConf.to_container(cfg.albedo, resolve=True),
+        progress=bool(cfg.progress),
+    )
+    if summary["failed"]:
+        failed = [f"{r['name']}: {r['error']}" for r in summary["rows"] if r["status"] == "failed"]
+        raise FolderRunFailed(f"{summary['failed']} of {summary['images']} images failed (summary.csv in "
+                              f"{cfg.paths.output_dir}):\n  " + "\n  ".join(failed))
+    return summary
+
+
+class FolderRunFailed(RuntimeError):
+    """Some images of a folder run failed; the others are fitted and the summary is written."""
 
 
 @hydra.main(config_path="../configs", config_name="fit", version_base="1.3")

@@ -710,7 +710,10 @@ def run_fit(
     elif tcfg.get("name"):
         raise ValueError(f"target.name: expected 'astronaut' or null, got {tcfg['name']!r}")
     elif tcfg.get("image"):
-        photo = load_photo(tcfg["image"], tcfg.get("landmarks"), tcfg.get("linear"))
+        lm_file = None if tcfg.get("landmarks") == "detect" else tcfg.get("landmarks")
+        photo = load_photo(tcfg["image"], lm_file, tcfg.get("linear"))
+    if photo is not None and tcfg.get("landmarks") == "detect":
+        photo = {**photo, "landmarks": None, "visible": None}
     if photo is not None:
         photo = prepare_photo(photo, width=width, crop=tcfg.get("crop"), crop_margin=float(tcfg.get("crop_margin", 0.6)),
                               face=tcfg.get("face"), detector=str(tcfg.get("detector", "hog")),
