@@ -44,6 +44,7 @@ __all__ = [
     "prepare_photo",
     "resize_target",
     "run_fit",
+    "srgb_array",
     "synthetic_target",
     "write_fit_outputs",
     "write_layers",
@@ -292,7 +293,8 @@ def albedo_view(model, albedo: torch.Tensor, width: int, height: int | None = No
     return out.image[0].detach()
 
 
-def _srgb_np(img: torch.Tensor):
+def srgb_array(img: torch.Tensor):
+    """A linear image as a clamped sRGB numpy array (for matplotlib)."""
     return linear_to_srgb(img.detach().cpu().float().clamp(0, 1)).numpy()
 
 
@@ -338,7 +340,7 @@ def _overlay_plot(target: torch.Tensor, result, target_landmarks: torch.Tensor |
     comp = _composite(target, result.image[0], result.mask[0].float(), alpha=0.6)
     h, w = target.shape[:2]
     fig, ax = plt.subplots(figsize=(5.0, 5.0 * h / w))
-    ax.imshow(_srgb_np(comp), extent=(0, w, h, 0))
+    ax.imshow(srgb_array(comp), extent=(0, w, h, 0))
     if target_landmarks is not None:
         t = target_landmarks.detach().cpu()
         ax.scatter(t[:, 0], t[:, 1], s=9, c="lime", label="target landmarks")
@@ -382,7 +384,7 @@ def write_mesh(path: Path, vertices: torch.Tensor, faces: torch.Tensor, albedo: 
 
     colors = None
     if albedo is not None:
-        colors = (np.clip(_srgb_np(albedo), 0, 1) * 255).round().astype(np.uint8)
+        colors = (np.clip(srgb_array(albedo), 0, 1) * 255).round().astype(np.uint8)
         colors = np.concatenate([colors, np.full((colors.shape[0], 1), 255, np.uint8)], 1)
     mesh = trimesh.Trimesh(vertices.detach().cpu().double().numpy(), faces.cpu().numpy(), vertex_colors=colors,
                            process=False)
@@ -564,21 +566,21 @@ def comparison_figure(target: torch.Tensor, results: Mapping[str, Any], model, p
     n = 1 + len(results)
     h, w = target.shape[:2]
     fig, axes = plt.subplots(rows, n, figsize=(3.2 * n, rows * 3.2 * h / w + 0.6), squeeze=False)
-    axes[0][0].imshow(_srgb_np(target))
+    axes[0][0].imshow(srgb_array(target))
     axes[0][0].set_title("target", fontsize=9)
-    axes[1][0].imshow(_srgb_np(target))
+    axes[1][0].imshow(srgb_array(target))
     if target_landmarks is not None:
         t = target_landmarks.detach().cpu()
         axes[1][0].scatter(t[:, 0] - 0.5, t[:, 1] - 0.5, s=4, c="lime")
     axes[1][0].set_title("landmarks", fontsize=9)
     for j, (name, res) in enumerate(results.items(), start=1):
         comp = _composite(target, res.image[0], res.image_weight[0])
-        axes[0][j].imshow(_srgb_np(comp))
+        axes[0][j].imshow(srgb_array(comp))
         axes[0][j].set_title(f"fit: {SHADING_NAMES.get(name, name)}", fontsize=9)
-        axes[1][j].imshow(_srgb_np(albedo_view(model, res.albedo[0], w, h)))
+        axes[1][j].imshow(srgb_array(albedo_view(model, res.albedo[0], w, h)))
         axes[1][j].set_title(f"albedo on mean shape ({SHADING_SHORT.get(name, name)})", fontsize=9)
         if name in delit:
-            axes[2][j].imshow(_srgb_np(albedo_view(model, delit[name], w, h)))
+            axes[2][j].imshow(srgb_array(albedo_view(model, delit[name], w, h)))
             axes[2][j].set_title(f"de-lit albedo ({SHADING_SHORT.get(name, name)})", fontsize=9)
     for ax in axes.flat:
         ax.axis("off")
@@ -605,7 +607,7 @@ def layers_figure(run_dir: str | Path, shadings: Sequence[str], path: str | Path
     fig, axes = plt.subplots(len(shadings), len(cols) + 1, figsize=(2.1 * (len(cols) + 1), 2.3 * len(shadings) + 0.4),
                              squeeze=False)
     for i, sh_name in enumerate(shadings):
-        axes[i][0].imshow(_srgb_np(target))
+        axes[i][0].imshow(srgb_array(target))
         axes[i][0].set_title("target", fontsize=8)
         axes[i][0].text(-0.08, 0.5, SHADING_SHORT.get(sh_name, sh_name), transform=axes[i][0].transAxes,
                         rotation=90, va="center", ha="right", fontsize=10)
@@ -616,7 +618,7 @@ def layers_figure(run_dir: str | Path, shadings: Sequence[str], path: str | Path
                 if name == "shadowing":
                     axes[i][j].imshow(img[..., 0].clamp(0, 1).numpy(), cmap="gray", vmin=0, vmax=1)
                 else:
-                    axes[i][j].imshow(_srgb_np(img))
+                    axes[i][j].imshow(srgb_array(img))
             axes[i][j].set_title(label, fontsize=8)
     for ax in axes.flat:
         ax.set_xticks([])

@@ -4,7 +4,8 @@ colours and per-vertex ambient occlusion.
 UDIM layouts (ICT-FaceKit: the skin spans ``u`` in [0, 2), mouth and eye parts further right): the used
 tiles are packed side by side, in increasing tile order, into **one** texture image of ``n`` square tiles
 and the written OBJ's ``u`` is remapped to ``(slot + frac(u)) / n`` (``v`` unchanged), so any viewer shows
-it without UDIM support. Every triangle lies inside one tile (checked).
+it without UDIM support. Every triangle lies inside one tile (checked). Overlapping charts (ICT's two
+eyeballs share one) can hold only one colour per texel.
 """
 
 from __future__ import annotations

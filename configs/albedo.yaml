@@ -1,0 +1,45 @@
+# De-lit albedo study (issue #14 item 5): synthetic targets with a known smooth albedo, rendered with full
+# PRT, de-lit with local / MoMo-PRT / full-PRT shading, both with the true geometry and light (oracle) and
+# after a fit; albedo error and shadow left (correlation and slope of recovered/true against the true AO).
+# Writes albedo_study.md, albedo_study.png and metrics.json to the Hydra run dir.
+#
+#   python scripts/albedo.py momo_prt.checkpoint=outputs/train/<ict run>/momoprt.safetensors
+#   python scripts/albedo.py model=synthetic num_targets=2 width=64 modes=[oracle]    # smoke test
+defaults:
+  - _self_
+  - hydra: default
+  - paths: default
+  - model: ict
+  - loss: default
+  - fit: reconstruction
+  - experiment: null
+
+num_targets: 3
+seed: 0                # target i is drawn from seed + i
+sigma: 1.0             # shape / expression coefficients of the targets
+amplitude: 0.3         # relative modulation of the smooth albedo
+width: 128
+light: side
+target_rays: 1024      # matrix bake of each target (its AO is the shadow reference)
+shadings: [local, momo_prt, full_prt]
+modes: [oracle, fit]   # oracle: true geometry and light; fit: the fit's (known pose, exact landmarks)
+regions: [face]        # vertices whose pixels are used and scored
+progress: true
+threads: 1
+fitter:                # Fitter options of the fit mode
+  light_mode: closed_form
+  full_prt: {kind: matrix, num_rays: 256, rebake_every: 10, workers: 1, regions: [face]}
+albedo:                # delit_albedo options
+  smoothness: 0.3
+  prior_weight: 0.01
+  mirror: true
+  mirror_weight: 1.0
+momo_prt:
+  checkpoint: null     # null = train one in-process (momoprt_torch.experiments.reconstruction.ensure_transfer)
+  train:
+    params: all
+    regions: [face]
+    workers: 1
+    bake: {bands: 3, kind: matrix, num_rays: 512}
+    dataset: {n: 256, k: 3, seed: 0, shard_size: 16, random_shape: 100, random_expression: 100}
+    evaluation: {distances: [1.0, 2.0], per_distance: 2, num_rays: 1024, lights: [side], other_sigma: 1.0}
