@@ -38,7 +38,8 @@ target:
   detector: hog        # hog (dlib's frontal HOG, fast) | cnn (MMOD, more pose-robust, ~10 s per image)
   upsample: 1          # image doublings before detection (1 finds faces down to ~40 px)
   linear: null         # force (true) / skip (false) sRGB decoding; null = by format
-  crop: null           # auto (square around the landmarks) | [x0, y0, x1, y1] | none | null (auto when detected, else none)
+  crop: null           # auto (square around the landmarks) | [x0, y0, x1, y1] | none | null (auto when detected or
+                       # in a folder run, else none)
   crop_margin: 0.6     # crop=auto: margin around the landmarks' extent, as a fraction of it
   # A synthetic target when neither name nor image is given: a model sample rendered at `width`.
   seed: 1

@@ -123,7 +123,8 @@ def prepare_items(paths: Sequence[Path], names: Sequence[str], target: Mapping[s
     tcfg = dict(target or {})
     items: list[dict] = []
     rows: list[dict] = []
-    opts = {"width": width, "crop": tcfg.get("crop"), "crop_margin": float(tcfg.get("crop_margin", 0.6)),
+    # Folder runs always crop around the face (crop=null means auto here): equal-sized crops batch.
+    opts = {"width": width, "crop": tcfg.get("crop") or "auto", "crop_margin": float(tcfg.get("crop_margin", 0.6)),
             "detector": str(tcfg.get("detector", "hog")), "upsample": int(tcfg.get("upsample", 1))}
     for path, name in zip(paths, names):
         t0 = time.perf_counter()
