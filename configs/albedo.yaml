@@ -26,6 +26,7 @@ modes: [oracle, fit]   # oracle: true geometry and light; fit: the fit's (known 
 regions: [face]        # vertices whose pixels are used and scored
 progress: true
 threads: 1
+figure: null           # also copy albedo_study.png to this path
 fitter:                # Fitter options of the fit mode
   light_mode: closed_form
   full_prt: {kind: matrix, num_rays: 256, rebake_every: 10, workers: 1, regions: [face]}

@@ -66,6 +66,7 @@ layers:                # per fit: <shading>/layers/*.{exr,png}, mesh.obj (+ text
   sphere_size: 128     # ... and as a unit-albedo sphere
   texture_size: 512    # pixels per UDIM tile of the OBJ's albedo texture (used tiles packed in one row)
   ao_rays: 256         # embree rays per vertex for the PLY's ambient occlusion (0: none)
+  figure: null         # also copy layers.png (one row of layers per fit) to this path
 albedo:                # de-lit albedo from the photo (momoprt_torch.fitting.albedo.delit_albedo)
   delight: true
   regions: null        # vertices whose pixels count; null = fitter.image_regions

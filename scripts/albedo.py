@@ -27,7 +27,7 @@ def run(cfg: DictConfig) -> dict:
             fit_options={"schedule": Schedule.from_dict(OmegaConf.to_container(cfg.fit, resolve=True)),
                          "loss": hydra.utils.instantiate(cfg.loss), **OmegaConf.to_container(cfg.fitter, resolve=True)},
             albedo=OmegaConf.to_container(cfg.albedo, resolve=True), regions=list(cfg.regions),
-            progress=bool(cfg.progress))
+            progress=bool(cfg.progress), figure=cfg.figure)
 
 
 @hydra.main(config_path="../configs", config_name="albedo", version_base="1.3")

@@ -89,3 +89,25 @@ def test_albedo_target_keeps_the_truth():
     t = albedo_target(m, cam, seed=2, num_rays=32)
     assert t["image"].shape == (32, 32, 3) and t["truth"]["ao"].shape == (m.num_vertices,)
     assert float(t["truth"]["albedo"].std(0).min()) > 0.01       # it varies
+
+
+def test_albedo_script_composes_and_runs(tmp_path):
+    import importlib.util
+    from pathlib import Path
+
+    from hydra import compose, initialize_config_dir
+    from hydra.core.global_hydra import GlobalHydra
+
+    root = Path(__file__).resolve().parents[1]
+    GlobalHydra.instance().clear()
+    with initialize_config_dir(config_dir=str(root / "configs"), version_base="1.3"):
+        cfg = compose(config_name="albedo", overrides=[
+            "model=synthetic", "model.resolution=16", "num_targets=1", "width=32", "target_rays=16",
+            "modes=[oracle]", "shadings=[local,full_prt]", "progress=false", f"paths.output_dir={tmp_path}",
+            f"figure={tmp_path / 'copy.png'}"])
+    spec = importlib.util.spec_from_file_location("_script_albedo", root / "scripts" / "albedo.py")
+    mod = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(mod)
+    m = mod.run(cfg)
+    assert set(m["summary"]) == {"oracle/local", "oracle/full_prt"}
+    assert (tmp_path / "albedo_study.md").is_file() and (tmp_path / "copy.png").is_file()

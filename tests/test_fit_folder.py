@@ -157,3 +157,24 @@ def test_folder_script_exit_status_counts_failures(photos, tmp_path):
     s = json.loads((out / "summary.json").read_text())
     assert (s["ok"], s["failed"]) == (1, 1)
     assert np.isfinite(s["rows"][0]["local.image_rms_fit_face"])
+
+
+@pytest.mark.slow
+@needs_photo
+def test_folder_run_with_every_face(tmp_path, model):
+    """target.face=all: each detected face of an image is its own item (<stem>_face<k>, largest first)."""
+    from skimage import data
+
+    a = data.astronaut()
+    canvas = np.zeros((512, 512 + 256, 3), np.float32)
+    canvas[:, :512] = a / 255.0
+    canvas[:256, 512:] = a[::2, ::2] / 255.0
+    from momoprt_torch.io import srgb_to_linear
+
+    write_image(tmp_path / "two.png", srgb_to_linear(torch.from_numpy(canvas)))
+    s = run_folder(model, tmp_path / "run", tmp_path / "cache", target={"images": str(tmp_path / "two.png"),
+                   "face": "all"}, shadings=["local"], width=32, fit_options=FAST, layers=LAYERS,
+                   albedo={"delight": False}, progress=False)
+    names = [r["name"] for r in s["rows"]]
+    assert s["failed"] == 0 and len(names) >= 2 and names[:2] == ["two_face0", "two_face1"]
+    assert [r["face"] for r in s["rows"]][:2] == [0, 1]

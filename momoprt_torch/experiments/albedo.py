@@ -162,6 +162,7 @@ def run_albedo_study(
     albedo: Mapping[str, Any] | None = None,
     regions: Sequence[str] = ("face",),
     progress: bool = True,
+    figure: str | Path | None = None,
 ) -> dict:
     """The study of the module docstring; writes ``albedo_study.md``, ``metrics.json``,
     ``albedo_study.png`` (target 0: true albedo, AO and each de-lit albedo on the mean shape).
@@ -171,6 +172,7 @@ def run_albedo_study(
             ``loss``, Fitter options such as ``full_prt``, ``illumination``).
         albedo: :func:`~momoprt_torch.fitting.albedo.delit_albedo` options (``smoothness``,
             ``prior_weight``, ``mirror``, ``mirror_weight``).
+        figure: also copy ``albedo_study.png`` there.
     """
     from tqdm.auto import tqdm
 
@@ -240,7 +242,12 @@ def run_albedo_study(
             f"light {light}, {width} x {width}; mean (min..max) over the targets.\n\n")
     (out / "albedo_study.md").write_text(head + table)
     if target0 is not None:
-        _figure(model, target0, first, out / "albedo_study.png", int(width))
+        fig = _figure(model, target0, first, out / "albedo_study.png", int(width))
+        if figure:
+            import shutil
+
+            Path(figure).parent.mkdir(parents=True, exist_ok=True)
+            shutil.copyfile(fig, figure)
     summary: dict[str, Any] = {}
     for mode in modes:
         for s in shadings:

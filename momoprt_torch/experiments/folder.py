@@ -136,18 +136,19 @@ def prepare_items(paths: Sequence[Path], names: Sequence[str], target: Mapping[s
             given = tcfg.get("landmarks")
             lm_file = None if given == "detect" else given if given and len(paths) == 1 else _landmark_file(path)
             photo = load_photo(path, lm_file, tcfg.get("linear"))
-            faces: list[Any] = [tcfg.get("face")]
             if photo["landmarks"] is None and tcfg.get("face") == "all":
                 from ..fitting import detect_landmarks
 
-                pts, _, _ = detect_landmarks(photo["image"], face="all", detector=opts["detector"],
+                pts, vis, boxes = detect_landmarks(photo["image"], face="all", detector=opts["detector"],
                                                    upsample=opts["upsample"])
-                faces = list(range(pts.shape[0]))
-            for face in faces:
-                ready = prepare_photo(photo, face=face, **opts)
-                key = name if len(faces) == 1 else f"{name}_face{face}"
-                items.append({**ready, "name": key, "path": str(path), "face": face,
-                              "prepare_s": time.perf_counter() - t0})
+                for k in range(pts.shape[0]):
+                    ready = prepare_photo({**photo, "landmarks": pts[k], "visible": vis[k]}, **opts)
+                    items.append({**ready, "detected": True, "box": boxes[k].tolist(), "name": f"{name}_face{k}",
+                                  "path": str(path), "face": k, "prepare_s": time.perf_counter() - t0})
+                continue
+            ready = prepare_photo(photo, face=tcfg.get("face"), **opts)
+            items.append({**ready, "name": name, "path": str(path), "face": tcfg.get("face"),
+                          "prepare_s": time.perf_counter() - t0})
         except Exception as e:  # noqa: BLE001 (a bad image is a row of the report, not the end of the run)
             log.warning("%s: skipped (%s: %s)", path, type(e).__name__, e)
             rows.append({"name": name, "path": str(path), "status": "failed", "error": f"{type(e).__name__}: {e}"})

@@ -591,8 +591,10 @@ def comparison_figure(target: torch.Tensor, results: Mapping[str, Any], model, p
 
 def layers_figure(run_dir: str | Path, shadings: Sequence[str], path: str | Path, title: str = "") -> Path:
     """One row per fit of a run dir: the fit over the target, the layers (albedo, shading without and
-    with self-shadowing, self-shadowing, de-lit albedo in the image and on the mean shape) and the light
-    (sphere, environment map), read from the written ``<shading>/layers/*.exr``."""
+    with self-shadowing, self-shadowing, de-lit albedo in the image and on the mean shape), the light
+    (sphere, environment map) and, for shadowing models, their de-lit albedo over the local model's (on
+    the mean shape: above 1 where the local model left shadow in the albedo), read from the written
+    ``<shading>/layers/*.exr``. Shading and light share one exposure per row (printed in the titles)."""
     import matplotlib
 
     matplotlib.use("Agg")
@@ -604,13 +606,22 @@ def layers_figure(run_dir: str | Path, shadings: Sequence[str], path: str | Path
             ("../albedo_delit_mean_shape", "de-lit albedo, mean shape"), ("light_sphere", "light (sphere)"),
             ("light_envmap", "light (env map)")]
     target = read_image(run / "target.exr")
-    fig, axes = plt.subplots(len(shadings), len(cols) + 1, figsize=(2.1 * (len(cols) + 1), 2.3 * len(shadings) + 0.4),
+    exposed = ("shading_unshadowed", "shading", "light_sphere", "light_envmap")
+    fig, axes = plt.subplots(len(shadings), len(cols) + 2, figsize=(2.1 * (len(cols) + 2), 2.3 * len(shadings) + 0.4),
                              squeeze=False)
     for i, sh_name in enumerate(shadings):
         axes[i][0].imshow(srgb_array(target))
         axes[i][0].set_title("target", fontsize=8)
         axes[i][0].text(-0.08, 0.5, SHADING_SHORT.get(sh_name, sh_name), transform=axes[i][0].transAxes,
                         rotation=90, va="center", ha="right", fontsize=10)
+        # shading above 1 would clip in sRGB: both shading columns share one exposure per row (the 99th
+        # percentile of the unshadowed shading maps to 1), so their ratio stays visible
+        ref = run / sh_name / "layers" / "shading_unshadowed.exr"
+        exposure = 1.0
+        if ref.is_file():
+            e = read_image(ref)[..., :3].mean(-1)
+            e = e[e > 0]
+            exposure = 1.0 / max(float(torch.quantile(e, 0.99)), 1e-6) if e.numel() else 1.0
         for j, (name, label) in enumerate(cols, start=1):
             f = run / sh_name / "layers" / f"{name}.exr"
             if f.is_file():
@@ -618,8 +629,17 @@ def layers_figure(run_dir: str | Path, shadings: Sequence[str], path: str | Path
                 if name == "shadowing":
                     axes[i][j].imshow(img[..., 0].clamp(0, 1).numpy(), cmap="gray", vmin=0, vmax=1)
                 else:
-                    axes[i][j].imshow(srgb_array(img))
-            axes[i][j].set_title(label, fontsize=8)
+                    axes[i][j].imshow(srgb_array(img * exposure if name in exposed else img))
+            axes[i][j].set_title(label + (f" (x{exposure:.2f})" if name in exposed else ""), fontsize=8)
+        # where this model's de-lit albedo differs from the local model's: shadows the local one kept
+        ratio_ax = axes[i][len(cols) + 1]
+        mine, local = run / sh_name / "albedo_delit_mean_shape.exr", run / "local" / "albedo_delit_mean_shape.exr"
+        if sh_name != "local" and mine.is_file() and local.is_file():
+            a, b = read_image(mine)[..., :3].mean(-1), read_image(local)[..., :3].mean(-1)
+            r = torch.where(b > 1e-4, a / b.clamp_min(1e-4), torch.ones_like(a))
+            im = ratio_ax.imshow(r.numpy(), cmap="RdBu_r", vmin=0.7, vmax=1.3)
+            fig.colorbar(im, ax=ratio_ax, fraction=0.046, pad=0.02).ax.tick_params(labelsize=6)
+            ratio_ax.set_title(f"de-lit albedo {SHADING_SHORT.get(sh_name, sh_name)} / local", fontsize=8)
     for ax in axes.flat:
         ax.set_xticks([])
         ax.set_yticks([])
@@ -768,7 +788,13 @@ def run_fit(
     comp = comparison_figure(image, results, model, out / "comparison.png", lms, delit=delit,
                              title=f"{tgt['name']} ({model.name}): target, fits, and albedo on the mean shape")
     if dict(layers or {}).get("enabled", True):
-        layers_figure(out, shadings, out / "layers.png", title=f"{tgt['name']} ({model.name}): layers of each fit")
+        lay_fig = layers_figure(out, shadings, out / "layers.png", title=f"{tgt['name']} ({model.name}): layers of each fit"
+                                + (" (landmarks detected)" if photo and photo["detected"] else ""))
+        if dict(layers or {}).get("figure"):
+            import shutil
+
+            Path(layers["figure"]).parent.mkdir(parents=True, exist_ok=True)
+            shutil.copyfile(lay_fig, layers["figure"])
     if figure:
         import shutil
 
