@@ -34,9 +34,19 @@ from pathlib import Path
 from typing import Any
 
 import torch
+from tqdm.auto import tqdm
 
 from ..checks import check_tensor
+from ..fitting import fit
+from ..fitting.albedo import delit_albedo, mirror_vertices
+from ..fitting.fitter import default_camera
+from ..fitting.layers import fit_transfer
 from ..plotting import save_figure
+from ..prt import bake_transfer
+from ..render import render
+from ..sh import light_preset
+from .photo import SHADING_SHORT, albedo_view, srgb_array
+from .reconstruction import ensure_transfer
 
 __all__ = ["MODES", "albedo_scores", "albedo_target", "run_albedo_study", "smooth_albedo", "study_table"]
 
@@ -71,10 +81,6 @@ def albedo_target(model, camera, *, seed: int = 0, sigma: float = 1.0, light: st
         ``image (H, W, 3)``, ``landmarks (68, 2)``, ``visible (68,)``, ``truth``: ``shape``,
         ``expression``, ``vertices``, ``albedo``, ``light``, ``transfer (V, K[, K])``, ``ao (V,)``.
     """
-    from ..prt import bake_transfer
-    from ..render import render
-    from ..sh import light_preset
-
     dt = model.dtype
     c = model.sample(torch.Generator().manual_seed(int(seed)), batch=1, sigma=float(sigma))
     verts = model(c["shape"], c["expression"])[0].detach()
@@ -129,8 +135,6 @@ def _figure(model, target: dict, recovered: Mapping[str, torch.Tensor], path: Pa
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    from .photo import SHADING_SHORT, albedo_view, srgb_array
-
     t = target["truth"]
     panels = [("target (full PRT)", srgb_array(target["image"])), ("true albedo", srgb_array(albedo_view(model, t["albedo"], size))),
               ("true AO", albedo_view(model, t["ao"][:, None].expand(-1, 3), size)[..., 0].numpy())]
@@ -174,14 +178,6 @@ def run_albedo_study(
             ``prior_weight``, ``mirror``, ``mirror_weight``).
         figure: also copy ``albedo_study.png`` there.
     """
-    from tqdm.auto import tqdm
-
-    from ..fitting import fit
-    from ..fitting.albedo import delit_albedo, mirror_vertices
-    from ..fitting.fitter import default_camera
-    from ..fitting.layers import fit_transfer
-    from .reconstruction import ensure_transfer
-
     t0 = time.perf_counter()
     out = Path(output_dir)
     out.mkdir(parents=True, exist_ok=True)

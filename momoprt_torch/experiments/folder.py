@@ -35,8 +35,10 @@ from pathlib import Path
 from typing import Any
 
 import torch
+from tqdm.auto import tqdm
 
-from ..io import write_image
+from ..fitting import detect_landmarks, fit
+from ..io import read_image, write_image
 from ..plotting import save_figure
 from .photo import (
     SHADING_SHORT,
@@ -46,6 +48,7 @@ from .photo import (
     prepare_photo,
     write_fit_outputs,
 )
+from .reconstruction import ensure_transfer
 
 __all__ = [
     "IMAGE_EXTENSIONS",
@@ -137,8 +140,6 @@ def prepare_items(paths: Sequence[Path], names: Sequence[str], target: Mapping[s
             lm_file = None if given == "detect" else given if given and len(paths) == 1 else _landmark_file(path)
             photo = load_photo(path, lm_file, tcfg.get("linear"))
             if photo["landmarks"] is None and tcfg.get("face") == "all":
-                from ..fitting import detect_landmarks
-
                 pts, vis, boxes = detect_landmarks(photo["image"], face="all", detector=opts["detector"],
                                                    upsample=opts["upsample"])
                 for k in range(pts.shape[0]):
@@ -188,8 +189,6 @@ def fit_items(items: Sequence[dict], model, shading: str, *, batch_size: int = 4
         per item ``(FitResult, seconds)`` (the batch's wall time shared out), or the exception that
         stopped its fit.
     """
-    from ..fitting import fit
-
     opts = dict(fit_options or {})
     out: list[Any] = [None] * len(items)
 
@@ -260,8 +259,6 @@ def contact_sheet(rows: Sequence[Mapping[str, Any]], output_dir: str | Path, sha
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    from ..io import read_image
-
     out = Path(output_dir)
     n = max(1, len(rows))
     cols = min(columns, n)
@@ -324,10 +321,6 @@ def run_folder(
         ``{"images", "ok", "skipped", "failed", "rows", "seconds", "images_per_minute"}``; also written
         to ``summary.json`` / ``summary.csv`` beside ``contact_sheet.png``.
     """
-    from tqdm.auto import tqdm
-
-    from .reconstruction import ensure_transfer
-
     t0 = time.perf_counter()
     out = Path(output_dir)
     paths = list_images(target["images"])

@@ -27,7 +27,12 @@ from typing import Any
 import torch
 
 from ..checks import check_tensor
+from ..fitting import detect_landmarks
+from ..fitting.albedo import delit_albedo, mirror_vertices
+from ..fitting.export import albedo_texture, write_obj, write_ply
+from ..fitting.layers import fit_transfer, light_envmap, light_sphere, shading_layers, vertex_ao
 from ..io import linear_to_srgb, read_image, srgb_to_linear, write_image
+from ..mesh import vertex_normals
 from ..plotting import save_figure
 
 __all__ = [
@@ -175,8 +180,6 @@ def prepare_photo(
     Raises:
         NoFaceError: no landmarks given and no face found.
     """
-    from ..fitting import detect_landmarks
-
     image, lms, vis = tgt["image"], tgt.get("landmarks"), tgt.get("visible")
     detected, box = False, None
     if lms is None:
@@ -432,11 +435,6 @@ def write_layers(out_dir: str | Path, result, model, target: torch.Tensor, *, tr
         ``{"delit": bool, "delit_pixels": int, "seen_vertices": int, "albedo": (V, 3) used for the meshes,
         "delit_albedo": (V, 3) | None, "ao": (V,) | None}`` (tensors are not written to JSON).
     """
-    from ..fitting.albedo import delit_albedo, mirror_vertices
-    from ..fitting.export import albedo_texture, write_obj, write_ply
-    from ..fitting.layers import fit_transfer, light_envmap, light_sphere, shading_layers, vertex_ao
-    from ..mesh import vertex_normals
-
     lo = dict(layers or {})
     ao_opts = dict(albedo or {})
     out = Path(out_dir)
@@ -499,8 +497,6 @@ def write_fit_outputs(result, model, target: torch.Tensor, out_dir: str | Path, 
     albedo and no AO). The de-lit albedo, when computed, is also shown on the mean shape
     (``albedo_delit_mean_shape.png/.exr``) and is what the meshes carry.
     """
-    from ..fitting.export import write_obj, write_ply
-
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
     title = title or result.shading

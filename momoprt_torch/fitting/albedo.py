@@ -28,7 +28,10 @@ from __future__ import annotations
 import math
 
 import numpy as np
+import scipy.sparse as sp
+import scipy.sparse.linalg as spla
 import torch
+from scipy.spatial import cKDTree
 
 from ..checks import check_shape, check_tensor
 from ..mesh import safe_normalize, vertex_normals
@@ -41,8 +44,6 @@ __all__ = ["delit_albedo", "mesh_laplacian", "mirror_vertices"]
 
 def mesh_laplacian(faces: torch.Tensor, num_vertices: int):
     """The uniform graph Laplacian ``D - A`` of the mesh edges, a ``scipy.sparse`` CSR ``(V, V)`` float64."""
-    import scipy.sparse as sp
-
     f = faces.cpu().numpy()
     e = np.concatenate([f[:, [0, 1]], f[:, [1, 2]], f[:, [2, 0]]])
     e = np.unique(np.sort(e, 1), axis=0)
@@ -55,8 +56,6 @@ def mesh_laplacian(faces: torch.Tensor, num_vertices: int):
 def mirror_vertices(vertices: torch.Tensor, max_distance: float = 2.0) -> torch.Tensor:
     """``(V,)`` the vertex nearest to each vertex's mirror image across ``x = 0`` (model space; -1 when
     farther than ``max_distance`` mm)."""
-    from scipy.spatial import cKDTree
-
     check_tensor(vertices, (None, 3), "vertices")
     v = vertices.detach().cpu().double().numpy()
     d, idx = cKDTree(v).query(v * np.array([-1.0, 1.0, 1.0]))
@@ -101,9 +100,6 @@ def delit_albedo(
         ``albedo (V, 3)`` linear, ``confidence (V,)`` in [0, 1] (data weight of the vertex relative to half
         the median of the seen ones), ``prior (V, 3)`` (after the mirrored fill), ``pixels`` (count used).
     """
-    import scipy.sparse as sp
-    import scipy.sparse.linalg as spla
-
     check_tensor(image, (camera.height, camera.width, 3), "image")
     check_tensor(vertices, (None, 3), "vertices")
     nv = vertices.shape[0]

@@ -19,6 +19,7 @@ import torch
 
 from ..checks import check_tensor
 from ..mesh import vertex_normals
+from ..prt import bake_transfer
 from ..render import Camera, expand_transfer, interpolate_pixels, rasterize, scatter_pixels, shade_fragments
 from ..sh import irradiance, sh_to_envmap
 
@@ -56,8 +57,6 @@ def fit_transfer(model, shape: torch.Tensor, expression: torch.Tensor, shading: 
             t = regression(regression.theta_from_coefficients(shape, expression)).to(vertices.dtype)
         return expand_transfer(t, regression.vertex_index, normals) if regression.num_vertices != model.num_vertices else t
     if shading == "full_prt":
-        from ..prt import bake_transfer
-
         opts = dict(full_prt or {})
         regions = opts.get("regions") or ["face"]
         index = torch.nonzero(model.region_mask(list(regions)).cpu()).squeeze(1)
@@ -128,8 +127,6 @@ def light_envmap(light: torch.Tensor, height: int = 64, width: int | None = None
 def vertex_ao(vertices: torch.Tensor, faces: torch.Tensor, num_rays: int = 256, seed: int = 0) -> torch.Tensor:
     """Per-vertex ambient occlusion ``(V,)`` of a mesh (embree bake, 1 = unoccluded): the cosine-weighted
     visible fraction of the hemisphere, ``1/pi int V(w) max(0, n.w) dw``."""
-    from ..prt import bake_transfer
-
     check_tensor(vertices, (None, 3), "vertices")
     res = bake_transfer(vertices.detach().cpu(), faces.cpu(), bands=1, kind="vector", num_rays=int(num_rays),
                         seed=int(seed), progress=False, return_ao=True)
