@@ -77,6 +77,8 @@ __all__ = [
     "mitsuba_envmap",
     "mitsuba_envmap_directions",
     "mitsuba_mask",
+    "mitsuba_points_visible",
+    "mitsuba_primitives",
     "mitsuba_scene",
     "negative_radiance",
     "render_mitsuba",
@@ -512,6 +514,51 @@ def mitsuba_mask(scene) -> torch.Tensor:
     sampler.seed(0, h * w)
     si = scene.ray_intersect(_center_rays(scene, h * w, 1, sampler))
     return torch.from_numpy(np.array(si.is_valid(), dtype=bool).reshape(h, w))
+
+
+def mitsuba_primitives(scene) -> torch.Tensor:
+    """``(H, W)`` int64: the triangle (row of the mesh's ``faces``) hit by the ray through each pixel centre,
+    ``-1`` where the ray misses (the path tracer's own visibility: e.g. a region mask of the target)."""
+    mi = _mi()
+    scene = load_scene(scene)
+    h, w = _size(scene)
+    sampler = mi.load_dict({"type": "independent"})
+    sampler.seed(0, h * w)
+    si = scene.ray_intersect(_center_rays(scene, h * w, 1, sampler))
+    prim = np.array(si.prim_index, dtype=np.int64)
+    prim[~np.array(si.is_valid(), dtype=bool)] = -1
+    return torch.from_numpy(prim.reshape(h, w))
+
+
+def mitsuba_points_visible(scene, origin: torch.Tensor, points: torch.Tensor, tolerance: float = 1.0) -> torch.Tensor:
+    """``(N,)`` bool: whether each point is seen from ``origin`` (no surface of the scene's mesh lies on the
+    segment between them, except within ``tolerance`` of the point itself).
+
+    Args:
+        scene: a scene from :func:`mitsuba_scene` (dict or loaded).
+        origin: ``(3,)`` e.g. the camera centre, in the mesh's frame.
+        points: ``(N, 3)`` points on (or near) the mesh, e.g. landmark vertices.
+        tolerance: distance (scene units) before the point within which a hit counts as the point itself.
+    """
+    check_tensor(origin, (3,), "origin")
+    check_tensor(points, ("N", 3), "points")
+    if not tolerance >= 0:
+        raise ValueError(f"tolerance: expected >= 0, got {tolerance}")
+    mi = _mi()
+    scene = load_scene(scene)
+    o = origin.detach().double().cpu()
+    d = points.detach().double().cpu() - o
+    dist = d.norm(dim=-1)
+    if bool((dist <= tolerance).any()):
+        raise ValueError("points: every point must be farther than the tolerance from the origin")
+    d = (d / dist[:, None]).numpy().astype(np.float32)
+    n = points.shape[0]
+    oo = np.broadcast_to(o.numpy().astype(np.float32), (n, 3))
+    ray = mi.Ray3f(mi.Point3f(*[mi.Float(np.ascontiguousarray(oo[:, i])) for i in range(3)]),
+                   mi.Vector3f(*[mi.Float(np.ascontiguousarray(d[:, i])) for i in range(3)]))
+    ray.maxt = mi.Float((dist - tolerance).numpy().astype(np.float32))
+    hit = np.array(scene.ray_test(ray), dtype=bool)
+    return torch.from_numpy(~hit)
 
 
 def jit_statistics(fn) -> tuple[Any, dict[str, float]]:
