@@ -901,6 +901,7 @@ class Fitter(nn.Module):
         landmarks_visible: torch.Tensor | None = None,
         weights: Mapping[str, float] | None = None,
         render_image: bool | None = None,
+        pixel_mask: torch.Tensor | None = None,
     ) -> FitStep:
         """Evaluate the objective.
 
@@ -910,6 +911,12 @@ class Fitter(nn.Module):
             landmarks_visible: ``(B, 68)`` bool.
             weights: :class:`FitLoss` weight overrides.
             render_image: render even when the image term is off (default: only when it is on).
+            pixel_mask: ``(B, H, W)`` weights of the *target's* pixels in the image loss (e.g. a skin
+                segmentation, or :func:`~momoprt_torch.fitting.landmarks.landmark_face_mask`). Given, the
+                image loss covers exactly these pixels whatever the fit renders there (its background
+                included), so the fit cannot leave badly explained pixels out by moving its own face region;
+                the light solve uses the covered pixels inside it (times the ``image_regions`` weight).
+                ``None``: the fit's own face-region pixels.
         """
         wts = dict(self.loss.weights)
         wts.update(weights or {})
@@ -944,6 +951,11 @@ class Fitter(nn.Module):
             frags = rasterize(verts, faces, cam, cull_backfaces=self.cull_backfaces)
             # Barycentrics can be a hair outside [0, 1] at edges: clamp the soft region weight.
             pw = interpolate_pixels(self.region_weight, frags)[:, 0].clamp(0.0, 1.0)
+            if pixel_mask is not None:
+                pm = (pixel_mask if pixel_mask.dim() == 3 else pixel_mask.unsqueeze(0)).to(verts.dtype)
+                check_tensor(pm, (None, cam.height, cam.width), "pixel_mask")
+                pm = pm.expand(bsz, -1, -1)
+                pw = pw * pm.reshape(-1).index_select(0, frags.pixel_index)
             if self.light_mode == "closed_form" and target is not None:
                 light = self.closed_form_light(frags, normals, albedo, transfer, target, pw)
             else:
@@ -953,7 +965,7 @@ class Fitter(nn.Module):
             if self.antialias:
                 image = antialias(image, frags, verts, faces, cam, self.neighbours)
             mask = frags.mask
-            pixel_weight_img = scatter_pixels(pw.unsqueeze(-1), frags, 0.0)[..., 0]
+            pixel_weight_img = pm if pixel_mask is not None else scatter_pixels(pw.unsqueeze(-1), frags, 0.0)[..., 0]
         elif self.light_mode == "optimise":
             light = self.light
         coeffs = {"shape": self.shape, "expression": self.expression_values(), "color": self.color}
@@ -988,6 +1000,7 @@ class Fitter(nn.Module):
         optimizer: str | None = None,
         progress: bool = True,
         callback: Callable[[int, FitStep], None] | None = None,
+        pixel_mask: torch.Tensor | None = None,
     ) -> FitResult:
         """Run the schedule; returns a :class:`FitResult` (see :func:`fit` for the arguments)."""
         from tqdm.auto import tqdm
@@ -1007,6 +1020,12 @@ class Fitter(nn.Module):
                 raise ValueError("target: expected finite pixel values (replace NaN/inf before fitting)")
         if landmarks is not None:
             landmarks = landmarks.to(device=self.shape.device, dtype=self.shape.dtype)
+        if pixel_mask is not None:
+            pixel_mask = pixel_mask if pixel_mask.dim() == 3 else pixel_mask.unsqueeze(0)
+            pixel_mask = pixel_mask.to(device=self.shape.device, dtype=self.shape.dtype)
+            check_tensor(pixel_mask, (None, self.base_camera.height, self.base_camera.width), "pixel_mask")
+            if not bool((pixel_mask > 0).any()):
+                raise ValueError("pixel_mask: selects no pixel")
         history: dict[str, list[float]] = {"stage": [], "seconds": []}
         stages_out: list[dict] = []
         iteration = 0
@@ -1067,7 +1086,7 @@ class Fitter(nn.Module):
                 def closure(opt=opt, stage=stage, params=params, last=last):
                     nonlocal warned_grad
                     opt.zero_grad(set_to_none=True)
-                    step = self(target, landmarks, landmarks_visible, weights=stage.weights)
+                    step = self(target, landmarks, landmarks_visible, weights=stage.weights, pixel_mask=pixel_mask)
                     step.total.backward()
                     for _, p in params:
                         if p.grad is not None and not bool(torch.isfinite(p.grad).all()):
@@ -1112,7 +1131,8 @@ class Fitter(nn.Module):
         if self.shading == "full_prt" and self._fixed_transfer is None and target is not None and iteration > 0:
             self.rebake()  # the final render with the bake of the final shape
         with torch.no_grad():
-            final = self(target, landmarks, landmarks_visible, weights=last_weights or None, render_image=True)
+            final = self(target, landmarks, landmarks_visible, weights=last_weights or None, render_image=True,
+                         pixel_mask=pixel_mask)
         final_s = time.perf_counter() - t_final
         total_s = time.perf_counter() - t_start
         secs = history["seconds"]
@@ -1184,6 +1204,7 @@ def fit(
     progress: bool = True,
     seed: int = 0,
     callback: Callable[[int, FitStep], None] | None = None,
+    pixel_mask: torch.Tensor | None = None,
     **options,
 ) -> FitResult:
     """Fit a morphable model to one image (or a batch) by analysis-by-synthesis.
@@ -1214,6 +1235,8 @@ def fit(
         seed: seeds torch's global generator (the fit itself draws no random numbers; given for
             reproducible callers).
         callback: called as ``callback(iteration, step)`` after every step.
+        pixel_mask: ``(H, W)`` / ``(B, H, W)`` target pixels of the image loss (see :meth:`Fitter.forward`);
+            ``None``: the fit's own ``image_regions`` pixels.
         **options: further :class:`Fitter` arguments (``num_shape``, ``optimise_focal``, ``per_pixel``,
             ``antialias``, ``image_regions``, ``illumination``, ``full_prt``, ``expression_mode``, ...).
 
@@ -1250,4 +1273,4 @@ def fit(
     elif init_pose == "landmarks":
         raise ValueError("init_pose='landmarks' needs landmarks")
     return fitter.fit(target, landmarks, landmarks_visible, schedule=schedule, optimizer=optimizer,
-                      progress=progress, callback=callback)
+                      progress=progress, callback=callback, pixel_mask=pixel_mask)

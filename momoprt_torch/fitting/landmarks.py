@@ -38,6 +38,7 @@ __all__ = [
     "NUM_IBUG_LANDMARKS",
     "LandmarkFileError",
     "convert_landmark_convention",
+    "landmark_face_mask",
     "landmark_group_indices",
     "landmark_group_mask",
     "landmarks_in_image",
@@ -405,3 +406,87 @@ def write_landmarks(
     if suffix == ".json":
         return write_landmarks_json(path, points, visible, convention or "center")
     raise ValueError(f"landmark file: expected a .pts or .json file, got {str(path)!r}")
+
+
+# --------------------------------------------------------------------------------------------- image masks
+def _convex_hull(points: list[tuple[float, float]]) -> list[tuple[float, float]]:
+    """Andrew's monotone chain; counter-clockwise in a y-up frame (clockwise as seen in the image)."""
+    pts = sorted(set(points))
+    if len(pts) <= 2:
+        return pts
+
+    def cross(o, a, b):
+        return (a[0] - o[0]) * (b[1] - o[1]) - (a[1] - o[1]) * (b[0] - o[0])
+
+    lower: list[tuple[float, float]] = []
+    for p in pts:
+        while len(lower) >= 2 and cross(lower[-2], lower[-1], p) <= 0:
+            lower.pop()
+        lower.append(p)
+    upper: list[tuple[float, float]] = []
+    for p in reversed(pts):
+        while len(upper) >= 2 and cross(upper[-2], upper[-1], p) <= 0:
+            upper.pop()
+        upper.append(p)
+    return lower[:-1] + upper[:-1]
+
+
+def _polygon_inside(poly: torch.Tensor, x: torch.Tensor, y: torch.Tensor, margin: float = 0.0) -> torch.Tensor:
+    """Even-odd point-in-polygon for pixel centres ``(x, y)`` (vectorised over pixels, a loop over the
+    polygon's edges), grown by ``margin`` pixels (distance to the outline)."""
+    inside = torch.zeros_like(x, dtype=torch.bool)
+    near = torch.zeros_like(inside)
+    n = poly.shape[0]
+    for i in range(n):
+        (x0, y0), (x1, y1) = poly[i].tolist(), poly[(i + 1) % n].tolist()
+        crosses = ((y0 > y) != (y1 > y)) & (x < (x1 - x0) * (y - y0) / (y1 - y0 + 1e-12) + x0)
+        inside ^= crosses
+        if margin > 0:
+            dx, dy = x1 - x0, y1 - y0
+            t = (((x - x0) * dx + (y - y0) * dy) / max(dx * dx + dy * dy, 1e-12)).clamp(0, 1)
+            near |= (x - x0 - t * dx).square() + (y - y0 - t * dy).square() <= margin * margin
+    return inside | near
+
+
+def landmark_face_mask(
+    landmarks: torch.Tensor,
+    visible: torch.Tensor | None,
+    height: int,
+    width: int,
+    hole_margin: float = 1.5,
+    forehead: float = 0.0,
+) -> torch.Tensor:
+    """A face (skin) mask of an image from its 68 iBUG landmarks alone: ``(H, W)`` bool.
+
+    The convex hull of the visible contour and brow points (0-26), grown upward by ``forehead`` times the
+    brow-to-chin height (0: up to the brows), minus the eye openings (36-41, 42-47) and the inner mouth
+    (60-67), each grown by ``hole_margin`` pixels. Pixels are tested at their centres (``"center"``
+    convention). What a fit may use as the target's face region when no segmentation is given.
+
+    Raises:
+        ValueError: fewer than 3 usable contour / brow points.
+    """
+    check_shape(landmarks, (NUM_IBUG_LANDMARKS, 2), "landmarks")
+    pts = landmarks.detach().to("cpu", torch.float64)
+    ok = torch.isfinite(pts).all(-1)
+    if visible is not None:
+        check_shape(visible, (NUM_IBUG_LANDMARKS,), "visible")
+        ok &= visible.detach().cpu().bool()
+    outer = [tuple(pts[i].tolist()) for i in range(27) if bool(ok[i])]
+    if len(outer) < 3:
+        raise ValueError(f"landmark_face_mask: need at least 3 visible contour / brow landmarks (0-26), "
+                         f"got {len(outer)}")
+    if forehead > 0:
+        brow = [tuple(pts[i].tolist()) for i in range(17, 27) if bool(ok[i])]
+        ys = [p[1] for p in outer]
+        lift = float(forehead) * (max(ys) - min(ys))
+        outer = outer + [(p[0], p[1] - lift) for p in (brow or outer)]
+    hull = torch.tensor(_convex_hull(outer), dtype=torch.float64)
+    yy, xx = torch.meshgrid(torch.arange(height, dtype=torch.float64) + 0.5,
+                            torch.arange(width, dtype=torch.float64) + 0.5, indexing="ij")
+    mask = _polygon_inside(hull, xx, yy)
+    for group in ("right_eye", "left_eye", "inner_lips"):
+        idx = [i for i in IBUG_68_GROUPS[group] if bool(ok[i])]
+        if len(idx) >= 3:
+            mask &= ~_polygon_inside(pts[idx], xx, yy, hole_margin)
+    return mask
