@@ -98,15 +98,15 @@ def test_reconstruction_script(model, checkpoint, tmp_path):
     GlobalHydra.instance().clear()
     with initialize_config_dir(config_dir=str(ROOT / "configs"), version_base="1.3"):
         cfg = compose(config_name="reconstruction", overrides=[
-            "model.resolution=24", "num_faces=2", "width=24", "fit=fast", "target_bake.num_rays=32",
-            "progress=false", "save_images=false", f"momo_prt.checkpoint={checkpoint}",
-            f"paths.output_dir={tmp_path}"])
+            "protocol=same_renderer", "model=synthetic", "model.resolution=24", "same_renderer.num_faces=2",
+            "same_renderer.width=24", "fit=fast", "same_renderer.target_bake.num_rays=32", "progress=false",
+            "same_renderer.save_images=false", f"momo_prt.checkpoint={checkpoint}", f"paths.output_dir={tmp_path}"])
     spec = importlib.util.spec_from_file_location("_script_reconstruction", ROOT / "scripts" / "reconstruction.py")
     mod = importlib.util.module_from_spec(spec)
     spec.loader.exec_module(mod)
     out = mod.run(cfg)
     assert set(out["means"]) == set(METRICS)
-    assert (tmp_path / "table2.md").read_text().startswith("# Table 2 reproduction")
+    assert (tmp_path / "table2.md").read_text().startswith("# Table 2 reproduction, same-renderer protocol")
 
 
 def test_ensure_transfer(model, checkpoint, tmp_path):

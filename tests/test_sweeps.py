@@ -25,7 +25,8 @@ CONFIGS = ROOT / "configs"
 PRESETS = sorted(p.stem for p in (CONFIGS / "experiment").glob("*.yaml"))
 # preset name prefix -> primary config, when the preset has no "# primary: <name>" line
 PREFIX_PRIMARY = [("fig3_", "train"), ("sweep_fit", "fit"), ("sweep_", "train"), ("astronaut", "fit"),
-                  ("table1_", "table1"), ("table2_", "reconstruction"), ("pareto_", "pareto"), ("mitsuba_", "mitsuba")]
+                  ("table1_", "table1"), ("same_renderer_", "reconstruction"),
+                  ("benchmark_", "reconstruction"), ("pareto_", "pareto"), ("mitsuba_", "mitsuba")]
 ICT = Path(os.environ.get("MOMOPRT_ICT_PATH", ROOT.parent / "shared" / "data" / "ict-facekit"))
 TINY_TRAIN = ["model.resolution=24", "dataset.k=1", "dataset.shard_size=4", "bake.num_rays=16",
               "evaluation.per_distance=1", "evaluation.distances=[1,2]", "evaluation.num_rays=16",
@@ -36,8 +37,9 @@ TINY_TRAINING_IN_PROCESS = ["momo_prt.train.bake.num_rays=8", "momo_prt.train.da
                             "momo_prt.train.dataset.k=1", "momo_prt.train.dataset.shard_size=2",
                             "momo_prt.train.evaluation.distances=[1]", "momo_prt.train.evaluation.per_distance=1",
                             "momo_prt.train.evaluation.num_rays=8"]
-TINY_RECONSTRUCTION = ["num_faces=1", "width=24", "fit=fast", "target_bake.num_rays=8", "progress=false",
-                       "save_images=false", *TINY_TRAINING_IN_PROCESS]
+TINY_RECONSTRUCTION = ["same_renderer.num_faces=1", "same_renderer.width=24", "fit=fast",
+                       "same_renderer.target_bake.num_rays=8", "progress=false", "same_renderer.save_images=false",
+                       *TINY_TRAINING_IN_PROCESS]
 # One thread everywhere: fast on a shared 2-core machine, and the same synthetic model hash in every process.
 ENV = {**os.environ, "OMP_NUM_THREADS": "1", "HYDRA_FULL_ERROR": "1",
        "PYTHONPATH": os.pathsep.join(p for p in [str(ROOT), os.environ.get("PYTHONPATH", "")] if p)}
@@ -100,7 +102,7 @@ def test_every_preset_composes_with_its_primary_config(name):
             OmegaConf.to_container(cfg[key], resolve=True)
     jobs, note = expected_sweep_jobs(cfg)
     assert jobs is not None, note
-    if name.startswith(("sweep_", "table2_")):
+    if name.startswith(("sweep_", "same_renderer_", "benchmark_")):
         assert f"# primary: {primary}" in text
     if name.startswith("sweep_"):
         assert len(jobs) > 1 and cfg.hydra.sweeper.params
@@ -143,13 +145,15 @@ def test_sweep_preset_job_lists_and_slurm_launcher(name):
     assert unknown == [], f"launcher keys submitit would refuse: {unknown}"
 
 
-def test_table2_presets_pin_the_readme_settings():
-    syn = _compose("reconstruction", ["experiment=table2_synthetic"], hydra=False)
-    ict = _compose("reconstruction", ["experiment=table2_ict"], hydra=False)
+def test_same_renderer_presets_pin_the_readme_settings():
+    syn = _compose("reconstruction", ["experiment=same_renderer_synthetic"], hydra=False)
+    ict = _compose("reconstruction", ["experiment=same_renderer_ict"], hydra=False)
     for cfg in (syn, ict):
-        assert (cfg.num_faces, cfg.width, cfg.light, cfg.target_bake.num_rays, cfg.target_bake.kind) == \
+        sr = cfg.same_renderer
+        assert cfg.protocol == "same_renderer"
+        assert (sr.num_faces, sr.width, sr.light, sr.target_bake.num_rays, sr.target_bake.kind) == \
             (20, 128, "side", 1024, "matrix")
-        assert cfg.fit.stages[0].iterations == 300 and cfg.target_bake.regions is None
+        assert cfg.fit.stages[0].iterations == 300 and sr.target_bake.regions is None
     assert syn.model.name_or_path == "synthetic" and syn.momo_prt.train.params == "all"
     assert ict.model.name_or_path == "ict" and ict.fit.stages[0].lr_scale == 0.5
     assert list(ict.momo_prt.train.params) == ["shape:0", "shape:1", "shape:2", "expression:0", "expression:1",
@@ -158,16 +162,16 @@ def test_table2_presets_pin_the_readme_settings():
 
 # ------------------------------------------------------------------------------------------ single runs
 def test_presets_run_in_process_with_tiny_overrides(tmp_path):
-    """fig3_synthetic (train.py) and table2_synthetic (reconstruction.py) run end to end."""
+    """fig3_synthetic (train.py) and same_renderer_synthetic (reconstruction.py) run end to end."""
     cfg = _compose("train", ["experiment=fig3_synthetic", *TINY_TRAIN, "dataset.n=6", "compare_adam=false",
                              "workers=1", f"paths.output_dir={tmp_path / 'fig3'}",
                              f"paths.cache_dir={tmp_path / 'cache'}"], hydra=False)
     assert cfg.bake.kind == "matrix" and cfg.evaluation.num_rays == 16  # preset, then the tiny overrides
     err = _script("train").main(cfg)
     assert 0 < err < 1 and (tmp_path / "fig3" / "metrics.json").is_file()
-    cfg = _compose("reconstruction", ["experiment=table2_synthetic", "model.resolution=24", *TINY_RECONSTRUCTION,
-                                      f"paths.output_dir={tmp_path / 't2'}", f"paths.cache_dir={tmp_path / 'cache'}"],
-                   hydra=False)
+    cfg = _compose("reconstruction", ["experiment=same_renderer_synthetic", "model.resolution=24",
+                                      *TINY_RECONSTRUCTION, f"paths.output_dir={tmp_path / 't2'}",
+                                      f"paths.cache_dir={tmp_path / 'cache'}"], hydra=False)
     out = _script("reconstruction").run(cfg)
     assert set(out) == {"means", "goals", "tests"}
     metrics = json.loads((tmp_path / "t2" / "metrics.json").read_text())
@@ -176,7 +180,7 @@ def test_presets_run_in_process_with_tiny_overrides(tmp_path):
 
 
 @pytest.mark.slow
-@pytest.mark.parametrize("name", ["fig3_ict", "table2_ict"])
+@pytest.mark.parametrize("name", ["fig3_ict", "same_renderer_ict"])
 def test_ict_presets_run_with_tiny_overrides(name, tmp_path):
     if not (ICT / "FaceXModel").is_dir():
         pytest.skip(f"ICT-FaceKit data not found at {ICT}")

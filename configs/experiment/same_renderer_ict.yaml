@@ -1,29 +1,32 @@
 # @package _global_
 # primary: reconstruction
-# The paper's Table 2 on ICT-FaceKit, with the README's settings: 20 random faces rendered with full PRT
-# (1024-ray matrix bake of each exact shape, all vertices) under the side light at 128 x 128 and the
-# known frontal pose, fitted with the local model and with MoMo-PRT driven by the paper's 3 shape + 3
-# expression coefficients (the regression of `python scripts/train.py model=ict`: 128 training shapes,
-# 512-ray bakes of the face region); photometric stage at lr_scale 0.5. ICT Light has no albedo model,
-# so the texture row is empty.
+# SAME-RENDERER protocol (the paper's Table 2 as first reproduced here; favourable: see the README). 20
+# random ICT-FaceKit faces rendered with our own full PRT (1024-ray matrix bake of each exact shape, all
+# vertices) under the side light at 128 x 128 and the known frontal pose, fitted with the local model and
+# with MoMo-PRT driven by the paper's 3 shape + 3 expression coefficients (the regression of
+# `python scripts/train.py model=ict`: 128 training shapes, 512-ray bakes of the face region); photometric
+# stage at lr_scale 0.5. ICT Light has no albedo model, so the texture row is empty. The independent
+# benchmark is experiment=benchmark_ict.
 #
-#   python scripts/reconstruction.py experiment=table2_ict [momo_prt.checkpoint=<train.py model=ict checkpoint>]
+#   python scripts/reconstruction.py experiment=same_renderer_ict [momo_prt.checkpoint=<train.py model=ict checkpoint>]
 #   (model.path=... or MOMOPRT_ICT_PATH if the data is not in ../shared/data/ict-facekit)
 defaults:
   - override /model: ict
   - override /fit: reconstruction
 
-num_faces: 20
-seed: 0
-sigma: 1.0
-width: 128
-light: side
-use_landmarks: true
-face_regions: [face]
-target_bake:
-  kind: matrix
-  num_rays: 1024
-  regions: null
+protocol: same_renderer
+same_renderer:
+  num_faces: 20
+  seed: 0
+  sigma: 1.0
+  width: 128
+  light: side
+  use_landmarks: true
+  face_regions: [face]
+  target_bake:
+    kind: matrix
+    num_rays: 1024
+    regions: null
 fit:
   stages:
     - name: photometric

@@ -22,11 +22,13 @@ MoMo-PRT needs a trained checkpoint; without one, :func:`ensure_transfer` trains
 
 from __future__ import annotations
 
+import itertools
 import json
 import logging
 import math
 import time
 from collections.abc import Mapping, Sequence
+from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
@@ -392,6 +394,7 @@ def run_reconstruction(
     table = table_markdown(rows, tests, alpha)
     plot = paired_plot(rows, output_dir / "paired_errors.png", tests)
     metrics = {
+        "protocol": "same_renderer",
         "model": model.summary(),
         "num_faces": num_faces,
         "width": width,
@@ -414,9 +417,957 @@ def run_reconstruction(
     }
     (output_dir / "per_face.json").write_text(json.dumps(rows, indent=1))
     (output_dir / "metrics.json").write_text(json.dumps(metrics, indent=2, default=str))
-    report = [f"# Table 2 reproduction: {model.name}, {num_faces} faces, {width} px, {metrics['light']} light", "",
+    report = [f"# Table 2 reproduction, same-renderer protocol: {model.name}, {num_faces} faces, {width} px, "
+              f"{metrics['light']} light", "",
               ("Means over faces of RMS errors; `*`: MoMo-PRT significantly lower (Wilcoxon signed-rank, "
                f"one-sided p < {alpha})."), "", table, "", f"Goals: {goals}", "",
               f"MoMo-PRT: {metrics['transfer']}", "", "![paired errors](paired_errors.png)", ""]
     (output_dir / "table2.md").write_text("\n".join(report))
+    return metrics
+
+
+# =============================================================================================================
+# The independent benchmark: path-traced (Mitsuba 3) targets, estimated pose, noisy landmarks (issue #11).
+# =============================================================================================================
+TARGET_FILES = ("image.exr", "landmarks.json", "truth.json", "face_mask.png")
+SPLITS = ("validation", "test")
+FIT_METHODS = ("local", "momo_prt", "full_prt")
+BASELINES = ("mean_shape", "landmarks")
+BENCHMARK_METRICS = ("shape", "image", "light", "seconds", "cpu_seconds")
+# Albedos of the non-skin parts of a target (linear RGB); unknown regions keep the skin albedo.
+PART_ALBEDO = {
+    "sclera_left": (0.70, 0.66, 0.62), "sclera_right": (0.70, 0.66, 0.62),
+    "iris_left": (0.10, 0.06, 0.04), "iris_right": (0.10, 0.06, 0.04),
+    "teeth": (0.70, 0.62, 0.50), "gums_and_tongue": (0.45, 0.12, 0.10), "mouth_socket": (0.35, 0.09, 0.08),
+}
+
+
+class TargetError(ValueError):
+    """A cached target folder is incomplete or inconsistent (the message names the file)."""
+
+
+@dataclass
+class TargetSettings:
+    """How the benchmark's targets are drawn and rendered (every field enters the target cache key).
+
+    Attributes:
+        width: square image size (pixels).
+        spp: Mitsuba samples per pixel (two independent halves, so the noise is measured per target).
+        max_noise: the rendering noise (per-channel RMS on face pixels, white = 1) every target must stay below.
+        max_spp: while the noise is not below ``max_noise``, the samples are doubled up to this many (``None``:
+            ``spp`` only; a target still too noisy is an error).
+        identity_sigma: standard deviation of every identity (shape) coefficient.
+        blendshapes: ``(min, max)`` number of active blendshapes, weights uniform in ``[0, blendshape_max]``.
+        blendshape_max: the largest blendshape weight.
+        jaw_open_probability: chance that ``jawOpen`` is one of the active blendshapes.
+        smooth_albedo_probability: chance of a smoothly varying skin albedo (else constant).
+        albedo_scale: ``(lo, hi)`` brightness factor on the model's skin albedo (times a +-6 % tint per channel).
+        albedo_variation: ``(lo, hi)`` relative amplitude (std over the face) of the smooth variation.
+        albedo_wavelength_mm: ``(lo, hi)`` wavelengths of its random cosine fields.
+        hardness: ``(lo, hi)`` exponent ``p`` of the light lobe ``((1 + d.w) / 2)^p`` (log-uniform; 2 =
+            the softest lobe that three SH bands hold exactly, 32 = a lobe 17 degrees wide at half maximum).
+        ambient: ``(lo, hi)`` ambient radiance, relative to the lobe's facing irradiance / pi.
+        intensity: ``(lo, hi)`` of the lobe (a surface facing it shows ``albedo x intensity``).
+        above_probability: chance the lobe comes from above (else from the side).
+        yaw_degrees, pitch_degrees: head rotation ranges ``+-`` (uniform).
+        translation_mm: ``(x, y, z)`` head translation ranges ``+-`` (uniform).
+        landmark_noise_px: standard deviation of the Gaussian landmark noise (pixels).
+        occlusion_tolerance_mm: a landmark is self-occluded when a surface lies on its camera ray more than
+            this before it.
+        distance_mm: camera distance to the face centre.
+        field_of_view_mm: image side at the face (the frame is centred on the mean face's landmarks).
+        envmap_size: ``(height, width)`` of Mitsuba's lat-long map of the light.
+    """
+
+    width: int = 128
+    spp: int = 4096
+    max_noise: float = 0.005
+    max_spp: int | None = None
+    identity_sigma: float = 1.0
+    blendshapes: tuple[int, int] = (1, 4)
+    blendshape_max: float = 0.6
+    jaw_open_probability: float = 0.35
+    smooth_albedo_probability: float = 0.5
+    albedo_scale: tuple[float, float] = (0.8, 1.1)
+    albedo_variation: tuple[float, float] = (0.05, 0.2)
+    albedo_wavelength_mm: tuple[float, float] = (60.0, 200.0)
+    hardness: tuple[float, float] = (2.0, 32.0)
+    ambient: tuple[float, float] = (0.05, 0.35)
+    intensity: tuple[float, float] = (0.7, 1.0)
+    above_probability: float = 0.4
+    yaw_degrees: float = 20.0
+    pitch_degrees: float = 10.0
+    translation_mm: tuple[float, float, float] = (5.0, 5.0, 20.0)
+    landmark_noise_px: float = 1.0
+    occlusion_tolerance_mm: float = 1.5
+    distance_mm: float = 600.0
+    field_of_view_mm: float = 210.0
+    envmap_size: tuple[int, int] = (128, 256)
+
+    def __post_init__(self) -> None:
+        for name in ("blendshapes", "albedo_scale", "albedo_variation", "albedo_wavelength_mm", "hardness",
+                     "ambient", "intensity", "translation_mm", "envmap_size"):
+            setattr(self, name, tuple(getattr(self, name)))
+        if int(self.width) < 16:
+            raise ValueError(f"width: expected >= 16 pixels, got {self.width}")
+        if int(self.spp) < 2:
+            raise ValueError(f"spp: expected >= 2 (two independent halves measure the noise), got {self.spp}")
+        lo, hi = self.blendshapes
+        if not 0 <= lo <= hi:
+            raise ValueError(f"blendshapes: expected 0 <= min <= max, got {self.blendshapes}")
+        if not 1.0 <= self.hardness[0] <= self.hardness[1]:
+            raise ValueError(f"hardness: expected 1 <= lo <= hi, got {self.hardness}")
+
+    def to_dict(self) -> dict:
+        from dataclasses import asdict
+
+        return {k: list(v) if isinstance(v, tuple) else v for k, v in asdict(self).items()}
+
+    def key(self, model) -> str:
+        """Cache key: the model's hash and these settings (fields that are ``None`` are left out, so an
+        optional field added later keeps existing caches valid)."""
+        import hashlib
+
+        settings = {k: v for k, v in self.to_dict().items() if v is not None}
+        text = json.dumps({"model": model.model_hash(), "settings": settings}, sort_keys=True)
+        return f"{model.model_hash()[:10]}_{hashlib.sha256(text.encode()).hexdigest()[:10]}"
+
+
+@dataclass
+class BenchmarkSettings:
+    """What a benchmark run fits and reports.
+
+    Attributes:
+        split: ``"validation"`` (every choice of settings) or ``"test"`` (final numbers only).
+        splits: per split ``{"seed": first seed, "count": targets}``; target ``i`` uses ``seed + i`` and the
+            seed ranges of the splits must not overlap.
+        num_targets: fit only the first ``n`` targets of the split (``None``: all).
+        methods: photometric fits, from one landmark fit: ``local``, ``momo_prt``, ``full_prt``.
+        full_prt_targets: fit ``full_prt`` only on the first ``n`` targets (``None``: all; it is slow).
+        loss_pixels: the target pixels of the image loss (:func:`loss_pixel_mask`).
+        fit_albedo: ``{"degree", "std", "regions"}`` of a smooth albedo basis the fits get
+            (:func:`~momoprt_torch.morphable.albedo.with_smooth_albedo`; the targets vary smoothly), or ``None``.
+        forehead: ``loss_pixels="landmarks"``: how far the mask reaches above the brows (x face height).
+        face_regions: vertices of the shape error, pixels of the image error.
+        alpha: significance level.
+        save_images: write each fit's rendering.
+        progress: progress bars.
+    """
+
+    split: str = "validation"
+    splits: dict = field(default_factory=lambda: {"validation": {"seed": 1000, "count": 10},
+                                                  "test": {"seed": 2000, "count": 30}})
+    num_targets: int | None = None
+    methods: tuple[str, ...] = FIT_METHODS
+    full_prt_targets: int | None = None
+    loss_pixels: str = "model"
+    forehead: float = 0.0
+    fit_albedo: dict | None = None
+    face_regions: tuple[str, ...] = ("face",)
+    alpha: float = 0.05
+    save_images: bool = True
+    progress: bool = True
+
+    def __post_init__(self) -> None:
+        self.methods = tuple(self.methods)
+        self.face_regions = tuple(self.face_regions)
+        self.splits = {k: dict(v) for k, v in dict(self.splits).items()}
+        if self.split not in self.splits:
+            raise ValueError(f"split: expected one of {sorted(self.splits)}, got {self.split!r}")
+        if self.loss_pixels not in LOSS_PIXELS:
+            raise ValueError(f"loss_pixels: expected one of {LOSS_PIXELS}, got {self.loss_pixels!r}")
+        bad = [m for m in self.methods if m not in FIT_METHODS]
+        if bad:
+            raise ValueError(f"methods: unknown {bad}; expected names from {FIT_METHODS}")
+        ranges = sorted((int(v["seed"]), int(v["seed"]) + int(v["count"]), k) for k, v in self.splits.items())
+        for (a0, a1, a), (b0, b1, b) in itertools.pairwise(ranges):
+            if b0 < a1:
+                raise ValueError(f"splits: the seeds of {a!r} [{a0}, {a1}) and {b!r} [{b0}, {b1}) overlap; "
+                                 "validation and test targets must be disjoint")
+
+    def seeds(self) -> list[int]:
+        s = self.splits[self.split]
+        n = int(s["count"]) if self.num_targets is None else min(int(self.num_targets), int(s["count"]))
+        return [int(s["seed"]) + i for i in range(n)]
+
+
+# --------------------------------------------------------------------------------------------- target sampling
+def benchmark_camera(model, settings: TargetSettings, dtype=None):
+    """The benchmark's known camera (intrinsics and placement), aimed at the centre of the mean face's
+    landmarks; the head pose of each target is composed into it (:meth:`Camera.with_pose`)."""
+    from ..render import face_camera
+
+    lm = model.landmarks[model.landmarks >= 0]
+    pts = model.mean[lm].detach()
+    centre = ((pts.amin(0) + pts.amax(0)) / 2).tolist()
+    return face_camera(int(settings.width), distance=float(settings.distance_mm), target=centre,
+                       field_of_view_mm=float(settings.field_of_view_mm), dtype=dtype or model.dtype)
+
+
+def _uniform(gen: torch.Generator, lo: float, hi: float) -> float:
+    return float(lo + (hi - lo) * torch.rand((), generator=gen, dtype=torch.float64))
+
+
+def sample_coefficients(model, gen: torch.Generator, settings: TargetSettings) -> tuple[dict, list[str]]:
+    """Identity ``N(0, identity_sigma^2)`` in every mode; 1-4 random blendshapes in ``[0, blendshape_max]``
+    (``jawOpen`` with probability ``jaw_open_probability``). Returns ``({"shape", "expression"}, active names)``."""
+    shape = torch.randn(model.num_shape, generator=gen, dtype=torch.float64) * float(settings.identity_sigma)
+    expr = torch.zeros(model.num_expression, dtype=torch.float64)
+    names = list(model.expression_names)
+    lo, hi = settings.blendshapes
+    count = min(int(torch.randint(int(lo), int(hi) + 1, (), generator=gen)), len(names))
+    chosen: list[int] = []
+    jaw = names.index("jawOpen") if "jawOpen" in names else None
+    if jaw is not None and count and _uniform(gen, 0, 1) < settings.jaw_open_probability:
+        chosen.append(jaw)
+    others = [i for i in torch.randperm(len(names), generator=gen).tolist() if i != jaw]
+    chosen += others[: count - len(chosen)]
+    for i in chosen:
+        expr[i] = _uniform(gen, 0.0, settings.blendshape_max)
+    if model.expression_range is None:  # PCA expressions: N(0, 1) in every mode instead
+        expr = torch.randn(model.num_expression, generator=gen, dtype=torch.float64)
+        chosen = list(range(model.num_expression))
+    return {"shape": shape, "expression": expr}, [names[i] for i in sorted(chosen)]
+
+
+def smooth_field(points: torch.Tensor, gen: torch.Generator, wavelengths: tuple[float, float],
+                 terms: int = 4) -> tuple[torch.Tensor, list[dict]]:
+    """A random smooth scalar field on ``(V, 3)`` points: a sum of ``terms`` cosines with random directions,
+    wavelengths (uniform in ``wavelengths``, mm) and phases. Returns the field ``(V,)`` and its parameters."""
+    pts = points.detach().double()
+    out = torch.zeros(pts.shape[0], dtype=torch.float64)
+    params = []
+    for _ in range(terms):
+        d = torch.randn(3, generator=gen, dtype=torch.float64)
+        d = d / d.norm()
+        lam = _uniform(gen, *wavelengths)
+        phase = _uniform(gen, 0, 2 * math.pi)
+        out += torch.cos(2 * math.pi * (pts @ d) / lam + phase)
+        params.append({"direction": d.tolist(), "wavelength_mm": lam, "phase": phase})
+    return out, params
+
+
+def sample_albedo(model, gen: torch.Generator, settings: TargetSettings, face_regions=("face",)) -> tuple[torch.Tensor, dict]:
+    """Per-vertex linear albedo ``(V, 3)`` of a target: the model's skin albedo scaled per channel, constant or
+    (with probability ``smooth_albedo_probability``) modulated by a smooth random field (std = the drawn
+    amplitude over the face, mostly luminance); eyes, teeth and mouth get fixed part colours."""
+    base = model.albedo_mean.detach().double().mean(0)
+    tint = torch.tensor([_uniform(gen, 0.94, 1.06) for _ in range(3)], dtype=torch.float64)
+    scale = _uniform(gen, *settings.albedo_scale) * tint / tint.mean()
+    albedo = (base * scale).expand(model.num_vertices, 3).clone()
+    info: dict[str, Any] = {"skin": (base * scale).tolist(), "kind": "constant"}
+    if _uniform(gen, 0, 1) < settings.smooth_albedo_probability:
+        face = model.region_mask(list(face_regions)).cpu()
+        amp = _uniform(gen, *settings.albedo_variation)
+        lum, p_lum = smooth_field(model.mean, gen, settings.albedo_wavelength_mm)
+        chans = [smooth_field(model.mean, gen, settings.albedo_wavelength_mm)[0] for _ in range(3)]
+        fields = torch.stack([0.8 * lum + 0.2 * c for c in chans], -1)
+        fields = (fields - fields[face].mean(0)) / fields[face].std(0).clamp_min(1e-9)
+        albedo = albedo * (1 + amp * fields).clamp_min(0.2)
+        info.update(kind="smooth", amplitude=amp, luminance_field=p_lum)
+    for name, colour in PART_ALBEDO.items():
+        if name in model.region_names:
+            albedo[model.region(name).cpu()] = torch.tensor(colour, dtype=torch.float64)
+    return albedo.clamp(0.01, 0.95).to(model.dtype), info
+
+
+def sample_light(gen: torch.Generator, settings: TargetSettings, dtype=torch.float32) -> tuple[torch.Tensor, dict]:
+    """A positive SH light: ambient plus the lobe ``((1 + d.w) / 2)^p`` (exactly ``p + 1`` bands) from the side
+    or from above, hardness ``p`` log-uniform in ``settings.hardness``, slightly tinted."""
+    from ..render.mitsuba import lobe_light
+
+    above = _uniform(gen, 0, 1) < settings.above_probability
+    side = 1.0 if _uniform(gen, 0, 1) < 0.5 else -1.0
+    if above:
+        elevation, azimuth = _uniform(gen, 45, 75), side * _uniform(gen, 0, 35)
+    else:
+        elevation, azimuth = _uniform(gen, -10, 35), side * _uniform(gen, 45, 90)
+    e, a = math.radians(elevation), math.radians(azimuth)
+    direction = [math.sin(a) * math.cos(e), math.sin(e), math.cos(a) * math.cos(e)]
+    lo, hi = settings.hardness
+    p = round(math.exp(_uniform(gen, math.log(lo), math.log(hi))))
+    colour = torch.tensor([_uniform(gen, 0.9, 1.1) for _ in range(3)], dtype=torch.float64)
+    colour = colour / colour.mean()
+    ambient, intensity = _uniform(gen, *settings.ambient), _uniform(gen, *settings.intensity)
+    light = lobe_light(direction, bands=p + 1, intensity=intensity, ambient=ambient, color=colour.tolist(),
+                       dtype=torch.float64)
+    half = math.degrees(math.acos(2 * 0.5 ** (1 / p) - 1))
+    return light.to(dtype), {"from": "above" if above else "side", "direction": direction, "elevation": elevation,
+                             "azimuth": azimuth, "hardness": p, "half_width_degrees": half, "bands": p + 1,
+                             "ambient": ambient, "intensity": intensity, "colour": colour.tolist()}
+
+
+def sample_pose(gen: torch.Generator, settings: TargetSettings) -> dict:
+    """Yaw (about model ``y``) and pitch (about model ``x``) uniform in ``+-`` the ranges, a small translation."""
+    from kornia.geometry.conversions import rotation_matrix_to_axis_angle
+
+    yaw, pitch = _uniform(gen, -settings.yaw_degrees, settings.yaw_degrees), _uniform(
+        gen, -settings.pitch_degrees, settings.pitch_degrees)
+    cy, sy = math.cos(math.radians(yaw)), math.sin(math.radians(yaw))
+    cp, sp = math.cos(math.radians(pitch)), math.sin(math.radians(pitch))
+    ry = torch.tensor([[cy, 0, sy], [0, 1, 0], [-sy, 0, cy]], dtype=torch.float64)
+    rx = torch.tensor([[1, 0, 0], [0, cp, -sp], [0, sp, cp]], dtype=torch.float64)
+    aa = rotation_matrix_to_axis_angle((ry @ rx)[None])[0]
+    t = [_uniform(gen, -r, r) for r in settings.translation_mm]
+    return {"yaw_degrees": yaw, "pitch_degrees": pitch, "axis_angle": aa.tolist(), "translation": t}
+
+
+# --------------------------------------------------------------------------------------------- target rendering
+def make_target(model, seed: int, settings: TargetSettings, face_regions=("face",), variant: str | None = None
+                ) -> dict:
+    """Draw and path-trace one target: ``image (H, W, 3)``, ``face_mask (H, W)``, ``landmarks (68, 2)``,
+    ``visible (68,)`` and the ``truth`` dict (coefficients, light, pose, albedo parameters, noise)."""
+    from ..render import mitsuba as mb
+
+    t0 = time.perf_counter()
+    gen = torch.Generator().manual_seed(int(seed))
+    coeffs, active = sample_coefficients(model, gen, settings)
+    albedo, albedo_info = sample_albedo(model, gen, settings, face_regions)
+    light, light_info = sample_light(gen, settings, model.dtype)
+    pose = sample_pose(gen, settings)
+    dt = model.dtype
+    with torch.no_grad():
+        verts = model(coeffs["shape"][None].to(dt), coeffs["expression"][None].to(dt))[0]
+    cam = benchmark_camera(model, settings).with_pose(torch.tensor(pose["axis_angle"], dtype=dt),
+                                                      torch.tensor(pose["translation"], dtype=dt))
+    scene = mb.load_scene(mb.mitsuba_scene(verts, model.faces, albedo, cam, light,
+                                           envmap_size=tuple(settings.envmap_size)))
+    prim = mb.mitsuba_primitives(scene)
+    face_tri = model.region_mask(list(face_regions)).cpu()[model.faces.cpu()].all(-1)
+    face_mask = (prim >= 0) & face_tri[prim.clamp_min(0)]
+    if not bool(face_mask.any()):
+        raise RuntimeError(f"target seed {seed}: no face pixel in the image (camera / pose settings?)")
+    half, spp, rounds = int(settings.spp) // 2, 0, 0
+    a = b = None
+    while True:
+        # two independent halves; the noise of their mean from their difference (var(a - b) = 4 var(mean))
+        a2 = mb.render_mitsuba(scene, half, seed=2 * int(seed) + 7919 * rounds)
+        b2 = mb.render_mitsuba(scene, half, seed=2 * int(seed) + 1 + 7919 * rounds)
+        a = a2 if a is None else (a * spp + a2 * 2 * half) / (spp + 2 * half)
+        b = b2 if b is None else (b * spp + b2 * 2 * half) / (spp + 2 * half)
+        spp, rounds = spp + 2 * half, rounds + 1
+        half = spp // 2  # the next round doubles the samples
+        noise = float((a - b)[face_mask].std() / 2)
+        if noise < settings.max_noise or settings.max_spp is None or spp * 2 > int(settings.max_spp):
+            break
+    image = (a + b) / 2
+    lm_idx = model.landmarks.clamp_min(0)
+    with torch.no_grad():
+        lms = cam.project_points(verts[lm_idx][None])[0].double()
+    lms = lms + float(settings.landmark_noise_px) * torch.randn(lms.shape, generator=gen, dtype=torch.float64)
+    visible = mb.mitsuba_points_visible(scene, cam.center[0], verts[lm_idx], float(settings.occlusion_tolerance_mm))
+    visible &= (model.landmarks >= 0).cpu()
+    inside = (lms[:, 0] >= 0) & (lms[:, 0] <= settings.width) & (lms[:, 1] >= 0) & (lms[:, 1] <= settings.width)
+    visible &= inside
+    face = model.region_mask(list(face_regions)).cpu()
+    truth = {
+        "seed": int(seed), "variant": variant, "model": model.summary(), "settings": settings.to_dict(),
+        "coefficients": {"shape": coeffs["shape"].tolist(), "expression": coeffs["expression"].tolist()},
+        "active_blendshapes": active,
+        "albedo": {**albedo_info, "face_mean": albedo[face].double().mean(0).tolist()},
+        "light": {**light_info, "sh": light.double().tolist(), "sh3": light[:9].double().tolist()},
+        "pose": pose,
+        "camera": {"focal": cam.focal[0].tolist(), "principal": cam.principal[0].tolist(),
+                   "width": cam.width, "height": cam.height},
+        "render": {"renderer": "mitsuba 3, direct illumination (MIS), pixel-centre primary rays",
+                   "spp": spp, "noise_rms": noise, "max_noise": float(settings.max_noise),
+                   "seconds": time.perf_counter() - t0, "face_pixels": int(face_mask.sum())},
+        "landmarks": {"noise_px": float(settings.landmark_noise_px), "visible": int(visible.sum())},
+    }
+    if noise >= settings.max_noise:
+        raise RuntimeError(f"target seed {seed}: rendering noise {noise:.4f} at {spp} spp is not below max_noise "
+                           f"{settings.max_noise} (raise spp or max_spp)")
+    return {"image": image, "face_mask": face_mask, "landmarks": lms.float(), "visible": visible, "truth": truth}
+
+
+def write_target(folder: str | Path, target: Mapping[str, Any]) -> Path:
+    """Write a target folder (``image.exr``, ``face_mask.png``, ``landmarks.json``, ``truth.json``,
+    ``preview.png``) atomically: into a temporary sibling, renamed into place when complete."""
+    import os
+    import shutil
+
+    from ..fitting.landmarks import write_landmarks_json
+    from ..io import write_image
+
+    folder = Path(folder)
+    tmp = folder.with_name(f".{folder.name}.tmp{os.getpid()}")
+    if tmp.exists():
+        shutil.rmtree(tmp)
+    write_image(tmp / "image.exr", target["image"])
+    write_image(tmp / "preview.png", target["image"])
+    write_image(tmp / "face_mask.png", target["face_mask"].float(), linear=False)
+    write_landmarks_json(tmp / "landmarks.json", target["landmarks"], target["visible"])
+    (tmp / "truth.json").write_text(json.dumps(target["truth"], indent=1))
+    if folder.exists():
+        shutil.rmtree(folder)
+    os.replace(tmp, folder)
+    return folder
+
+
+def load_target(folder: str | Path, model=None, width: int | None = None) -> dict:
+    """Read and check a target folder; ``TargetError`` naming the file when one is missing, has the wrong
+    size, or all landmarks are invisible (and when ``model`` is not the one the target was made with)."""
+    from ..fitting.landmarks import read_landmarks
+    from ..io import read_image
+
+    folder = Path(folder)
+    if not folder.is_dir():
+        raise TargetError(f"{folder}: target folder not found")
+    for name in TARGET_FILES:
+        if not (folder / name).is_file():
+            raise TargetError(f"{folder / name}: missing (a target folder holds {', '.join(TARGET_FILES)}); "
+                              "delete the folder to render it again")
+    try:
+        truth = json.loads((folder / "truth.json").read_text())
+    except json.JSONDecodeError as e:
+        raise TargetError(f"{folder / 'truth.json'}: not valid JSON ({e})") from None
+    for key in ("coefficients", "light", "pose", "camera", "albedo"):
+        if key not in truth:
+            raise TargetError(f"{folder / 'truth.json'}: no {key!r} entry")
+    size = int(width or truth["camera"]["width"])
+    image = read_image(folder / "image.exr")
+    if tuple(image.shape) != (size, size, 3):
+        raise TargetError(f"{folder / 'image.exr'}: expected a {size} x {size} RGB image, got shape "
+                          f"{tuple(image.shape)}")
+    mask = read_image(folder / "face_mask.png", linear=False)
+    if tuple(mask.shape[:2]) != (size, size):
+        raise TargetError(f"{folder / 'face_mask.png'}: expected {size} x {size}, got {tuple(mask.shape[:2])}")
+    mask = mask[..., 0] > 0.5
+    if not bool(mask.any()):
+        raise TargetError(f"{folder / 'face_mask.png'}: no face pixel")
+    lms, visible = read_landmarks(folder / "landmarks.json")
+    if not bool(visible.any()):
+        raise TargetError(f"{folder / 'landmarks.json'}: all 68 landmarks are invisible (nothing to fit the pose to)")
+    if model is not None and truth.get("model", {}).get("hash") != model.model_hash():
+        raise TargetError(f"{folder / 'truth.json'}: made with model {truth.get('model', {}).get('hash')}, "
+                          f"not the given {model.model_hash()}")
+    return {"folder": str(folder), "name": folder.name, "image": image, "face_mask": mask, "landmarks": lms,
+            "visible": visible, "truth": truth}
+
+
+def target_folder(cache_dir: str | Path, model, settings: TargetSettings, seed: int) -> Path:
+    """Where the target of ``seed`` is cached: ``cache_dir/reconstruction_targets/<model+settings key>/seed_<seed>``."""
+    return Path(cache_dir) / "reconstruction_targets" / settings.key(model) / f"seed_{int(seed):06d}"
+
+
+def make_targets(model, settings: TargetSettings, seeds: Sequence[int], cache_dir: str | Path,
+                 face_regions=("face",), progress: bool = True) -> list[Path]:
+    """Render (or reuse from the cache) the targets of ``seeds``; returns their folders."""
+    from tqdm.auto import tqdm
+
+    folders = []
+    todo = [s for s in seeds if not (target_folder(cache_dir, model, settings, s) / "truth.json").is_file()]
+    if todo:
+        from ..render.mitsuba import mitsuba_available
+
+        ok, reason = mitsuba_available()
+        if not ok:
+            raise RuntimeError(f"{len(todo)} benchmark targets need rendering but Mitsuba is unavailable: {reason}")
+        log.info("rendering %d targets with Mitsuba (%d spp, %d px) into %s", len(todo), settings.spp,
+                 settings.width, target_folder(cache_dir, model, settings, todo[0]).parent)
+    for s in tqdm(list(seeds), desc="targets", disable=not progress or not todo):
+        folder = target_folder(cache_dir, model, settings, s)
+        if s in todo:
+            write_target(folder, make_target(model, s, settings, face_regions))
+        folders.append(folder)
+    return folders
+
+
+# --------------------------------------------------------------------------------------------- metrics
+def kabsch(source: torch.Tensor, target: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+    """Rotation ``R (3, 3)`` and translation ``t (3,)`` minimising ``sum_i |R s_i + t - t_i|^2`` (no scale)."""
+    check_tensor(source, ("N", 3), "source")
+    check_tensor(target, ("N", 3), "target", {"N": source.shape[0]})
+    s, t = source.double(), target.double()
+    cs, ct = s.mean(0), t.mean(0)
+    h = (s - cs).T @ (t - ct)
+    u, _, vh = torch.linalg.svd(h)
+    d = torch.sign(torch.linalg.det(vh.T @ u.T))
+    r = vh.T @ torch.diag(torch.tensor([1.0, 1.0, float(d)], dtype=torch.float64)) @ u.T
+    return r, ct - r @ cs
+
+
+def aligned_vertex_errors(vertices: torch.Tensor, reference: torch.Tensor, mask: torch.Tensor) -> torch.Tensor:
+    """Per-vertex distances ``(M,)`` (mm) of the masked vertices after rigid (Kabsch) alignment to the reference."""
+    v, r = vertices.detach().double()[mask], reference.detach().double()[mask]
+    rot, t = kabsch(v, r)
+    return (v @ rot.T + t - r).norm(dim=-1)
+
+
+def apparent_light_error(light: torch.Tensor, albedo: torch.Tensor, reference: torch.Tensor,
+                         reference_albedo: torch.Tensor) -> float:
+    """:func:`sphere_light_error` of the lights times the mean face albedos (per channel): the product is
+    what an image determines (a brighter albedo under a dimmer light looks the same)."""
+    a = light.detach().double()[:9] * albedo.detach().double().reshape(1, 3)
+    b = reference.detach().double()[:9] * reference_albedo.detach().double().reshape(1, 3)
+    return sphere_light_error(a, b)
+
+
+def truth_vertices(model, truth: Mapping[str, Any]) -> torch.Tensor:
+    """The target's true vertices ``(V, 3)`` (model space)."""
+    dt = model.dtype
+    c = truth["coefficients"]
+    with torch.no_grad():
+        return model(torch.tensor(c["shape"], dtype=dt)[None], torch.tensor(c["expression"], dtype=dt)[None])[0]
+
+
+def evaluate_fit(model, result, target: Mapping[str, Any], face_mask_v: torch.Tensor, photometric: bool = True
+                 ) -> tuple[dict, torch.Tensor]:
+    """Metrics of one fit (a :class:`FitResult`, or ``None`` for the mean shape): ``shape`` (aligned RMS, mm),
+    and for ``photometric`` fits ``image`` (RMS on the target's face pixels, linear) and ``light``
+    (:func:`apparent_light_error`); times. Returns ``(metrics, per-vertex errors (M,))``."""
+    truth = target["truth"]
+    ref = truth_vertices(model, truth)
+    verts = model.mean.detach() if result is None else result.vertices[0]
+    err = aligned_vertex_errors(verts, ref, face_mask_v)
+    out = {"shape": float(err.square().mean().sqrt()), "shape_mean_distance": float(err.mean())}
+    if result is not None:
+        out["seconds"] = float(result.timings["total_s"])
+        out["cpu_seconds"] = float(result.timings["cpu_total_s"])
+        out["iterations"] = int(result.timings["iterations"])
+        out["coefficients"] = {"shape": result.shape[0].tolist(), "expression": result.expression[0].tolist()}
+        if photometric:
+            out["image"] = image_error(result.image[0], target["image"].to(result.image.dtype), target["face_mask"])
+            alb = result.albedo[0][face_mask_v].double().mean(0)
+            out["light"] = apparent_light_error(result.light[0], alb, torch.tensor(truth["light"]["sh3"]),
+                                                torch.tensor(truth["albedo"]["face_mean"]))
+    return out, err.float()
+
+
+# --------------------------------------------------------------------------------------------- fitting
+def split_schedule(schedule, loss=None):
+    """``(landmark part, photometric part)`` of a schedule: the stages before the first one with an image
+    term, and the rest (each a :class:`~momoprt_torch.fitting.Schedule` with the same step sizes)."""
+    from dataclasses import replace
+
+    from ..fitting import Schedule
+
+    schedule = Schedule.coerce(schedule)
+    default_image = float((loss.weights if loss is not None else {}).get("image", 1.0))
+    first = next((i for i, s in enumerate(schedule.stages) if float(s.weights.get("image", default_image)) != 0),
+                 len(schedule.stages))
+    if first == len(schedule.stages):
+        raise ValueError("schedule: no stage has an image term; the benchmark needs a photometric stage")
+    return replace(schedule, stages=schedule.stages[:first]), replace(schedule, stages=schedule.stages[first:])
+
+
+def result_init(result) -> dict:
+    """The starting values :func:`~momoprt_torch.fitting.fit` takes (``init=``) from a fit result."""
+    return {"shape": result.shape[0], "expression": result.expression[0], "color": result.color[0],
+            "axis_angle": result.axis_angle[0], "translation": result.translation[0]}
+
+
+def fit_landmarks_only(model, camera, target: Mapping[str, Any], schedule, loss=None, fitter=None):
+    """The landmark stages alone (pose from the landmarks by POSIT first): the start of every photometric fit."""
+    from ..fitting import fit
+
+    lms, vis = target["landmarks"].to(model.dtype), target["visible"]
+    opts = {k: v for k, v in dict(fitter or {}).items() if k not in ("full_prt",)}
+    return fit(None, model, camera, lms, vis, shading="local", schedule=schedule, loss=loss,
+               init_pose="landmarks", progress=False, **opts)
+
+
+LOSS_PIXELS = ("model", "landmarks", "target")
+
+
+def loss_pixel_mask(target: Mapping[str, Any], mode: str = "model", forehead: float = 0.0) -> torch.Tensor | None:
+    """The target pixels of a fit's image loss: ``"model"`` (``None``: the fit's own face region),
+    ``"landmarks"`` (:func:`~momoprt_torch.fitting.landmarks.landmark_face_mask` of the target's landmarks,
+    what a fit of a photograph has too) or ``"target"`` (the target's true face pixels: an oracle
+    segmentation, for comparison only)."""
+    from ..fitting.landmarks import landmark_face_mask
+
+    if mode not in LOSS_PIXELS:
+        raise ValueError(f"loss_pixels: expected one of {LOSS_PIXELS}, got {mode!r}")
+    if mode == "model":
+        return None
+    if mode == "target":
+        return target["face_mask"]
+    h, w = target["face_mask"].shape
+    return landmark_face_mask(target["landmarks"], target["visible"], h, w, forehead=forehead)
+
+
+def fit_photometric(model, camera, target: Mapping[str, Any], method: str, init: Mapping[str, Any], schedule,
+                    loss=None, fitter=None, transfer=None, pixel_mask: torch.Tensor | None = None):
+    """One photometric fit (``local``, ``momo_prt`` or ``full_prt``) of a target from ``init``."""
+    from ..fitting import fit
+
+    if method not in FIT_METHODS:
+        raise ValueError(f"method: expected one of {FIT_METHODS}, got {method!r}")
+    lms, vis = target["landmarks"].to(model.dtype), target["visible"]
+    return fit(target["image"].to(model.dtype), model, camera, lms, vis, shading=method,
+               transfer=transfer if method == "momo_prt" else None, schedule=schedule, loss=loss,
+               init=dict(init), init_pose="none", progress=False, pixel_mask=pixel_mask, **dict(fitter or {}))
+
+
+def _init_to_json(init: Mapping[str, torch.Tensor]) -> dict:
+    return {k: torch.as_tensor(v).detach().double().tolist() for k, v in init.items()}
+
+
+def _init_from_json(data: Mapping[str, Any], dtype) -> dict:
+    return {k: torch.tensor(v, dtype=dtype) for k, v in data.items()}
+
+
+def fit_target(model, camera, target: Mapping[str, Any], out_dir: str | Path, *, methods: Sequence[str],
+               transfer=None, schedule=None, loss=None, fitter=None, face_mask_v: torch.Tensor,
+               settings_hash: str = "", save_images: bool = True, pixel_mask: torch.Tensor | None = None) -> dict:
+    """All fits of one target (mean shape, landmarks only, then each photometric method from the landmark
+    fit), resumable: each method's metrics go to ``out_dir/<method>.json`` (per-vertex errors to
+    ``<method>_errors.npy``) and methods already there (with the same ``settings_hash``) are not refitted.
+
+    Returns ``{"target": name, <method>: metrics, ...}`` plus the target's light hardness / albedo kind."""
+    import numpy as np
+
+    from ..io import write_image
+
+    out_dir = Path(out_dir)
+    out_dir.mkdir(parents=True, exist_ok=True)
+    lm_schedule, photo_schedule = split_schedule(schedule, loss)
+    truth = target["truth"]
+    row: dict[str, Any] = {"target": target["name"], "seed": truth["seed"], "hardness": truth["light"]["hardness"],
+                           "light_from": truth["light"]["from"], "albedo": truth["albedo"]["kind"],
+                           "active_blendshapes": truth["active_blendshapes"], "yaw": truth["pose"]["yaw_degrees"]}
+
+    def cached(name):
+        path = out_dir / f"{name}.json"
+        if not path.is_file():
+            return None
+        data = json.loads(path.read_text())
+        if data.get("settings_hash") != settings_hash:
+            raise TargetError(f"{path}: written with other fit settings ({data.get('settings_hash')} != "
+                              f"{settings_hash}); use a new run directory or delete it")
+        return data
+
+    def store(name, metrics, errors):
+        np.save(out_dir / f"{name}_errors.npy", errors.numpy())
+        metrics = {**metrics, "settings_hash": settings_hash}
+        tmp = out_dir / f".{name}.json.tmp"
+        tmp.write_text(json.dumps(metrics, indent=1))
+        tmp.replace(out_dir / f"{name}.json")
+        return metrics
+
+    if (m := cached("mean_shape")) is None:
+        m = store("mean_shape", *evaluate_fit(model, None, target, face_mask_v))
+    row["mean_shape"] = m
+    if (m := cached("landmarks")) is None:
+        res = fit_landmarks_only(model, camera, target, lm_schedule, loss, fitter)
+        metrics, err = evaluate_fit(model, res, target, face_mask_v, photometric=False)
+        metrics["init"] = _init_to_json(result_init(res))
+        m = store("landmarks", metrics, err)
+    row["landmarks"] = m
+    init = _init_from_json(m["init"], model.dtype)
+    lm_seconds, lm_cpu = m["seconds"], m["cpu_seconds"]
+    for method in methods:
+        if (m := cached(method)) is None:
+            res = fit_photometric(model, camera, target, method, init, photo_schedule, loss, fitter, transfer,
+                                  pixel_mask)
+            metrics, err = evaluate_fit(model, res, target, face_mask_v)
+            metrics["total_seconds"] = metrics["seconds"] + lm_seconds
+            metrics["total_cpu_seconds"] = metrics["cpu_seconds"] + lm_cpu
+            metrics["bakes"] = int(res.timings.get("bakes", 0))
+            if save_images:
+                write_image(out_dir / f"{method}.png", res.image[0])
+            m = store(method, metrics, err)
+            log.info("%s %s: shape %.3f mm (landmarks %.3f), image %.4f", target["name"], method, m["shape"],
+                     row["landmarks"]["shape"], m["image"])
+        row[method] = m
+    return row
+
+
+def load_vertex_errors(out_dir: str | Path, method: str) -> torch.Tensor:
+    """The per-vertex errors ``fit_target`` stored for ``method``."""
+    import numpy as np
+
+    return torch.from_numpy(np.load(Path(out_dir) / f"{method}_errors.npy"))
+
+
+# --------------------------------------------------------------------------------------------- summary
+def paired_test(rows: Sequence[Mapping], metric: str, base: str, other: str) -> dict:
+    """:func:`wilcoxon_tests` of ``other`` against ``base`` over the rows that have both."""
+    pairs = [(r[base][metric], r[other][metric]) for r in rows
+             if base in r and other in r and metric in r[base] and metric in r[other]]
+    t = wilcoxon_tests([a for a, _ in pairs], [b for _, b in pairs])
+    t["base"], t["other"] = base, other
+    return t
+
+
+def summarise_benchmark(rows: Sequence[Mapping], methods: Sequence[str], alpha: float = 0.05,
+                        hardness_bins: Sequence[float] = (2, 5, 12, 1000)) -> dict:
+    """Means / medians per method and metric, paired Wilcoxon tests, goals and shape error by light hardness."""
+    import statistics
+
+    names = [*BASELINES, *methods]
+    means: dict[str, dict[str, float]] = {}
+    for n in names:
+        means[n] = {}
+        for metric in (*BENCHMARK_METRICS, "total_seconds", "total_cpu_seconds"):
+            vals = [r[n][metric] for r in rows if n in r and metric in r[n]]
+            if vals:
+                means[n][metric] = float(sum(vals) / len(vals))
+                means[n][metric + "_median"] = float(statistics.median(vals))
+        means[n]["n"] = sum(1 for r in rows if n in r)
+    tests: dict[str, dict] = {}
+    pairs = [("local", "momo_prt"), ("local", "full_prt"), ("full_prt", "momo_prt"), ("landmarks", "local"),
+             ("landmarks", "momo_prt"), ("landmarks", "full_prt")]
+    for base, other in pairs:
+        if (base in names) and (other in names):
+            for metric in ("shape", "image", "light"):
+                t = paired_test(rows, metric, base, other)
+                if t["n"]:
+                    tests[f"{other}_vs_{base}:{metric}"] = t
+    by_hardness = []
+    for lo, hi in itertools.pairwise(hardness_bins):
+        sel = [r for r in rows if lo <= r["hardness"] < hi]
+        entry = {"hardness": [lo, hi], "n": len(sel)}
+        for n in names:
+            vals = [r[n]["shape"] for r in sel if n in r]
+            entry[n] = float(sum(vals) / len(vals)) if vals else float("nan")
+        by_hardness.append(entry)
+    goals = {}
+    t = tests.get("momo_prt_vs_local:shape")
+    if t is not None:
+        ti = tests.get("momo_prt_vs_local:image", {})
+        mean_shape = means["mean_shape"]["shape"]
+        goals = {
+            "shape_15_percent_lower_than_local": bool(t["relative_change_of_means"] <= -0.15),
+            "shape_p_less_than_alpha": bool(math.isfinite(t["p_less"]) and t["p_less"] < alpha),
+            "image_lower_than_local": bool(ti.get("relative_change_of_means", 0.0) < 0),
+            "shape_at_most_55_percent_of_mean_shape": bool(means["momo_prt"]["shape"] <= 0.55 * mean_shape),
+            "momo_prt_shape_relative_to_mean_shape": float(means["momo_prt"]["shape"] / mean_shape),
+        }
+    return {"means": means, "tests": tests, "by_hardness": by_hardness, "goals": goals}
+
+
+def benchmark_table(summary: Mapping[str, Any], methods: Sequence[str]) -> str:
+    """Markdown: one row per method (means; shape also relative to the mean-shape baseline), then the tests."""
+    means = summary["means"]
+    base = means["mean_shape"]["shape"]
+    lines = ["| method | n | shape RMS [mm] | / mean shape | image RMS | light error | wall s / fit | CPU s / fit |",
+             "| --- | --- | --- | --- | --- | --- | --- | --- |"]
+    for n in [*BASELINES, *methods]:
+        m = means.get(n, {})
+        if not m.get("n"):
+            continue
+
+        def f(key, fmt="{:.4f}", m=m):
+            return fmt.format(m[key]) if key in m else "-"
+
+        lines.append(f"| {n} | {m['n']} | {f('shape', '{:.3f}')} | {m['shape'] / base:.1%} | {f('image')} | "
+                     f"{f('light')} | {f('total_seconds_median', '{:.1f}')} | {f('total_cpu_seconds_median', '{:.1f}')} |")
+    lines += ["", ("| comparison | metric | n | mean base | mean other | change | other lower | p (one-sided) | "
+                   "p (two-sided) |"), "| --- | --- | --- | --- | --- | --- | --- | --- | --- |"]
+    for key, t in summary["tests"].items():
+        metric = key.split(":")[1]
+        lines.append(f"| {t['other']} vs {t['base']} | {metric} | {t['n']} | {t['mean_local']:.4g} | "
+                     f"{t['mean_momo_prt']:.4g} | {100 * t['relative_change_of_means']:+.1f} % | {t['wins']}/{t['n']} | "
+                     f"{t['p_less']:.3g} | {t['p_two_sided']:.3g} |")
+    hb = summary.get("by_hardness") or []
+    if hb:
+        names = [n for n in [*BASELINES, *methods] if n in hb[0]]
+        lines += ["", "| light hardness p | n | " + " | ".join(f"{n} shape [mm]" for n in names) + " |",
+                  "| --- | --- | " + " | ".join("---" for _ in names) + " |"]
+        for e in hb:
+            lines.append(f"| [{e['hardness'][0]}, {e['hardness'][1]}) | {e['n']} | " +
+                         " | ".join(f"{e[n]:.3f}" for n in names) + " |")
+    return "\n".join(lines) + "\n"
+
+
+# --------------------------------------------------------------------------------------------- plots
+def plot_shape_scatter(rows: Sequence[Mapping], path: str | Path, pairs=(("local", "momo_prt"), ("local", "full_prt")),
+                       summary: Mapping | None = None) -> Path:
+    """Paired scatter plots of per-target shape errors (one panel per pair; below the diagonal = ``other``
+    lower), points coloured by the target's light hardness."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    pairs = [p for p in pairs if any(p[0] in r and p[1] in r for r in rows)]
+    fig, axes = plt.subplots(1, max(len(pairs), 1), figsize=(4.2 * max(len(pairs), 1), 4.0), squeeze=False)
+    for ax, (a, b) in zip(axes[0], pairs):
+        sel = [r for r in rows if a in r and b in r]
+        x = [r[a]["shape"] for r in sel]
+        y = [r[b]["shape"] for r in sel]
+        sc = ax.scatter(x, y, c=[math.log2(r["hardness"]) for r in sel], cmap="viridis", s=22, vmin=1, vmax=5)
+        lo, hi = min(x + y) * 0.9, max(x + y) * 1.05
+        ax.plot([lo, hi], [lo, hi], "k--", lw=0.8)
+        ax.set_xlim(lo, hi)
+        ax.set_ylim(lo, hi)
+        ax.set_xlabel(f"{a} shape RMS [mm]")
+        ax.set_ylabel(f"{b} shape RMS [mm]")
+        title = f"{b} vs {a}"
+        t = (summary or {}).get("tests", {}).get(f"{b}_vs_{a}:shape")
+        if t and math.isfinite(t["p_less"]):
+            title += f": {100 * t['relative_change_of_means']:+.1f} %, p = {t['p_less']:.2g}"
+        ax.set_title(title, fontsize=9)
+        ax.grid(alpha=0.3)
+    if pairs:
+        fig.colorbar(sc, ax=axes[0].tolist(), label="log2 light hardness p")
+    return save_figure(fig, path)
+
+
+def plot_error_maps(model, errors: Mapping[str, torch.Tensor], face_mask_v: torch.Tensor, path: str | Path,
+                    width: int = 256, vmax: float | None = None) -> Path:
+    """Per-vertex shape error (mean over targets, mm) of each labelled set of fits, drawn on the mean face
+    (frontal, colour = error, one shared scale)."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    from ..render import render
+    from ..sh import ambient_light
+
+    cam = benchmark_camera(model, TargetSettings(width=width))
+    vmax = float(vmax if vmax is not None else max(float(torch.quantile(e, 0.98)) for e in errors.values()))
+    cmap = matplotlib.colormaps["magma"]
+    fig, axes = plt.subplots(1, len(errors), figsize=(3.0 * len(errors), 3.4), squeeze=False)
+    for ax, (label, err) in zip(axes[0], errors.items()):
+        full = torch.zeros(model.num_vertices)
+        full[face_mask_v.cpu()] = err.float()
+        colours = torch.tensor(cmap((full / vmax).clamp(0, 1).numpy())[:, :3], dtype=model.dtype)
+        colours[~face_mask_v.cpu()] = 0.25
+        with torch.no_grad():
+            img = render(model.mean, model.faces, colours, ambient_light(3, 1.0, dtype=model.dtype), cam).image[0]
+        ax.imshow(img.clamp(0, 1).numpy())
+        ax.set_title(f"{label}\nRMS {float(err.square().mean().sqrt()):.2f} mm", fontsize=9)
+        ax.axis("off")
+    sm = plt.cm.ScalarMappable(cmap=cmap, norm=matplotlib.colors.Normalize(0, vmax))
+    fig.colorbar(sm, ax=axes[0].tolist(), label="mean per-vertex error [mm]", shrink=0.8)
+    return save_figure(fig, path)
+
+
+# --------------------------------------------------------------------------------------------- the run
+def fit_settings_hash(schedule, loss, fitter, transfer_info, methods) -> str:
+    """A short hash of everything that changes a fit (resumed runs refuse cached fits made otherwise)."""
+    import hashlib
+    from dataclasses import asdict
+
+    from ..fitting import Schedule
+
+    sched = asdict(Schedule.coerce(schedule))
+    text = json.dumps({"schedule": sched, "loss": repr(loss) + json.dumps(getattr(loss, "weights", {}), sort_keys=True),
+                       "image_loss": repr(getattr(loss, "image", None)), "fitter": fitter,
+                       "transfer": transfer_info}, sort_keys=True, default=str)
+    return hashlib.sha256(text.encode()).hexdigest()[:12]
+
+
+def run_benchmark(
+    model,
+    output_dir: str | Path,
+    cache_dir: str | Path,
+    *,
+    targets: TargetSettings | Mapping[str, Any] | None = None,
+    benchmark: BenchmarkSettings | Mapping[str, Any] | None = None,
+    schedule=None,
+    loss=None,
+    fitter: Mapping[str, Any] | None = None,
+    transfer=None,
+    checkpoint: str | None = None,
+    train: Mapping[str, Any] | None = None,
+    reference_errors: str | Path | None = None,
+) -> dict:
+    """The independent reconstruction benchmark (issue #11): make (or reuse) the split's Mitsuba targets, fit
+    each (landmarks only, then every photometric method from that fit), evaluate, summarise, plot.
+
+    Writes to ``output_dir``: ``fits/<target>/<method>.json|_errors.npy|.png`` (a rerun into the same
+    directory resumes without refitting), ``per_target.json``, ``metrics.json``, ``benchmark.md``,
+    ``shape_scatter.png``, ``error_maps.png`` and ``vertex_errors.npz`` (mean per-vertex error per method).
+
+    Args:
+        model: the morphable model of targets and fits.
+        output_dir: the run directory.
+        cache_dir: the target cache (``reconstruction_targets/<key>/seed_<n>``) and MoMo-PRT training sets.
+        targets: :class:`TargetSettings` (or its fields).
+        benchmark: :class:`BenchmarkSettings` (or its fields).
+        schedule: the fitting schedule (landmark stages, then photometric stages; see :func:`split_schedule`).
+        loss: the :class:`~momoprt_torch.fitting.FitLoss`.
+        fitter: further :func:`~momoprt_torch.fitting.fit` options (``image_regions``, ``full_prt``, ...).
+        transfer, checkpoint, train: the MoMo-PRT regression (see :func:`ensure_transfer`).
+        reference_errors: a ``vertex_errors.npz`` of an earlier run, drawn as "before" rows in the error maps.
+
+    Returns:
+        The metrics (``means``, ``tests``, ``goals``, ``by_hardness``, ``noise``, ``table``, ...).
+    """
+    import numpy as np
+    from tqdm.auto import tqdm
+
+    from ..fitting import Schedule
+    from ..timing import machine_info
+
+    t_start = time.perf_counter()
+    targets = targets if isinstance(targets, TargetSettings) else TargetSettings(**dict(targets or {}))
+    bench = benchmark if isinstance(benchmark, BenchmarkSettings) else BenchmarkSettings(**dict(benchmark or {}))
+    output_dir = Path(output_dir)
+    output_dir.mkdir(parents=True, exist_ok=True)
+    schedule = Schedule.coerce(schedule)
+    split_schedule(schedule, loss)  # fail early on a schedule without a photometric stage
+    fitter = {"image_regions": list(bench.face_regions), **dict(fitter or {})}
+    face_v = model.region_mask(list(bench.face_regions)).cpu()
+    seeds = bench.seeds()
+    folders = make_targets(model, targets, seeds, cache_dir, bench.face_regions, bench.progress)
+    loaded = [load_target(f, model, targets.width) for f in folders]  # every file checked before any fit
+    transfer_info: dict[str, Any] = {}
+    if "momo_prt" in bench.methods:
+        if transfer is None:
+            transfer, transfer_info = ensure_transfer(model, checkpoint, output_dir, cache_dir, train, bench.progress)
+        else:
+            transfer_info = {"given": True}
+        transfer_info.update(coefficients=len(getattr(transfer, "coefficient_names", []) or []),
+                             kind=getattr(transfer, "kind", None))
+    camera = benchmark_camera(model, targets)
+    fit_model = model
+    if bench.fit_albedo:
+        from ..morphable.albedo import with_smooth_albedo
+
+        fit_model = with_smooth_albedo(model, **dict(bench.fit_albedo))
+    shash = fit_settings_hash(schedule, loss, {**fitter, "loss_pixels": bench.loss_pixels, "forehead": bench.forehead,
+                                               "fit_albedo": bench.fit_albedo}, transfer_info, bench.methods)
+    rows = []
+    for i, tgt in enumerate(tqdm(loaded, desc=f"benchmark {bench.split}", disable=not bench.progress)):
+        methods = [m for m in bench.methods
+                   if m != "full_prt" or bench.full_prt_targets is None or i < int(bench.full_prt_targets)]
+        rows.append(fit_target(fit_model, camera, tgt, output_dir / "fits" / tgt["name"], methods=methods,
+                               transfer=transfer, schedule=schedule, loss=loss, fitter=fitter, face_mask_v=face_v,
+                               settings_hash=shash, save_images=bench.save_images,
+                               pixel_mask=loss_pixel_mask(tgt, bench.loss_pixels, bench.forehead)))
+    summary = summarise_benchmark(rows, bench.methods, bench.alpha)
+    table = benchmark_table(summary, bench.methods)
+    noise = [t["truth"]["render"]["noise_rms"] for t in loaded]
+    errors = {}
+    for name in (*BASELINES, *bench.methods):
+        have = [load_vertex_errors(output_dir / "fits" / r["target"], name) for r in rows if name in r]
+        if have:
+            errors[name] = torch.stack(have).square().mean(0).sqrt()  # RMS over targets, per vertex
+    np.savez(output_dir / "vertex_errors.npz", **{k: v.numpy() for k, v in errors.items()})
+    maps = dict(errors)
+    if reference_errors:
+        ref = np.load(reference_errors)
+        maps = {**{f"before: {k}": torch.from_numpy(ref[k]) for k in ref.files if k in ("local", "momo_prt")},
+                **{f"after: {k}" if k in ("local", "momo_prt") else k: v for k, v in errors.items()}}
+    plots = {"shape_scatter": str(plot_shape_scatter(rows, output_dir / "shape_scatter.png", summary=summary)),
+             "error_maps": str(plot_error_maps(model, maps, face_v, output_dir / "error_maps.png"))}
+    metrics = {
+        "protocol": "independent",
+        "split": bench.split, "seeds": seeds, "num_targets": len(rows),
+        "model": model.summary(), "targets": targets.to_dict(), "target_cache": str(Path(folders[0]).parent),
+        "benchmark": {k: (list(v) if isinstance(v, tuple) else v) for k, v in bench.__dict__.items()},
+        "schedule": [{"name": s.name, "iterations": s.iterations, "lr_scale": s.lr_scale, "weights": s.weights,
+                      "optimise": list(s.optimise)} for s in schedule.stages],
+        "fitter": fitter, "transfer": transfer_info, "fit_settings_hash": shash,
+        "noise": {"max": float(max(noise)), "median": float(sorted(noise)[len(noise) // 2]),
+                  "below_max_noise": bool(max(noise) < targets.max_noise)},
+        **summary, "table": table, "plots": plots, "machine": machine_info(),
+        "timings": {"total_s": time.perf_counter() - t_start},
+    }
+    (output_dir / "per_target.json").write_text(json.dumps(rows, indent=1))
+    (output_dir / "metrics.json").write_text(json.dumps(metrics, indent=2, default=str))
+    protocol = (f"Mitsuba targets ({targets.spp} spp, noise max {max(noise):.4f} of white), {targets.width} px, "
+                f"estimated pose, landmarks + N(0, {targets.landmark_noise_px} px). Shape: RMS over "
+                f"{', '.join(bench.face_regions)} after rigid alignment; image: RMS on the target's face pixels "
+                "(linear); light: sphere under light x mean face albedo. Times: medians per fit (landmark "
+                "stage included).")
+    report = [f"# Reconstruction benchmark ({bench.split}, {len(rows)} targets): {model.name}", "", protocol, "", table, "", f"Goals: {summary['goals']}", "",
+              "![shape scatter](shape_scatter.png)", "", "![error maps](error_maps.png)", ""]
+    (output_dir / "benchmark.md").write_text("\n".join(report))
     return metrics

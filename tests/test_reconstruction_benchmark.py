@@ -1,0 +1,178 @@
+"""The independent reconstruction benchmark (issue #11): metrics, target folders, masks, the tiny protocol."""
+
+from __future__ import annotations
+
+import pytest
+import torch
+
+from momoprt_torch.experiments import reconstruction as R
+from momoprt_torch.fitting.landmarks import landmark_face_mask
+from momoprt_torch.render import mitsuba as mb
+
+pytestmark = pytest.mark.usefixtures("one_thread")
+AVAILABLE, REASON = mb.mitsuba_available()
+needs_mitsuba = pytest.mark.skipif(not AVAILABLE, reason=f"mitsuba unavailable: {REASON}")
+
+
+def _rotation(axis, angle):
+    from kornia.geometry.conversions import axis_angle_to_rotation_matrix
+
+    a = torch.tensor(axis, dtype=torch.float64)
+    return axis_angle_to_rotation_matrix((a / a.norm() * angle)[None])[0]
+
+
+def test_kabsch_undoes_a_rigid_motion_and_keeps_the_rest():
+    g = torch.Generator().manual_seed(0)
+    ref = torch.randn(200, 3, generator=g, dtype=torch.float64) * 50
+    moved = ref @ _rotation([0.3, 1.0, -0.2], 0.4).T + torch.tensor([5.0, -3.0, 12.0], dtype=torch.float64)
+    mask = torch.ones(200, dtype=torch.bool)
+    assert float(R.aligned_vertex_errors(moved, ref, mask).max()) < 1e-9
+    # a non-rigid change survives the alignment: scaling by 1.1 leaves about 10 % of the spread
+    err = R.aligned_vertex_errors(ref * 1.1, ref, mask)
+    spread = (ref - ref.mean(0)).norm(dim=-1).square().mean().sqrt()
+    assert float(err.square().mean().sqrt() / spread) == pytest.approx(0.1, rel=1e-6)
+    # reflections are not rotations
+    r, _ = R.kabsch(ref * torch.tensor([-1.0, 1, 1], dtype=torch.float64), ref)
+    assert float(torch.linalg.det(r)) == pytest.approx(1.0)
+
+
+def test_apparent_light_error_ignores_the_albedo_light_ambiguity():
+    from momoprt_torch.sh import side_light
+
+    light = side_light(3).double()
+    alb = torch.tensor([0.6, 0.4, 0.3], dtype=torch.float64)
+    assert R.apparent_light_error(light * 2, alb / 2, light, alb) == pytest.approx(0.0, abs=1e-12)
+    assert R.apparent_light_error(light, alb, light, alb * 1.1) > 0.005
+
+
+def _model_landmarks(model, width=96):
+    cam = R.benchmark_camera(model, R.TargetSettings(width=width))
+    return cam, cam.project_points(model.mean[model.landmarks.clamp_min(0)][None])[0]
+
+
+def test_landmark_face_mask_covers_the_face_not_eyes_or_background(model):
+    _, lms = _model_landmarks(model)
+    mask = landmark_face_mask(lms, None, 96, 96)
+    nose = lms[30].long().tolist()  # nose tip: inside
+    eye = lms[36:42].mean(0).long().tolist()  # right eye centre: a hole
+    assert bool(mask[nose[1], nose[0]]) and not bool(mask[eye[1], eye[0]])
+    assert not bool(mask[0, 0]) and not bool(mask[-1, -1])
+    assert 0.1 < float(mask.float().mean()) < 0.8
+    grown = landmark_face_mask(lms, None, 96, 96, forehead=0.3)
+    assert bool((grown | ~mask).all()) and int(grown.sum()) > int(mask.sum())
+    invisible = torch.zeros(68, dtype=torch.bool)
+    invisible[[0, 1]] = True
+    with pytest.raises(ValueError, match="at least 3 visible contour"):
+        landmark_face_mask(lms, invisible, 96, 96)
+
+
+def test_smooth_albedo_basis(model):
+    from momoprt_torch.morphable.albedo import polynomial_basis, with_smooth_albedo
+
+    assert polynomial_basis(torch.rand(5, 3), 2).shape == (5, 9)
+    m = with_smooth_albedo(model, degree=1, std=0.2)
+    assert m.num_color == model.num_color + 9 and m.model_hash() == model.model_hash()
+    face = m.region_mask(["face"])
+    c = torch.zeros(1, m.num_color)
+    base = m.albedo(c)[0]
+    c[0, model.num_color] = 1.0  # red channel, first polynomial
+    d = (m.albedo(c)[0] - base) / base
+    assert float(d[face, 0].square().mean().sqrt()) == pytest.approx(0.2, rel=1e-4)
+    assert float(d[:, 1:].abs().max()) == 0 and float(d[~face].abs().max()) == 0
+    assert abs(float(d[face, 0].mean())) < 1e-4  # no constant part: the light owns the global scale
+    with pytest.raises(ValueError, match="std"):
+        with_smooth_albedo(model, std=0)
+
+
+def test_fit_pixel_mask_is_the_loss_support(model):
+    from momoprt_torch.fitting import Fitter
+
+    cam, _ = _model_landmarks(model, 32)
+    f = Fitter(model, cam, image_regions=["face"])
+    target = torch.full((1, 32, 32, 3), 0.3)
+    own = f(target, weights={"image": 1.0})
+    pm = torch.zeros(32, 32)
+    pm[:, :16] = 1.0  # left half of the image, background included
+    step = f(target, weights={"image": 1.0}, pixel_mask=pm)
+    assert torch.equal(step.image_weight[0], pm) and not torch.equal(own.image_weight[0], pm)
+    with pytest.raises(ValueError, match="selects no pixel"):
+        f.fit(target, schedule="fast", progress=False, pixel_mask=torch.zeros(32, 32))
+
+
+def _fake_target(width=32, seed=0):
+    """A target in the benchmark's folder format, without rendering (for the folder checks)."""
+    g = torch.Generator().manual_seed(seed)
+    lms = torch.rand(68, 2, generator=g) * width
+    return {"image": torch.rand(width, width, 3, generator=g), "face_mask": torch.ones(width, width, dtype=torch.bool),
+            "landmarks": lms, "visible": torch.ones(68, dtype=torch.bool),
+            "truth": {"seed": seed, "coefficients": {"shape": [], "expression": []}, "light": {}, "pose": {},
+                      "camera": {"width": width}, "albedo": {}}}
+
+
+def test_target_folder_errors_name_the_file(tmp_path):
+    folder = R.write_target(tmp_path / "seed_000000", _fake_target())
+    assert sorted(p.name for p in folder.iterdir()) == sorted([*R.TARGET_FILES, "preview.png"])
+    assert R.load_target(folder)["image"].shape == (32, 32, 3)
+    with pytest.raises(R.TargetError, match=r"image\.exr: expected a 64 x 64"):
+        R.load_target(folder, width=64)
+    t = _fake_target()
+    t["visible"][:] = False
+    with pytest.raises(R.TargetError, match=r"landmarks\.json: all 68 landmarks are invisible"):
+        R.load_target(R.write_target(tmp_path / "blind", t))
+    (folder / "truth.json").write_text("{")
+    with pytest.raises(R.TargetError, match=r"truth\.json: not valid JSON"):
+        R.load_target(folder)
+    (folder / "face_mask.png").unlink()
+    with pytest.raises(R.TargetError, match=r"face_mask\.png: missing"):
+        R.load_target(folder)
+
+
+def test_settings_validation():
+    with pytest.raises(ValueError, match="overlap"):
+        R.BenchmarkSettings(splits={"validation": {"seed": 0, "count": 10}, "test": {"seed": 5, "count": 30}})
+    with pytest.raises(ValueError, match="methods"):
+        R.BenchmarkSettings(methods=["shadowy"])
+    with pytest.raises(ValueError, match="loss_pixels"):
+        R.BenchmarkSettings(loss_pixels="everything")
+    with pytest.raises(ValueError, match="spp"):
+        R.TargetSettings(spp=1)
+    a, b = R.TargetSettings(), R.TargetSettings(max_spp=None)
+    assert R.BenchmarkSettings().seeds() == list(range(1000, 1010))
+    assert R.BenchmarkSettings(split="test", num_targets=3).seeds() == [2000, 2001, 2002]
+    assert a.to_dict()["hardness"] == [2.0, 32.0] and b.max_spp is None
+
+
+def test_sampled_lights_are_positive_and_span_hardness():
+    settings = R.TargetSettings()
+    seen = []
+    for s in range(12):
+        light, info = R.sample_light(torch.Generator().manual_seed(s), settings, torch.float64)
+        assert mb.negative_radiance(light)["fraction"] == 0.0
+        assert light.shape == (info["bands"] ** 2, 3) and 2 <= info["hardness"] <= 32
+        seen.append(info["hardness"])
+    assert min(seen) <= 4 and max(seen) >= 12
+
+
+@needs_mitsuba
+def test_points_visible_and_primitives(mi):
+    from momoprt_torch.render import face_camera
+
+    # two parallel squares: the back one's centre is hidden from a camera in front
+    v = torch.tensor([[-50.0, -50, 0], [50, -50, 0], [50, 50, 0], [-50, 50, 0]])
+    v = torch.cat([v, v - torch.tensor([0.0, 0, 40])])
+    f = torch.tensor([[0, 1, 2], [0, 2, 3], [4, 5, 6], [4, 6, 7]])
+    cam = face_camera(16, distance=300.0, field_of_view_mm=300.0)
+    scene = mb.load_scene(mb.mitsuba_scene(v, f, torch.full((8, 3), 0.5), cam, R.sample_light(
+        torch.Generator().manual_seed(0), R.TargetSettings())[0]))
+    pts = torch.tensor([[0.0, 0, 0], [0, 0, -40], [0, 0, 10]])
+    assert mb.mitsuba_points_visible(scene, cam.center[0], pts).tolist() == [True, False, True]
+    prim = mb.mitsuba_primitives(scene)
+    assert prim.shape == (16, 16) and set(prim.unique().tolist()) <= {-1, 0, 1}
+    assert int(prim[8, 8]) in (0, 1) and int(prim[0, 0]) == -1
+
+
+@pytest.fixture(scope="module")
+def mi():
+    if not AVAILABLE:
+        pytest.skip(f"mitsuba unavailable: {REASON}")
+    return mb.import_mitsuba(threads=1)
