@@ -417,8 +417,9 @@ def run_reconstruction(
     }
     (output_dir / "per_face.json").write_text(json.dumps(rows, indent=1))
     (output_dir / "metrics.json").write_text(json.dumps(metrics, indent=2, default=str))
-    report = [f"# Table 2 reproduction, same-renderer protocol: {model.name}, {num_faces} faces, {width} px, "
-              f"{metrics['light']} light", "",
+    title = (f"# Table 2 reproduction, same-renderer protocol: {model.name}, {num_faces} faces, {width} px, "
+             f"{metrics['light']} light")
+    report = [title, "",
               ("Means over faces of RMS errors; `*`: MoMo-PRT significantly lower (Wilcoxon signed-rank, "
                f"one-sided p < {alpha})."), "", table, "", f"Goals: {goals}", "",
               f"MoMo-PRT: {metrics['transfer']}", "", "![paired errors](paired_errors.png)", ""]
