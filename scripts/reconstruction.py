@@ -14,6 +14,7 @@ import logging
 import hydra
 from omegaconf import DictConfig, OmegaConf
 
+from momoprt_torch.checks import name_list
 from momoprt_torch.experiments.reconstruction import run_benchmark, run_reconstruction
 from momoprt_torch.fitting import Schedule
 from momoprt_torch.timing import torch_threads
@@ -80,7 +81,7 @@ def _same_renderer(cfg: DictConfig, model) -> dict:
         fitter={k: v for k, v in _container(cfg.fitter).items() if k != "full_prt"},
         use_landmarks=bool(sr.use_landmarks),
         camera=_container(sr.camera),
-        face_regions=list(sr.face_regions),
+        face_regions=name_list(sr.face_regions, "same_renderer.face_regions", allow_none=False),
         alpha=float(sr.alpha),
         save_images=bool(sr.save_images),
         progress=bool(cfg.progress),
