@@ -2,6 +2,9 @@
 
 from __future__ import annotations
 
+import json
+from pathlib import Path
+
 import pytest
 import torch
 
@@ -9,6 +12,7 @@ from momoprt_torch.experiments import reconstruction as R
 from momoprt_torch.fitting.landmarks import landmark_face_mask
 from momoprt_torch.render import mitsuba as mb
 
+ROOT = Path(__file__).resolve().parents[1]
 pytestmark = pytest.mark.usefixtures("one_thread")
 AVAILABLE, REASON = mb.mitsuba_available()
 needs_mitsuba = pytest.mark.skipif(not AVAILABLE, reason=f"mitsuba unavailable: {REASON}")
@@ -176,3 +180,66 @@ def mi():
     if not AVAILABLE:
         pytest.skip(f"mitsuba unavailable: {REASON}")
     return mb.import_mitsuba(threads=1)
+
+
+# ------------------------------------------------------------------------------------------ the tiny protocol
+def _tiny_cfg(tmp_path, run="run", *overrides):
+    import warnings
+
+    from hydra import compose, initialize_config_dir
+    from hydra.core.global_hydra import GlobalHydra
+
+    GlobalHydra.instance().clear()
+    with initialize_config_dir(config_dir=str(ROOT / "configs"), version_base="1.3"), warnings.catch_warnings():
+        warnings.simplefilter("ignore", UserWarning)
+        return compose(config_name="reconstruction", overrides=[
+            "experiment=benchmark_tiny", "progress=false", f"paths.output_dir={tmp_path / run}",
+            f"paths.cache_dir={tmp_path / 'cache'}", *overrides])
+
+
+def _script():
+    import importlib.util
+
+    spec = importlib.util.spec_from_file_location("_bench_script", ROOT / "scripts" / "reconstruction.py")
+    mod = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(mod)
+    return mod
+
+
+@needs_mitsuba
+def test_tiny_benchmark_protocol_resumes_and_refuses_bad_targets(tmp_path, mi):
+    """experiment=benchmark_tiny end to end (Mitsuba targets, landmarks-only, local, MoMo-PRT, full PRT), then
+    a rerun into the same directory that refits nothing, then a broken cached target."""
+    script = _script()
+    out = script.run(_tiny_cfg(tmp_path))
+    metrics = json.loads((tmp_path / "run" / "metrics.json").read_text())
+    assert metrics["seeds"] == [0, 1, 2] and metrics["protocol"] == "independent"
+    # the targets: path-traced, noise measured per target (about 1 % of white at 32 spp)
+    assert out["noise"]["below_max_noise"] and 0.002 < out["noise"]["max"] < 0.03
+    means = out["means"]
+    ms = means["mean_shape"]["shape"]
+    # Measured (3 targets): landmarks 0.91 of the mean shape's error, photometric fits 0.73-0.76, and
+    # 16-19 % below the landmarks-only fit; the bounds leave about 0.1 of margin.
+    assert means["landmarks"]["shape"] < 0.97 * ms
+    for method in ("local", "momo_prt", "full_prt"):
+        assert means[method]["shape"] < 0.85 * ms, (method, means[method]["shape"], ms)
+        assert means[method]["shape"] < 0.95 * means["landmarks"]["shape"]
+        assert 0 < means[method]["image"] < 0.1 and means[method]["cpu_seconds"] > 0
+    assert out["tests"]["momo_prt_vs_local:shape"]["n"] == 3
+    for name in ("benchmark.md", "per_target.json", "shape_scatter.png", "error_maps.png", "vertex_errors.npz"):
+        assert (tmp_path / "run" / name).is_file(), name
+    # a rerun into the same run dir refits nothing and reports the same numbers
+    fits = sorted((tmp_path / "run" / "fits").rglob("*.json"))
+    assert len(fits) == 3 * 5
+    stamps = [p.stat().st_mtime_ns for p in fits]
+    again = script.run(_tiny_cfg(tmp_path))
+    assert [p.stat().st_mtime_ns for p in fits] == stamps and again["means"] == means
+    # other fit settings in the same run dir are refused instead of mixed in
+    with pytest.raises(R.TargetError, match="other fit settings"):
+        script.run(_tiny_cfg(tmp_path, "run", "fitter.per_pixel=false"))
+    # a broken cached target is named before any fitting starts
+    folder = Path(metrics["target_cache"]) / "seed_000001"
+    (folder / "landmarks.json").unlink()
+    with pytest.raises(R.TargetError, match=r"seed_000001/landmarks\.json: missing"):
+        script.run(_tiny_cfg(tmp_path, "broken"))
+    assert not (tmp_path / "broken" / "fits").exists()

@@ -1239,6 +1239,17 @@ def plot_error_maps(model, errors: Mapping[str, torch.Tensor], face_mask_v: torc
 
 
 # --------------------------------------------------------------------------------------------- the run
+def transfer_fingerprint(transfer) -> str:
+    """A content hash of a MoMo-PRT regression (its coefficients, kind and basis), not of where it came from."""
+    import hashlib
+
+    h = hashlib.sha256(json.dumps([getattr(transfer, "coefficient_names", None), getattr(transfer, "kind", None)],
+                                  default=str).encode())
+    for t in transfer.state_dict().values():
+        h.update(t.detach().cpu().contiguous().numpy().tobytes())
+    return h.hexdigest()[:12]
+
+
 def fit_settings_hash(schedule, loss, fitter, transfer_info, methods) -> str:
     """A short hash of everything that changes a fit (resumed runs refuse cached fits made otherwise)."""
     import hashlib
@@ -1247,9 +1258,12 @@ def fit_settings_hash(schedule, loss, fitter, transfer_info, methods) -> str:
     from ..fitting import Schedule
 
     sched = asdict(Schedule.coerce(schedule))
+    transfer = {k: transfer_info.get(k) for k in ("coefficients", "kind", "fingerprint")}
     text = json.dumps({"schedule": sched, "loss": repr(loss) + json.dumps(getattr(loss, "weights", {}), sort_keys=True),
-                       "image_loss": repr(getattr(loss, "image", None)), "fitter": fitter,
-                       "transfer": transfer_info}, sort_keys=True, default=str)
+                       "image_loss": repr(getattr(loss, "image", None)),
+                       "landmark_loss": [getattr(getattr(loss, "landmarks", None), k, None) for k in ("robust", "scale")],
+                       "fitter": fitter,
+                       "transfer": transfer}, sort_keys=True, default=str)
     return hashlib.sha256(text.encode()).hexdigest()[:12]
 
 
@@ -1311,11 +1325,14 @@ def run_benchmark(
     transfer_info: dict[str, Any] = {}
     if "momo_prt" in bench.methods:
         if transfer is None:
+            trained = output_dir / "momo_prt_training" / "momoprt.safetensors"
+            if not checkpoint and trained.is_file():  # a resumed run keeps the regression it trained
+                checkpoint = trained
             transfer, transfer_info = ensure_transfer(model, checkpoint, output_dir, cache_dir, train, bench.progress)
         else:
             transfer_info = {"given": True}
         transfer_info.update(coefficients=len(getattr(transfer, "coefficient_names", []) or []),
-                             kind=getattr(transfer, "kind", None))
+                             kind=getattr(transfer, "kind", None), fingerprint=transfer_fingerprint(transfer))
     camera = benchmark_camera(model, targets)
     fit_model = model
     if bench.fit_albedo:
