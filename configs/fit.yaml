@@ -43,6 +43,9 @@ target:
   num_rays: 1024
   noise: 0.0           # Gaussian pixel noise (linear)
   use_landmarks: true  # give the fit the projected model landmarks
+  mask: null           # image-loss pixels: landmarks (a face mask from the target's landmarks) | null (the
+                       # fit's own face region)
+  mask_forehead: 0.0   # mask=landmarks: how far above the brows (x face height)
   pose:
     axis_angle: [0.0, 0.0, 0.0]
     translation: [0.0, 0.0, 0.0]

@@ -71,6 +71,8 @@ benchmark:
                              # target's landmarks) | target (the target's true face pixels: an oracle)
   forehead: 0.0              # loss_pixels=landmarks: mask reaches this x face height above the brows
   fit_albedo: null           # smooth albedo basis of the fits: {degree: 2, std: 0.1, regions: [face]} | null
+  fit_width: null            # fit at this resolution (a divisor of targets.width; targets box-filtered down)
+  truth_bake_rays: 512       # full-PRT bake of each true shape: MoMo-PRT / local error at the truth (0: off)
   face_regions: [face]
   alpha: 0.05
   save_images: true

@@ -59,7 +59,7 @@ def _independent(cfg: DictConfig, model) -> dict:
     )
     log.info("\n%s", metrics["table"])
     log.info("goals: %s", metrics["goals"])
-    return {k: metrics[k] for k in ("means", "goals", "tests", "by_hardness", "noise")}
+    return {k: metrics[k] for k in ("means", "goals", "tests", "by_hardness", "noise", "transfer_at_truth")}
 
 
 def _same_renderer(cfg: DictConfig, model) -> dict:

@@ -230,7 +230,8 @@ def test_tiny_benchmark_protocol_resumes_and_refuses_bad_targets(tmp_path, mi):
         assert (tmp_path / "run" / name).is_file(), name
     # a rerun into the same run dir refits nothing and reports the same numbers
     fits = sorted((tmp_path / "run" / "fits").rglob("*.json"))
-    assert len(fits) == 3 * 5
+    assert len(fits) == 3 * 6  # mean shape, landmarks, local, MoMo-PRT, full PRT, transfer at the truth
+    assert 0 < out["transfer_at_truth"]["momo_prt"] < out["transfer_at_truth"]["local"]
     stamps = [p.stat().st_mtime_ns for p in fits]
     again = script.run(_tiny_cfg(tmp_path))
     assert [p.stat().st_mtime_ns for p in fits] == stamps and again["means"] == means

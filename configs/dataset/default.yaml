@@ -14,3 +14,4 @@ random_shape: 10         # components varied by the random samples (null = k)
 random_expression: 10
 gaussian_sigma: 1.0
 uniform_fraction: 0.5    # share of random samples drawn uniformly inside the cube
+active_expressions: null # random samples move only this many expression components (null = all at once)

@@ -22,6 +22,7 @@ benchmark:
     validation: {seed: 0, count: 3}
     test: {seed: 100, count: 2}
   save_images: false
+  truth_bake_rays: 32
 fitter:
   full_prt:
     num_rays: 32

@@ -442,7 +442,10 @@ def run_fit(
         target: ``name`` (``"astronaut"``), or ``image`` (+ ``landmarks``, ``linear``, ``crop``: ``"auto"``
             (a square around the landmarks, ``crop_margin``) or ``[x0, y0, x1, y1]``), or neither for a
             synthetic target (``seed``, ``sigma``, ``shading``, ``light``, ``num_rays``, ``kind``,
-            ``noise``, ``pose``, ``use_landmarks``).
+            ``noise``, ``pose``, ``use_landmarks``); ``mask``: the target pixels of the image loss,
+            ``"landmarks"`` (:func:`~momoprt_torch.fitting.landmarks.landmark_face_mask`, reaching
+            ``mask_forehead`` x the face height above the brows; needs landmarks) or ``None`` (the fit's own
+            face region).
         shadings: fits to run (``local``, ``momo_prt``, ``full_prt``).
         momo_prt: ``checkpoint`` (or ``train`` options, see
             :func:`~momoprt_torch.experiments.reconstruction.ensure_transfer`).
@@ -520,13 +523,22 @@ def run_fit(
             init = {"axis_angle": truth["pose"]["axis_angle"], "translation": truth["pose"]["translation"]}
     write_image(out / "target.png", image)
     write_image(out / "target.exr", image)
+    pixel_mask = None
+    if tcfg.get("mask") not in (None, "landmarks"):
+        raise ValueError(f"target.mask: expected 'landmarks' or null, got {tcfg.get('mask')!r}")
+    if tcfg.get("mask") == "landmarks" and lms is not None:
+        from ..fitting.landmarks import landmark_face_mask
+
+        pixel_mask = landmark_face_mask(lms, visible, image.shape[0], image.shape[1],
+                                        forehead=float(tcfg.get("mask_forehead", 0.0)))
+        write_image(out / "loss_mask.png", pixel_mask.float(), linear=False)
     pose_mode = "none" if init_pose == "truth" else init_pose
     results, fits = {}, {}
     for shading in shadings:
         log.info("fitting %s with %s shading", tgt["name"], shading)
         res = fit(image, model, cam, lms, visible, shading=shading, transfer=transfer if shading == "momo_prt" else None,
                   schedule=schedule, loss=loss, optimizer=optimizer, init=init, init_pose=pose_mode,
-                  progress=progress, seed=seed, **fitter)
+                  progress=progress, seed=seed, pixel_mask=pixel_mask, **fitter)
         results[shading] = res
         fits[shading] = write_fit_outputs(res, model, image, out / shading, target_landmarks=lms, truth=truth,
                                           title=f"{tgt['name']}: {shading}")

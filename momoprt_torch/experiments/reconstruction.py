@@ -28,7 +28,7 @@ import logging
 import math
 import time
 from collections.abc import Mapping, Sequence
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from pathlib import Path
 from typing import Any
 
@@ -546,6 +546,10 @@ class BenchmarkSettings:
         methods: photometric fits, from one landmark fit: ``local``, ``momo_prt``, ``full_prt``.
         full_prt_targets: fit ``full_prt`` only on the first ``n`` targets (``None``: all; it is slow).
         loss_pixels: the target pixels of the image loss (:func:`loss_pixel_mask`).
+        fit_width: fit at this resolution (a divisor of the targets' width; the targets are box-filtered down;
+            ``None``: the targets' own).
+        truth_bake_rays: rays of a full-PRT bake of each true shape, against which the MoMo-PRT and local
+            renderings of the truth are compared (:func:`transfer_error_at_truth`; 0: skipped).
         fit_albedo: ``{"degree", "std", "regions"}`` of a smooth albedo basis the fits get
             (:func:`~momoprt_torch.morphable.albedo.with_smooth_albedo`; the targets vary smoothly), or ``None``.
         forehead: ``loss_pixels="landmarks"``: how far the mask reaches above the brows (x face height).
@@ -564,6 +568,8 @@ class BenchmarkSettings:
     loss_pixels: str = "model"
     forehead: float = 0.0
     fit_albedo: dict | None = None
+    fit_width: int | None = None
+    truth_bake_rays: int = 512
     face_regions: tuple[str, ...] = ("face",)
     alpha: float = 0.05
     save_images: bool = True
@@ -846,6 +852,22 @@ def load_target(folder: str | Path, model=None, width: int | None = None) -> dic
             "visible": visible, "truth": truth}
 
 
+def downsample_target(target: Mapping[str, Any], width: int) -> dict:
+    """The target at a lower resolution ``width`` (an integer divisor of its own): the image box-filtered
+    (area average), the face mask where most of a block is face, landmarks scaled (pixel-centre convention)."""
+    import torch.nn.functional as F
+
+    size = int(target["image"].shape[1])
+    if width == size:
+        return dict(target)
+    if width > size or size % width:
+        raise ValueError(f"fit_width: expected a divisor of the target width {size}, got {width}")
+    k = size // width
+    image = F.avg_pool2d(target["image"].permute(2, 0, 1)[None], k)[0].permute(1, 2, 0)
+    mask = F.avg_pool2d(target["face_mask"].float()[None, None], k)[0, 0] > 0.5
+    return {**target, "image": image, "face_mask": mask, "landmarks": target["landmarks"] / k}
+
+
 def target_folder(cache_dir: str | Path, model, settings: TargetSettings, seed: int) -> Path:
     """Where the target of ``seed`` is cached: ``cache_dir/reconstruction_targets/<model+settings key>/seed_<seed>``."""
     return Path(cache_dir) / "reconstruction_targets" / settings.key(model) / f"seed_{int(seed):06d}"
@@ -1011,10 +1033,12 @@ def _init_from_json(data: Mapping[str, Any], dtype) -> dict:
 
 def fit_target(model, camera, target: Mapping[str, Any], out_dir: str | Path, *, methods: Sequence[str],
                transfer=None, schedule=None, loss=None, fitter=None, face_mask_v: torch.Tensor,
-               settings_hash: str = "", save_images: bool = True, pixel_mask: torch.Tensor | None = None) -> dict:
+               settings_hashes: Mapping[str, str] | None = None, save_images: bool = True,
+               pixel_mask: torch.Tensor | None = None, truth_bake_rays: int = 0) -> dict:
     """All fits of one target (mean shape, landmarks only, then each photometric method from the landmark
     fit), resumable: each method's metrics go to ``out_dir/<method>.json`` (per-vertex errors to
-    ``<method>_errors.npy``) and methods already there (with the same ``settings_hash``) are not refitted.
+    ``<method>_errors.npy``) and methods already there (with the same ``settings_hashes[method]``, see
+    :func:`fit_settings_hashes`) are not refitted.
 
     Returns ``{"target": name, <method>: metrics, ...}`` plus the target's light hardness / albedo kind."""
     import numpy as np
@@ -1029,19 +1053,21 @@ def fit_target(model, camera, target: Mapping[str, Any], out_dir: str | Path, *,
                            "light_from": truth["light"]["from"], "albedo": truth["albedo"]["kind"],
                            "active_blendshapes": truth["active_blendshapes"], "yaw": truth["pose"]["yaw_degrees"]}
 
+    hashes = dict(settings_hashes or {})
+
     def cached(name):
         path = out_dir / f"{name}.json"
         if not path.is_file():
             return None
         data = json.loads(path.read_text())
-        if data.get("settings_hash") != settings_hash:
+        if data.get("settings_hash") != hashes.get(name, ""):
             raise TargetError(f"{path}: written with other fit settings ({data.get('settings_hash')} != "
-                              f"{settings_hash}); use a new run directory or delete it")
+                              f"{hashes.get(name, '')}); use a new run directory or delete it")
         return data
 
     def store(name, metrics, errors):
         np.save(out_dir / f"{name}_errors.npy", errors.numpy())
-        metrics = {**metrics, "settings_hash": settings_hash}
+        metrics = {**metrics, "settings_hash": hashes.get(name, "")}
         tmp = out_dir / f".{name}.json.tmp"
         tmp.write_text(json.dumps(metrics, indent=1))
         tmp.replace(out_dir / f"{name}.json")
@@ -1050,6 +1076,11 @@ def fit_target(model, camera, target: Mapping[str, Any], out_dir: str | Path, *,
     if (m := cached("mean_shape")) is None:
         m = store("mean_shape", *evaluate_fit(model, None, target, face_mask_v))
     row["mean_shape"] = m
+    if truth_bake_rays and "momo_prt" in methods:
+        path = out_dir / "transfer_at_truth.json"
+        if not path.is_file():
+            path.write_text(json.dumps(transfer_error_at_truth(model, target, camera, transfer, truth_bake_rays)))
+        row["transfer_at_truth"] = json.loads(path.read_text())
     if (m := cached("landmarks")) is None:
         res = fit_landmarks_only(model, camera, target, lm_schedule, loss, fitter)
         metrics, err = evaluate_fit(model, res, target, face_mask_v, photometric=False)
@@ -1073,6 +1104,38 @@ def fit_target(model, camera, target: Mapping[str, Any], out_dir: str | Path, *,
                      row["landmarks"]["shape"], m["image"])
         row[method] = m
     return row
+
+
+def transfer_error_at_truth(model, target: Mapping[str, Any], camera, transfer, num_rays: int = 512,
+                            face_regions=("face",)) -> dict:
+    """How far the shading models are from full PRT at the target's *true* shape, pose and (three-band) light:
+    image RMS on the target's face pixels of MoMo-PRT and of local shading against a full-PRT rendering with
+    a ``num_rays`` bake (our renderer, the model's albedo). The part of the fits' error no optimiser can remove."""
+    from ..prt import bake_transfer
+    from ..render import render
+
+    truth = target["truth"]
+    dt = model.dtype
+    verts = truth_vertices(model, truth)[None]
+    cam = camera.with_pose(torch.tensor(truth["pose"]["axis_angle"], dtype=dt),
+                           torch.tensor(truth["pose"]["translation"], dtype=dt))
+    light = torch.tensor(truth["light"]["sh3"], dtype=dt)
+    albedo = model.albedo(None)
+    mask_v = model.region_mask(list(face_regions)).cpu()
+    with torch.no_grad():
+        baked = bake_transfer(verts[0].cpu(), model.faces.cpu(), bands=3, kind="matrix", num_rays=int(num_rays),
+                              vertex_mask=mask_v, workers=1, progress=False, return_ao=False, seed=int(truth["seed"]))
+        full = render(verts, model.faces, albedo, light, cam, shading="full_prt", transfer=baked.transfer.to(dt),
+                      transfer_vertices=baked.vertex_index)
+        local = render(verts, model.faces, albedo, light, cam, shading="local")
+        out = {"local": image_error(local.image[0], full.image[0], target["face_mask"] & full.mask[0])}
+        if transfer is not None:
+            theta = transfer.theta_from_coefficients(torch.tensor(truth["coefficients"]["shape"], dtype=dt)[None],
+                                                     torch.tensor(truth["coefficients"]["expression"], dtype=dt)[None])
+            momo = render(verts, model.faces, albedo, light, cam, shading="momo_prt", transfer=transfer(theta),
+                          transfer_vertices=transfer.vertex_index)
+            out["momo_prt"] = image_error(momo.image[0], full.image[0], target["face_mask"] & full.mask[0])
+    return out
 
 
 def load_vertex_errors(out_dir: str | Path, method: str) -> torch.Tensor:
@@ -1124,6 +1187,17 @@ def summarise_benchmark(rows: Sequence[Mapping], methods: Sequence[str], alpha: 
             vals = [r[n]["shape"] for r in sel if n in r]
             entry[n] = float(sum(vals) / len(vals)) if vals else float("nan")
         by_hardness.append(entry)
+    hardness = {}
+    from scipy.stats import spearmanr
+
+    for label, fn in (("local", lambda r: r["local"]["shape"]),
+                      ("local_minus_momo_prt", lambda r: r["local"]["shape"] - r["momo_prt"]["shape"]),
+                      ("local_minus_full_prt", lambda r: r["local"]["shape"] - r["full_prt"]["shape"])):
+        sel = [r for r in rows if all(k in r for k in ("local", *(["momo_prt"] if "momo" in label else []),
+                                                       *(["full_prt"] if "full" in label else [])))]
+        if len(sel) >= 3:
+            res = spearmanr([r["hardness"] for r in sel], [fn(r) for r in sel])
+            hardness[label] = {"n": len(sel), "spearman_rho": float(res.statistic), "p": float(res.pvalue)}
     goals = {}
     t = tests.get("momo_prt_vs_local:shape")
     if t is not None:
@@ -1136,7 +1210,13 @@ def summarise_benchmark(rows: Sequence[Mapping], methods: Sequence[str], alpha: 
             "shape_at_most_55_percent_of_mean_shape": bool(means["momo_prt"]["shape"] <= 0.55 * mean_shape),
             "momo_prt_shape_relative_to_mean_shape": float(means["momo_prt"]["shape"] / mean_shape),
         }
-    return {"means": means, "tests": tests, "by_hardness": by_hardness, "goals": goals}
+    at_truth = {}
+    for n in ("local", "momo_prt"):
+        vals = [r["transfer_at_truth"][n] for r in rows if n in r.get("transfer_at_truth", {})]
+        if vals:
+            at_truth[n] = float(sum(vals) / len(vals))
+    return {"means": means, "tests": tests, "by_hardness": by_hardness, "hardness_correlation": hardness,
+            "transfer_at_truth": at_truth, "goals": goals}
 
 
 def benchmark_table(summary: Mapping[str, Any], methods: Sequence[str]) -> str:
@@ -1170,6 +1250,15 @@ def benchmark_table(summary: Mapping[str, Any], methods: Sequence[str]) -> str:
         for e in hb:
             lines.append(f"| [{e['hardness'][0]}, {e['hardness'][1]}) | {e['n']} | " +
                          " | ".join(f"{e[n]:.3f}" for n in names) + " |")
+    at = summary.get("transfer_at_truth") or {}
+    if at:
+        lines += ["", "At the true shape, pose and light, against full PRT (image RMS on face pixels): " + ", ".join(
+            f"{k} {v:.4f}" for k, v in at.items()) + " (what the shading model itself misses)."]
+    hc = summary.get("hardness_correlation") or {}
+    if hc:
+        lines += ["", "Spearman correlation with the light hardness p: " + "; ".join(
+            f"{k.replace('_', ' ')} shape error rho = {v['spearman_rho']:+.2f} (p = {v['p']:.2g}, n = {v['n']})"
+            for k, v in hc.items()) + "."]
     return "\n".join(lines) + "\n"
 
 
@@ -1250,21 +1339,36 @@ def transfer_fingerprint(transfer) -> str:
     return h.hexdigest()[:12]
 
 
-def fit_settings_hash(schedule, loss, fitter, transfer_info, methods) -> str:
-    """A short hash of everything that changes a fit (resumed runs refuse cached fits made otherwise)."""
+#: Fitter options that only change rendering, so not the landmark fit (which renders nothing).
+RENDER_OPTIONS = ("full_prt", "illumination", "antialias", "per_pixel", "cull_backfaces", "background",
+                  "image_regions", "light_mode")
+
+
+def fit_settings_hashes(schedule, loss, fitter: Mapping[str, Any], transfer_info: Mapping[str, Any],
+                        methods: Sequence[str], extra: Mapping[str, Any] | None = None) -> dict[str, str]:
+    """Per method, a short hash of everything that changes its fit, so that a resumed run refuses cached fits
+    made otherwise, and a run copied with only photometric settings changed keeps its landmark fits (and one
+    with only a new MoMo-PRT regression keeps all but its MoMo-PRT fits).
+
+    ``extra``: further settings of the photometric fits (loss pixels, albedo basis, resolution, ...)."""
     import hashlib
     from dataclasses import asdict
 
-    from ..fitting import Schedule
+    def digest(obj) -> str:
+        return hashlib.sha256(json.dumps(obj, sort_keys=True, default=str).encode()).hexdigest()[:12]
 
-    sched = asdict(Schedule.coerce(schedule))
+    lm_schedule, _ = split_schedule(schedule, loss)
+    losses = {"loss": repr(loss) + json.dumps(getattr(loss, "weights", {}), sort_keys=True),
+              "image_loss": repr(getattr(loss, "image", None)),
+              "landmark_loss": [getattr(getattr(loss, "landmarks", None), k, None) for k in ("robust", "scale")]}
+    lm_fitter = {k: v for k, v in dict(fitter).items() if k not in RENDER_OPTIONS}
+    hashes = {"mean_shape": "mean_shape", "landmarks": digest({"schedule": asdict(lm_schedule), **losses,
+                                                                "fitter": lm_fitter})}
+    photo = {"schedule": asdict(schedule), **losses, "fitter": dict(fitter), "extra": dict(extra or {})}
     transfer = {k: transfer_info.get(k) for k in ("coefficients", "kind", "fingerprint")}
-    text = json.dumps({"schedule": sched, "loss": repr(loss) + json.dumps(getattr(loss, "weights", {}), sort_keys=True),
-                       "image_loss": repr(getattr(loss, "image", None)),
-                       "landmark_loss": [getattr(getattr(loss, "landmarks", None), k, None) for k in ("robust", "scale")],
-                       "fitter": fitter,
-                       "transfer": transfer}, sort_keys=True, default=str)
-    return hashlib.sha256(text.encode()).hexdigest()[:12]
+    for m in methods:
+        hashes[m] = digest({**photo, "method": m, **({"transfer": transfer} if m == "momo_prt" else {})})
+    return hashes
 
 
 def run_benchmark(
@@ -1322,6 +1426,8 @@ def run_benchmark(
     seeds = bench.seeds()
     folders = make_targets(model, targets, seeds, cache_dir, bench.face_regions, bench.progress)
     loaded = [load_target(f, model, targets.width) for f in folders]  # every file checked before any fit
+    if bench.fit_width:
+        loaded = [downsample_target(t, int(bench.fit_width)) for t in loaded]
     transfer_info: dict[str, Any] = {}
     if "momo_prt" in bench.methods:
         if transfer is None:
@@ -1333,22 +1439,25 @@ def run_benchmark(
             transfer_info = {"given": True}
         transfer_info.update(coefficients=len(getattr(transfer, "coefficient_names", []) or []),
                              kind=getattr(transfer, "kind", None), fingerprint=transfer_fingerprint(transfer))
-    camera = benchmark_camera(model, targets)
+    camera = benchmark_camera(model, targets if not bench.fit_width else replace(targets, width=int(bench.fit_width)))
     fit_model = model
     if bench.fit_albedo:
         from ..morphable.albedo import with_smooth_albedo
 
         fit_model = with_smooth_albedo(model, **dict(bench.fit_albedo))
-    shash = fit_settings_hash(schedule, loss, {**fitter, "loss_pixels": bench.loss_pixels, "forehead": bench.forehead,
-                                               "fit_albedo": bench.fit_albedo}, transfer_info, bench.methods)
+    extra = {"loss_pixels": bench.loss_pixels, "forehead": bench.forehead, "fit_albedo": bench.fit_albedo}
+    if bench.fit_width:  # only when set, so that earlier runs resume
+        extra["fit_width"] = int(bench.fit_width)
+    shash = fit_settings_hashes(Schedule.coerce(schedule), loss, fitter, transfer_info, bench.methods, extra)
     rows = []
     for i, tgt in enumerate(tqdm(loaded, desc=f"benchmark {bench.split}", disable=not bench.progress)):
         methods = [m for m in bench.methods
                    if m != "full_prt" or bench.full_prt_targets is None or i < int(bench.full_prt_targets)]
         rows.append(fit_target(fit_model, camera, tgt, output_dir / "fits" / tgt["name"], methods=methods,
                                transfer=transfer, schedule=schedule, loss=loss, fitter=fitter, face_mask_v=face_v,
-                               settings_hash=shash, save_images=bench.save_images,
-                               pixel_mask=loss_pixel_mask(tgt, bench.loss_pixels, bench.forehead)))
+                               settings_hashes=shash, save_images=bench.save_images,
+                               pixel_mask=loss_pixel_mask(tgt, bench.loss_pixels, bench.forehead),
+                               truth_bake_rays=bench.truth_bake_rays))
     summary = summarise_benchmark(rows, bench.methods, bench.alpha)
     table = benchmark_table(summary, bench.methods)
     noise = [t["truth"]["render"]["noise_rms"] for t in loaded]
@@ -1372,7 +1481,7 @@ def run_benchmark(
         "benchmark": {k: (list(v) if isinstance(v, tuple) else v) for k, v in bench.__dict__.items()},
         "schedule": [{"name": s.name, "iterations": s.iterations, "lr_scale": s.lr_scale, "weights": s.weights,
                       "optimise": list(s.optimise)} for s in schedule.stages],
-        "fitter": fitter, "transfer": transfer_info, "fit_settings_hash": shash,
+        "fitter": fitter, "transfer": transfer_info, "fit_settings_hashes": shash,
         "noise": {"max": float(max(noise)), "median": float(sorted(noise)[len(noise) // 2]),
                   "below_max_noise": bool(max(noise) < targets.max_noise)},
         **summary, "table": table, "plots": plots, "machine": machine_info(),

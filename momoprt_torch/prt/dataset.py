@@ -138,6 +138,7 @@ def training_coefficients(
     random_expression: int | None = 10,
     gaussian_sigma: float = 1.0,
     uniform_fraction: float = 0.5,
+    active_expressions: int | None = None,
 ) -> dict[str, torch.Tensor]:
     """Coefficients of the training shapes (see the module docstring for the design).
 
@@ -153,6 +154,9 @@ def training_coefficients(
         random_shape, random_expression: components varied by the random samples (``None``: ``k``).
         gaussian_sigma: std of the Gaussian samples.
         uniform_fraction: probability that a random sample is uniform in the cube instead of Gaussian.
+        active_expressions: a random sample moves only this many expression components, chosen at random
+            among the first ``random_expression`` (``None``: all of them). Blendshape faces use a few at a time
+            (a smile, an open jaw); all 57 of ICT's at once is no face at all.
 
     Returns:
         ``{"shape": (N, Ks), "expression": (N, Ke), "index": (N,), "sample_type": (N,)}``, float32/int64,
@@ -168,6 +172,8 @@ def training_coefficients(
         raise ValueError(f"n: expected a positive number of samples, got {n!r}")
     if not 0.0 <= uniform_fraction <= 1.0:
         raise ValueError(f"uniform_fraction: expected a probability in [0, 1], got {uniform_fraction}")
+    if active_expressions is not None and (not isinstance(active_expressions, int) or active_expressions < 0):
+        raise ValueError(f"active_expressions: expected a count >= 0 or None, got {active_expressions!r}")
     plan = _sample_plan(model, n, k if k_shape is None else k_shape, k if k_expression is None else k_expression,
                         corner_sigma, expression_corners, random_shape, random_expression)
     idx = list(range(n)) if indices is None else [int(i) for i in indices]
@@ -204,6 +210,11 @@ def training_coefficients(
             shape[row, :rs] = torch.randn(rs, generator=gen, dtype=torch.float64) * gaussian_sigma
             g = torch.randn(re_, generator=gen, dtype=torch.float64) * gaussian_sigma
             expr[row, :re_] = (g.abs() * 0.5).clamp(blend[0], blend[1]) if blend is not None else g
+        if active_expressions is not None and active_expressions < re_:
+            keep = torch.randperm(re_, generator=gen)[:active_expressions]
+            sparse = torch.zeros(ke_all, dtype=torch.float64)
+            sparse[keep] = expr[row, keep]
+            expr[row] = sparse
     return {"shape": shape.float(), "expression": expr.float(), "index": torch.tensor(idx, dtype=torch.int64),
             "sample_type": kinds}
 
@@ -256,6 +267,7 @@ def training_set_settings(
     random_expression: int | None = 10,
     gaussian_sigma: float = 1.0,
     uniform_fraction: float = 0.5,
+    active_expressions: int | None = None,
     offset_scale: float = DEFAULT_OFFSET_SCALE,
     robust: bool = True,
     chunk_size: int | None = None,
@@ -280,6 +292,8 @@ def training_set_settings(
                         corner_sigma, expression_corners, random_shape, random_expression)
     plan.update({"seed": seed, "gaussian_sigma": float(gaussian_sigma), "uniform_fraction": float(uniform_fraction),
                  "corner_sigma": float(corner_sigma)})
+    if active_expressions is not None:  # only when set, so that existing sets keep their settings hash
+        plan["active_expressions"] = int(active_expressions)
     return {
         "format": FORMAT,
         "format_version": FORMAT_VERSION,
@@ -712,7 +726,7 @@ def bake_training_set(
             (for monitoring and fault-injection tests).
         **sample_options: ``k_shape``, ``k_expression``, ``corner_sigma``, ``expression_corners``,
             ``random_shape``, ``random_expression``, ``gaussian_sigma``, ``uniform_fraction``,
-            ``offset_scale``, ``robust``, ``chunk_size``.
+            ``active_expressions``, ``offset_scale``, ``robust``, ``chunk_size``.
 
     Returns:
         The :class:`TrainingSet` (``.complete`` is False while other jobs are still baking their shards).
@@ -747,7 +761,7 @@ def bake_training_set(
         index = _vertex_index(model, vertex_mask)
         sample_kw = {key: sample_options[key] for key in (
             "k_shape", "k_expression", "corner_sigma", "expression_corners", "random_shape", "random_expression",
-            "gaussian_sigma", "uniform_fraction") if key in sample_options}
+            "gaussian_sigma", "uniform_fraction", "active_expressions") if key in sample_options}
         faces = model.faces.detach().cpu()
         b = settings["bake"]
         pool = BakePool(resolve_workers(workers)) if resolve_workers(workers) > 1 else None

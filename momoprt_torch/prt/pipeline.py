@@ -20,7 +20,7 @@ logger = logging.getLogger(__name__)
 __all__ = ["bake_from_config", "benchmark_from_config", "resolve_path"]
 
 _SAMPLE_KEYS = ("k_shape", "k_expression", "corner_sigma", "expression_corners", "random_shape",
-                "random_expression", "gaussian_sigma", "uniform_fraction")
+                "random_expression", "gaussian_sigma", "uniform_fraction", "active_expressions")
 
 
 def resolve_path(path: str | os.PathLike) -> Path:
