@@ -65,6 +65,8 @@ benchmark:
     validation: {seed: 1000, count: 10}
     test: {seed: 2000, count: 30}
   num_targets: null          # the first n targets of the split (null = all)
+  shard: null                # "k/n": every n-th target from the k-th, so n processes share a split (then one
+                             # run without it into the same hydra.run.dir reports all, refitting nothing)
   methods: [local, momo_prt, full_prt]
   full_prt_targets: null     # full PRT only on the first n targets (null = all)
   loss_pixels: model         # image-loss pixels: model (the fit's face region) | landmarks (mask from the

@@ -26,6 +26,7 @@ import itertools
 import json
 import logging
 import math
+import re
 import time
 from collections.abc import Mapping, Sequence
 from dataclasses import dataclass, field, replace
@@ -543,6 +544,9 @@ class BenchmarkSettings:
         splits: per split ``{"seed": first seed, "count": targets}``; target ``i`` uses ``seed + i`` and the
             seed ranges of the splits must not overlap.
         num_targets: fit only the first ``n`` targets of the split (``None``: all).
+        shard: ``"k/n"``: only every n-th target from the k-th (0-based), so that n processes share a split
+            (each writes its own targets' fits; a final run without ``shard`` into the same run directory
+            refits nothing and reports all); ``None``: every target.
         methods: photometric fits, from one landmark fit: ``local``, ``momo_prt``, ``full_prt``.
         full_prt_targets: fit ``full_prt`` only on the first ``n`` targets (``None``: all; it is slow).
         loss_pixels: the target pixels of the image loss (:func:`loss_pixel_mask`).
@@ -563,6 +567,7 @@ class BenchmarkSettings:
     splits: dict = field(default_factory=lambda: {"validation": {"seed": 1000, "count": 10},
                                                   "test": {"seed": 2000, "count": 30}})
     num_targets: int | None = None
+    shard: str | None = None
     methods: tuple[str, ...] = FIT_METHODS
     full_prt_targets: int | None = None
     loss_pixels: str = "model"
@@ -591,11 +596,22 @@ class BenchmarkSettings:
             if b0 < a1:
                 raise ValueError(f"splits: the seeds of {a!r} [{a0}, {a1}) and {b!r} [{b0}, {b1}) overlap; "
                                  "validation and test targets must be disjoint")
+        self.shard_index()
+
+    def shard_index(self) -> tuple[int, int]:
+        """``(k, n)`` of :attr:`shard` (``(0, 1)`` without one)."""
+        if self.shard is None:
+            return 0, 1
+        m = re.fullmatch(r"\s*(\d+)\s*/\s*(\d+)\s*", str(self.shard))
+        if not m or not int(m.group(1)) < int(m.group(2)):
+            raise ValueError(f"shard: expected 'k/n' with 0 <= k < n (e.g. '0/2'), got {self.shard!r}")
+        return int(m.group(1)), int(m.group(2))
 
     def seeds(self) -> list[int]:
         s = self.splits[self.split]
         n = int(s["count"]) if self.num_targets is None else min(int(self.num_targets), int(s["count"]))
-        return [int(s["seed"]) + i for i in range(n)]
+        k, every = self.shard_index()
+        return [int(s["seed"]) + i for i in range(k, n, every)]
 
 
 # --------------------------------------------------------------------------------------------- target sampling
@@ -1450,9 +1466,10 @@ def run_benchmark(
         extra["fit_width"] = int(bench.fit_width)
     shash = fit_settings_hashes(Schedule.coerce(schedule), loss, fitter, transfer_info, bench.methods, extra)
     rows = []
-    for i, tgt in enumerate(tqdm(loaded, desc=f"benchmark {bench.split}", disable=not bench.progress)):
+    for tgt in tqdm(loaded, desc=f"benchmark {bench.split}", disable=not bench.progress):
+        position = int(tgt["truth"]["seed"]) - int(bench.splits[bench.split]["seed"])  # in the split, any shard
         methods = [m for m in bench.methods
-                   if m != "full_prt" or bench.full_prt_targets is None or i < int(bench.full_prt_targets)]
+                   if m != "full_prt" or bench.full_prt_targets is None or position < int(bench.full_prt_targets)]
         rows.append(fit_target(fit_model, camera, tgt, output_dir / "fits" / tgt["name"], methods=methods,
                                transfer=transfer, schedule=schedule, loss=loss, fitter=fitter, face_mask_v=face_v,
                                settings_hashes=shash, save_images=bench.save_images,
