@@ -33,13 +33,23 @@ import numpy as np
 import torch
 
 from ..io import srgb_to_linear
-from .ict_asset import CM_TO_MM, GRID_MM, ICT_ASSET, ICTGeometry, dequantize_deltas, read_ict_asset, read_ict_source
+from .ict_asset import (
+    CM_TO_MM,
+    GRID_MM,
+    ICT_ASSET,
+    ICTGeometry,
+    dequantize_deltas,
+    read_ict_asset,
+    read_ict_source,
+)
 from .model import NUM_LANDMARKS, MorphableModel
 from .obj import default_cache_dir, triangulate_polygons
 
 __all__ = [
     "ICT_DEFAULT_REGIONS",
     "ICT_EXPRESSIONS",
+    "ICT_EXPRESSION_REQUIREMENTS",
+    "ICT_INCOMPATIBLE_EXPRESSIONS",
     "ICT_NUM_IDENTITIES",
     "ICT_NUM_VERTICES",
     "ICT_REGIONS",
@@ -148,6 +158,27 @@ ICT_EXPRESSIONS = (
     "noseSneer_L",
     "noseSneer_R",
 )
+
+# Blendshapes a face cannot show together (opposite movements of the same muscles or of the same eye),
+# for samplers of plausible faces (:func:`momoprt_torch.morphable.faces_as_they_occur`); ICT's own
+# ``vertex_indices.json["incompatibilities"]`` (empty in the release) is added to these when loading.
+ICT_INCOMPATIBLE_EXPRESSIONS: tuple[tuple[str, str], ...] = (
+    *((f"eyeBlink_{s}", f"eyeWide_{s}") for s in "LR"),
+    *((f"eyeSquint_{s}", f"eyeWide_{s}") for s in "LR"),
+    *((f"eyeLookIn_{s}", f"eyeLookOut_{s}") for s in "LR"),
+    *((f"eyeLookUp_{s}", f"eyeLookDown_{s}") for s in "LR"),
+    *((f"browDown_{s}", f"browInnerUp_{s}") for s in "LR"),
+    *((f"browDown_{s}", f"browOuterUp_{s}") for s in "LR"),
+    *((f"mouthSmile_{s}", f"mouthFrown_{s}") for s in "LR"),
+    ("jawLeft", "jawRight"),
+    ("mouthLeft", "mouthRight"),
+    ("mouthPucker", "mouthStretch_L"),
+    ("mouthPucker", "mouthStretch_R"),
+    ("mouthRollLower", "mouthShrugLower"),
+    ("mouthRollUpper", "mouthShrugUpper"),
+)
+# ARKit's mouthClose closes the lips of an open jaw; alone it pushes the lips into each other.
+ICT_EXPRESSION_REQUIREMENTS: dict[str, str] = {"mouthClose": "jawOpen"}
 
 # Alternative jawline landmarks from the README (indices into the full mesh): substitutes for Multi-PIE
 # points 0-7 (right) and 9-16 (left) that lie on the jaw rather than on the cheek silhouette.
@@ -423,6 +454,9 @@ def load_ict_facekit(
         "triangulation": "quads abcd -> abc, acd (source winding kept: counter-clockwise from outside)",
         "jawline_landmarks": {k: list(v) for k, v in ICT_JAWLINE.items()} if nv == ICT_NUM_VERTICES else {},
         "rigid_landmark_idx": list(info.get("idx_to_rigid_landmark_idx", [])),
+        "expression_incompatibilities": [list(p) for p in ICT_INCOMPATIBLE_EXPRESSIONS]
+        + [list(p) for p in info.get("incompatibilities", []) if len(p) == 2],
+        "expression_requirements": dict(ICT_EXPRESSION_REQUIREMENTS),
     }
     expression_names = [geom.expression_names[i] for i in expr_idx]
     sizes = 4 - (geom.polygons[:, 3] < 0).astype(np.int64)
