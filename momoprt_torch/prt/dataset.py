@@ -10,7 +10,9 @@ Samples (Schneider et al. 2017, Sec. 2.2), in this order, deterministic for a se
 2. random shapes up to ``n`` in total over the first ``random_shape`` / ``random_expression``
    components: Gaussian (``N(0, gaussian_sigma^2)``; blendshapes ``|N(0, (gaussian_sigma / 2)^2)|``
    clipped to the range, like :meth:`MorphableModel.sample`) or, with probability ``uniform_fraction``,
-   uniform inside the cube (``U(-corner_sigma, corner_sigma)``; blendshapes uniform in the range).
+   uniform inside the cube (``U(-corner_sigma, corner_sigma)``; blendshapes uniform in the range); or,
+   with probability ``faces_fraction``, a face as it occurs over *every* component
+   (:func:`momoprt_torch.morphable.faces_as_they_occur`, at a distance uniform in ``faces_sigma``).
    Sample ``i`` draws from a generator seeded by ``(seed, i)`` only.
 
 Shard format (the contract :class:`TrainingSet` and the regression rely on): the folder holds
@@ -21,7 +23,7 @@ Shard format (the contract :class:`TrainingSet` and the regression rely on): the
 * ``transfer`` ``(N, V, D)`` float32, ``D = K`` (vector) or ``K * K`` (matrix, row-major ``j, k``),
 * ``ao`` ``(N, V)`` float32, ``index`` ``(N,)`` int64 (sample indices in the set),
 * ``vertex_index`` ``(V,)`` int64 (the baked vertices of the model; ``V`` = their number),
-* ``sample_type`` ``(N,)`` int64 (0 corner, 1 Gaussian, 2 uniform; informative),
+* ``sample_type`` ``(N,)`` int64 (0 corner, 1 Gaussian, 2 uniform, 3 face as it occurs; informative),
 
 and string metadata ``settings`` (JSON, identical for every shard of a set), ``shard`` (the index),
 ``versions`` (JSON: package versions, informative), ``checksum`` (sha256 of the tensors) and ``format``.
@@ -66,6 +68,7 @@ __all__ = [
     "FORMAT",
     "FORMAT_VERSION",
     "SAMPLE_CORNER",
+    "SAMPLE_FACE",
     "SAMPLE_GAUSSIAN",
     "SAMPLE_UNIFORM",
     "TrainingSet",
@@ -83,7 +86,7 @@ logger = logging.getLogger(__name__)
 
 FORMAT = "momoprt-prt-training-set"
 FORMAT_VERSION = 1
-SAMPLE_CORNER, SAMPLE_GAUSSIAN, SAMPLE_UNIFORM = 0, 1, 2
+SAMPLE_CORNER, SAMPLE_GAUSSIAN, SAMPLE_UNIFORM, SAMPLE_FACE = 0, 1, 2, 3
 MANIFEST = "manifest.json"
 _umask = os.umask(0o022)
 os.umask(_umask)
@@ -110,17 +113,33 @@ def _expression_corner_values(model, corner_sigma: float, expression_corners) ->
     return -corner_sigma, corner_sigma
 
 
+def _faces_sigma(faces_sigma) -> tuple[float, float]:
+    lo, hi = (float(faces_sigma), float(faces_sigma)) if np.ndim(faces_sigma) == 0 else (
+        float(x) for x in faces_sigma)
+    if not 0.0 <= lo <= hi:
+        raise ValueError(f"faces_sigma: expected a distance or a range (lo, hi) with 0 <= lo <= hi, got {faces_sigma!r}")
+    return lo, hi
+
+
 def _sample_plan(model, n, k_shape, k_expression, corner_sigma, expression_corners, random_shape,
-                 random_expression) -> dict:
+                 random_expression, faces_fraction=0.0, faces_sigma=(0.0, 2.0)) -> dict:
     ks = min(k_shape, model.num_shape)
     ke = min(k_expression, model.num_expression)
-    return {
+    plan = {
         "n": n, "k_shape": ks, "k_expression": ke, "num_corners": 2 ** (ks + ke),
         "corner_sigma": corner_sigma,
         "expression_corners": list(_expression_corner_values(model, corner_sigma, expression_corners)),
         "random_shape": min(model.num_shape, ks if random_shape is None else random_shape),
         "random_expression": min(model.num_expression, ke if random_expression is None else random_expression),
     }
+    if not 0.0 <= float(faces_fraction) <= 1.0:
+        raise ValueError(f"faces_fraction: expected a probability in [0, 1], got {faces_fraction}")
+    if faces_fraction:  # only then in the settings, so that sets without faces keep their cache keys
+        from ..morphable.faces import FACES_VERSION
+
+        plan.update(faces_fraction=float(faces_fraction), faces_sigma=list(_faces_sigma(faces_sigma)),
+                    faces_version=FACES_VERSION)
+    return plan
 
 
 def training_coefficients(
@@ -138,6 +157,8 @@ def training_coefficients(
     random_expression: int | None = 10,
     gaussian_sigma: float = 1.0,
     uniform_fraction: float = 0.5,
+    faces_fraction: float = 0.0,
+    faces_sigma: float | Sequence[float] = (0.0, 2.0),
 ) -> dict[str, torch.Tensor]:
     """Coefficients of the training shapes (see the module docstring for the design).
 
@@ -153,6 +174,10 @@ def training_coefficients(
         random_shape, random_expression: components varied by the random samples (``None``: ``k``).
         gaussian_sigma: std of the Gaussian samples.
         uniform_fraction: probability that a random sample is uniform in the cube instead of Gaussian.
+        faces_fraction: probability that a random sample is instead a face as it occurs
+            (:func:`momoprt_torch.morphable.faces_as_they_occur`: every component varies, 1-4 active
+            blendshapes), at a distance drawn uniformly from ``faces_sigma``.
+        faces_sigma: the distance (``sigma``) of those faces: a number or a range ``(lo, hi)``.
 
     Returns:
         ``{"shape": (N, Ks), "expression": (N, Ke), "index": (N,), "sample_type": (N,)}``, float32/int64,
@@ -169,7 +194,8 @@ def training_coefficients(
     if not 0.0 <= uniform_fraction <= 1.0:
         raise ValueError(f"uniform_fraction: expected a probability in [0, 1], got {uniform_fraction}")
     plan = _sample_plan(model, n, k if k_shape is None else k_shape, k if k_expression is None else k_expression,
-                        corner_sigma, expression_corners, random_shape, random_expression)
+                        corner_sigma, expression_corners, random_shape, random_expression, faces_fraction,
+                        faces_sigma)
     idx = list(range(n)) if indices is None else [int(i) for i in indices]
     if any(i < 0 or i >= n for i in idx):
         raise ValueError(f"indices: expected sample indices in [0, {n})")
@@ -189,6 +215,10 @@ def training_coefficients(
             expr[row, :ke] = torch.tensor([hi if b else lo for b in bits[ks:]], dtype=torch.float64)
             kinds[row] = SAMPLE_CORNER
             continue
+        if faces_fraction and hash_uniform(seed, np.array([i]), stream=11)[0] < faces_fraction:
+            kinds[row] = SAMPLE_FACE
+            shape[row], expr[row] = _face_sample(model, seed, i, plan["faces_sigma"])
+            continue
         gen = torch.Generator().manual_seed(sample_seed(seed, i))
         uniform = bool(hash_uniform(seed, np.array([i]), stream=7)[0] < uniform_fraction)
         if uniform:
@@ -206,6 +236,16 @@ def training_coefficients(
             expr[row, :re_] = (g.abs() * 0.5).clamp(blend[0], blend[1]) if blend is not None else g
     return {"shape": shape.float(), "expression": expr.float(), "index": torch.tensor(idx, dtype=torch.int64),
             "sample_type": kinds}
+
+
+def _face_sample(model, seed: int, i: int, faces_sigma: Sequence[float]) -> tuple[torch.Tensor, torch.Tensor]:
+    """Sample ``i`` as a face as it occurs, its distance uniform in ``faces_sigma``: ``(Ks,)``, ``(Ke,)``."""
+    from ..morphable import faces_as_they_occur
+
+    lo, hi = faces_sigma
+    sigma = lo + (hi - lo) * float(hash_uniform(seed, np.array([i]), stream=13)[0])
+    face = faces_as_they_occur(model, sigma=sigma, seed=seed, indices=[i])
+    return face["shape"][0].double().cpu(), face["expression"][0].double().cpu()
 
 
 _FLOAT64_BASES: weakref.WeakKeyDictionary = weakref.WeakKeyDictionary()  # model -> float64 numpy bases
@@ -256,6 +296,8 @@ def training_set_settings(
     random_expression: int | None = 10,
     gaussian_sigma: float = 1.0,
     uniform_fraction: float = 0.5,
+    faces_fraction: float = 0.0,
+    faces_sigma: float | Sequence[float] = (0.0, 2.0),
     offset_scale: float = DEFAULT_OFFSET_SCALE,
     robust: bool = True,
     chunk_size: int | None = None,
@@ -277,7 +319,8 @@ def training_set_settings(
         chunk_size = max(1, MAX_RAYS_PER_BLOCK // num_rays)
     index = _vertex_index(model, vertex_mask)
     plan = _sample_plan(model, n, k if k_shape is None else k_shape, k if k_expression is None else k_expression,
-                        corner_sigma, expression_corners, random_shape, random_expression)
+                        corner_sigma, expression_corners, random_shape, random_expression, faces_fraction,
+                        faces_sigma)
     plan.update({"seed": seed, "gaussian_sigma": float(gaussian_sigma), "uniform_fraction": float(uniform_fraction),
                  "corner_sigma": float(corner_sigma)})
     return {
@@ -630,7 +673,7 @@ def _write_manifest(out_dir: Path, settings: dict) -> None:
         "tensors": {"shape": "(N, Ks) float32", "expression": "(N, Ke) float32",
                     "transfer": "(N, V, D) float32, D = K (vector) or K*K (matrix, row-major j,k)",
                     "ao": "(N, V) float32", "index": "(N,) int64", "vertex_index": "(V,) int64",
-                    "sample_type": "(N,) int64: 0 corner, 1 gaussian, 2 uniform"},
+                    "sample_type": "(N,) int64: 0 corner, 1 gaussian, 2 uniform, 3 face"},
     }
     _atomic_write_bytes(out_dir / MANIFEST, (json.dumps(manifest, indent=1, sort_keys=True) + "\n").encode())
 
@@ -712,7 +755,7 @@ def bake_training_set(
             (for monitoring and fault-injection tests).
         **sample_options: ``k_shape``, ``k_expression``, ``corner_sigma``, ``expression_corners``,
             ``random_shape``, ``random_expression``, ``gaussian_sigma``, ``uniform_fraction``,
-            ``offset_scale``, ``robust``, ``chunk_size``.
+            ``faces_fraction``, ``faces_sigma``, ``offset_scale``, ``robust``, ``chunk_size``.
 
     Returns:
         The :class:`TrainingSet` (``.complete`` is False while other jobs are still baking their shards).
@@ -747,7 +790,7 @@ def bake_training_set(
         index = _vertex_index(model, vertex_mask)
         sample_kw = {key: sample_options[key] for key in (
             "k_shape", "k_expression", "corner_sigma", "expression_corners", "random_shape", "random_expression",
-            "gaussian_sigma", "uniform_fraction") if key in sample_options}
+            "gaussian_sigma", "uniform_fraction", "faces_fraction", "faces_sigma") if key in sample_options}
         faces = model.faces.detach().cpu()
         b = settings["bake"]
         pool = BakePool(resolve_workers(workers)) if resolve_workers(workers) > 1 else None
