@@ -27,21 +27,28 @@ progress: true
 # files, so dataset=tiny / bake=fast on the command line replace them.
 
 evaluation:
-  # Per-coefficient RMS of the driving coefficients of the held-out shapes (2 = training cube corners).
-  distances: [0.5, 1.0, 1.5, 2.0, 2.5, 3.0, 3.5, 4.0]
-  per_distance: 3
+  # Held-out settings, each with its own full-PRT reference bakes; the first is the main table
+  # (metrics error_within_2sigma). faces: faces as they occur, every component varies (identity N(0, d^2),
+  # 1-4 active blendshapes with weights d * U(0, 0.6)); paper: the paper's Fig. 3, the driving
+  # coefficients only (per-coefficient RMS d), the others at the mean (other_sigma).
+  settings: [faces, paper]
+  distances: [0.5, 1.0, 1.5, 2.0, 3.0]
+  per_distance: 4
+  within: 2.0            # "within 2 sigma": the mean over distances <= this
   seed: 1000
   # Rays of the reference (full PRT) bake of every held-out shape.
   num_rays: 2048
   lights: [ambient, side]
-  # Standard deviation of the coefficients that do not drive the regression (0: kept at the mean).
   other_sigma: 0.0
+  faces:                 # options of momoprt_torch.morphable.faces_as_they_occur
+    num_active: [1, 4]
+    max_weight: 0.6
   # Also compare frontal renders (pixels of the baked region) at this resolution, as the paper does;
   # per-vertex errors also count hidden vertices (inside the mouth, behind the eyeballs). 0 = off.
   image_size: 256
 
 # Also train the same module by Adam, for comparison with the closed-form ridge solve.
-compare_adam: true
+compare_adam: false
 adam:
   epochs: 20
   lr: 0.1

@@ -8,8 +8,8 @@ import logging
 import hydra
 from omegaconf import DictConfig, OmegaConf
 
-from momoprt_torch.experiments.training import run_training
 from momoprt_torch.checks import name_list
+from momoprt_torch.experiments.training import run_training
 
 log = logging.getLogger("train")
 
@@ -31,10 +31,12 @@ def main(cfg: DictConfig) -> float:
         workers=cfg.workers,
         progress=cfg.progress,
     )
-    for key, value in sorted(metrics["error_within_2sigma"].items()):
-        log.info("error within 2 sigma, %s: %.3f %% of white", key, 100 * value)
-    # The value Hydra sweepers optimise: MoMo-PRT's error under the side light.
-    return metrics["error_within_2sigma"].get("momo_prt/side", float("nan"))
+    for setting, ev in metrics["evaluations"].items():
+        for key, value in sorted(ev["error_within_2sigma"].items()):
+            log.info("%s: error within 2 sigma, %s: %.3f %% of white", setting, key, 100 * value)
+    # The value Hydra sweepers optimise: MoMo-PRT's image error under the side light, main setting.
+    within = metrics["error_within_2sigma"]
+    return within.get("momo_prt_image/side", within.get("momo_prt/side", float("nan")))
 
 
 if __name__ == "__main__":

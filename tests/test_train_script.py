@@ -16,7 +16,7 @@ TINY = ["dataset.n=12", "dataset.k=1", "dataset.shard_size=4", "bake.num_rays=32
 
 def test_train_script_writes_checkpoint_metrics_report_and_plot(tmp_path):
     run = tmp_path / "run"
-    cmd = [sys.executable, str(ROOT / "scripts" / "train.py"), *TINY, f"hydra.run.dir={run}",
+    cmd = [sys.executable, str(ROOT / "scripts" / "train.py"), *TINY, "compare_adam=true", f"hydra.run.dir={run}",
            f"paths.cache_dir={tmp_path / 'cache'}"]
     out = subprocess.run(cmd, cwd=tmp_path, capture_output=True, text=True, timeout=600)
     assert out.returncode == 0, out.stderr[-3000:]
@@ -24,6 +24,15 @@ def test_train_script_writes_checkpoint_metrics_report_and_plot(tmp_path):
     assert set(metrics["error_within_2sigma"]) >= {"momo_prt/side", "local/side", "momo_prt/ambient", "local/ambient",
                                                     "momo_prt_adam/side", "momo_prt_image/side", "local_image/side"}
     assert all(0 <= v < 1 for v in metrics["error_within_2sigma"].values())
+    # two held-out settings, each with its own table: faces as they occur (the main one) and the paper's
+    assert metrics["main_setting"] == "faces" and set(metrics["evaluations"]) == {"faces", "paper"}
+    assert metrics["evaluations"]["faces"]["error_within_2sigma"] == metrics["error_within_2sigma"]
+    assert metrics["evaluations"]["paper"]["error_within_2sigma"] != metrics["error_within_2sigma"]
+    report = (run / "report.md").read_text()
+    assert "faces as they occur" in report and "the paper's setting" in report
+    assert metrics["timings"]["cpu_self_s"] > 0 and metrics["basis_bytes"] > 0
+    rows = json.loads((run / "per_shape_errors.json").read_text())
+    assert {r["setting"] for r in rows} == {"faces", "paper"}
     assert (run / "report.md").read_text().startswith("# MoMo-PRT training report")
     assert (run / "error_vs_distance.png").stat().st_size > 1000
     # the checkpoint loads against the same model and is usable as a plain module

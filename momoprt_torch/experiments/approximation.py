@@ -5,10 +5,18 @@ full PRT bake of that exact shape (the reference), with MoMo-PRT (the regression
 unshadowed model. The error is the RMS over vertices and RGB channels of the outgoing radiance difference,
 relative to white (radiance 1), as the paper scales image errors to the maximal possible value.
 
-"Distance" ``d`` is the per-coefficient RMS of the driving coefficients: a shape at distance ``d`` has its
-driving coefficients on a random direction, scaled so that their RMS is ``d`` (``d = 2`` reaches the
-corners of the training hypercube at +/-2 sigma). For blendshape expression models (weights in [0, 1]) the
-expression weights are ``clip(|c| / 2, 0, 1)``, so ``d = 2`` reaches weight 1.
+Held-out shapes come in two settings (:func:`evaluation_shapes`), each with its notion of distance ``d``:
+
+* ``"faces"``, faces as they occur (:func:`momoprt_torch.morphable.faces_as_they_occur` with
+  ``sigma = d``): *every* identity coefficient ``N(0, d^2)`` and, for blendshape models, 1-4 active
+  blendshapes with weights ``d * U(0, 0.6)`` (clipped to the range); ``d = 1`` is a typical face,
+  "within 2 sigma" means ``d <= 2``. This is what a regression meets in use: components it is not driven
+  by vary too.
+* ``"paper"``, the paper's Fig. 3: only the driving coefficients vary, on a random direction scaled so that
+  their per-coefficient RMS is ``d`` (``d = 2`` reaches the corners of the training hypercube at +/-2
+  sigma), the others stay at the mean (``other_sigma`` gives them a spread). For blendshape expression
+  models (weights in [0, 1]) the driving expression weights are ``clip(|c| / 2, 0, 1)``, so ``d = 2``
+  reaches weight 1. This isolates the regression's own error.
 """
 
 from __future__ import annotations
@@ -16,21 +24,34 @@ from __future__ import annotations
 import logging
 import math
 import time
+from collections.abc import Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Sequence
 
 import torch
 from tqdm.auto import tqdm
 
 from ..morphable import MorphableModel
+from ..plotting import save_figure
 from ..radiance import lambertian_radiance, transfer_irradiance
 from ..sh import irradiance
 
 log = logging.getLogger(__name__)
 
-__all__ = ["EvaluationShapes", "evaluation_shapes", "radiance_error", "reference_transfers", "evaluate_approximation",
-           "summarise_by_distance", "plot_error_vs_distance"]
+__all__ = [
+    "EVALUATION_SETTINGS",
+    "EvaluationShapes",
+    "evaluate_approximation",
+    "evaluation_shapes",
+    "mean_within",
+    "plot_error_vs_distance",
+    "radiance_error",
+    "reference_transfers",
+    "summarise_by_distance",
+]
+
+#: The held-out settings of :func:`evaluation_shapes` (see the module docstring).
+EVALUATION_SETTINGS = ("faces", "paper")
 
 
 @dataclass
@@ -49,18 +70,35 @@ def evaluation_shapes(
     per_distance: int = 10,
     seed: int = 12345,
     other_sigma: float = 0.0,
+    setting: str = "paper",
+    faces: dict | None = None,
 ) -> EvaluationShapes:
-    """Random held-out shapes at each distance (see the module docstring for the definition).
+    """Random held-out shapes at each distance (see the module docstring for the two settings).
 
     Args:
         model: the morphable model.
-        parameters: the driving coefficients as ``("shape", i)`` / ``("expression", i)`` pairs.
-        distances: per-coefficient RMS of the driving coefficients.
+        parameters: the driving coefficients as ``("shape", i)`` / ``("expression", i)`` pairs (used by the
+            ``"paper"`` setting only).
+        distances: ``"paper"``: per-coefficient RMS of the driving coefficients; ``"faces"``: the faces'
+            ``sigma``.
         per_distance: shapes per distance.
-        seed: seeds the directions (use one the training set did not use).
-        other_sigma: standard deviation of the coefficients that do not drive the regression (0: they stay
-            at the mean, which isolates the regression's own error).
+        seed: seeds the shapes (use one the training set did not use).
+        other_sigma: ``"paper"`` only: standard deviation of the coefficients that do not drive the
+            regression (0: they stay at the mean, which isolates the regression's own error).
+        setting: ``"faces"`` (faces as they occur, every component varies) or ``"paper"``.
+        faces: ``"faces"`` only: options of :func:`~momoprt_torch.morphable.faces_as_they_occur`
+            (``num_active``, ``max_weight``, ``frequent``, ...).
+
+    Raises:
+        ValueError: an unknown setting, no distances, or ``per_distance < 1``.
     """
+    if setting not in EVALUATION_SETTINGS:
+        raise ValueError(f"setting: expected one of {EVALUATION_SETTINGS}, got {setting!r}")
+    if not len(distances) or int(per_distance) < 1:
+        raise ValueError(f"evaluation: expected distances and per_distance >= 1, got {list(distances)} and "
+                         f"{per_distance}")
+    if setting == "faces":
+        return _face_shapes(model, distances, int(per_distance), int(seed), dict(faces or {}))
     g = torch.Generator().manual_seed(int(seed))
     p = len(parameters)
     n = len(distances) * per_distance
@@ -76,6 +114,15 @@ def evaluation_shapes(
         lo, hi = model.expression_range
         expr = (expr.abs() / 2).clamp(lo, hi)
     return EvaluationShapes(dist.float(), shape.to(model.dtype), expr.to(model.dtype))
+
+
+def _face_shapes(model: MorphableModel, distances: Sequence[float], per_distance: int, seed: int,
+                 options: dict) -> EvaluationShapes:
+    from ..morphable import faces_as_they_occur
+
+    dist = torch.tensor([float(d) for d in distances for _ in range(per_distance)], dtype=torch.float64)
+    drawn = faces_as_they_occur(model, dist.numel(), sigma=dist, seed=seed, **options)
+    return EvaluationShapes(dist.float(), drawn["shape"], drawn["expression"])
 
 
 def radiance_error(pred: torch.Tensor, ref: torch.Tensor, white: float = 1.0) -> torch.Tensor:
@@ -160,7 +207,7 @@ def evaluate_approximation(
     Returns:
         Per-shape errors and the median time per shape of the MoMo-PRT transfer and of local shading.
     """
-    bands, kind = regression.bands, regression.kind
+    kind = regression.kind
     idx = regression.vertex_index.long().cpu()
     alb_full = (model.albedo_mean if albedo is None else albedo).detach().cpu()
     alb = alb_full[idx].double()
@@ -192,7 +239,7 @@ def evaluate_approximation(
     if image_size:
         _image_errors(model, regression, shapes, lights, references, alb_full, idx, image_size, per)
     result.errors = {k: torch.tensor(v) for k, v in per.items()}
-    med = lambda xs: sorted(xs)[len(xs) // 2] if xs else 0.0  # noqa: E731
+    med = lambda xs: sorted(xs)[len(xs) // 2] if xs else 0.0
     result.seconds = {"momo_prt_transfer": med(t_momo), "local_shading": med(t_local)}
     return result
 
@@ -243,7 +290,18 @@ def summarise_by_distance(result: ApproximationResult) -> dict[str, dict[str, li
     return out
 
 
-def plot_error_vs_distance(result: ApproximationResult, path: str | Path, title: str = "") -> Path:
+def mean_within(summary: dict[str, dict[str, list[float]]], limit: float = 2.0) -> dict[str, float]:
+    """Per key of :func:`summarise_by_distance`: the mean over distances ``<= limit`` of the per-distance means
+    (``nan`` when no distance is that close)."""
+    out = {}
+    for key, s in summary.items():
+        vals = [m for d, m in zip(s["distance"], s["mean"]) if d <= limit + 1e-9]
+        out[key] = sum(vals) / len(vals) if vals else float("nan")
+    return out
+
+
+def plot_error_vs_distance(result: ApproximationResult, path: str | Path, title: str = "",
+                           xlabel: str = "distance from the mean (per-coefficient RMS, sigma)") -> Path:
     """Error against distance from the mean, one line per model and light (the paper's Fig. 3)."""
     import matplotlib
 
@@ -260,15 +318,10 @@ def plot_error_vs_distance(result: ApproximationResult, path: str | Path, title:
         marker = "s" if m.endswith("image") else "o"
         ax.plot(s["distance"], [100 * v for v in s["mean"]], style, marker=marker, label=f"{names.get(m, m)} ({light})")
     ax.axvline(2.0, color="grey", lw=0.8, ls=":")
-    ax.text(2.02, ax.get_ylim()[1] * 0.95, "training cube", fontsize=8, color="grey", va="top")
-    ax.set_xlabel("distance from the mean (per-coefficient RMS, sigma)")
+    ax.text(2.02, ax.get_ylim()[1] * 0.95, "2 sigma", fontsize=8, color="grey", va="top")
+    ax.set_xlabel(xlabel)
     ax.set_ylabel("RMS radiance error vs full PRT [% of white]")
     ax.set_title(title or "Approximation of full PRT (cf. paper Fig. 3)")
     ax.grid(alpha=0.3)
     ax.legend(fontsize=8)
-    fig.tight_layout()
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fig.savefig(path, dpi=120)
-    plt.close(fig)
-    return path
+    return save_figure(fig, path, dpi=120)

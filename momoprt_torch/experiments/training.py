@@ -2,27 +2,49 @@
 
 ``scripts/train.py`` is a thin Hydra wrapper over :func:`run_training`, which takes plain arguments so it is
 usable from notebooks and sweeps alike and returns its metrics.
+
+The evaluation runs once per held-out setting (``evaluation.settings``, see
+:mod:`momoprt_torch.experiments.approximation`): ``"faces"``, faces as they occur (every component varies;
+the main table, ``metrics["error_within_2sigma"]``), and ``"paper"``, the paper's Fig. 3 (the driving
+coefficients only); each has its own full-PRT reference bakes.
 """
 
 from __future__ import annotations
 
 import json
 import logging
-import platform
+import resource
 import time
+from collections.abc import Callable, Sequence
 from pathlib import Path
-from typing import Any, Callable, Sequence
+from typing import Any
 
 import torch
 
 from ..morphable import MorphableModel
 from ..sh import light_preset
-from .approximation import (evaluate_approximation, evaluation_shapes, plot_error_vs_distance,
-                            reference_transfers, summarise_by_distance)
+from ..timing import machine_info
+from .approximation import (
+    EVALUATION_SETTINGS,
+    evaluate_approximation,
+    evaluation_shapes,
+    mean_within,
+    plot_error_vs_distance,
+    reference_transfers,
+    summarise_by_distance,
+)
 
 log = logging.getLogger(__name__)
 
-__all__ = ["run_training", "vertex_selection"]
+__all__ = ["SETTING_TITLES", "evaluate_setting", "run_training", "vertex_selection"]
+
+#: Headings of the held-out settings in reports.
+SETTING_TITLES = {
+    "faces": "faces as they occur (every component varies; distance = the faces' sigma)",
+    "paper": "the paper's setting (driving coefficients only, the others at the mean; distance = their RMS)",
+}
+_XLABELS = {"faces": "distance from the mean (sigma of every component)",
+            "paper": "distance from the mean (per-coefficient RMS of the driving coefficients, sigma)"}
 
 
 def vertex_selection(model: MorphableModel, regions: Sequence[str] | None) -> torch.Tensor:
@@ -30,9 +52,62 @@ def vertex_selection(model: MorphableModel, regions: Sequence[str] | None) -> to
     return model.region_indices(regions).cpu()
 
 
-def _machine() -> dict:
-    return {"python": platform.python_version(), "torch": torch.__version__, "threads": torch.get_num_threads(),
-            "cpu": platform.processor() or platform.machine()}
+def _cpu_seconds() -> dict[str, float]:
+    own = resource.getrusage(resource.RUSAGE_SELF)
+    kids = resource.getrusage(resource.RUSAGE_CHILDREN)
+    return {"self": own.ru_utime + own.ru_stime, "children": kids.ru_utime + kids.ru_stime}
+
+
+def _check_evaluation(evaluation: dict) -> list[str]:
+    settings = list(evaluation.get("settings", EVALUATION_SETTINGS))
+    bad = [s for s in settings if s not in EVALUATION_SETTINGS]
+    if bad or not settings:
+        raise ValueError(f"evaluation.settings: expected a non-empty list of {list(EVALUATION_SETTINGS)}, "
+                         f"got {settings}")
+    if int(evaluation.get("per_distance", 3)) < 1 or not list(evaluation.get("distances", [1.0])):
+        raise ValueError("evaluation: expected per_distance >= 1 and at least one distance")
+    return settings
+
+
+def evaluate_setting(
+    model: MorphableModel,
+    reg,
+    setting: str,
+    evaluation: dict,
+    bake: dict,
+    *,
+    workers: int = 1,
+    progress: bool = True,
+    others: dict | None = None,
+) -> dict:
+    """Held-out shapes of one setting, their full-PRT reference bakes, and the errors of ``reg``, the local
+    model and the regressions in ``others`` (``{name: regression}``, e.g. an Adam fit) against them.
+
+    Returns:
+        ``{"result": ApproximationResult, "summary": by distance, "within": mean over d <= within,
+        "seconds": {"reference_bakes": ..., "errors": ...}, "reference_bake": settings}``.
+    """
+    bands, kind = reg.bands, reg.kind
+    lights = {name: light_preset(name, bands=bands, dtype=torch.float64)
+              for name in evaluation.get("lights", ["ambient", "side"])}
+    shapes = evaluation_shapes(
+        model, reg.coefficients, distances=evaluation.get("distances", (0.5, 1, 1.5, 2, 3)),
+        per_distance=int(evaluation.get("per_distance", 3)), seed=int(evaluation.get("seed", 1000)),
+        other_sigma=float(evaluation.get("other_sigma", 0.0)), setting=setting,
+        faces=evaluation.get("faces"))
+    ref_bake = {k: v for k, v in bake.items() if k not in ("bands", "kind")}
+    ref_bake.update(num_rays=int(evaluation.get("num_rays", 4 * int(bake.get("num_rays", 1024)))), workers=workers)
+    t0 = time.perf_counter()
+    refs, bake_seconds = reference_transfers(model, shapes, bands, kind, reg.vertex_index, ref_bake, progress)
+    t1 = time.perf_counter()
+    result = evaluate_approximation(model, reg, shapes, lights, refs, image_size=int(evaluation.get("image_size", 0)))
+    result.seconds["full_prt_bake"] = bake_seconds
+    for name, other in (others or {}).items():
+        extra = evaluate_approximation(model, other, shapes, lights, refs)
+        result.errors.update({(name, light): err for (m, light), err in extra.errors.items() if m == "momo_prt"})
+    summary = summarise_by_distance(result)
+    return {"result": result, "summary": summary, "within": mean_within(summary, float(evaluation.get("within", 2.0))),
+            "seconds": {"reference_bakes": t1 - t0, "errors": time.perf_counter() - t1}, "reference_bake": ref_bake}
 
 
 def run_training(
@@ -45,7 +120,7 @@ def run_training(
     dataset: dict | None = None,
     regions: Sequence[str] | None = ("face",),
     evaluation: dict | None = None,
-    compare_adam: bool = True,
+    compare_adam: bool = False,
     adam: dict | None = None,
     workers: int = 1,
     progress: bool = True,
@@ -62,29 +137,37 @@ def run_training(
         bake: ray-tracing settings of :func:`momoprt_torch.prt.bake_transfer` (``bands``, ``kind``,
             ``num_rays``, ...), shared by the training set and the reference bakes of the evaluation.
         dataset: training shapes of :func:`momoprt_torch.prt.bake_training_set` (``n``, ``k``, ``seed``,
-            ``shard_size``, ...).
+            ``shard_size``, ``faces_fraction``, ...).
         regions: model regions whose vertices are baked and regressed (``None``: all vertices); all
             geometry still casts shadows.
-        evaluation: ``distances``, ``per_distance``, ``seed``, ``num_rays`` (reference bakes), ``lights``,
-            ``other_sigma``, ``image_size`` (frontal renders for image-space errors, 0 = off; see
-            :mod:`momoprt_torch.experiments.approximation`).
+        evaluation: ``settings`` (held-out settings, the first is the main table: ``["faces", "paper"]``),
+            ``distances``, ``per_distance``, ``seed``, ``num_rays`` (reference bakes), ``lights``,
+            ``within`` (the distance of "within 2 sigma"), ``other_sigma`` (paper setting), ``faces``
+            (options of the faces sampler), ``image_size`` (frontal renders for image-space errors, 0 = off;
+            see :mod:`momoprt_torch.experiments.approximation`).
         compare_adam: also train the same module with Adam and report both.
         adam: options of the Adam run (``epochs``, ``lr``, ...).
         workers: processes for ray casting.
         progress: show progress bars.
 
     Returns:
-        The metrics dict (also written to ``metrics.json``).
+        The metrics dict (also written to ``metrics.json``): ``error_within_2sigma`` and
+        ``error_by_distance`` of the main setting, ``evaluations[setting]`` for each, timings, sizes.
+
+    Raises:
+        ValueError: unknown evaluation settings (before anything is baked).
     """
     from ..prt import bake_training_set, training_set_dir
     from ..regression import fit_from_training_set
 
+    t_start, cpu_start = time.perf_counter(), _cpu_seconds()
     fit = fit or fit_from_training_set
     output_dir = Path(output_dir)
     output_dir.mkdir(parents=True, exist_ok=True)
     bake = dict(bake or {})
     dataset = dict(dataset or {})
     evaluation = dict(evaluation or {})
+    settings = _check_evaluation(evaluation)
     bands, kind = int(bake.get("bands", 3)), str(bake.get("kind", "matrix"))
     timings: dict[str, float] = {}
     vertex_index = vertex_selection(model, regions)
@@ -104,82 +187,93 @@ def run_training(
     reg, fit_report = fit(ts, model=model)
     timings["fit_ridge_s"] = time.perf_counter() - t0
     reports = {"ridge": fit_report}
-    adam_reg = None
+    others = {}
     if compare_adam:
         t0 = time.perf_counter()
-        adam_reg, adam_report = fit(ts, model=model, method="adam", adam=dict(adam or {}))
+        others["momo_prt_adam"], reports["adam"] = fit(ts, model=model, method="adam", adam=dict(adam or {}))
         timings["fit_adam_s"] = time.perf_counter() - t0
-        reports["adam"] = adam_report
     ckpt = reg.save(output_dir / "momoprt.safetensors", metadata={"report": fit_report})
 
-    lights = {name: light_preset(name, bands=bands, dtype=torch.float64)
-              for name in evaluation.get("lights", ["ambient", "side"])}
-    shapes = evaluation_shapes(
-        model, reg.coefficients, distances=evaluation.get("distances", (0.5, 1, 1.5, 2, 2.5, 3, 3.5, 4)),
-        per_distance=int(evaluation.get("per_distance", 3)), seed=int(evaluation.get("seed", 1000)),
-        other_sigma=float(evaluation.get("other_sigma", 0.0)))
-    ref_bake = {k: v for k, v in bake.items() if k not in ("bands", "kind")}
-    ref_bake.update(num_rays=int(evaluation.get("num_rays", 4 * int(bake.get("num_rays", 1024)))), workers=workers)
-    t0 = time.perf_counter()
-    refs, bake_seconds = reference_transfers(model, shapes, bands, kind, reg.vertex_index, ref_bake, progress)
-    result = evaluate_approximation(model, reg, shapes, lights, refs,
-                                    image_size=int(evaluation.get("image_size", 0)))
-    result.seconds["full_prt_bake"] = bake_seconds
-    if adam_reg is not None:
-        adam_result = evaluate_approximation(model, adam_reg, shapes, lights, refs)
-        for (m, light), err in adam_result.errors.items():
-            if m == "momo_prt":
-                result.errors[("momo_prt_adam", light)] = err
-    timings["evaluate_s"] = time.perf_counter() - t0
-    summary = summarise_by_distance(result)
-    plot = plot_error_vs_distance(result, output_dir / "error_vs_distance.png",
-                                  title=f"MoMo-PRT vs full PRT ({model.name}, {kind}, {bands} bands)")
-    within = {}
-    for key, s in summary.items():
-        vals = [m for d, m in zip(s["distance"], s["mean"]) if d <= 2.0]
-        within[key] = sum(vals) / max(len(vals), 1)
+    evaluations, plots = {}, {}
+    for setting in settings:
+        t0 = time.perf_counter()
+        ev = evaluate_setting(model, reg, setting, evaluation, bake, workers=workers, progress=progress,
+                              others=others)
+        timings[f"evaluate_{setting}_s"] = time.perf_counter() - t0
+        name = "error_vs_distance.png" if setting == settings[0] else f"error_vs_distance_{setting}.png"
+        plots[setting] = str(plot_error_vs_distance(
+            ev["result"], output_dir / name, xlabel=_XLABELS[setting],
+            title=f"MoMo-PRT vs full PRT ({model.name}, {kind}, {bands} bands): {setting}"))
+        evaluations[setting] = ev
+    timings["total_s"] = time.perf_counter() - t_start
+    cpu_end = _cpu_seconds()
+    timings.update({f"cpu_{k}_s": cpu_end[k] - cpu_start[k] for k in cpu_end})
 
+    main = evaluations[settings[0]]
     metrics = {
         "model": model.summary(),
         "baked_vertices": int(vertex_index.numel()),
         "bands": bands,
         "kind": kind,
         "coefficients": [f"{p}:{i}" for p, i in reg.coefficients],
+        "num_params": reg.num_params,
+        "basis_bytes": int(reg.basis.numel() * reg.basis.element_size()),
+        "checkpoint_bytes": int(Path(ckpt).stat().st_size),
         "training_set": {"dir": str(set_dir), "samples": ts.num_samples, "bake": bake, "dataset": dataset},
-        "reference_bake": ref_bake,
+        "reference_bake": main["reference_bake"],
         "fit": reports,
-        "error_within_2sigma": within,
-        "error_by_distance": summary,
-        "seconds_per_shape": result.seconds,
+        "main_setting": settings[0],
+        "error_within_2sigma": main["within"],
+        "error_by_distance": main["summary"],
+        "evaluations": {s: {"error_within_2sigma": ev["within"], "error_by_distance": ev["summary"],
+                            "shapes": int(ev["result"].shapes.distance.numel()), "seconds": ev["seconds"]}
+                        for s, ev in evaluations.items()},
+        "evaluation": evaluation,
+        "seconds_per_shape": main["result"].seconds,
         "timings": timings,
-        "machine": _machine(),
+        "machine": machine_info(),
         "checkpoint": str(ckpt),
-        "plot": str(plot),
+        "plot": plots[settings[0]],
+        "plots": plots,
     }
     (output_dir / "metrics.json").write_text(json.dumps(metrics, indent=2, default=str))
-    (output_dir / "per_shape_errors.json").write_text(json.dumps(result.rows(), indent=1))
-    (output_dir / "report.md").write_text(_report(metrics))
+    rows = [dict(row, setting=s) for s, ev in evaluations.items() for row in ev["result"].rows()]
+    (output_dir / "per_shape_errors.json").write_text(json.dumps(rows, indent=1))
+    (output_dir / "report.md").write_text(training_report(metrics))
     log.info("wrote %s", output_dir)
     return metrics
 
 
-def _report(m: dict) -> str:
+def _error_table(evaluation: dict) -> list[str]:
+    dists = next(iter(evaluation["error_by_distance"].values()))["distance"]
+    lines = ["| model / light | mean within 2 sigma | " + " | ".join(f"d={d:g}" for d in dists) + " |",
+             "| --- | --- | " + " | ".join("---" for _ in dists) + " |"]
+    for key, s in sorted(evaluation["error_by_distance"].items()):
+        lines.append(f"| {key} | {100 * evaluation['error_within_2sigma'][key]:.3f} | "
+                     + " | ".join(f"{100 * v:.3f}" for v in s["mean"]) + " |")
+    return lines
+
+
+def training_report(m: dict) -> str:
+    """The run's ``report.md`` from its metrics: one error table per held-out setting, fits, timings."""
+    t = m["timings"]
     lines = [
         f"# MoMo-PRT training report: {m['model']['name']}",
         "",
-        f"Model `{m['model']['hash']}`: {m['model']['vertices']} vertices, {m['baked_vertices']} baked; "
-        f"{m['kind']} transfer, {m['bands']} bands; driving coefficients {', '.join(m['coefficients'])}.",
-        f"Training set: {m['training_set']['samples']} baked shapes.",
-        "",
-        "## Error against full PRT (RMS outgoing radiance, % of white)",
-        "",
-        "| model / light | mean within 2 sigma | " + " | ".join(
-            f"d={d:g}" for d in next(iter(m["error_by_distance"].values()))["distance"]) + " |",
-        "| --- | --- | " + " | ".join("---" for _ in next(iter(m["error_by_distance"].values()))["distance"]) + " |",
+        (f"Model `{m['model']['hash']}`: {m['model']['vertices']} vertices, {m['baked_vertices']} baked; "
+         f"{m['kind']} transfer, {m['bands']} bands; {m['num_params']} driving coefficients "
+         f"({', '.join(m['coefficients'])}); basis {m['basis_bytes'] / 2**20:.1f} MiB, checkpoint "
+         f"{m['checkpoint_bytes'] / 2**20:.1f} MiB."),
+        (f"Training set: {m['training_set']['samples']} baked shapes. Run: {t['total_s']:.0f} s wall, "
+         f"{t['cpu_self_s'] + t['cpu_children_s']:.0f} s CPU (load average {m['machine']['loadavg_1m']:.1f} at "
+         "the end)."),
     ]
-    for key, s in sorted(m["error_by_distance"].items()):
-        lines.append(f"| {key} | {100 * m['error_within_2sigma'][key]:.3f} | "
-                     + " | ".join(f"{100 * v:.3f}" for v in s["mean"]) + " |")
+    for setting, ev in m["evaluations"].items():
+        main = " (main table)" if setting == m["main_setting"] else ""
+        lines += ["", f"## Error against full PRT, {SETTING_TITLES.get(setting, setting)}{main}", "",
+                  (f"RMS outgoing radiance, % of white; {ev['shapes']} held-out shapes; `*_image` = frontal "
+                   "renders of the baked region."), ""]
+        lines += _error_table(ev)
     lines += ["", "![error vs distance](error_vs_distance.png)", "", "## Fits", ""]
     for method, rep in m["fit"].items():
         flat = {k: v for k, v in rep.items() if isinstance(v, (int, float, str))}
