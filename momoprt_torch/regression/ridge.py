@@ -26,20 +26,20 @@ from __future__ import annotations
 
 import time
 import warnings
+from collections.abc import Iterable, Iterator, Sequence
 from dataclasses import dataclass, field
-from typing import Iterable, Iterator, Sequence
 
 import torch
 
 from ..checks import ShapeError, check_tensor
 
 __all__ = [
-    "NormalEquations",
-    "RidgeFit",
-    "ridge_path",
-    "fit_ridge",
     "DEFAULT_RIDGE_GRID",
+    "NormalEquations",
     "RankDeficiencyWarning",
+    "RidgeFit",
+    "fit_ridge",
+    "ridge_path",
 ]
 
 #: Ridge weights relative to unit-variance (standardised) coefficients: ``(R + lambda I) w = r``
@@ -163,6 +163,27 @@ class NormalEquations:
         self.cross += other.cross
         self.yy += other.yy
         return self
+
+    def select(self, indices: Sequence[int]) -> NormalEquations:
+        """The statistics of the same data with only the parameters ``indices`` (in that order): what
+        :meth:`update` would have accumulated from ``theta[:, indices]``, so every subset of the
+        coefficients can be solved after one pass over the data.
+
+        Example:
+            >>> theta, y = torch.randn(20, 3), torch.randn(20, 2)
+            >>> full, part = NormalEquations.empty(3, 2), NormalEquations.empty(2, 2)
+            >>> full.update(theta, y); part.update(theta[:, [2, 0]], y)
+            >>> bool(torch.allclose(full.select([2, 0]).gram, part.gram))
+            True
+        """
+        idx = [int(i) for i in indices]
+        p = self.num_params
+        if any(i < 0 or i >= p for i in idx) or len(set(idx)) != len(idx):
+            raise ValueError(f"select: expected distinct parameter indices in [0, {p}), got {idx}")
+        rows = torch.tensor(idx + [p], dtype=torch.long, device=self.gram.device)
+        return NormalEquations(self.gram[rows][:, rows].clone(), self.cross[rows].clone(), self.yy.clone(),
+                               None if self.x_shift is None else self.x_shift[rows[:-1]].clone(),
+                               self.y_shift, self.chunk_elements)
 
     # ------------------------------------------------------------------ errors from statistics
     def _augmented(self, weight: torch.Tensor, offset: torch.Tensor) -> torch.Tensor:
