@@ -63,3 +63,33 @@ def test_mean_within_two_sigma():
     assert summary["momo_prt/side"]["mean"] == pytest.approx([0.2, 0.4, 9.0])
     assert mean_within(summary)["momo_prt/side"] == pytest.approx(0.3)  # d = 3 is left out
     assert mean_within(summary, 0.5)["momo_prt/side"] != mean_within(summary, 0.5)["momo_prt/side"]  # nan
+
+
+# Measured on this setting (ICT face region, 24 faces as they occur at 32 rays, drivers shape:0-1 + jawOpen,
+# 4 held-out faces at d = 1, 128-ray references, 64-px frontal images): MoMo-PRT / local image error
+# RATIO_MEASURED under the side light; the bound leaves a margin of RATIO_MARGIN for other platforms' rounding
+# and BLAS, and fails if the regression stops capturing the shadows (local shading has no shadows at all).
+RATIO_MEASURED = {"side": 0.265, "ambient": 0.227}
+RATIO_MARGIN = 1.5
+
+
+def test_momo_prt_beats_local_shading_on_faces_as_they_occur(ict, tmp_path):
+    from momoprt_torch.experiments.approximation import evaluate_approximation, reference_transfers
+    from momoprt_torch.prt import bake_training_set
+    from momoprt_torch.regression import fit_from_training_set
+    from momoprt_torch.sh import light_preset
+    from momoprt_torch.timing import torch_threads
+
+    mask = ict.region_mask(["face"])
+    with torch_threads(1):
+        ts = bake_training_set(ict, tmp_path / "set", kind="matrix", num_rays=32, n=24, k=0, shard_size=6,
+                               faces_fraction=1.0, faces_sigma=(0.0, 1.5), vertex_mask=mask, progress=False)
+        reg, _ = fit_from_training_set(ts, params="shape:0-1,expression:26", model=ict, progress=False)
+        shapes = evaluation_shapes(ict, reg.coefficients, distances=[1.0], per_distance=4, seed=9, setting="faces")
+        refs, _ = reference_transfers(ict, shapes, 3, "matrix", reg.vertex_index, {"num_rays": 128}, progress=False)
+        lights = {n: light_preset(n, bands=3, dtype=torch.float64) for n in ("side", "ambient")}
+        res = evaluate_approximation(ict, reg, shapes, lights, refs, image_size=64)
+    for light in ("side", "ambient"):
+        momo = float(res.errors[("momo_prt_image", light)].mean())
+        local = float(res.errors[("local_image", light)].mean())
+        assert momo / local < RATIO_MARGIN * RATIO_MEASURED[light], (light, momo, local)
