@@ -158,24 +158,32 @@ def reference_transfers(
 ) -> tuple[list[torch.Tensor], float]:
     """Full PRT bakes of every held-out shape at ``vertex_index``: list of ``(V', D...)`` float64 tensors,
     and the median seconds per bake. Computed once and shared by every model compared against them."""
-    from ..prt import bake_transfer
+    from ..prt import BakePool, bake_transfer
+    from ..prt.bake import resolve_workers
 
     idx = vertex_index.long().cpu()
     mask = torch.zeros(model.num_vertices, dtype=torch.bool)
     mask[idx] = True
+    options = dict(bake_options)
+    workers = resolve_workers(options.pop("workers", 1))
+    pool = BakePool(workers) if workers > 1 else None  # one pool for every bake, not one per shape
     out, secs = [], []
-    for i in tqdm(range(shapes.distance.numel()), desc="reference bakes (full PRT)", disable=not progress):
-        with torch.no_grad():
-            verts = model(shapes.shape[i : i + 1], shapes.expression[i : i + 1])[0].cpu()
-            normals = model.vertex_normals(verts)
-        t0 = time.perf_counter()
-        baked = bake_transfer(verts, model.faces.cpu(), normals=normals, bands=bands, kind=kind,
-                              vertex_mask=mask, progress=False, **bake_options)
-        secs.append(time.perf_counter() - t0)
-        t = baked.transfer
-        if t.shape[0] == model.num_vertices and idx.numel() != model.num_vertices:
-            t = t[idx]
-        out.append(t.double())
+    try:
+        for i in tqdm(range(shapes.distance.numel()), desc="reference bakes (full PRT)", disable=not progress):
+            with torch.no_grad():
+                verts = model(shapes.shape[i : i + 1], shapes.expression[i : i + 1])[0].cpu()
+                normals = model.vertex_normals(verts)
+            t0 = time.perf_counter()
+            baked = bake_transfer(verts, model.faces.cpu(), normals=normals, bands=bands, kind=kind,
+                                  vertex_mask=mask, progress=False, pool=pool, **options)
+            secs.append(time.perf_counter() - t0)
+            t = baked.transfer
+            if t.shape[0] == model.num_vertices and idx.numel() != model.num_vertices:
+                t = t[idx]
+            out.append(t.double())
+    finally:
+        if pool is not None:
+            pool.close()
     secs.sort()
     return out, secs[len(secs) // 2] if secs else 0.0
 

@@ -794,6 +794,9 @@ def bake_training_set(
         faces = model.faces.detach().cpu()
         b = settings["bake"]
         pool = BakePool(resolve_workers(workers)) if resolve_workers(workers) > 1 else None
+        # Work items of the bake: at least 4 per process, so that cheap bakes (few rays: one settings chunk
+        # per shape) keep every process busy; chunking never changes the baked bits (tested).
+        chunk = b["chunk_size"] if pool is None else min(b["chunk_size"], max(256, -(-index.numel() // (4 * pool.workers))))
         from tqdm.auto import tqdm
 
         total = sum(len(range(i * shard_size, min((i + 1) * shard_size, n))) for i in todo)
@@ -809,7 +812,7 @@ def bake_training_set(
                         res = bake_transfer(
                             verts, faces, bands=b["bands"], kind=b["kind"],  # area-weighted vertex normals
                             num_rays=b["num_rays"], vertex_mask=index, seed=sample_seed(seed, sample),
-                            offset_scale=b["offset_scale"], robust=b["robust"], chunk_size=b["chunk_size"],
+                            offset_scale=b["offset_scale"], robust=b["robust"], chunk_size=chunk,
                             progress=False, pool=pool, workers=1)
                         transfer.append(res.transfer.reshape(index.numel(), -1))
                         ao.append(res.ao)
