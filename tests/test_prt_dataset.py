@@ -181,6 +181,15 @@ def test_worker_split_union_is_bitwise_the_single_bake(model, tmp_path):
         bake_training_set(model, tmp_path / "x", worker_index=2, worker_count=2, **TINY)
 
 
+def test_two_processes_bake_the_same_set_as_one(model, tmp_path):
+    """With a pool every shape is split into >= 4 work items per process (more than the settings' chunk),
+    which must not change a bit."""
+    opts = dict(TINY, num_rays=16)  # few rays: the settings' chunk holds every vertex of a shape
+    bake_training_set(model, tmp_path / "one", progress=False, **opts)
+    bake_training_set(model, tmp_path / "two", progress=False, workers=2, **opts)
+    assert _same_sets(tmp_path / "one", tmp_path / "two")
+
+
 def test_vector_kind_and_bands_4_shards(model, tmp_path):
     ts = bake_training_set(model, tmp_path / "vec", progress=False, **{**TINY, "kind": "vector", "bands": 4, "n": 2})
     s = ts.load_shard(0)
