@@ -44,3 +44,10 @@ selection:
     "first 20 shape + 3": {shape: 20, expression: 3}
   weights_image_size: 128
   timing_repeats: 9
+  recommend: 40                          # prefix recommended (regression/ridge.yaml) and used below
+  training:                              # the recommended drivers on other training sets
+    bake_repeats: 3                      # bakes of the mean shape timed per setting (CPU s / shape)
+    prefixes: [160, 320, 640, 960]       # the first n shapes of the base set
+    variants:                            # changes of the base set, each baked once (cached)
+      "128 rays": {bake: {num_rays: 128}, dataset: {n: 640, shard_size: 16}}
+      "sigma in [0, 2.5]": {dataset: {n: 640, shard_size: 16, faces_sigma: [0.0, 2.5]}}

@@ -1,8 +1,9 @@
-# The main job: bake (or reuse) the training set, fit MoMo-PRT, evaluate it against full PRT (Fig. 3).
+# The main job: bake (or reuse) the training set, fit MoMo-PRT, evaluate it against full PRT (Fig. 3) on
+# faces as they occur and in the paper's setting.
 #
-#   python scripts/train.py                                # synthetic head, < 10 min on 2 cores
-#   python scripts/train.py model=ict                      # ICT-FaceKit (model.path=... or MOMOPRT_ICT_PATH)
+#   python scripts/train.py                                # ICT-FaceKit, faces as they occur, < 8 min on 2 cores
 #   python scripts/train.py experiment=fig3_ict            # the paper's setting on ICT-FaceKit
+#   python scripts/train.py model=synthetic                # the synthetic head
 #   python scripts/train.py bake.kind=vector regression=adam
 #
 # Artefacts (checkpoint, metrics.json, report.md, plots) go to Hydra's run dir under outputs/train/.
@@ -10,8 +11,8 @@ defaults:
   - hydra: default
   - paths: default
   - model: ict
-  - bake: quick
-  - dataset: quick
+  - bake: training
+  - dataset: faces
   - regression: ridge
   - _self_
   - experiment: null
@@ -22,9 +23,9 @@ regions: [face]
 workers: 2
 progress: true
 
-# The default run is sized for minutes on 2 cores (dataset=quick: 128 training shapes, bake=quick: 512 rays)
-# instead of the paper's 600 shapes x 1024 rays (experiment=fig3_ict). The sizes live in those group
-# files, so dataset=tiny / bake=fast on the command line replace them.
+# The default run: 1280 faces as they occur (dataset=faces) baked at 64 rays (bake=training), the
+# driving coefficients of regression/ridge.yaml (chosen by scripts/drivers.py). The sizes live in those
+# group files, so dataset=tiny / bake=fast on the command line replace them.
 
 evaluation:
   # Held-out settings, each with its own full-PRT reference bakes; the first is the main table
@@ -33,11 +34,12 @@ evaluation:
   # coefficients only (per-coefficient RMS d), the others at the mean (other_sigma).
   settings: [faces, paper]
   distances: [0.5, 1.0, 1.5, 2.0, 3.0]
-  per_distance: 4
+  per_distance: 6
   within: 2.0            # "within 2 sigma": the mean over distances <= this
   seed: 1000
-  # Rays of the reference (full PRT) bake of every held-out shape.
-  num_rays: 2048
+  # Rays of the reference (full PRT) bake of every held-out shape: 1024 rays are within 0.04 % of white
+  # of a converged bake on the visible face, far below the errors measured against them.
+  num_rays: 1024
   lights: [ambient, side]
   other_sigma: 0.0
   faces:                 # options of momoprt_torch.morphable.faces_as_they_occur

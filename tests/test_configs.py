@@ -69,7 +69,10 @@ def test_train_dataset_and_bake_options_replace_the_defaults():
     cfg = _compose("train", ["dataset=tiny", "bake=fast"])
     assert (cfg.dataset.n, cfg.bake.num_rays) == (6, 128)
     cfg = _compose("train")
-    assert (cfg.dataset.n, cfg.bake.num_rays) == (128, 512)
+    assert (cfg.dataset.n, cfg.bake.num_rays, cfg.dataset.faces_fraction) == (1280, 64, 1.0)
+    cfg = _compose("train", ["experiment=fig3_ict"])  # the paper's setting keeps its own set and drivers
+    assert (cfg.dataset.n, cfg.dataset.k, cfg.dataset.faces_fraction, cfg.bake.num_rays) == (600, 3, 0.0, 1024)
+    assert cfg.regression.params == "shape:0-2,expression:0-2" and cfg.evaluation.settings[0] == "paper"
 
 
 @pytest.mark.parametrize("override,count", [("regression.params=all", 157),

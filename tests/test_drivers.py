@@ -7,8 +7,13 @@ import pytest
 import torch
 
 from momoprt_torch import load_model
-from momoprt_torch.experiments.drivers import (frontal_pixel_weights, greedy_selection, light_projection,
-                                               run_driver_study, subset_error)
+from momoprt_torch.experiments.drivers import (
+    frontal_pixel_weights,
+    greedy_selection,
+    light_projection,
+    run_driver_study,
+    subset_error,
+)
 from momoprt_torch.regression import NormalEquations, fit_ridge
 from momoprt_torch.sh import light_preset
 
@@ -96,7 +101,10 @@ def test_driver_study_end_to_end(ict, tmp_path):
             dataset={"n": 12, "k": 0, "shard_size": 3, "faces_fraction": 1.0},
             evaluation={"distances": [1.0], "per_distance": 1, "num_rays": 32, "image_size": 32},
             selection={"max_params": 2, "table": [1, 2], "compare": {"paper": None},
-                       "candidates": "shape:0-3,expression:26", "weights_image_size": 32, "timing_repeats": 1},
+                       "candidates": "shape:0-3,expression:26", "weights_image_size": 32, "timing_repeats": 1,
+                       "recommend": 2, "ridge_grid": [1e-3, 1e-1],
+                       "training": {"prefixes": [8], "bake_repeats": 1,
+                                    "variants": {"48 rays": {"bake": {"num_rays": 48}}}}},
             progress=False)
     assert len(m["ranking"]) == 2 and len(m["proxy_curve"]) == 2
     assert [r["set"] for r in m["rows"]] == ["greedy 1", "greedy 2", "paper"]
@@ -104,6 +112,10 @@ def test_driver_study_end_to_end(ict, tmp_path):
     for r in m["rows"]:
         assert 0 < r["momo_prt_image/side"] < 100 and r["basis_mb"] > 0 and r["irradiance_ms"] > 0
     assert m["local"]["local_image/side"] > 0
+    assert m["recommended"]["P"] == 2 and m["recommended"]["params"] == ",".join(m["ranking_params"])
+    assert [(r["set"], r["n"], r["num_rays"]) for r in m["training"]] == [("first 8 shapes", 8, 32), ("48 rays", 12, 48)]
+    assert all(r["bake_cpu_s_per_shape"] > 0 and 0 < r["momo_prt_image/side"] < 100 for r in m["training"])
+    assert len(list((tmp_path / "cache" / "drivers").glob("ranking-*.json"))) == 1  # a rerun reuses the ranking
     md = (tmp_path / "run" / "drivers.md").read_text()
     assert "| greedy 2 | 2 |" in md and "Ranking as `regression.params`" in md
     assert json.loads((tmp_path / "run" / "metrics.json").read_text())["ranking_params"] == m["ranking_params"]

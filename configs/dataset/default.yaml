@@ -14,3 +14,5 @@ random_shape: 10         # components varied by the random samples (null = k)
 random_expression: 10
 gaussian_sigma: 1.0
 uniform_fraction: 0.5    # share of random samples drawn uniformly inside the cube
+faces_fraction: 0.0      # share of random samples drawn as faces as they occur (every component varies)
+faces_sigma: [0.0, 2.0]  # their distance (sigma), uniform in this range

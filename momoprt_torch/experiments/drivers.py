@@ -16,7 +16,13 @@ the basis (3.05 MB on the 9,409-vertex ICT face with 9x9 transfer) that every ev
    sets (the paper's 3 + 3, first-k), from one more pass, and measures their **image and per-vertex errors**
    on validation faces (their own seed, not the main job's held-out seed) against full-PRT bakes, with the
    local model for scale;
-3. measures what each ``P`` costs: basis size and the time of one transfer / shaded-irradiance evaluation.
+3. measures what each ``P`` costs: basis size and the time of one transfer / shaded-irradiance evaluation;
+4. fits the recommended prefix (``selection.recommend`` drivers) on prefixes of the training set (fewer
+   shapes) and on variant training sets (other ray counts, distance ranges; each baked once and cached) and
+   measures the same errors, with each set's bake cost, for the training-set knobs.
+
+The ranking is cached under ``cache_dir/drivers`` (keyed by the training set and the selection settings), so
+a rerun with other tables or variants does not repeat the greedy scan.
 
 Outputs in the run dir: ``drivers.md`` (the ranking and the speed-against-error table), ``drivers.json``,
 ``drivers.png`` (error against P and against time) and ``metrics.json``.
@@ -24,6 +30,8 @@ Outputs in the run dir: ``drivers.md`` (the ranking and the speed-against-error 
 
 from __future__ import annotations
 
+import functools
+import hashlib
 import json
 import logging
 import math
@@ -38,7 +46,7 @@ from tqdm.auto import tqdm
 from ..morphable import MorphableModel
 from ..plotting import save_figure
 from ..radiance import lambert_coefficients
-from ..regression import NormalEquations, split_holdout
+from ..regression import NormalEquations, fit_ridge, split_holdout
 from ..regression.ridge import ridge_path
 from ..sh import light_preset, sh_basis
 from ..timing import machine_info, time_round_robin
@@ -50,13 +58,14 @@ from ..transfer import (
     theta_from_coefficients,
 )
 from .approximation import evaluate_approximation, evaluation_shapes, mean_within, summarise_by_distance
-from .knobs import cached_reference_transfers
+from .knobs import cached_reference_transfers, training_batches
 from .training import vertex_selection
 
 log = logging.getLogger(__name__)
 
 __all__ = [
     "component_names",
+    "fit_prefix",
     "frontal_pixel_weights",
     "greedy_selection",
     "light_projection",
@@ -208,6 +217,12 @@ def _solve_subset(train, validation, indices, ridge_grid) -> tuple[torch.Tensor,
     return weight, offset, best[1]
 
 
+def _errors(model, shapes, lights, refs, image_size: int, within: float, reg) -> dict[str, float]:
+    """Mean errors within ``within`` sigma (% of white) of ``reg`` and the local model on the validation faces."""
+    res = evaluate_approximation(model, reg, shapes, lights, refs, image_size=image_size)
+    return {k: 100 * v for k, v in mean_within(summarise_by_distance(res), within).items()}
+
+
 def _regression(weight, offset, coefficients, ts, model) -> TransferRegression:
     d = ts.coeff_dim
     nv = ts.num_vertices
@@ -235,6 +250,94 @@ def _subsets(order: list[int], table: Sequence[int], compare: dict[str, Any], mo
     for label, spec in (compare or {}).items():
         out[label] = parse_coefficients(spec, model.num_shape, model.num_expression)
     return out
+
+
+def fit_prefix(training_set, coefficients, n: int, ridge_grid: Sequence[float], holdout_fraction: float = 0.2,
+               ) -> tuple[TransferRegression, float]:
+    """Ridge fit on the first ``n`` samples of a training set: the last ``holdout_fraction`` of them choose the
+    ridge weight, then all ``n`` are refitted. Returns the module and the chosen weight."""
+    n = min(int(n), training_set.num_samples)
+    n_val = max(1, round(holdout_fraction * n))
+    fit = fit_ridge(training_batches(training_set, coefficients, range(n - n_val)), ridge=list(ridge_grid),
+                    validation=training_batches(training_set, coefficients, range(n - n_val, n)))
+    module = fit.to_module(training_set.bands, training_set.kind, coefficients, vertex_index=training_set.vertex_index,
+                           model_hash=training_set.model_hash)
+    return module, fit.ridge
+
+
+def _ranking_key(ts, sel: dict, light_names: list[str]) -> str:
+    keep = {k: sel.get(k) for k in ("max_params", "holdout_fraction", "ridge", "goals", "candidates",
+                                     "weights_image_size")}
+    blob = json.dumps({"set": str(Path(ts.path).name), "lights": light_names, **keep}, sort_keys=True, default=str)
+    return hashlib.sha256(blob.encode()).hexdigest()[:16]
+
+
+def _ranking(ts, model, sel, lights, everything, progress, cache_dir) -> dict:
+    """Greedy ranking on the projected statistics (cached on disk): order, curve, all-components error."""
+    light_names = list(lights)
+    path = Path(cache_dir) / "drivers" / f"ranking-{_ranking_key(ts, sel, light_names)}.json"
+    if path.exists():
+        return json.loads(path.read_text())
+    goals = dict(sel.get("goals", {"side": 0.005, "ambient": 0.007}))
+    train_ids, val_ids, _ = split_holdout(ts.num_shards, float(sel.get("holdout_fraction", 0.2)))
+    held = [ts.load_shard(i) for i in val_ids]
+    weights = frontal_pixel_weights(model, torch.cat([h["shape"] for h in held]),
+                                    torch.cat([h["expression"] for h in held]), ts.vertex_index,
+                                    int(sel.get("weights_image_size", 128)))
+    del held
+    proj = light_projection(model, ts.vertex_index, lights, ts.kind, weights)
+    p_train, p_val = _projected_statistics(ts, proj, everything, train_ids, val_ids, progress)
+    ridge = float(sel.get("ridge", 1e-3))
+    pool = None if sel.get("candidates") is None else [everything.index(c) for c in parse_coefficients(
+        sel["candidates"], model.num_shape, model.num_expression)]
+    order, curve = greedy_selection(p_train, p_val, int(sel.get("max_params", 60)), [goals[n] for n in light_names],
+                                    ridge, pool, progress)
+    out = {"order": order, "curve": curve,
+           "all": subset_error(p_train, p_val, list(range(len(everything))), ridge, len(light_names)).tolist()}
+    path.parent.mkdir(parents=True, exist_ok=True)
+    tmp = path.with_suffix(".tmp")
+    tmp.write_text(json.dumps(out))
+    tmp.replace(path)
+    return out
+
+
+def _bake_seconds(model, bake: dict, mask, repeats: int = 3) -> float:
+    """Median CPU seconds of one training bake of the mean shape with these settings (one process)."""
+    from ..prt import bake_transfer
+
+    opts = {k: v for k, v in bake.items() if k not in ("workers",)}
+    with torch.no_grad():
+        verts = model()[0].cpu()
+    times = []
+    for _ in range(repeats):
+        t0 = time.process_time()
+        bake_transfer(verts, model.faces.cpu(), vertex_mask=mask, progress=False, **opts)
+        times.append(time.process_time() - t0)
+    return sorted(times)[len(times) // 2]
+
+
+def _training_rows(model, ts, coeffs, training: dict, bake: dict, dataset: dict, mask, ridge_grid, evaluate,
+                   cache_dir, workers, progress) -> list[dict]:
+    """The recommended drivers fitted on prefixes of the training set and on variant training sets."""
+    from ..prt import bake_training_set, training_set_dir
+
+    rows = []
+    repeats = int(training.get("bake_repeats", 3))
+    base_cost = _bake_seconds(model, bake, mask, repeats)
+    for n in training.get("prefixes", ()):
+        reg, lam = fit_prefix(ts, coeffs, int(n), ridge_grid)
+        rows.append({"set": f"first {int(n)} shapes", "n": int(n), "num_rays": int(bake.get("num_rays", 0)),
+                     "bake_cpu_s_per_shape": base_cost, "ridge": lam, **evaluate(reg)})
+    for label, change in (training.get("variants") or {}).items():
+        b, d = dict(bake, **(change.get("bake") or {})), dict(dataset, **(change.get("dataset") or {}))
+        opts = dict(**b, **d, vertex_mask=mask)
+        vts = bake_training_set(model, training_set_dir(cache_dir, model, opts), workers=workers, progress=progress,
+                                **opts)
+        reg, lam = fit_prefix(vts, coeffs, vts.num_samples, ridge_grid)
+        rows.append({"set": label, "n": vts.num_samples, "num_rays": int(b.get("num_rays", 0)),
+                     "bake_cpu_s_per_shape": _bake_seconds(model, b, mask, repeats), "ridge": lam,
+                     **evaluate(reg)})
+    return rows
 
 
 def run_driver_study(
@@ -265,13 +368,18 @@ def run_driver_study(
             and the ridge choice), ``ridge`` (of the greedy scans), ``ridge_grid``, ``goals`` (per light,
             weights of the greedy score), ``candidates`` (driver spec of the components ranked; default all),
             ``table`` (prefix sizes fitted for real), ``compare`` (label -> driver spec),
-            ``weights_image_size`` (renders of the pixel weights), ``timing_repeats``.
+            ``weights_image_size`` (renders of the pixel weights), ``timing_repeats``, ``recommend`` (the
+            prefix size recommended and used for the training-set rows; default the last table size),
+            ``training`` (``prefixes``: shape counts of the base set; ``variants``: label ->
+            ``{"bake": {...}, "dataset": {...}}`` changes of the base set, each baked and cached;
+            ``bake_repeats``: bakes of the mean shape timed per setting).
         workers: ray-casting processes.
         progress: progress bars.
 
     Returns:
         The metrics: ``ranking`` (names in greedy order), ``proxy_curve``, ``rows`` (one per fitted set:
-        ``P``, errors within 2 sigma, costs), ``local`` (the local model's errors).
+        ``P``, errors within 2 sigma, costs), ``local`` (the local model's errors), ``recommended``
+        (``P``, ``params``), ``training`` (one row per training-set prefix / variant).
 
     Raises:
         ValueError: bad selection settings, before anything is baked.
@@ -304,21 +412,8 @@ def run_driver_study(
     lights = {name: light_preset(name, bands=ts.bands, dtype=torch.float64) for name in light_names}
     everything = parse_coefficients("all", model.num_shape, model.num_expression)
     names = component_names(model)
-
-    held = [ts.load_shard(i) for i in val_ids]
-    weights = frontal_pixel_weights(model, torch.cat([s["shape"] for s in held]),
-                                    torch.cat([s["expression"] for s in held]), vertex_index,
-                                    int(sel.get("weights_image_size", 128)))
-    del held
-    proj = light_projection(model, vertex_index, lights, ts.kind, weights)
-    p_train, p_val = _projected_statistics(ts, proj, everything, train_ids, val_ids, progress)
-    ridge = float(sel.get("ridge", 1e-3))
-    pool = None if sel.get("candidates") is None else [everything.index(c) for c in parse_coefficients(
-        sel["candidates"], model.num_shape, model.num_expression)]
-    order, curve = greedy_selection(p_train, p_val, max_params, [goals[n] for n in light_names], ridge, pool,
-                                    progress)
-    proxy_all = subset_error(p_train, p_val, list(range(len(everything))), ridge, len(light_names)).tolist()
-    del p_train, p_val
+    ranking = _ranking(ts, model, sel, lights, everything, progress, cache_dir)
+    order, curve, proxy_all = ranking["order"], ranking["curve"], ranking["all"]
 
     subsets = _subsets(order, table, sel.get("compare"), model)
     union = list(dict.fromkeys(c for s in subsets.values() for c in s))
@@ -330,19 +425,24 @@ def run_driver_study(
     ref_options.update(num_rays=int(evaluation.get("num_rays", 1024)), workers=workers)
     refs, _ = cached_reference_transfers(model, shapes, ts.bands, ts.kind, vertex_index, ref_options, cache_dir,
                                          progress)
-    rows, local = [], {}
     within = float(evaluation.get("within", 2.0))
+    evaluate = functools.partial(_errors, model, shapes, lights, refs, int(evaluation.get("image_size", 256)), within)
+    ridge_grid = list(sel.get("ridge_grid", (1e-4, 1e-3, 1e-2, 1e-1, 1.0)))
+    rows = []
     for label, coeffs in tqdm(subsets.items(), desc="drivers: fit and evaluate", disable=not progress):
-        cols = [union.index(c) for c in coeffs]
-        weight, offset, lam = _solve_subset(t_train, t_val, cols, list(sel.get("ridge_grid", (1e-4, 1e-3, 1e-2, 1e-1, 1.0))))
+        weight, offset, lam = _solve_subset(t_train, t_val, [union.index(c) for c in coeffs], ridge_grid)
         reg = _regression(weight, offset, coeffs, ts, model)
-        res = evaluate_approximation(model, reg, shapes, lights, refs, image_size=int(evaluation.get("image_size", 256)))
-        err = {k: 100 * v for k, v in mean_within(summarise_by_distance(res), within).items()}
-        local = {k: v for k, v in err.items() if k.startswith("local")}
+        err = evaluate(reg)
         rows.append({"set": label, "P": len(coeffs), "ridge": lam, "coefficients": coefficient_names(coeffs),
                      **{k: v for k, v in err.items() if k.startswith("momo_prt")},
                      **_costs(reg, int(sel.get("timing_repeats", 9)))})
         del reg, weight, offset
+    local = {k: v for k, v in err.items() if k.startswith("local")}
+    del t_train, t_val
+    recommend = int(sel.get("recommend", table[-1]))
+    rec = [everything[c] for c in order[:recommend]]
+    training = _training_rows(model, ts, rec, dict(sel.get("training") or {}), bake, dataset, mask, ridge_grid,
+                              evaluate, cache_dir, workers, progress)
     metrics = {
         "model": model.summary(), "training_set": {"dir": str(ts.path), "samples": ts.num_samples},
         "lights": light_names, "goals": goals,
@@ -352,6 +452,7 @@ def run_driver_study(
                         for i, (c, errs) in enumerate(zip(order, curve))],
         "proxy_all": {f"proxy_{n}": 100 * e for n, e in zip(light_names, proxy_all)},
         "rows": rows, "local": local, "validation": {**evaluation, "num_faces": int(shapes.distance.numel())},
+        "recommended": {"P": len(rec), "params": ",".join(coefficient_names(rec))}, "training": training,
         "seconds": time.perf_counter() - t_start, "machine": machine_info(),
     }
     (output_dir / "drivers.json").write_text(json.dumps(metrics, indent=1, default=str))
@@ -377,6 +478,17 @@ def drivers_report(m: dict) -> str:
                                                                                for n in lights]
         lines.append(f"| {r['set']} | {r['P']} | " + " | ".join(f"{v:.3f}" for v in vals)
                      + f" | {r['basis_mb']:.1f} | {r['transfer_ms']:.2f} | {r['irradiance_ms']:.2f} | {r['ridge']:g} |")
+    if m.get("training"):
+        lines += ["", f"## Training set knobs (the recommended {m['recommended']['P']} drivers)", "",
+                  f"| training set | shapes | rays | bake CPU s / shape | offline CPU s | {head} | ridge |",
+                  "| --- | --- | --- | --- | --- | " + " | ".join("---" for _ in range(2 * len(lights))) + " | --- |"]
+        for r in m["training"]:
+            vals = [r.get(f"momo_prt_image/{n}", float("nan")) for n in lights] + [
+                r.get(f"momo_prt/{n}", float("nan")) for n in lights]
+            lines.append(f"| {r['set']} | {r['n']} | {r['num_rays']} | {r['bake_cpu_s_per_shape']:.3f} | "
+                         f"{r['n'] * r['bake_cpu_s_per_shape']:.0f} | " + " | ".join(f"{v:.3f}" for v in vals)
+                         + f" | {r['ridge']:g} |")
+        lines += ["", f"Recommended `regression.params` ({m['recommended']['P']}): `{m['recommended']['params']}`"]
     lines += ["", "## Greedy ranking (proxy: held-out shards, pixel-weighted per-vertex radiance, % of white)", "",
               "| P | added | " + " | ".join(f"proxy {n}" for n in lights) + " |",
               "| --- | --- | " + " | ".join("---" for _ in lights) + " |"]
