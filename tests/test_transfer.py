@@ -642,7 +642,13 @@ def test_regression_configs_instantiate_and_fit(tmp_path, name):
     truth = _random_regression(5, "vector", bands=2, coefficients=["shape:0", "expression:1"], seed=13,
                                dtype=torch.float32)
     ts = _write_training_set(tmp_path / "set", truth, num_samples=30, shard_size=10)
-    cfg = OmegaConf.load(REPO / "configs" / "regression" / f"{name}.yaml")
+    from hydra import compose, initialize_config_dir
+    from hydra.core.global_hydra import GlobalHydra
+
+    GlobalHydra.instance().clear()
+    with initialize_config_dir(config_dir=str(REPO / "configs"), version_base="1.3"):
+        cfg = compose(config_name="train", overrides=[f"regression={name}"]).regression  # adam inherits ridge's
+    OmegaConf.set_struct(cfg, False)
     cfg.params = ["shape:0", "expression:1"]
     cfg.progress = False
     if name == "adam":
