@@ -33,7 +33,7 @@ experiments:
     overrides: [compare_adam=false]
     quick: [dataset.n=8, dataset.k=1, dataset.shard_size=4, bake.num_rays=16, evaluation.per_distance=1,
             "evaluation.distances=[1]", evaluation.num_rays=32, evaluation.image_size=24, progress=false,
-            workers=1, "+model.identities=3", "+model.expressions=3"]
+            workers=1, "+model.identities=3", "+model.expressions=3", regression.params=all]
     report: report.md
     figures: [error_vs_distance.png]
     summary:

@@ -15,3 +15,5 @@ random_expression: 10
 gaussian_sigma: 1.0
 uniform_fraction: 0.5    # share of random samples drawn uniformly inside the cube
 active_expressions: null # random samples move only this many expression components (null = all at once)
+faces_fraction: 0.0      # share of random samples drawn as faces as they occur (every component varies)
+faces_sigma: [0.0, 2.0]  # their distance (sigma), uniform in this range
