@@ -27,6 +27,7 @@ __all__ = [
     "check_unit_vectors",
     "name_list",
     "tensor_checksum",
+    "vertex_mask_indices",
 ]
 
 
@@ -239,3 +240,28 @@ def tensor_checksum(tensors: Mapping[str, torch.Tensor]) -> str:
         h.update(f"{name}:{t.dtype}:{tuple(t.shape)};".encode())
         h.update(t.reshape(-1).view(torch.uint8).numpy().tobytes())  # the raw bytes, for any dtype
     return h.hexdigest()
+
+
+def vertex_mask_indices(vertex_mask, num_vertices: int) -> torch.Tensor:
+    """Sorted-as-given int64 vertex indices from ``vertex_mask``: ``None`` (all vertices), a bool mask
+    ``(V,)`` or unique 1-D int indices in ``[0, V)``.
+
+    Example:
+        >>> vertex_mask_indices(torch.tensor([True, False, True]), 3)
+        tensor([0, 2])
+    """
+    if vertex_mask is None:
+        return torch.arange(num_vertices, dtype=torch.int64)
+    m = torch.as_tensor(vertex_mask)
+    if m.dtype == torch.bool:
+        check_shape(m, (num_vertices,), "vertex_mask")
+        return torch.nonzero(m.cpu()).squeeze(1)
+    if m.is_floating_point() or m.dim() != 1:
+        raise ShapeError(f"vertex_mask: expected a bool mask ({num_vertices},) or 1-D int indices, got "
+                         f"{m.dtype} {tuple(m.shape)}")
+    m = m.cpu().long()
+    if m.numel() and (int(m.min()) < 0 or int(m.max()) >= num_vertices):
+        raise ShapeError(f"vertex_mask: expected indices in [0, {num_vertices}), got [{int(m.min())}, {int(m.max())}]")
+    if torch.unique(m).numel() != m.numel():
+        raise ValueError("vertex_mask: indices must be unique")
+    return m

@@ -15,12 +15,14 @@ Example:
 from __future__ import annotations
 
 import contextlib
+import math
+import os
 import statistics
 import time
 from dataclasses import asdict, dataclass, field
 from typing import Callable, Iterator, Mapping
 
-__all__ = ["TimingStats", "time_round_robin", "time_once", "torch_threads", "machine_info", "CLOCKS"]
+__all__ = ["TimingStats", "time_round_robin", "time_once", "torch_threads", "machine_info", "process_cpu_seconds", "CLOCKS"]
 
 #: ``wall``: elapsed time (what a user waits); ``cpu``: CPU time of this process (all its threads), far
 #: less sensitive to other jobs on the machine but blind to work done in child processes.
@@ -141,6 +143,16 @@ def torch_threads(threads: int | None) -> Iterator[None]:
         yield
     finally:
         torch.set_num_threads(before)
+
+
+def process_cpu_seconds(pid: int) -> float:
+    """User + system CPU time of a process (Linux ``/proc``), NaN where unavailable."""
+    try:
+        with open(f"/proc/{pid}/stat") as f:
+            fields = f.read().rsplit(")", 1)[1].split()
+        return (int(fields[11]) + int(fields[12])) / os.sysconf("SC_CLK_TCK")
+    except (OSError, ValueError, IndexError):
+        return math.nan
 
 
 def machine_info() -> dict:

@@ -6,7 +6,7 @@ import torch
 import trimesh
 
 from momoprt_torch import load_model
-from momoprt_torch.prt import _trace, bake_transfer, reference_bake
+from momoprt_torch.prt import bake_transfer, reference_bake, trace
 from momoprt_torch.prt.reference import ray_triangle_any_hit
 
 
@@ -42,8 +42,8 @@ def test_moller_trumbore_agrees_with_embree():
     o = torch.rand(4000, 3, generator=g, dtype=torch.float64) * 3 - 1.5
     d = torch.nn.functional.normalize(torch.randn(4000, 3, generator=g, dtype=torch.float64), dim=-1)
     ref = ray_triangle_any_hit(o, d, v[f])
-    scene = _trace.build_scene(v.numpy().astype(np.float32), f.numpy().astype(np.int32))
-    fast = _trace.occluded(scene, o.numpy().astype(np.float32), d.numpy().astype(np.float32))
+    scene = trace.build_scene(v.numpy().astype(np.float32), f.numpy().astype(np.int32))
+    fast = trace.occluded(scene, o.numpy().astype(np.float32), d.numpy().astype(np.float32))
     assert 0.2 < float(ref.double().mean()) < 0.8
     assert float((torch.from_numpy(fast) == ref).double().mean()) > 0.999
 

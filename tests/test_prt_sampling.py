@@ -96,7 +96,7 @@ def test_sh_rotations_match_the_shared_rotation_and_rotate_the_basis(bands):
 
 @pytest.mark.parametrize("bands", [1, 2, 3, 4, 6])
 def test_numpy_sh_basis_equals_the_shared_torch_basis(bands):
-    from momoprt_torch.prt._trace import sh_basis_np
+    from momoprt_torch.prt.trace import sh_basis_np
 
     d = torch.cat([_unit(300, seed=3), torch.tensor([[0, 0, 1.0], [0, 0, -1.0], [1, 0, 0]], dtype=torch.float64)])
     np.testing.assert_allclose(sh_basis_np(d.numpy(), bands), sh_basis(d, bands).numpy(), atol=1e-14, rtol=0)
@@ -117,14 +117,14 @@ def test_numpy_vertex_normals_equal_the_shared_ones_including_degenerate_and_iso
 
 
 def test_single_threaded_blas_limits_and_restores_openblas():
-    from momoprt_torch.prt import _trace
+    from momoprt_torch.prt import trace
 
-    controls = _trace._openblas_controls()
+    controls = trace._openblas_controls()
     if not controls:
         pytest.skip("no OpenBLAS loaded by numpy here (another BLAS): nothing to limit")
     get = controls[0][0]
     before = int(get())
-    with _trace.single_threaded_blas():
+    with trace.single_threaded_blas():
         assert int(get()) == 1
         a = np.random.default_rng(0).standard_normal((300, 300))
         np.testing.assert_allclose(a @ np.eye(300), a)

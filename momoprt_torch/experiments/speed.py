@@ -305,11 +305,11 @@ class SampleRenderer:
         self.last: dict[str, Any] = {}
 
     def _worker_cpu(self) -> list[float]:
-        if self.method != "full_prt" or self.pool is None or getattr(self.pool, "_executor", None) is None:
+        if self.method != "full_prt" or self.pool is None:
             return []
-        from ..prt.benchmark import _cpu_seconds
+        from ..timing import process_cpu_seconds
 
-        return [_cpu_seconds(pid) for pid in list(self.pool._executor._processes)]
+        return [process_cpu_seconds(pid) for pid in self.pool.worker_pids()]
 
     def _transfer(self, coeffs: dict, vertices: torch.Tensor, normals: torch.Tensor) -> torch.Tensor | None:
         if self.method == "local":

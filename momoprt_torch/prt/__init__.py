@@ -1,6 +1,6 @@
 """Precomputed radiance transfer: the embree bake ("full PRT") and the sharded training-set bake.
 
-Submodules load lazily so that bake worker processes (which import :mod:`momoprt_torch.prt._trace`)
+Submodules load lazily so that bake worker processes (which import :mod:`momoprt_torch.prt.trace`)
 start without importing torch.
 """
 

@@ -52,10 +52,10 @@ import numpy as np
 import torch
 
 from .. import radiance
-from ..checks import ShapeError, check_shape
+from ..checks import check_shape, vertex_mask_indices
 from ..mesh import check_faces
 from ..sh import bands_from_coeffs, lambert_coefficients, num_coeffs, sphere_quadrature
-from . import _trace
+from . import trace
 from .sampling import KINDS, local_directions, vertex_rotations_np
 
 if TYPE_CHECKING:
@@ -240,37 +240,25 @@ class BakePool:
         with _single_threaded_children():
             # watch_parent: workers exit when this process dies, even by SIGKILL
             self._executor = ProcessPoolExecutor(max_workers=self.workers, mp_context=get_context("spawn"),
-                                                 initializer=_trace.watch_parent, initargs=(os.getpid(),))
+                                                 initializer=trace.watch_parent, initargs=(os.getpid(),))
             # Submitting one no-op per worker spawns them all now, while the environment is set.
-            list(self._executor.map(_trace.ping, range(self.workers)))
+            list(self._executor.map(trace.ping, range(self.workers)))
 
     def close(self) -> None:
         if self._executor is not None:
             self._executor.shutdown(wait=True, cancel_futures=True)
             self._executor = None
 
+    def worker_pids(self) -> list[int]:
+        """Process ids of the running workers (none before :meth:`start` or after :meth:`close`)."""
+        if self._executor is None:
+            return []
+        return list(self._executor._processes)  # the one place that reads the executor's private table
+
     def submit(self, *args):
         if self._executor is None:
             self.start()
-        return self._executor.submit(_trace.worker_bake_chunk, *args)
-
-
-def _check_mask(vertex_mask, num_vertices: int) -> torch.Tensor:
-    if vertex_mask is None:
-        return torch.arange(num_vertices, dtype=torch.int64)
-    m = torch.as_tensor(vertex_mask)
-    if m.dtype == torch.bool:
-        check_shape(m, (num_vertices,), "vertex_mask")
-        return torch.nonzero(m.cpu()).squeeze(1)
-    if m.is_floating_point() or m.dim() != 1:
-        raise ShapeError(f"vertex_mask: expected a bool mask ({num_vertices},) or 1-D int indices, got "
-                         f"{m.dtype} {tuple(m.shape)}")
-    m = m.cpu().long()
-    if m.numel() and (int(m.min()) < 0 or int(m.max()) >= num_vertices):
-        raise ShapeError(f"vertex_mask: expected indices in [0, {num_vertices}), got [{int(m.min())}, {int(m.max())}]")
-    if torch.unique(m).numel() != m.numel():
-        raise ValueError("vertex_mask: indices must be unique")
-    return m
+        return self._executor.submit(trace.worker_bake_chunk, *args)
 
 
 def _check_finite_np(x: np.ndarray, name: str) -> None:
@@ -312,7 +300,7 @@ def _fixed_point(basis: np.ndarray, rays_per_block: int) -> np.ndarray:
 def _local_basis(local_dirs: np.ndarray, bands: int, kind: str, rays_per_block: int):
     """Functions of the local direction accumulated over occluded rays: ``(N, P)`` float64 (fixed point),
     plus the upper-triangle indices for the matrix kind."""
-    y = _trace.sh_basis_np(local_dirs, bands)
+    y = trace.sh_basis_np(local_dirs, bands)
     if kind == "vector":
         basis, iu = np.concatenate([y, np.ones_like(y[:, :1])], axis=1), None
     else:
@@ -325,18 +313,18 @@ def _local_basis(local_dirs: np.ndarray, bands: int, kind: str, rays_per_block: 
 @lru_cache(maxsize=16)
 def rotation_quadrature(bands: int) -> tuple[np.ndarray, np.ndarray]:
     """Nodes ``(S, 3)`` and weighted basis ``w_s Y(q_s)`` ``(S, K)`` of the exact product rule used by
-    :func:`~momoprt_torch.prt._trace.sh_rotations_np` (Gauss-Legendre with ``bands`` nodes x ``2 bands``
+    :func:`~momoprt_torch.prt.trace.sh_rotations_np` (Gauss-Legendre with ``bands`` nodes x ``2 bands``
     azimuths is exact for products of two band-limited SH)."""
     dirs, w = sphere_quadrature(bands, torch.float64)
     dirs, w = dirs.numpy(), w.numpy()
-    return dirs, _trace.sh_basis_np(dirs, bands) * w[:, None]
+    return dirs, trace.sh_basis_np(dirs, bands) * w[:, None]
 
 
 def sh_rotations_np(rotations: np.ndarray, bands: int) -> np.ndarray:
     """SH rotation matrices ``M`` with ``Y(R w) = M Y(w)``: ``(C, 3, 3) -> (C, K, K)`` float64 (numpy einsum
     only: bit-for-bit reproducible in any process). Equal to :func:`momoprt_torch.sh.sh_rotation_matrix`."""
     q, yw = rotation_quadrature(bands)
-    return _trace.sh_rotations_np(rotations, bands, q, yw)
+    return trace.sh_rotations_np(rotations, bands, q, yw)
 
 
 def bake_transfer(
@@ -434,7 +422,7 @@ def bake_transfer(
                              f"(first at vertex {int(np.flatnonzero(bad)[0])})")
         nrm_np = nrm_np / length[:, None]
 
-    index = _check_mask(vertex_mask, nv)
+    index = vertex_mask_indices(vertex_mask, nv)
     if offset is None:
         if not (math.isfinite(offset_scale) and offset_scale >= 0):
             raise ValueError(f"offset_scale: expected a finite non-negative number, got {offset_scale!r}")
@@ -482,17 +470,17 @@ def bake_transfer(
             futures = [pool.submit(key, verts_np, faces_np, bool(robust), *args, *shared) for args in per_chunk]
             results = (f.result() for f in futures)
         else:
-            scene = _trace.build_scene(verts_np, faces_np, bool(robust))
+            scene = trace.build_scene(verts_np, faces_np, bool(robust))
 
             def run(args):
-                p = _trace.trace_chunk(scene, args[0], args[1], offset_used, local_np, basis_np, MAX_RAYS_PER_BLOCK,
+                p = trace.trace_chunk(scene, args[0], args[1], offset_used, local_np, basis_np, MAX_RAYS_PER_BLOCK,
                                        timing)
-                return _trace.finish_chunk(p, args[1], args[2], bands, kind, num_rays, quadrature, lambert)
+                return trace.finish_chunk(p, args[1], args[2], bands, kind, num_rays, quadrature, lambert)
 
             results = (run(args) for args in per_chunk)
         row = 0
         with tqdm(total=m, desc=f"bake {kind} ({num_rays} rays)", unit="vtx", disable=not progress,
-                  leave=False, dynamic_ncols=True) as bar, _trace.single_threaded_blas():
+                  leave=False, dynamic_ncols=True) as bar, trace.single_threaded_blas():
             for c, (t, a) in zip(chunks, results):
                 transfer[row:row + c.size] = t
                 ao[row:row + c.size] = a

@@ -16,7 +16,8 @@ import numpy as np
 import torch
 
 from ..sh import light_preset
-from . import _trace
+from ..timing import process_cpu_seconds
+from . import trace
 from .bake import MAX_RAYS_PER_BLOCK, BakePool, bake_transfer, transfer_irradiance
 from .sampling import local_directions, vertex_rotations_np
 
@@ -34,7 +35,7 @@ def raw_trace_seconds(vertices, faces, normals, index, kind, num_rays, seed, off
     untimed)."""
     verts = vertices.detach().double().numpy()
     nrm = normals.detach().double().numpy()
-    scene = _trace.build_scene(verts.astype(np.float32), faces.numpy().astype(np.int32))
+    scene = trace.build_scene(verts.astype(np.float32), faces.numpy().astype(np.int32))
     local = local_directions(num_rays, kind).astype(np.float32)
     idx = index.numpy()
     total = 0.0
@@ -46,11 +47,11 @@ def raw_trace_seconds(vertices, faces, normals, index, kind, num_rays, seed, off
         per = max(1, MAX_RAYS_PER_BLOCK // num_rays)
         for v0 in range(0, c.size, per):
             v1 = min(c.size, v0 + per)
-            for s0, s1 in _trace.chunk_rays(num_rays, MAX_RAYS_PER_BLOCK):
+            for s0, s1 in trace.chunk_rays(num_rays, MAX_RAYS_PER_BLOCK):
                 dirs = np.matmul(local[None, s0:s1], rot_t[v0:v1]).reshape(-1, 3)
                 orig = np.repeat(origins[v0:v1], s1 - s0, axis=0)
                 t0 = time.perf_counter()
-                _trace.occluded(scene, orig, dirs)
+                trace.occluded(scene, orig, dirs)
                 total += time.perf_counter() - t0
     return total
 
@@ -75,16 +76,6 @@ def throughput(vertices, faces, normals, index, *, bands: int, kind: str, num_ra
     med = {k: statistics.median(r[k] for r in rows) for k in rows[0]}
     return {"kind": kind, "bands": bands, "num_rays": num_rays, "vertices": int(index.numel()),
             "rays": int(index.numel()) * num_rays, "repeats": rows, "median": med}
-
-
-def _cpu_seconds(pid: int) -> float:
-    """User + system CPU time of a process (Linux ``/proc``), NaN where unavailable."""
-    try:
-        with open(f"/proc/{pid}/stat") as f:
-            fields = f.read().rsplit(")", 1)[1].split()
-        return (int(fields[11]) + int(fields[12])) / os.sysconf("SC_CLK_TCK")
-    except (OSError, ValueError, IndexError):
-        return math.nan
 
 
 def idle_fraction(seconds: float = 1.0) -> float:
@@ -117,7 +108,7 @@ def scaling(vertices, faces, normals, index, *, bands: int, kind: str, num_rays:
     """
     rows = []
     with BakePool(workers) as pool:
-        pids = list(pool._executor._processes)
+        pids = pool.worker_pids()
         for _ in range(repeats):
             idle_before = idle_fraction(0.5)
             deadline = time.monotonic() + wait_idle
@@ -127,11 +118,11 @@ def scaling(vertices, faces, normals, index, *, bands: int, kind: str, num_rays:
             one = bake_transfer(vertices, faces, normals, bands=bands, kind=kind, num_rays=num_rays,
                                 vertex_mask=index, seed=seed, progress=False)
             c1, t1 = time.process_time(), time.perf_counter()
-            w0 = [_cpu_seconds(p) for p in pids]
+            w0 = [process_cpu_seconds(p) for p in pids]
             many = bake_transfer(vertices, faces, normals, bands=bands, kind=kind, num_rays=num_rays,
                                  vertex_mask=index, seed=seed, progress=False, pool=pool)
             c2, t2 = time.process_time(), time.perf_counter()
-            w = [_cpu_seconds(p) - c for p, c in zip(pids, w0)]
+            w = [process_cpu_seconds(p) - c for p, c in zip(pids, w0)]
             single_cpu, parent_cpu = c1 - c0, c2 - c1
             rows.append({"one_s": t1 - t0, "many_s": t2 - t1, "speedup": (t1 - t0) / (t2 - t1),
                          "single_cpu_s": single_cpu, "parent_cpu_s": parent_cpu, "worker_cpu_s": w,

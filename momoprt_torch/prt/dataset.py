@@ -285,9 +285,9 @@ def model_vertices(model, shape: torch.Tensor, expression: torch.Tensor) -> torc
 
 # ---------------------------------------------------------------------------------------------- settings
 def _vertex_index(model, vertex_mask) -> torch.Tensor:
-    from .bake import _check_mask
+    from ..checks import vertex_mask_indices
 
-    return _check_mask(vertex_mask, model.num_vertices)
+    return vertex_mask_indices(vertex_mask, model.num_vertices)
 
 
 def training_set_settings(

@@ -11,7 +11,7 @@ import torch
 
 from ..checks import ShapeError, check_tensor
 from ..transfer import TransferRegression
-from .ridge import _metrics
+from .ridge import regression_metrics
 
 __all__ = ["fit_adam", "evaluate_regression"]
 
@@ -53,7 +53,7 @@ def evaluate_regression(module: TransferRegression, batches: Batches, batch_size
             s2 += (y * y).sum(0)
             n += th.shape[0]
     centred = (s2 - s1 * s1 / max(n, 1)).clamp_min(0.0).sum()
-    return _metrics(sse, s2.sum(), centred, n, m)
+    return regression_metrics(sse, s2.sum(), centred, n, m)
 
 
 def fit_adam(

@@ -39,6 +39,7 @@ __all__ = [
     "RankDeficiencyWarning",
     "RidgeFit",
     "fit_ridge",
+    "regression_metrics",
     "ridge_path",
 ]
 
@@ -220,10 +221,13 @@ class NormalEquations:
     def metrics(self, weight: torch.Tensor, offset: torch.Tensor) -> dict[str, float]:
         """Error summary: ``mse``, ``rmse``, ``relative`` (``sqrt(SSE / sum Y^2)``) and
         ``unexplained`` (``SSE / sum (Y - mean)^2``, 1 - R^2), plus ``count``."""
-        return _metrics(self.sse(weight, offset), *self.total_sum_squares(), self.count, self.num_outputs)
+        return regression_metrics(self.sse(weight, offset), *self.total_sum_squares(), self.count, self.num_outputs)
 
 
-def _metrics(sse: torch.Tensor, ss_raw: torch.Tensor, ss_centred: torch.Tensor, n: int, m: int) -> dict[str, float]:
+def regression_metrics(sse: torch.Tensor, ss_raw: torch.Tensor, ss_centred: torch.Tensor, n: int,
+                       m: int) -> dict[str, float]:
+    """Error summary of ``n`` rows of ``m`` outputs from the sum of squared errors ``sse`` and the raw and
+    mean-centred sums of squares of the targets (see :meth:`NormalEquations.metrics`)."""
     sse_f = float(sse)
     mse = sse_f / max(n * m, 1)
     return {

@@ -49,12 +49,14 @@ from ..mesh import check_faces
 from .camera import Camera
 
 __all__ = [
+    "DEFAULT_CHUNK_SIZE",
     "SUBPIXEL_BITS",
     "TILE",
     "Fragments",
     "pixel_barycentrics",
     "rasterize",
     "rasterize_triangle_ids",
+    "vertices_to_camera",
 ]
 
 SUBPIXEL_BITS = 8
@@ -62,7 +64,7 @@ TILE = 32
 _SNAP = float(2**SUBPIXEL_BITS)
 _TIE_BIAS = 2.0 ** (-2 * SUBPIXEL_BITS - 1)  # half the smallest non-zero edge value
 _EXACT_RANGE = 2.0**15  # |snapped coordinate| limit for exact float64 edge functions
-_DEFAULT_CHUNK = 1 << 20
+DEFAULT_CHUNK_SIZE = 1 << 20  # pixels x triangles per rasterizer block
 
 
 @dataclass
@@ -225,7 +227,7 @@ def rasterize_triangle_ids(
     camera: Camera,
     *,
     cull_backfaces: bool = False,
-    chunk_size: int = _DEFAULT_CHUNK,
+    chunk_size: int = DEFAULT_CHUNK_SIZE,
 ) -> torch.Tensor:
     """Nearest triangle per pixel centre (no gradients).
 
@@ -615,7 +617,10 @@ def pixel_barycentrics(
     )
 
 
-def _prepare(vertices: torch.Tensor, faces: torch.Tensor, camera: Camera) -> tuple[torch.Tensor, torch.Tensor]:
+def vertices_to_camera(vertices: torch.Tensor, faces: torch.Tensor,
+                       camera: Camera) -> tuple[torch.Tensor, torch.Tensor]:
+    """Validated camera-space vertices ``(B, V, 3)`` (broadcast to the cameras' batch) and int64 faces:
+    the common first step of :func:`rasterize` and :func:`~.reference.rasterize_reference`."""
     if not isinstance(camera, Camera):
         raise TypeError(f"camera: expected a momoprt_torch.render.Camera, got {type(camera).__name__}")
     if vertices.dim() == 2:
@@ -640,7 +645,7 @@ def rasterize(
     camera: Camera,
     *,
     cull_backfaces: bool = False,
-    chunk_size: int = _DEFAULT_CHUNK,
+    chunk_size: int = DEFAULT_CHUNK_SIZE,
 ) -> Fragments:
     """Rasterize a batch of meshes: nearest triangle, barycentrics and depth per pixel centre.
 
@@ -662,6 +667,6 @@ def rasterize(
         >>> frags.triangle_id.shape, bool(frags.mask.any())
         (torch.Size([1, 8, 8]), True)
     """
-    v_cam, faces = _prepare(vertices, faces, camera)
+    v_cam, faces = vertices_to_camera(vertices, faces, camera)
     ids = rasterize_triangle_ids(v_cam, faces, camera, cull_backfaces=cull_backfaces, chunk_size=chunk_size)
     return pixel_barycentrics(v_cam, faces, ids, camera)

@@ -14,7 +14,7 @@ import torch
 
 from ..checks import ShapeError
 from .camera import Camera
-from .rasterizer import SUBPIXEL_BITS, Fragments, _prepare
+from .rasterizer import SUBPIXEL_BITS, Fragments, vertices_to_camera
 
 __all__ = ["rasterize_reference"]
 
@@ -77,7 +77,7 @@ def rasterize_reference(
     Returns:
         :class:`Fragments` (barycentrics and depth differentiable).
     """
-    v_cam, faces = _prepare(vertices, faces, camera)
+    v_cam, faces = vertices_to_camera(vertices, faces, camera)
     bsz = v_cam.shape[0]
     cam = camera.expand(bsz) if camera.batch_size != bsz else camera
     h, w = cam.height, cam.width

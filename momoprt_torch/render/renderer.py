@@ -16,11 +16,11 @@ from .antialias import antialias as antialias_image
 from .antialias import edge_neighbours
 from .camera import Camera
 from .interpolation import interpolate_pixels, scatter_pixels
-from .rasterizer import _DEFAULT_CHUNK, Fragments, rasterize
+from .rasterizer import DEFAULT_CHUNK_SIZE, Fragments, rasterize
 from .shading import (
     SHADING_MODES,
     TransferLike,
-    _batch_light,
+    batch_light,
     irradiance_from_transferred,
     lambertian,
     resolve_transfer,
@@ -88,7 +88,7 @@ def shade_fragments(
     (``shadow_per_pixel=False``; the unshadowed part stays per pixel).
     """
     bsz = fragments.triangle_id.shape[0]
-    light = _batch_light(light, bsz)
+    light = batch_light(light, bsz)
     nv = normals.shape[1]
     partial = transfer is not None and transfer_vertices is not None
     if partial and (not per_pixel or transfer_kind(transfer, transfer_vertices.numel(), light.shape[1]) == "vector"):
@@ -191,7 +191,7 @@ def render(
     background: float | torch.Tensor = 0.0,
     srgb: bool = False,
     neighbours: torch.Tensor | None = None,
-    chunk_size: int = _DEFAULT_CHUNK,
+    chunk_size: int = DEFAULT_CHUNK_SIZE,
     transfer_vertices: torch.Tensor | None = None,
     shadow_per_pixel: bool = True,
 ) -> RenderOutput:
@@ -373,7 +373,7 @@ class Renderer(nn.Module):
         background=0.0,
         srgb: bool = False,
         transfer: TransferLike | None = None,
-        chunk_size: int = _DEFAULT_CHUNK,
+        chunk_size: int = DEFAULT_CHUNK_SIZE,
     ) -> None:
         super().__init__()
         if shading not in SHADING_MODES:

@@ -28,6 +28,7 @@ from ..sh import bands_from_coeffs, lambert_coefficients, sh_basis
 __all__ = [
     "SHADING_MODES",
     "TransferLike",
+    "batch_light",
     "irradiance_from_transferred",
     "lambertian",
     "local_irradiance",
@@ -42,7 +43,9 @@ SHADING_MODES = ("local", "momo_prt", "full_prt")
 TransferLike = Union[torch.Tensor, Callable[..., torch.Tensor]]  # noqa: UP007 (a runtime alias)
 
 
-def _batch_light(light: torch.Tensor, batch: int) -> torch.Tensor:
+def batch_light(light: torch.Tensor, batch: int) -> torch.Tensor:
+    """SH light ``(K, 3)`` or ``(B, K, 3)`` (``B`` = 1 or ``batch``), validated and expanded to
+    ``(batch, K, 3)``."""
     if light.dim() == 2:
         light = light.unsqueeze(0)
     check_tensor(light, (None, None, 3), "light")
@@ -118,7 +121,7 @@ def vertex_irradiance(
     """
     check_tensor(normals, (None, None, 3), "normals")
     bsz, nv, _ = normals.shape
-    light = _batch_light(light, bsz)
+    light = batch_light(light, bsz)
     if transfer is None:
         return local_irradiance(normals, light)
     kind = transfer_kind(transfer, nv, light.shape[1])
