@@ -31,6 +31,7 @@ from typing import Callable
 import torch
 
 from .checks import ShapeError, check_finite, check_shape
+from .io import read_image
 
 __all__ = [
     "num_coeffs",
@@ -316,8 +317,6 @@ def project_envmap_file(path: str, bands: int, dtype: torch.dtype | None = None)
 
     8-bit formats are decoded from sRGB to linear first; float formats are taken as linear radiance.
     """
-    from .io import read_image
-
     img = read_image(path, linear=True)[..., :3]
     return project_envmap(img.to(torch.float64), bands).to(dtype or torch.get_default_dtype())
 

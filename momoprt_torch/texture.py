@@ -36,6 +36,7 @@ import torch
 from .checks import ShapeError, check_shape, check_tensor
 from .io import linear_to_srgb, srgb_to_linear
 from .mesh import check_faces, vertex_normals
+from .prt import bake_transfer
 from .radiance import transfer_irradiance, unshadowed_transfer
 from .sh import ambient_light, bands_from_coeffs
 
@@ -52,8 +53,6 @@ def _bake(
     kind: str,
     options: Mapping[str, Any] | None,
 ) -> torch.Tensor:
-    from .prt import bake_transfer  # the ray-traced bake (embree)
-
     out = []
     for s in range(vertices.shape[0]):  # one bake per scan: every scan has its own geometry
         baked = bake_transfer(

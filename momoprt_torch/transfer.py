@@ -37,6 +37,7 @@ from typing import Any
 import torch
 from torch import nn
 
+from . import __version__
 from .checks import (
     ShapeError,
     as_tensor,
@@ -944,8 +945,6 @@ class TransferRegression(nn.Module):
         """
         import safetensors
         from safetensors.torch import save_file
-
-        from . import __version__
 
         meta = dict(self.metadata)
         meta.update(metadata or {})

@@ -32,10 +32,13 @@ import torch
 from tqdm.auto import tqdm
 
 from ..checks import check_number
-from ..morphable import MorphableModel
+from ..morphable import MorphableModel, faces_as_they_occur
 from ..plotting import save_figure
+from ..prt import BakePool, bake_transfer
+from ..prt.bake import resolve_workers
 from ..radiance import lambertian_radiance, transfer_irradiance
-from ..sh import irradiance
+from ..render import face_camera, render
+from ..sh import ambient_light, irradiance
 
 log = logging.getLogger(__name__)
 
@@ -128,8 +131,6 @@ def evaluation_shapes(
 
 def _face_shapes(model: MorphableModel, distances: Sequence[float], per_distance: int, seed: int,
                  options: dict) -> EvaluationShapes:
-    from ..morphable import faces_as_they_occur
-
     dist = torch.tensor([float(d) for d in distances for _ in range(per_distance)], dtype=torch.float64)
     drawn = faces_as_they_occur(model, dist.numel(), sigma=dist, seed=seed, **options)
     return EvaluationShapes(dist.float(), drawn["shape"], drawn["expression"])
@@ -168,9 +169,6 @@ def reference_transfers(
 ) -> tuple[list[torch.Tensor], float]:
     """Full PRT bakes of every held-out shape at ``vertex_index``: list of ``(V', D...)`` float64 tensors,
     and the median seconds per bake. Computed once and shared by every model compared against them."""
-    from ..prt import BakePool, bake_transfer
-    from ..prt.bake import resolve_workers
-
     idx = vertex_index.long().cpu()
     mask = torch.zeros(model.num_vertices, dtype=torch.bool)
     mask[idx] = True
@@ -265,9 +263,6 @@ def evaluate_approximation(
 def _image_errors(model, regression, shapes, lights, references, albedo, idx, size, per) -> None:
     """Frontal renders (per-pixel shading) of every shape: full PRT, MoMo-PRT and local; RMS over the pixels
     whose triangle lies in the baked region (elsewhere all three shade alike)."""
-    from ..render import face_camera, render
-    from ..sh import ambient_light
-
     faces = model.faces.cpu()
     cam = face_camera(size, distance=600.0, field_of_view_mm=260.0, dtype=torch.float32)
     inside = torch.zeros(model.num_vertices, 3)

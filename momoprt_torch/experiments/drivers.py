@@ -45,9 +45,11 @@ from tqdm.auto import tqdm
 
 from ..morphable import MorphableModel
 from ..plotting import save_figure
+from ..prt import bake_training_set, bake_transfer, training_set_dir
 from ..radiance import lambert_coefficients
 from ..regression import NormalEquations, fit_ridge, split_holdout
 from ..regression.ridge import ridge_path
+from ..render import face_camera, rasterize
 from ..sh import light_preset, sh_basis
 from ..timing import machine_info, time_round_robin
 from ..transfer import (
@@ -89,8 +91,6 @@ def frontal_pixel_weights(model: MorphableModel, shape: torch.Tensor, expression
     the barycentric weights of the pixels whose triangle lies in the baked region are summed per vertex and
     averaged over the faces. Weighting per-vertex squared errors by it approximates an image error.
     """
-    from ..render import face_camera, rasterize
-
     inside = torch.zeros(model.num_vertices, dtype=torch.bool)
     inside[vertex_index] = True
     face_in = inside[model.faces.cpu()].all(1)
@@ -303,8 +303,6 @@ def _ranking(ts, model, sel, lights, everything, progress, cache_dir) -> dict:
 
 def _bake_seconds(model, bake: dict, mask, repeats: int = 3) -> float:
     """Median CPU seconds of one training bake of the mean shape with these settings (one process)."""
-    from ..prt import bake_transfer
-
     opts = {k: v for k, v in bake.items() if k not in ("workers",)}
     with torch.no_grad():
         verts = model()[0].cpu()
@@ -319,8 +317,6 @@ def _bake_seconds(model, bake: dict, mask, repeats: int = 3) -> float:
 def _training_rows(model, ts, coeffs, training: dict, bake: dict, dataset: dict, mask, ridge_grid, evaluate,
                    cache_dir, workers, progress) -> list[dict]:
     """The recommended drivers fitted on prefixes of the training set and on variant training sets."""
-    from ..prt import bake_training_set, training_set_dir
-
     rows = []
     repeats = int(training.get("bake_repeats", 3))
     base_cost = _bake_seconds(model, bake, mask, repeats)
@@ -384,8 +380,6 @@ def run_driver_study(
     Raises:
         ValueError: bad selection settings, before anything is baked.
     """
-    from ..prt import bake_training_set, training_set_dir
-
     sel = dict(selection or {})
     evaluation = dict(evaluation or {})
     max_params = int(sel.get("max_params", 60))

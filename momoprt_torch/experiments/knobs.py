@@ -22,7 +22,10 @@ from safetensors.torch import load_file, save_file
 from tqdm.auto import tqdm
 
 from ..morphable import MorphableModel
+from ..prt import bake_training_set, bake_transfer, training_set_dir
+from ..regression import fit_ridge
 from ..sh import light_preset
+from ..transfer import parse_coefficients, theta_from_coefficients
 from .approximation import EvaluationShapes, evaluate_approximation, evaluation_shapes, reference_transfers
 from .training import vertex_selection
 
@@ -66,8 +69,6 @@ def training_batches(training_set, coefficients: Sequence[tuple[str, int]], samp
                      ) -> Iterator[tuple[torch.Tensor, torch.Tensor]]:
     """Stream ``(theta (N, P), targets (N, V*D))`` from a training set, one shard at a time, keeping only
     the samples whose index lies in ``samples``."""
-    from ..transfer import theta_from_coefficients
-
     for shard in training_set.iter_shards():
         keep = torch.ones_like(shard["index"], dtype=torch.bool)
         if samples is not None:
@@ -80,8 +81,6 @@ def training_batches(training_set, coefficients: Sequence[tuple[str, int]], samp
 
 def _fit(training_set, coefficients, n: int, ridge, holdout_fraction: float = 0.2):
     """Ridge fit on the first ``n`` samples; the last ``holdout_fraction`` of them choose the ridge."""
-    from ..regression import fit_ridge
-
     n_val = max(1, int(round(holdout_fraction * n))) if not isinstance(ridge, (int, float)) else 0
     t0 = time.perf_counter()
     fit = fit_ridge(training_batches(training_set, coefficients, range(0, n - n_val)), ridge=ridge,
@@ -147,9 +146,6 @@ def knob_sweep(
         One row per setting: ``knob``, ``value``, ``time_s`` (and what it measures), ``error_ambient``,
         ``error_side`` (% of white, mean over held-out shapes within 2 sigma).
     """
-    from ..prt import bake_training_set, bake_transfer, training_set_dir
-    from ..transfer import parse_coefficients
-
     output_dir = Path(output_dir)
     output_dir.mkdir(parents=True, exist_ok=True)
     evaluation = dict(evaluation or {})

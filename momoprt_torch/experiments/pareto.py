@@ -55,10 +55,15 @@ import torch
 from tqdm.auto import tqdm
 
 from ..checks import ShapeError
+from ..io import linear_to_srgb
 from ..morphable import MorphableModel
-from ..render.compare import masked_rms
+from ..prt import bake_training_set, bake_transfer, training_set_dir
+from ..regression import fit_ridge
+from ..render import render
+from ..render.compare import masked_rms, model_camera
 from ..sh import light_preset
 from ..timing import time_once, time_round_robin
+from ..transfer import parse_coefficients
 from .approximation import evaluation_shapes
 from .knobs import cached_reference_transfers, training_batches
 from .training import vertex_selection
@@ -384,8 +389,6 @@ def _dtype(name: str) -> torch.dtype:
 def _coefficients(spec, model: MorphableModel):
     """Driving coefficients from a count ``P`` (the first ``ceil(P/2)`` shape and ``P//2`` expression
     components, as the paper's 3 + 3), ``"all"``, or any :func:`~momoprt_torch.transfer.parse_coefficients` spec."""
-    from ..transfer import parse_coefficients
-
     if spec == "all":
         spec = {"shape": "all", "expression": "all"}
     elif isinstance(spec, int) and not isinstance(spec, bool):
@@ -481,11 +484,6 @@ def run_pareto(
         ``"per_knob"`` (:func:`recommend_per_knob`). Also writes ``examples.png`` (the first held-out shape:
         ground truth, baseline, local, full PRT and their difference maps).
     """
-    from ..prt import bake_training_set, bake_transfer, training_set_dir
-    from ..regression import fit_ridge
-    from ..render import render
-    from ..render.compare import model_camera
-
     t_start = time.perf_counter()
     output_dir = Path(output_dir)
     output_dir.mkdir(parents=True, exist_ok=True)
@@ -1045,8 +1043,6 @@ def _plot_examples(images: dict[str, torch.Tensor], reference: dict[str, torch.T
 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
-
-    from ..io import linear_to_srgb
 
     ref = reference[light_name]
     shown = {"ground truth": ref, **{k: v for k, v in images.items() if v.shape == ref.shape}}

@@ -36,9 +36,12 @@ from tqdm.auto import tqdm
 
 from ..io import write_image
 from ..plotting import save_figure
+from ..prt import bake_transfer
+from ..render import mitsuba as mb
 from ..render import render, to_srgb
 from ..render.compare import difference_norm, masked_rms, model_camera, save_comparison_figure
 from ..timing import machine_info, time_once, time_round_robin
+from .reconstruction import ensure_transfer
 from .training import vertex_selection
 
 log = logging.getLogger(__name__)
@@ -211,9 +214,6 @@ def run_mitsuba_comparison(
     Raises:
         MitsubaUnavailableError: Mitsuba or LLVM is missing (Mitsuba is an optional dependency).
     """
-    from ..render import mitsuba as mb
-    from .reconstruction import ensure_transfer
-
     out = Path(output_dir)
     out.mkdir(parents=True, exist_ok=True)
     (out / "images").mkdir(exist_ok=True)
@@ -366,8 +366,6 @@ def run_mitsuba_comparison(
     for kind in pcfg["kinds"]:
         for rays in sorted(int(r) for r in pcfg["ray_counts"]):
             def full_frame(kind=kind, rays=rays):
-                from ..prt import bake_transfer
-
                 v, n = shape_fn()
                 res = bake_transfer(v, faces, n, bands=bands, kind=kind, num_rays=rays, vertex_mask=vmask,
                                     seed=int(pcfg["seed"]), workers=int(pcfg["workers"]), progress=False)

@@ -27,13 +27,20 @@ from typing import Any
 import torch
 
 from ..checks import check_number, check_tensor
-from ..fitting import detect_landmarks
+from ..fitting import check_landmarks, detect_landmarks, fit, read_landmarks
 from ..fitting.albedo import delit_albedo, mirror_vertices
 from ..fitting.export import albedo_texture, write_obj, write_ply
+from ..fitting.fitter import default_camera
+from ..fitting.landmarks import landmark_face_mask
 from ..fitting.layers import fit_transfer, light_envmap, light_sphere, shading_layers, vertex_ao
 from ..io import linear_to_srgb, read_image, srgb_to_linear, write_image
 from ..mesh import vertex_normals
 from ..plotting import save_figure
+from ..prt import bake_transfer
+from ..render import face_camera, interpolate, render
+from ..render.shading import SHADING_MODES
+from ..sh import ambient_light, light_preset
+from .reconstruction import albedo_error, ensure_transfer, image_error, shape_error, sphere_light_error
 
 __all__ = [
     "ASTRONAUT_LANDMARKS",
@@ -75,8 +82,6 @@ def load_photo(path: str | Path, landmarks: str | Path | None = None, linear: bo
     Returns:
         ``{"image": (H, W, 3) linear, "landmarks": (68, 2) | None, "visible": (68,) | None, "name"}``.
     """
-    from ..fitting import read_landmarks
-
     img = read_image(path, linear=True if linear is None else bool(linear))
     if img.shape[-1] == 1:
         img = img.expand(-1, -1, 3)
@@ -91,8 +96,6 @@ def astronaut_target() -> dict:
     """``skimage.data.astronaut()`` (sRGB -> linear, 512 x 512) with the shipped hand-placed landmarks."""
     import numpy as np
     from skimage import data
-
-    from ..fitting import read_landmarks
 
     img = torch.from_numpy(np.asarray(data.astronaut(), dtype=np.float32) / 255.0)
     lm, vis = read_landmarks(ASTRONAUT_LANDMARKS)
@@ -239,10 +242,6 @@ def synthetic_target(
         has none), ``visible (68,)``, ``truth`` (coefficients, vertices, albedo, light, pose, face
         vertex mask, face pixel mask), ``name``.
     """
-    from ..prt import bake_transfer
-    from ..render import interpolate, render
-    from ..sh import light_preset
-
     dt = model.dtype
     gen = torch.Generator().manual_seed(int(seed))
     c = model.sample(gen, batch=1, sigma=float(sigma))
@@ -286,10 +285,6 @@ def albedo_view(model, albedo: torch.Tensor, width: int, height: int | None = No
 
     Returns ``(H, W, 3)`` linear.
     """
-    from ..fitting.fitter import default_camera
-    from ..render import render
-    from ..sh import ambient_light
-
     check_tensor(albedo, (model.num_vertices, 3), "albedo")
     cam = default_camera(model, width, height)
     out = render(model.mean, model.faces, albedo.to(model.dtype), ambient_light(3, dtype=model.dtype), cam,
@@ -400,8 +395,6 @@ def write_mesh(path: Path, vertices: torch.Tensor, faces: torch.Tensor, albedo: 
 def fit_metrics(result, target: torch.Tensor, truth: Mapping[str, Any] | None = None) -> dict:
     """Image error of the fit (on its face pixels, and on the truth's when known) and, for synthetic
     targets, the shape / texture / illumination errors of :mod:`.reconstruction`."""
-    from .reconstruction import albedo_error, image_error, shape_error, sphere_light_error
-
     weight = result.image_weight[0] > 0.5
     out = {"image_rms_fit_face": image_error(result.image[0], target, weight),
            "final_loss": result.final_loss, "timings": result.timings}
@@ -529,8 +522,6 @@ def write_fit_outputs(result, model, target: torch.Tensor, out_dir: str | Path, 
     if info["delit"]:
         metrics.update(delit_pixels=info["delit_pixels"], delit_seen_vertices=info["seen_vertices"])
         if truth is not None:
-            from .reconstruction import albedo_error
-
             metrics["delit_texture_rms"] = albedo_error(info["delit_albedo"], truth["albedo"], truth["face_vertices"])
     params = {**result.to_dict(), "metrics": metrics}
     (out / "parameters.json").write_text(json.dumps(params, indent=1, default=float))
@@ -651,8 +642,6 @@ def layers_figure(run_dir: str | Path, shadings: Sequence[str], path: str | Path
 def photo_camera(model, width: int, height: int, camera: Mapping[str, Any] | None = None):
     """The initial camera for a photograph: on the model's ``+z`` axis, ``distance`` (600 mm) from the
     centre of the mean shape, with ``fov_degrees`` or ``field_of_view_mm`` (default 300 mm)."""
-    from ..render import face_camera
-
     ccfg = {k: v for k, v in dict(camera or {}).items() if v is not None}
     fov = ({"fov_degrees": float(ccfg["fov_degrees"])} if "fov_degrees" in ccfg else
            {"field_of_view_mm": float(ccfg.get("field_of_view_mm", 300.0))})
@@ -714,11 +703,6 @@ def run_fit(
     Returns:
         ``{"target": ..., "fits": {shading: metrics}, "outputs": [...]}``.
     """
-    from ..fitting import check_landmarks, fit
-    from ..fitting.fitter import default_camera
-    from ..render.shading import SHADING_MODES
-    from .reconstruction import ensure_transfer
-
     t0 = time.perf_counter()
     width = check_number(width, "width", minimum=1, integer=True, allow_none=True)  # before any bake or fit
     out = Path(output_dir)
@@ -782,8 +766,6 @@ def run_fit(
     if tcfg.get("mask") not in (None, "landmarks"):
         raise ValueError(f"target.mask: expected 'landmarks' or null, got {tcfg.get('mask')!r}")
     if tcfg.get("mask") == "landmarks" and lms is not None:
-        from ..fitting.landmarks import landmark_face_mask
-
         pixel_mask = landmark_face_mask(lms, visible, image.shape[0], image.shape[1],
                                         forehead=float(tcfg.get("mask_forehead", 0.0)))
         write_image(out / "loss_mask.png", pixel_mask.float(), linear=False)

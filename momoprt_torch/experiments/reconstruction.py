@@ -36,9 +36,22 @@ from typing import Any
 import torch
 
 from ..checks import check_tensor
+from ..fitting import Schedule, fit
+from ..fitting.fitter import default_camera
+from ..fitting.landmarks import landmark_face_mask, read_landmarks, write_landmarks_json
+from ..io import read_image, write_image
+from ..morphable.albedo import with_smooth_albedo
 from ..plotting import save_figure
+from ..prt import bake_transfer
+from ..regression import fit_from_training_set
+from ..render import face_camera, interpolate, render
+from ..render import mitsuba as mb
 from ..render.compare import masked_rms
-from ..sh import irradiance, light_preset
+from ..render.mitsuba import lobe_light, mitsuba_available
+from ..sh import ambient_light, irradiance, light_preset
+from ..timing import machine_info
+from ..transfer import TransferRegression
+from .training import run_training
 
 __all__ = [
     "METRICS",
@@ -221,17 +234,12 @@ def ensure_transfer(
     Returns:
         ``(regression, info)`` with ``info`` the checkpoint path and, when trained, its report.
     """
-    from ..transfer import TransferRegression
-
     if checkpoint:
         path = Path(str(checkpoint))
         if not path.exists():
             raise FileNotFoundError(f"momo_prt checkpoint {path} does not exist (train one with python scripts/train.py)")
         return TransferRegression.load(path, model=model), {"checkpoint": str(path), "trained": False}
     from functools import partial
-
-    from ..regression import fit_from_training_set
-    from .training import run_training
 
     train = dict(train or {})
     params = train.get("params")
@@ -320,12 +328,6 @@ def run_reconstruction(
     Returns:
         The metrics dict (``tests`` per metric, ``means``, ``goals``, ``per_face``, timings).
     """
-    from ..fitting import Schedule, fit
-    from ..fitting.fitter import default_camera
-    from ..io import write_image
-    from ..prt import bake_transfer
-    from ..render import interpolate, render
-
     t_start = time.perf_counter()
     output_dir = Path(output_dir)
     output_dir.mkdir(parents=True, exist_ok=True)
@@ -618,8 +620,6 @@ class BenchmarkSettings:
 def benchmark_camera(model, settings: TargetSettings, dtype=None):
     """The benchmark's known camera (intrinsics and placement), aimed at the centre of the mean face's
     landmarks; the head pose of each target is composed into it (:meth:`Camera.with_pose`)."""
-    from ..render import face_camera
-
     lm = model.landmarks[model.landmarks >= 0]
     pts = model.mean[lm].detach()
     centre = ((pts.amin(0) + pts.amax(0)) / 2).tolist()
@@ -697,8 +697,6 @@ def sample_albedo(model, gen: torch.Generator, settings: TargetSettings, face_re
 def sample_light(gen: torch.Generator, settings: TargetSettings, dtype=torch.float32) -> tuple[torch.Tensor, dict]:
     """A positive SH light: ambient plus the lobe ``((1 + d.w) / 2)^p`` (exactly ``p + 1`` bands) from the side
     or from above, hardness ``p`` log-uniform in ``settings.hardness``, slightly tinted."""
-    from ..render.mitsuba import lobe_light
-
     above = _uniform(gen, 0, 1) < settings.above_probability
     side = 1.0 if _uniform(gen, 0, 1) < 0.5 else -1.0
     if above:
@@ -740,8 +738,6 @@ def make_target(model, seed: int, settings: TargetSettings, face_regions=("face"
                 ) -> dict:
     """Draw and path-trace one target: ``image (H, W, 3)``, ``face_mask (H, W)``, ``landmarks (68, 2)``,
     ``visible (68,)`` and the ``truth`` dict (coefficients, light, pose, albedo parameters, noise)."""
-    from ..render import mitsuba as mb
-
     t0 = time.perf_counter()
     gen = torch.Generator().manual_seed(int(seed))
     coeffs, active = sample_coefficients(model, gen, settings)
@@ -809,9 +805,6 @@ def write_target(folder: str | Path, target: Mapping[str, Any]) -> Path:
     import os
     import shutil
 
-    from ..fitting.landmarks import write_landmarks_json
-    from ..io import write_image
-
     folder = Path(folder)
     tmp = folder.with_name(f".{folder.name}.tmp{os.getpid()}")
     if tmp.exists():
@@ -830,9 +823,6 @@ def write_target(folder: str | Path, target: Mapping[str, Any]) -> Path:
 def load_target(folder: str | Path, model=None, width: int | None = None) -> dict:
     """Read and check a target folder; ``TargetError`` naming the file when one is missing, has the wrong
     size, or all landmarks are invisible (and when ``model`` is not the one the target was made with)."""
-    from ..fitting.landmarks import read_landmarks
-    from ..io import read_image
-
     folder = Path(folder)
     if not folder.is_dir():
         raise TargetError(f"{folder}: target folder not found")
@@ -897,8 +887,6 @@ def make_targets(model, settings: TargetSettings, seeds: Sequence[int], cache_di
     folders = []
     todo = [s for s in seeds if not (target_folder(cache_dir, model, settings, s) / "truth.json").is_file()]
     if todo:
-        from ..render.mitsuba import mitsuba_available
-
         ok, reason = mitsuba_available()
         if not ok:
             raise RuntimeError(f"{len(todo)} benchmark targets need rendering but Mitsuba is unavailable: {reason}")
@@ -979,8 +967,6 @@ def split_schedule(schedule, loss=None):
     term, and the rest (each a :class:`~momoprt_torch.fitting.Schedule` with the same step sizes)."""
     from dataclasses import replace
 
-    from ..fitting import Schedule
-
     schedule = Schedule.coerce(schedule)
     default_image = float((loss.weights if loss is not None else {}).get("image", 1.0))
     first = next((i for i, s in enumerate(schedule.stages) if float(s.weights.get("image", default_image)) != 0),
@@ -998,8 +984,6 @@ def result_init(result) -> dict:
 
 def fit_landmarks_only(model, camera, target: Mapping[str, Any], schedule, loss=None, fitter=None):
     """The landmark stages alone (pose from the landmarks by POSIT first): the start of every photometric fit."""
-    from ..fitting import fit
-
     lms, vis = target["landmarks"].to(model.dtype), target["visible"]
     opts = {k: v for k, v in dict(fitter or {}).items() if k not in ("full_prt",)}
     return fit(None, model, camera, lms, vis, shading="local", schedule=schedule, loss=loss,
@@ -1014,8 +998,6 @@ def loss_pixel_mask(target: Mapping[str, Any], mode: str = "model", forehead: fl
     ``"landmarks"`` (:func:`~momoprt_torch.fitting.landmarks.landmark_face_mask` of the target's landmarks,
     what a fit of a photograph has too) or ``"target"`` (the target's true face pixels: an oracle
     segmentation, for comparison only)."""
-    from ..fitting.landmarks import landmark_face_mask
-
     if mode not in LOSS_PIXELS:
         raise ValueError(f"loss_pixels: expected one of {LOSS_PIXELS}, got {mode!r}")
     if mode == "model":
@@ -1029,8 +1011,6 @@ def loss_pixel_mask(target: Mapping[str, Any], mode: str = "model", forehead: fl
 def fit_photometric(model, camera, target: Mapping[str, Any], method: str, init: Mapping[str, Any], schedule,
                     loss=None, fitter=None, transfer=None, pixel_mask: torch.Tensor | None = None):
     """One photometric fit (``local``, ``momo_prt`` or ``full_prt``) of a target from ``init``."""
-    from ..fitting import fit
-
     if method not in FIT_METHODS:
         raise ValueError(f"method: expected one of {FIT_METHODS}, got {method!r}")
     lms, vis = target["landmarks"].to(model.dtype), target["visible"]
@@ -1058,8 +1038,6 @@ def fit_target(model, camera, target: Mapping[str, Any], out_dir: str | Path, *,
 
     Returns ``{"target": name, <method>: metrics, ...}`` plus the target's light hardness / albedo kind."""
     import numpy as np
-
-    from ..io import write_image
 
     out_dir = Path(out_dir)
     out_dir.mkdir(parents=True, exist_ok=True)
@@ -1127,9 +1105,6 @@ def transfer_error_at_truth(model, target: Mapping[str, Any], camera, transfer, 
     """How far the shading models are from full PRT at the target's *true* shape, pose and (three-band) light:
     image RMS on the target's face pixels of MoMo-PRT and of local shading against a full-PRT rendering with
     a ``num_rays`` bake (our renderer, the model's albedo). The part of the fits' error no optimiser can remove."""
-    from ..prt import bake_transfer
-    from ..render import render
-
     truth = target["truth"]
     dt = model.dtype
     verts = truth_vertices(model, truth)[None]
@@ -1321,9 +1296,6 @@ def plot_error_maps(model, errors: Mapping[str, torch.Tensor], face_mask_v: torc
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    from ..render import render
-    from ..sh import ambient_light
-
     cam = benchmark_camera(model, TargetSettings(width=width))
     vmax = float(vmax if vmax is not None else max(float(torch.quantile(e, 0.98)) for e in errors.values()))
     cmap = matplotlib.colormaps["magma"]
@@ -1427,9 +1399,6 @@ def run_benchmark(
     import numpy as np
     from tqdm.auto import tqdm
 
-    from ..fitting import Schedule
-    from ..timing import machine_info
-
     t_start = time.perf_counter()
     targets = targets if isinstance(targets, TargetSettings) else TargetSettings(**dict(targets or {}))
     bench = benchmark if isinstance(benchmark, BenchmarkSettings) else BenchmarkSettings(**dict(benchmark or {}))
@@ -1458,8 +1427,6 @@ def run_benchmark(
     camera = benchmark_camera(model, targets if not bench.fit_width else replace(targets, width=int(bench.fit_width)))
     fit_model = model
     if bench.fit_albedo:
-        from ..morphable.albedo import with_smooth_albedo
-
         fit_model = with_smooth_albedo(model, **dict(bench.fit_albedo))
     extra = {"loss_pixels": bench.loss_pixels, "forehead": bench.forehead, "fit_albedo": bench.fit_albedo}
     if bench.fit_width:  # only when set, so that earlier runs resume

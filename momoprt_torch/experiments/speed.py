@@ -42,17 +42,23 @@ from typing import Any
 
 import torch
 
+from ..io import write_image
 from ..mesh import vertex_normals
+from ..plotting import save_figure
+from ..prt import BakePool, bake_training_set, bake_transfer, training_set_dir
+from ..prt.bake import transfer_irradiance
+from ..prt.benchmark import relative_rms
+from ..regression import fit_from_training_set
 from ..render.antialias import antialias as antialias_image
 from ..render.antialias import edge_neighbours
 from ..render.camera import Camera
-from ..render.compare import masked_rms, model_camera
+from ..render.compare import difference_norm, masked_rms, model_camera, save_comparison_figure
 from ..render.interpolation import scatter_pixels
 from ..render.rasterizer import rasterize
-from ..render.renderer import RenderOutput, expand_transfer, shade_fragments
+from ..render.renderer import RenderOutput, expand_transfer, shade_fragments, to_srgb
 from ..sh import light_preset
-from ..plotting import save_figure
-from ..timing import TimingStats, machine_info, time_round_robin
+from ..timing import TimingStats, machine_info, process_cpu_seconds, time_round_robin
+from ..transfer import TransferRegression
 from .training import vertex_selection
 
 log = logging.getLogger(__name__)
@@ -125,8 +131,6 @@ def select_ray_count(errors: Mapping[int, float], tolerance: float = 0.01) -> di
 
 
 def _relative_rms(estimate: torch.Tensor, reference: torch.Tensor) -> float:
-    from ..prt.benchmark import relative_rms
-
     return relative_rms(estimate, reference)
 
 
@@ -172,9 +176,6 @@ def ray_count_errors(
         ``rel_rms``.
     """
     from tqdm.auto import tqdm
-
-    from ..prt import bake_transfer
-    from ..prt.bake import transfer_irradiance
 
     lt = light_preset(light, bands, dtype=torch.float64) if isinstance(light, str) else light.double()
     t0 = time.perf_counter()
@@ -307,7 +308,6 @@ class SampleRenderer:
     def _worker_cpu(self) -> list[float]:
         if self.method != "full_prt" or self.pool is None:
             return []
-        from ..timing import process_cpu_seconds
 
         return [process_cpu_seconds(pid) for pid in self.pool.worker_pids()]
 
@@ -318,8 +318,6 @@ class SampleRenderer:
             reg = self.regression
             t = reg(reg.theta_from_coefficients(coeffs["shape"], coeffs["expression"]))  # (1, M, K[, K])
         else:
-            from ..prt import bake_transfer
-
             b = self.bake
             res = bake_transfer(vertices[0], self.faces, normals[0], bands=self.bands, kind=b["kind"],
                                 num_rays=int(b["num_rays"]), vertex_mask=self.vertex_index, seed=int(b["seed"]),
@@ -397,9 +395,6 @@ def train_small_regression(
     Returns:
         ``(regression, info)`` with the training-set folder, sizes and seconds.
     """
-    from ..prt import bake_training_set, training_set_dir
-    from ..regression import fit_from_training_set
-
     mask = torch.zeros(model.num_vertices, dtype=torch.bool)
     mask[vertex_index] = True
     options = {"bands": int(bands), "kind": kind, "num_rays": int(num_rays), "n": int(n), "k": int(k),
@@ -417,8 +412,6 @@ def train_small_regression(
 
 
 def _regressions(model, kinds, checkpoint, train, cache_dir, vertex_index, bands, progress) -> tuple[dict, dict]:
-    from ..transfer import TransferRegression
-
     regs, info = {}, {}
     if checkpoint:
         path = Path(str(checkpoint))
@@ -511,8 +504,6 @@ def run_table1(
         ``goal/...``, ``full_prt/num_rays``, ...) and the details under ``methods``, ``ray_selection``,
         ``momo_prt``, ``settings``, ``machine``.
     """
-    from ..prt import BakePool
-
     t_start = time.perf_counter()
     out = Path(output_dir)
     out.mkdir(parents=True, exist_ok=True)
@@ -703,10 +694,6 @@ def run_table1(
 
 
 def _save_images(images: dict[str, torch.Tensor], region_px: torch.Tensor, out: Path) -> list[str]:
-    from ..io import write_image
-    from ..render.compare import difference_norm, save_comparison_figure
-    from ..render.renderer import to_srgb
-
     files = []
     srgb = {}
     for name, img in images.items():

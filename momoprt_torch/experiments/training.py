@@ -23,6 +23,8 @@ import torch
 
 from ..checks import check_keys, check_number
 from ..morphable import MorphableModel
+from ..prt import bake_training_set, training_set_dir
+from ..regression import fit_from_training_set
 from ..sh import light_preset
 from ..timing import machine_info
 from .approximation import (
@@ -179,9 +181,6 @@ def run_training(
     Raises:
         ValueError: unknown evaluation settings (before anything is baked).
     """
-    from ..prt import bake_training_set, training_set_dir
-    from ..regression import fit_from_training_set
-
     t_start, cpu_start = time.perf_counter(), _cpu_seconds()
     fit = fit or fit_from_training_set
     output_dir = Path(output_dir)

@@ -76,6 +76,8 @@ from torch import nn
 
 from ..checks import ShapeError, check_keys, check_number, check_shape, check_tensor
 from ..mesh import safe_normalize, vertex_normals
+from ..prt import bake_transfer
+from ..prt.sampling import KINDS
 from ..render import (
     Camera,
     antialias,
@@ -88,7 +90,7 @@ from ..render import (
 )
 from ..render.renderer import expand_transfer
 from ..render.shading import SHADING_MODES, transfer_kind, unshadowed_transfer
-from ..sh import num_coeffs
+from ..sh import ambient_light, num_coeffs
 from .illumination import estimate_illumination, saturation_weights
 from .landmarks import LandmarkError, check_landmarks, landmarks_in_image
 from .losses import DEFAULT_LOSS_WEIGHTS, FitLoss
@@ -156,8 +158,6 @@ def _illumination_options(options: Mapping[str, Any] | None, num_unknowns: int) 
 
 def _full_prt_options(options: Mapping[str, Any] | None) -> dict[str, Any]:
     """The full-PRT bake options over their defaults, validated."""
-    from ..prt.sampling import KINDS
-
     opts = dict(options or {})
     check_keys(opts, _DEFAULT_FULL_PRT, "full_prt")
     opts = {**_DEFAULT_FULL_PRT, **opts}
@@ -686,7 +686,6 @@ class Fitter(nn.Module):
         self.rotation = nn.Parameter(torch.zeros(b, 3, dtype=dt, device=dev))
         self.translation = nn.Parameter(torch.zeros(b, 3, dtype=dt, device=dev))
         self.log_focal = nn.Parameter(torch.zeros(b, 1, dtype=dt, device=dev))
-        from ..sh import ambient_light
 
         self.light = nn.Parameter(ambient_light(self.bands, 0.5, dtype=dt, device=dev).expand(b, k, 3).clone())
         self._light_initialised = False
@@ -864,8 +863,6 @@ class Fitter(nn.Module):
     @torch.no_grad()
     def rebake(self) -> None:
         """Bake the transfer of the current shape(s) with embree (full PRT; no gradient)."""
-        from ..prt import bake_transfer
-
         t0 = time.perf_counter()
         verts = self.vertices().detach()
         index = self._baked_vertices()

@@ -17,6 +17,7 @@ from ..checks import ShapeError, check_shape, check_tensor
 from ..io import linear_to_srgb
 from ..sh import bands_from_coeffs, fibonacci_sphere, irradiance
 from .illumination import band_of_coefficients
+from .landmarks import landmark_group_mask
 
 __all__ = [
     "DEFAULT_LOSS_WEIGHTS",
@@ -519,8 +520,6 @@ class FitLoss(nn.Module):
         lm = dict(landmarks or {})
         groups = lm.pop("groups", None)
         if groups is not None:
-            from .landmarks import landmark_group_mask
-
             lm["landmark_mask"] = landmark_group_mask(groups)
         self.landmarks = LandmarkLoss(**lm)
         self.light_band_weights = [float(b) for b in light_band_weights]

@@ -7,7 +7,10 @@ from pathlib import Path
 
 import torch
 
+from .bfm import load_bfm2009, load_bfm2017
+from .ict import load_ict_facekit
 from .model import MorphableModel
+from .synthetic import synthetic_model
 
 __all__ = ["load_model", "MODEL_FORMATS"]
 
@@ -87,19 +90,11 @@ def load_model(
         raise ValueError(f"model format {format!r} needs a path (load_model({format!r}, path=...))")
 
     if format == "synthetic":
-        from .synthetic import synthetic_model
-
         model = synthetic_model(**options)
     elif format == "ict":
-        from .ict import load_ict_facekit
-
         model = load_ict_facekit(path, **options)
     elif format == "bfm2017":
-        from .bfm import load_bfm2017
-
         model = load_bfm2017(path, **options)
     else:
-        from .bfm import load_bfm2009
-
         model = load_bfm2009(path, **options)
     return model.to(device=device, dtype=dtype)

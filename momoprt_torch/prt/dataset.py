@@ -53,7 +53,10 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from ..checks import check_number, tensor_checksum
+from .. import __version__
+from ..checks import check_number, tensor_checksum, vertex_mask_indices
+from ..morphable import faces_as_they_occur
+from ..morphable.faces import FACES_VERSION
 from .bake import (
     DEFAULT_NUM_RAYS,
     DEFAULT_OFFSET_SCALE,
@@ -137,7 +140,6 @@ def _sample_plan(model, n, k_shape, k_expression, corner_sigma, expression_corne
     if not 0.0 <= float(faces_fraction) <= 1.0:
         raise ValueError(f"faces_fraction: expected a probability in [0, 1], got {faces_fraction}")
     if faces_fraction:  # only then in the settings, so that sets without faces keep their cache keys
-        from ..morphable.faces import FACES_VERSION
 
         plan.update(faces_fraction=float(faces_fraction), faces_sigma=list(_faces_sigma(faces_sigma)),
                     faces_version=FACES_VERSION)
@@ -253,8 +255,6 @@ def training_coefficients(
 
 def _face_sample(model, seed: int, i: int, faces_sigma: Sequence[float]) -> tuple[torch.Tensor, torch.Tensor]:
     """Sample ``i`` as a face as it occurs, its distance uniform in ``faces_sigma``: ``(Ks,)``, ``(Ke,)``."""
-    from ..morphable import faces_as_they_occur
-
     lo, hi = faces_sigma
     sigma = lo + (hi - lo) * float(hash_uniform(seed, np.array([i]), stream=13)[0])
     face = faces_as_they_occur(model, sigma=sigma, seed=seed, indices=[i])
@@ -285,8 +285,6 @@ def model_vertices(model, shape: torch.Tensor, expression: torch.Tensor) -> torc
 
 # ---------------------------------------------------------------------------------------------- settings
 def _vertex_index(model, vertex_mask) -> torch.Tensor:
-    from ..checks import vertex_mask_indices
-
     return vertex_mask_indices(vertex_mask, model.num_vertices)
 
 
@@ -403,8 +401,6 @@ def _differences(a: dict, b: dict) -> list[str]:
 def _versions() -> dict:
     import embreex
     import safetensors
-
-    from .. import __version__
 
     return {"momoprt_torch": __version__, "torch": torch.__version__, "numpy": np.__version__,
             "embreex": getattr(embreex, "__version__", "unknown"), "safetensors": safetensors.__version__,

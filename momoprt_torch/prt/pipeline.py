@@ -14,6 +14,14 @@ from pathlib import Path
 import torch
 
 from ..checks import name_list
+from ..mesh import vertex_normals
+from . import benchmark as bm
+from .dataset import (
+    bake_training_set,
+    settings_hash,
+    training_set_dir,
+    training_set_settings,
+)
 
 logger = logging.getLogger(__name__)
 
@@ -68,13 +76,6 @@ def bake_from_config(cfg) -> dict:
     Returns metrics: the folder, model hash, shards baked/skipped by this job, missing shards, whether
     the set is complete (and verified), seconds.
     """
-    from .dataset import (
-        bake_training_set,
-        settings_hash,
-        training_set_dir,
-        training_set_settings,
-    )
-
     t0 = time.perf_counter()
     model, mask = _model_and_mask(cfg)
     kw = _bake_kwargs(cfg)
@@ -111,9 +112,6 @@ def bake_from_config(cfg) -> dict:
 
 def benchmark_from_config(cfg) -> dict:
     """Run the bake benchmark as configured by the ``benchmark`` section of ``configs/bake.yaml``."""
-    from ..mesh import vertex_normals
-    from . import benchmark as bm
-
     model, mask = _model_and_mask(cfg)
     c = cfg.benchmark
     verts = model_vertices_mean(model)

@@ -32,6 +32,7 @@ from dataclasses import dataclass, field
 import torch
 
 from ..checks import ShapeError, check_tensor
+from ..transfer import TransferRegression, transfer_dim
 
 __all__ = [
     "DEFAULT_RIDGE_GRID",
@@ -360,8 +361,6 @@ class RidgeFit:
         """A :class:`~momoprt_torch.transfer.TransferRegression` holding this solution (``M = V * D``
         outputs in vertex-major order); ``kwargs`` go to its constructor (``vertex_index``,
         ``model_hash``, ``metadata``, ``device``)."""
-        from ..transfer import TransferRegression, transfer_dim
-
         d = transfer_dim(bands, kind)
         p, m = self.weight.shape
         if m % d:

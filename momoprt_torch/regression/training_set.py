@@ -18,8 +18,10 @@ from typing import Any, Iterator, Sequence
 import torch
 
 from ..checks import ShapeError
+from ..prt.dataset import TrainingSet
 from ..transfer import (
     TRANSFER_KINDS,
+    ModelMismatchError,
     TransferRegression,
     coefficient_names,
     parse_coefficients,
@@ -35,8 +37,6 @@ __all__ = ["fit_from_training_set", "split_holdout", "open_training_set"]
 def open_training_set(training_set: Any) -> Any:
     """A path becomes ``momoprt_torch.prt.dataset.TrainingSet(path)``; objects pass through."""
     if isinstance(training_set, (str, os.PathLike)):
-        from ..prt.dataset import TrainingSet
-
         return TrainingSet(training_set)
     return training_set
 
@@ -143,8 +143,6 @@ def fit_from_training_set(
     if model is not None and model_hash is not None:
         other = model if isinstance(model, str) else model.model_hash()
         if other != model_hash:
-            from ..transfer import ModelMismatchError
-
             raise ModelMismatchError(f"training set was baked for model hash {model_hash}, but the given model "
                                      f"has hash {other}; bake a training set for this model")
     d = transfer_dim(bands, kind)

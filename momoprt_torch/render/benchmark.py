@@ -12,11 +12,13 @@ import logging
 import platform
 import time
 from collections.abc import Callable
-from pathlib import Path
 
 import numpy as np
 import torch
 
+from ..morphable import load_model
+from ..sh import light_preset
+from ..transfer import TransferRegression
 from .camera import Camera
 from .compare import model_camera
 from .rasterizer import rasterize, rasterize_triangle_ids
@@ -54,8 +56,6 @@ def embree_primary_rays(vertices: torch.Tensor, faces: torch.Tensor, camera: Cam
 
 
 def _load(name: str, ict_path: str | None):
-    from ..morphable import load_model
-
     if name == "ict":
         # the whole mesh (26,719 vertices, 52,220 triangles), 20 identity + 10 expression components
         return load_model("ict", path=ict_path, regions=None, identities=20, expressions=10), None
@@ -65,8 +65,6 @@ def _load(name: str, ict_path: str | None):
 
 
 def _transfer(model, kind: str, params: int, checkpoint: str | None):
-    from ..transfer import TransferRegression
-
     if checkpoint:
         return TransferRegression.load(checkpoint, model=model)
     coeffs = [("shape", i) for i in range(min(3, model.num_shape))] + [("expression", i) for i in range(min(3, model.num_expression))]
@@ -122,8 +120,6 @@ def run_benchmark(
     cull_backfaces=(False, True),
 ) -> dict:
     """Run every figure; returns a JSON-serialisable dict (see :func:`markdown_report`)."""
-    from ..sh import light_preset
-
     transfer = dict(transfer or {})
     params = int(transfer.get("params", 6))
     kinds = list(transfer.get("kinds", ["vector", "matrix"]))

@@ -20,6 +20,7 @@ import torch
 
 from ..checks import check_shape
 from ..io import write_image
+from ..transfer import TransferRegression
 from .camera import Camera, face_camera, pose_matrix
 from .renderer import render, to_srgb
 
@@ -175,7 +176,6 @@ def render_shading_comparison(
                 logger.info("skipping momo_prt: %s", msg)
                 metrics["skipped"][mode] = msg
                 continue
-            from ..transfer import TransferRegression
 
             t0 = time.perf_counter()
             reg = TransferRegression.load(momo_prt_checkpoint, model=model)

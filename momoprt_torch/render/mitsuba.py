@@ -58,7 +58,16 @@ import torch
 
 from ..checks import check_shape, check_tensor
 from ..mesh import check_faces, vertex_normals
-from ..sh import bands_from_coeffs, project_envmap, project_function, sh_basis, sh_to_envmap
+from ..sh import (
+    bands_from_coeffs,
+    envmap_solid_angles,
+    irradiance,
+    light_preset,
+    project_envmap,
+    project_function,
+    sh_basis,
+    sh_to_envmap,
+)
 from .camera import Camera
 
 __all__ = [
@@ -224,7 +233,6 @@ def lobe_light(
     c = torch.as_tensor(color, dtype=torch.float64).expand(3)
     p = bands - 1
     lobe = project_function(lambda w: ((1 + w @ d) / 2) ** p, bands, n_theta=2 * bands + 2)  # (K,), exact
-    from ..sh import irradiance
 
     facing = float(irradiance(d[None], lobe[:, None].expand(-1, 3))[0, 0])
     light = lobe[:, None] * (intensity * math.pi / facing) * c[None]
@@ -238,7 +246,6 @@ def comparison_light(name: str = "lobe", bands: int = 3, dtype: torch.dtype | No
     :func:`momoprt_torch.sh.light_preset` name (``ambient`` is non-negative; ``side``/``directional`` are not)."""
     if name == "lobe":
         return lobe_light(bands=bands, dtype=dtype, **kwargs)
-    from ..sh import light_preset
 
     return light_preset(name, bands=bands, dtype=dtype, **kwargs)
 
@@ -246,8 +253,6 @@ def comparison_light(name: str = "lobe", bands: int = 3, dtype: torch.dtype | No
 def negative_radiance(light: torch.Tensor, height: int = 128, width: int = 256) -> dict[str, float]:
     """How negative an SH light's radiance gets: ``min`` (relative to the max), the solid-angle ``fraction``
     of the sphere below zero and the ``energy`` fraction ``int max(0, -L) / int |L|`` (mean over RGB)."""
-    from ..sh import envmap_solid_angles
-
     check_shape(light, (None, None), "light")
     img = sh_to_envmap(light.double(), height, width)
     w = envmap_solid_angles(height, width, torch.float64)[..., None]
