@@ -17,13 +17,20 @@ import torch
 from .checks import ShapeError, check_shape
 from .sh import bands_from_coeffs, lambert_coefficients, num_coeffs, sh_basis
 
-__all__ = ["TRANSFER_KINDS", "transfer_dim", "unshadowed_transfer", "transfer_irradiance", "lambertian_radiance"]
+__all__ = [
+    "TRANSFER_KINDS",
+    "cosine_lobe",
+    "lambertian_radiance",
+    "transfer_dim",
+    "transfer_irradiance",
+    "unshadowed_transfer",
+]
 
 TRANSFER_KINDS = ("vector", "matrix")
 
 
 def _check_kind(kind: str) -> None:
-    if kind not in TRANSFER_KINDS:
+    if not isinstance(kind, str) or kind not in TRANSFER_KINDS:  # a tensor here: arguments in the wrong order
         raise ValueError(f"kind: expected one of {TRANSFER_KINDS}, got {kind!r}")
 
 
@@ -34,35 +41,60 @@ def transfer_dim(bands: int, kind: str) -> int:
     return k if kind == "vector" else k * k
 
 
+def cosine_lobe(normals: torch.Tensor, bands: int) -> torch.Tensor:
+    """The clamped-cosine lobe about each normal in SH, ``A_l Y(n)`` ``(..., K)``: the unoccluded transfer
+    vector, and what a matrix transfer is contracted with (``E = sum_j A_l(j) Y_j(n) (T l)_j``).
+
+    Example:
+        >>> lobe = cosine_lobe(torch.tensor([[0.0, 0.0, 1.0]]), 2)
+        >>> round(lobe[0, 0].item() * (4 * math.pi) ** 0.5, 4)  # A_0 Y_0 sqrt(4 pi) = pi
+        3.1416
+    """
+    return sh_basis(normals, bands) * lambert_coefficients(bands, normals.dtype, normals.device)
+
+
 def unshadowed_transfer(normals: torch.Tensor, bands: int, kind: str) -> torch.Tensor:
     """Transfer of unoccluded geometry: ``A_l Y(n)`` ``(..., V, K)`` or identities ``(..., V, K, K)``."""
     _check_kind(kind)
     check_shape(normals, ("...", 3), "normals")
     k = num_coeffs(bands)
     if kind == "vector":
-        return sh_basis(normals, bands) * lambert_coefficients(bands, normals.dtype, normals.device)
+        return cosine_lobe(normals, bands)
     eye = torch.eye(k, dtype=normals.dtype, device=normals.device)
     return eye.expand(*normals.shape[:-1], k, k)
 
 
 def transfer_irradiance(
-    transfer: torch.Tensor, light: torch.Tensor, kind: str, normals: torch.Tensor | None = None
+    transfer: torch.Tensor, light: torch.Tensor, kind: str | None = None, normals: torch.Tensor | None = None
 ) -> torch.Tensor:
-    """Shadowed irradiance from transfer and SH light.
+    """Shadowed irradiance from transfer (baked or regressed) and SH light.
 
     Args:
         transfer: ``(..., V, K)`` (vector) or ``(..., V, K, K)`` (matrix).
-        light: ``(..., K, C)`` (``C = 3`` for RGB), broadcast against the leading dims of ``transfer``.
-        kind: ``"vector"`` or ``"matrix"``.
+        light: ``(..., K, C)`` (``C = 3`` for RGB), broadcast against the leading dims of ``transfer``; cast
+            to the dtype of ``transfer``.
+        kind: ``"vector"`` or ``"matrix"``; default: matrix when ``normals`` are given and the last two
+            dimensions of ``transfer`` are ``(K, K)``.
         normals: ``(..., V, 3)`` unit normals of the current shape (matrix transfer only).
 
     Returns:
         ``(..., V, C)`` irradiance.
+
+    Example:
+        >>> from momoprt_torch.sh import ambient_light
+        >>> t = cosine_lobe(torch.tensor([[0.0, 0.0, 1.0]]), 3)  # unoccluded transfer vector
+        >>> round(transfer_irradiance(t, ambient_light(3))[0, 0].item(), 4)  # ambient radiance 1: E = pi
+        3.1416
     """
-    _check_kind(kind)
     check_shape(light, ("...", "K", None), "light")
     k = light.shape[-2]
     bands = bands_from_coeffs(k)
+    if kind is None:
+        matrix = normals is not None and transfer.dim() >= 3 and tuple(transfer.shape[-2:]) == (k, k)
+        kind = "matrix" if matrix else "vector"
+    _check_kind(kind)
+    light = light.to(transfer.dtype)
+    normals = None if normals is None else normals.to(transfer.dtype)
     if kind == "vector":
         check_shape(transfer, ("...", None, k), "transfer")
         return transfer @ light
@@ -72,7 +104,7 @@ def transfer_irradiance(
     check_shape(normals, ("...", transfer.shape[-3], 3), "normals")
     # (A Y(n))^T (T l): contract the K x K matrix with the cosine lobe first, which keeps the largest
     # intermediate at (..., V, K) instead of (..., V, K, 3).
-    lobe = sh_basis(normals, bands) * lambert_coefficients(bands, normals.dtype, normals.device)
+    lobe = cosine_lobe(normals, bands)
     row = (lobe.unsqueeze(-2) @ transfer).squeeze(-2)  # (..., V, K)
     return row @ light
 

@@ -180,6 +180,8 @@ def irradiance(normals: torch.Tensor, light: torch.Tensor) -> torch.Tensor:
     check_shape(normals, ("...", None, 3), "normals")
     check_shape(light, ("...", None, 3), "light")
     bands = bands_from_coeffs(light.shape[-2])
+    # = momoprt_torch.radiance.cosine_lobe, written out: radiance builds on this module, and this is the
+    # independent definition its transfer conventions are tested against
     y = sh_basis(normals, bands) * lambert_coefficients(bands, normals.dtype, normals.device)
     return y @ light
 

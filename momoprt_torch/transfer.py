@@ -47,8 +47,8 @@ from .checks import (
     check_unit_vectors,
     tensor_checksum,
 )
-from .radiance import TRANSFER_KINDS, transfer_dim, transfer_irradiance, unshadowed_transfer
-from .sh import bands_from_coeffs, lambert_coefficients, num_coeffs, sh_basis
+from .radiance import TRANSFER_KINDS, cosine_lobe, transfer_dim, transfer_irradiance, unshadowed_transfer
+from .sh import bands_from_coeffs, num_coeffs
 
 __all__ = [
     "DEFAULT_COEFFICIENTS",
@@ -297,11 +297,6 @@ def local_transfer(normals: torch.Tensor, bands: int, kind: str = "vector") -> t
     return unshadowed_transfer(normals, bands, kind)
 
 
-def _normal_weights(normals: torch.Tensor, bands: int) -> torch.Tensor:
-    """``u_j = A_l(j) Y_j(n)``: ``(..., V, K)``."""
-    return sh_basis(normals, bands) * lambert_coefficients(bands, normals.dtype, normals.device)
-
-
 def _check_light(light: torch.Tensor, k: int, batch: int) -> torch.Tensor:
     """Light as ``(1, K, 3)`` (shared) or ``(B, K, 3)``."""
     if light.dim() == 2:
@@ -410,7 +405,7 @@ def regression_irradiance(
             raise ValueError("regression_irradiance: matrix transfer needs normals (B, V, 3) of the current shape")
         check_tensor(normals, (b, nv, 3), "normals", finite=False)
         check_unit_vectors(normals, "normals")  # zero normals would shade as a constant, NaN ones as NaN
-        u = _normal_weights(normals.to(dtype), bands)  # (B, V, K)
+        u = cosine_lobe(normals.to(dtype), bands)  # (B, V, K)
     if order == "auto":
         order = choose_shading_order(b, p1 - 1, nv, bands, kind, shared)
     if order not in ("theta_first", "light_first"):

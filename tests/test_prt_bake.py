@@ -357,8 +357,8 @@ def test_transfer_irradiance_shapes_and_errors():
     t = lambert_coefficients(3, torch.float64) * sh_basis(n, 3)
     torch.testing.assert_close(transfer_irradiance(t, light), irradiance(n, light))
     eye = torch.eye(9, dtype=torch.float64).expand(6, 9, 9)
-    torch.testing.assert_close(transfer_irradiance(eye, light, n), irradiance(n, light))
-    batch = transfer_irradiance(eye.expand(2, 6, 9, 9), light, n.expand(2, 6, 3))
+    torch.testing.assert_close(transfer_irradiance(eye, light, normals=n), irradiance(n, light))
+    batch = transfer_irradiance(eye.expand(2, 6, 9, 9), light, normals=n.expand(2, 6, 3))
     assert batch.shape == (2, 6, 3)
     with pytest.raises(ValueError, match="normals"):
         transfer_irradiance(eye, light, kind="matrix")

@@ -46,11 +46,11 @@ from tqdm.auto import tqdm
 from ..morphable import MorphableModel
 from ..plotting import save_figure
 from ..prt import bake_training_set, bake_transfer, training_set_dir
-from ..radiance import lambert_coefficients
+from ..radiance import cosine_lobe
 from ..regression import NormalEquations, fit_ridge, split_holdout
 from ..regression.ridge import ridge_path
 from ..render import face_camera, rasterize
-from ..sh import light_preset, sh_basis
+from ..sh import light_preset
 from ..timing import machine_info, time_round_robin
 from ..transfer import (
     TransferRegression,
@@ -125,7 +125,7 @@ def light_projection(model: MorphableModel, vertex_index: torch.Tensor, lights: 
         return scale[:, None, None] * lmat[None]
     with torch.no_grad():
         normals = model.vertex_normals(model.mean[None])[0].cpu()[idx].double()
-    c = sh_basis(normals, bands) * lambert_coefficients(bands, torch.float64)  # (V', K)
+    c = cosine_lobe(normals, bands)  # (V', K), float64 like the normals
     proj = c[:, :, None, None] * lmat[None, None]  # (V', K_j, K_k, L): E = sum_j c_j (T l)_j
     return (scale[:, None, None, None] * proj).reshape(idx.numel(), -1, lmat.shape[1])
 

@@ -46,7 +46,7 @@ from ..io import write_image
 from ..mesh import vertex_normals
 from ..plotting import save_figure
 from ..prt import BakePool, bake_training_set, bake_transfer, training_set_dir
-from ..prt.bake import transfer_irradiance
+from ..radiance import transfer_irradiance
 from ..prt.benchmark import relative_rms
 from ..regression import fit_from_training_set
 from ..render.antialias import antialias as antialias_image
@@ -182,7 +182,7 @@ def ray_count_errors(
     ref = bake_transfer(vertices, faces, normals, bands=bands, kind=kind, num_rays=int(reference_rays),
                         vertex_mask=vertex_index, seed=int(reference_seed), progress=progress, pool=pool)
     ref_seconds = time.perf_counter() - t0
-    ref_e = transfer_irradiance(ref.transfer.double(), lt, ref.normals.double(), kind)
+    ref_e = transfer_irradiance(ref.transfer.double(), lt, kind, ref.normals.double())
     shadowed = ref.ao < 0.99
     rows = []
     for n in tqdm(list(ray_counts), desc=f"full PRT ray count ({kind})", disable=not progress):
@@ -190,7 +190,7 @@ def ray_count_errors(
         res = bake_transfer(vertices, faces, normals, bands=bands, kind=kind, num_rays=int(n),
                             vertex_mask=vertex_index, seed=int(seed), progress=False, pool=pool)
         dt = time.perf_counter() - t0
-        e = transfer_irradiance(res.transfer.double(), lt, res.normals.double(), kind)
+        e = transfer_irradiance(res.transfer.double(), lt, kind, res.normals.double())
         rows.append({
             "num_rays": int(n), "seconds": dt, "rel_rms": _relative_rms(e, ref_e),
             "shadowed_rel_rms": _relative_rms(e[shadowed], ref_e[shadowed]) if bool(shadowed.any()) else 0.0,

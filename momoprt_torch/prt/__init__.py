@@ -15,7 +15,7 @@ _EXPORTS = {
     "BakeResult": "momoprt_torch.prt.bake",
     "BakePool": "momoprt_torch.prt.bake",
     "bake_transfer": "momoprt_torch.prt.bake",
-    "transfer_irradiance": "momoprt_torch.prt.bake",
+    "transfer_irradiance": "momoprt_torch.radiance",  # re-exported: baked transfer is shaded like any other
     "reference_bake": "momoprt_torch.prt.reference",
     "TrainingSet": "momoprt_torch.prt.dataset",
     "TrainingSetError": "momoprt_torch.prt.dataset",

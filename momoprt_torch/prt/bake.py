@@ -51,10 +51,10 @@ from typing import TYPE_CHECKING
 import numpy as np
 import torch
 
-from .. import radiance
 from ..checks import check_shape, vertex_mask_indices
 from ..mesh import check_faces
-from ..sh import bands_from_coeffs, lambert_coefficients, num_coeffs, sphere_quadrature
+from ..radiance import transfer_irradiance
+from ..sh import lambert_coefficients, num_coeffs, sphere_quadrature
 from . import trace
 from .sampling import KINDS, local_directions, vertex_rotations_np
 
@@ -140,41 +140,7 @@ class BakeResult:
 
     def irradiance(self, light: torch.Tensor) -> torch.Tensor:
         """Shadowed irradiance ``(M, C)`` under an SH light ``(K, C)``."""
-        return transfer_irradiance(self.transfer, light, self.normals, self.kind)
-
-
-def transfer_irradiance(
-    transfer: torch.Tensor, light: torch.Tensor, normals: torch.Tensor | None = None, kind: str | None = None
-) -> torch.Tensor:
-    """Shadowed irradiance from baked transfer.
-
-    Args:
-        transfer: ``(..., V, K)`` transfer vectors or ``(..., V, K, K)`` transfer matrices.
-        light: ``(K, C)`` or ``(..., K, C)`` SH light.
-        normals: ``(..., V, 3)`` unit normals, needed for matrices (``E = sum_j A_l(j) Y_j(n) (T l)_j``).
-        kind: ``"vector"`` or ``"matrix"``; default: matrix when ``normals`` are given and the last two
-            dimensions of ``transfer`` are ``(K, K)``.
-
-    Returns:
-        ``(..., V, C)``.
-
-    Example:
-        >>> from momoprt_torch.sh import ambient_light, lambert_coefficients, sh_basis
-        >>> n = torch.tensor([[0.0, 0.0, 1.0]])
-        >>> t = lambert_coefficients(3) * sh_basis(n, 3)  # unoccluded transfer vector
-        >>> round(transfer_irradiance(t, ambient_light(3))[0, 0].item(), 4)  # ambient radiance 1: E = pi
-        3.1416
-    """
-    check_shape(light, ("...", None, None), "light")
-    k = light.shape[-2]
-    bands_from_coeffs(k)  # a clear error for a light that is not a whole number of bands
-    if kind is None:
-        kind = "matrix" if (normals is not None and transfer.dim() >= 3 and transfer.shape[-2:] == (k, k)) else "vector"
-    if kind not in KINDS:
-        raise ValueError(f"kind: expected one of {KINDS}, got {kind!r}")
-    # The conventions live in one place: momoprt_torch.radiance.
-    return radiance.transfer_irradiance(transfer, light.to(transfer.dtype), kind,
-                                        None if normals is None else normals.to(transfer.dtype))
+        return transfer_irradiance(self.transfer, light, self.kind, self.normals)
 
 
 @contextlib.contextmanager

@@ -18,7 +18,8 @@ import torch
 from ..sh import light_preset
 from ..timing import process_cpu_seconds
 from . import trace
-from .bake import MAX_RAYS_PER_BLOCK, BakePool, bake_transfer, transfer_irradiance
+from ..radiance import transfer_irradiance
+from .bake import MAX_RAYS_PER_BLOCK, BakePool, bake_transfer
 from .sampling import local_directions, vertex_rotations_np
 
 __all__ = ["convergence", "markdown_tables", "raw_trace_seconds", "relative_rms", "scaling", "throughput"]
@@ -150,7 +151,7 @@ def convergence(vertices, faces, normals, index, *, bands: int, kind: str, ray_c
     with BakePool(workers) if workers > 1 else _Null() as pool:
         ref = bake_transfer(vertices, faces, normals, bands=bands, kind=kind, num_rays=reference_rays,
                             vertex_mask=index, seed=reference_seed, progress=False, pool=pool)
-        ref_e = {n: transfer_irradiance(ref.transfer.double(), l, ref.normals.double(), kind) for n, l in light.items()}
+        ref_e = {n: transfer_irradiance(ref.transfer.double(), l, kind, ref.normals.double()) for n, l in light.items()}
         # The control variate makes unoccluded vertices exact; the error on shadowed vertices is the
         # stricter number.
         shadowed_rows = ref.ao < 0.99
@@ -163,7 +164,7 @@ def convergence(vertices, faces, normals, index, *, bands: int, kind: str, ray_c
             row = {"num_rays": int(n_rays), "seconds": dt, "mrays_s": res.num_rays_traced / dt / 1e6,
                    "ao_rel_rms": relative_rms(res.ao, ref.ao)}
             for n, l in light.items():
-                e = transfer_irradiance(res.transfer.double(), l, res.normals.double(), kind)
+                e = transfer_irradiance(res.transfer.double(), l, kind, res.normals.double())
                 row[f"{n}_rel_rms"] = relative_rms(e, ref_e[n])
                 row[f"{n}_shadowed_rel_rms"] = relative_rms(e[shadowed_rows], ref_e[n][shadowed_rows])
             rows.append(row)

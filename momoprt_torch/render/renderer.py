@@ -11,7 +11,7 @@ from torch import nn
 
 from ..checks import ShapeError, check_finite, check_tensor, check_unit_vectors
 from ..mesh import check_faces, safe_normalize, vertex_normals
-from ..sh import lambert_coefficients, sh_basis
+from ..radiance import cosine_lobe
 from .antialias import antialias as antialias_image
 from .antialias import edge_neighbours
 from .camera import Camera
@@ -144,7 +144,7 @@ def _pixel_shadow_residual(fragments: Fragments, normals: torch.Tensor, light: t
         full = lt[:, None].expand(bsz, nv, k, 3).reshape(bsz, nv, k * 3).contiguous()
         full = full.index_copy(1, index, tl.reshape(bsz, -1, k * 3))
         return irradiance_from_transferred(n, interpolate_pixels(full, fragments).view(-1, k, 3))
-    lobe = sh_basis(n, bands) * lambert_coefficients(bands, n.dtype, n.device)  # (P, K), shared by both terms
+    lobe = cosine_lobe(n, bands)  # (P, K), shared by both terms
     e = _lobe_times_light(lobe, lt, fragments.pixel_batch)
     if touched.numel() == 0:
         return e
@@ -156,7 +156,7 @@ def _pixel_shadow_residual(fragments: Fragments, normals: torch.Tensor, light: t
         shadow = torch.bmm(lobe.index_select(0, touched).unsqueeze(1), r).squeeze(1)
     else:  # the shadow term at the vertices (their own normals), interpolated like a colour
         n_rows = normals.index_select(1, index)
-        lobe_v = sh_basis(n_rows, bands) * lambert_coefficients(bands, n.dtype, n.device)  # (B, S, K)
+        lobe_v = cosine_lobe(n_rows, bands)  # (B, S, K)
         shadow_v = (lobe_v.unsqueeze(-2) @ residual).squeeze(-2)  # (B, S, 3)
         shadow = interpolate_pixels(normals.new_zeros(bsz, nv, 3).index_copy(1, index, shadow_v), sub)
     return e.index_add(0, touched, shadow)
@@ -170,7 +170,7 @@ def _lobe_times_light(lobe: torch.Tensor, light: torch.Tensor, pixel_batch: torc
 
 
 def _pixel_local(n: torch.Tensor, light: torch.Tensor, pixel_batch: torch.Tensor, bands: int) -> torch.Tensor:
-    lobe = sh_basis(n, bands) * lambert_coefficients(bands, n.dtype, n.device)
+    lobe = cosine_lobe(n, bands)
     return _lobe_times_light(lobe, light.to(n.dtype), pixel_batch)
 
 

@@ -22,8 +22,8 @@ from typing import Union
 import torch
 
 from ..checks import ShapeError, check_tensor
-from ..radiance import unshadowed_transfer  # noqa: F401 (re-exported)
-from ..sh import bands_from_coeffs, lambert_coefficients, sh_basis
+from ..radiance import cosine_lobe, unshadowed_transfer  # noqa: F401 (unshadowed_transfer: re-exported)
+from ..sh import bands_from_coeffs
 
 __all__ = [
     "SHADING_MODES",
@@ -87,7 +87,7 @@ def resolve_transfer(transfer: TransferLike | None, theta: torch.Tensor | None =
 def local_irradiance(normals: torch.Tensor, light: torch.Tensor) -> torch.Tensor:
     """Unshadowed irradiance ``(B, N, 3)`` of unit normals ``(B, N, 3)`` under ``(B, K, 3)`` light."""
     bands = bands_from_coeffs(light.shape[-2])
-    y = sh_basis(normals, bands) * lambert_coefficients(bands, normals.dtype, normals.device)
+    y = cosine_lobe(normals, bands)
     return torch.bmm(y, light.to(normals.dtype))
 
 
@@ -101,7 +101,7 @@ def transferred_light(transfer: torch.Tensor, light: torch.Tensor) -> torch.Tens
 def irradiance_from_transferred(normals: torch.Tensor, tl: torch.Tensor) -> torch.Tensor:
     """``E = sum_j A_l(j) Y_j(n) (T l)_j`` for normals ``(..., 3)`` and ``T l`` ``(..., K, 3)``."""
     bands = bands_from_coeffs(tl.shape[-2])
-    y = sh_basis(normals, bands) * lambert_coefficients(bands, normals.dtype, normals.device)
+    y = cosine_lobe(normals, bands)
     # a batched (1, K) @ (K, 3) per point: about 2x faster than broadcasting (..., K, 3) and summing
     lead = torch.broadcast_shapes(y.shape[:-1], tl.shape[:-2])
     k = y.shape[-1]
