@@ -22,7 +22,7 @@ import time
 from dataclasses import asdict, dataclass, field
 from typing import Callable, Iterator, Mapping
 
-__all__ = ["TimingStats", "time_round_robin", "time_once", "torch_threads", "machine_info", "process_cpu_seconds", "CLOCKS"]
+__all__ = ["TimingStats", "time_round_robin", "time_once", "time_call", "torch_threads", "machine_info", "process_cpu_seconds", "CLOCKS"]
 
 #: ``wall``: elapsed time (what a user waits); ``cpu``: CPU time of this process (all its threads), far
 #: less sensitive to other jobs on the machine but blind to work done in child processes.
@@ -78,6 +78,26 @@ def time_once(fn: Callable[[], object], clock: str = "wall") -> tuple[float, obj
     t = now()
     out = fn()
     return now() - t, out
+
+
+def time_call(fn: Callable[[], object], repeats: int = 15, warmup: int = 2) -> dict[str, TimingStats]:
+    """Seconds per call of one function on both clocks, measured on the same calls: ``{"wall": ..., "cpu":
+    ...}`` (see :data:`CLOCKS`), after ``warmup`` untimed calls.
+
+    Example:
+        >>> stats = time_call(lambda: sum(range(1000)), repeats=3)
+        >>> sorted(stats), stats["wall"].repeats
+        (['cpu', 'wall'], 3)
+    """
+    for _ in range(max(int(warmup), 0)):
+        fn()
+    wall, cpu = [], []
+    for _ in range(max(1, int(repeats))):
+        w, c = time.perf_counter(), time.process_time()
+        fn()
+        cpu.append(time.process_time() - c)
+        wall.append(time.perf_counter() - w)
+    return {"wall": TimingStats.from_samples(wall, "wall"), "cpu": TimingStats.from_samples(cpu, "cpu")}
 
 
 def time_round_robin(

@@ -19,7 +19,8 @@ import pytest
 import torch
 
 from momoprt_torch.checks import ShapeError
-from momoprt_torch.experiments.pathtracer import interpolate_loglog, masked_rms
+from momoprt_torch.experiments.pathtracer import interpolate_loglog
+from momoprt_torch.metrics import masked_rms
 from momoprt_torch.render import Camera, face_camera, look_at, render
 from momoprt_torch.render import mitsuba as mb
 from momoprt_torch.sh import ambient_light, irradiance, light_preset, sh_basis, sh_to_envmap

@@ -20,12 +20,12 @@ from momoprt_torch.experiments.pareto import (
     FULL,
     MOMO,
     box_downsample,
-    image_error,
     pareto_front,
     recommend,
     recommend_per_knob,
     run_pareto,
 )
+from momoprt_torch.metrics import masked_rms
 
 ROOT = Path(__file__).resolve().parents[1]
 
@@ -92,17 +92,17 @@ def test_box_downsample_against_avg_pool_and_bad_sizes():
         box_downsample(torch.zeros(4), 2)
 
 
-def test_image_error_known_values_and_empty_mask():
+def test_masked_rms_known_values_and_empty_mask():
     a = torch.zeros(4, 4, 3)
     b = torch.zeros(4, 4, 3)
     b[0, 0] = torch.tensor([0.3, 0.0, 0.4])
     mask = torch.zeros(4, 4, dtype=torch.bool)
     mask[0, :2] = True  # 2 pixels x 3 channels, squares 0.09 + 0.16
-    assert image_error(a, b, mask) == pytest.approx(math.sqrt(0.25 / 6))
-    assert image_error(a, b, mask, white=0.5) == pytest.approx(2 * math.sqrt(0.25 / 6))
-    assert math.isnan(image_error(a, b, torch.zeros(4, 4, dtype=torch.bool)))
+    assert masked_rms(a, b, mask) == pytest.approx(math.sqrt(0.25 / 6))
+    assert masked_rms(a, b, mask, white=0.5) == pytest.approx(2 * math.sqrt(0.25 / 6))
+    assert math.isnan(masked_rms(a, b, torch.zeros(4, 4, dtype=torch.bool)))
     with pytest.raises(ShapeError):
-        image_error(a, b[:2], mask)
+        masked_rms(a, b[:2], mask)
 
 
 # ------------------------------------------------------------------------------------------ recommendations

@@ -14,7 +14,6 @@ from momoprt_torch.experiments.reconstruction import (
     METRICS,
     albedo_error,
     ensure_transfer,
-    image_error,
     run_reconstruction,
     shape_error,
     sphere_image,
@@ -23,6 +22,7 @@ from momoprt_torch.experiments.reconstruction import (
     wilcoxon_tests,
 )
 from momoprt_torch.fitting import Schedule, Stage
+from momoprt_torch.metrics import masked_rms
 from momoprt_torch.sh import ambient_light, side_light
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -52,7 +52,7 @@ def test_error_metrics_known_values():
     assert float(side[:, 24:].mean()) > float(side[:, :8].mean())
     m = torch.zeros(2, 2, dtype=torch.bool)
     m[0, 0] = True
-    assert image_error(torch.ones(2, 2, 3), torch.zeros(2, 2, 3), m) == pytest.approx(1.0)
+    assert masked_rms(torch.ones(2, 2, 3), torch.zeros(2, 2, 3), m) == pytest.approx(1.0)
 
 
 def test_wilcoxon_tests():

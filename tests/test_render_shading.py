@@ -257,7 +257,7 @@ def test_expand_transfer_fills_unshadowed_rows():
 
 
 def test_masked_rms_weights_mask_empty_and_bad_input():
-    from momoprt_torch.render.compare import masked_rms
+    from momoprt_torch.metrics import masked_rms
 
     a, b = torch.zeros(2, 2, 3), torch.full((2, 2, 3), 0.2)
     weights = torch.tensor([[0.0, 0.5], [0.0, 0.0]])  # non-zero weights count as mask

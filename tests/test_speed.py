@@ -23,7 +23,7 @@ from momoprt_torch.experiments.speed import (
 )
 from momoprt_torch.prt import bake_transfer
 from momoprt_torch.render import face_camera, render
-from momoprt_torch.render.compare import model_camera
+from momoprt_torch.render.camera import framing_camera
 from momoprt_torch.sh import side_light
 from momoprt_torch.transfer import TransferRegression
 
@@ -108,7 +108,7 @@ def _random_regression(model, kind, index, seed=0):
 
 @pytest.mark.parametrize("per_pixel", [True, False])
 def test_sample_renderer_equals_render(tiny, per_pixel):
-    cam = model_camera(tiny.mean, 40)
+    cam = framing_camera(tiny.mean, 40)
     light = side_light(3)
     index = torch.nonzero(tiny.region_mask(["face"])).squeeze(1)
     assert 0 < index.numel() < tiny.num_vertices  # exercises the unshadowed rest

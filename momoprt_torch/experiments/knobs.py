@@ -25,6 +25,7 @@ from ..morphable import MorphableModel
 from ..prt import bake_training_set, bake_transfer, training_set_dir
 from ..regression import fit_ridge
 from ..sh import light_preset
+from ..timing import time_call
 from ..transfer import parse_coefficients, theta_from_coefficients
 from .approximation import EvaluationShapes, evaluate_approximation, evaluation_shapes, reference_transfers
 from .training import vertex_selection
@@ -89,17 +90,6 @@ def _fit(training_set, coefficients, n: int, ridge, holdout_fraction: float = 0.
     module = fit.to_module(training_set.bands, training_set.kind, coefficients,
                            vertex_index=training_set.vertex_index)
     return module, seconds, fit.ridge
-
-
-def _median_time(fn, repeats: int = 15) -> float:
-    fn()
-    times = []
-    for _ in range(repeats):
-        t0 = time.perf_counter()
-        fn()
-        times.append(time.perf_counter() - t0)
-    times.sort()
-    return times[len(times) // 2]
 
 
 def knob_sweep(
@@ -189,7 +179,7 @@ def knob_sweep(
     def transfer_time(module) -> float:
         theta = torch.zeros(1, module.num_params, dtype=module.dtype)
         with torch.no_grad():
-            return _median_time(lambda: module(theta))
+            return time_call(lambda: module(theta), warmup=1)["wall"].median
 
     rows: list[dict] = []
     base = training_set()
@@ -224,7 +214,8 @@ def knob_sweep(
         normals = torch.nn.functional.normalize(torch.randn(1, module.num_vertices, 3), dim=-1).to(module.dtype)
         theta = torch.zeros(1, module.num_params, dtype=module.dtype)
         with torch.no_grad():
-            shade = _median_time(lambda: module.irradiance(theta, light, normals if kind == "matrix" else None))
+            shade = time_call(lambda: module.irradiance(theta, light, normals if kind == "matrix" else None),
+                              warmup=1)["wall"].median
         rows.append({"knob": "transfer kind", "value": kind, "time_s": shade, "time_of": "shaded irradiance per frame",
                      "fit_s": secs, "ridge": ridge, **errors(module, kind)})
         bar.update()

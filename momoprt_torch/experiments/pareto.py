@@ -56,11 +56,12 @@ from tqdm.auto import tqdm
 
 from ..checks import ShapeError
 from ..io import linear_to_srgb
+from ..metrics import masked_rms
 from ..morphable import MorphableModel
 from ..prt import bake_training_set, bake_transfer, training_set_dir
 from ..regression import fit_ridge
 from ..render import render
-from ..render.compare import masked_rms, model_camera
+from ..render.camera import framing_camera
 from ..sh import light_preset
 from ..timing import time_once, time_round_robin
 from ..transfer import parse_coefficients
@@ -74,7 +75,6 @@ __all__ = [
     "DEFAULTS",
     "USE_CASES",
     "box_downsample",
-    "image_error",
     "pareto_front",
     "plot_pareto",
     "recommend",
@@ -176,10 +176,6 @@ def box_downsample(image: torch.Tensor, size: int) -> torch.Tensor:
         return image
     rest = image.shape[2:]
     return image.reshape(size, f, w // f, f, *rest).mean(dim=(1, 3))
-
-
-#: the README's image error (RMS over the region's pixels, relative to white)
-image_error = masked_rms
 
 
 def _name(row: Mapping) -> str:
@@ -541,7 +537,7 @@ def run_pareto(
 
     def cam(res: int, dt: torch.dtype):
         if (res, dt) not in cameras:
-            cameras[(res, dt)] = model_camera(region_mean.to(dt), res, distance=float(cam_cfg["distance"]),
+            cameras[(res, dt)] = framing_camera(region_mean.to(dt), res, distance=float(cam_cfg["distance"]),
                                               field_of_view_mm=float(cam_cfg["margin"]) * extent)
         return cameras[(res, dt)]
 
@@ -792,8 +788,8 @@ def run_pareto(
             for lname in ev["lights"]:
                 with torch.no_grad():
                     img = shade(v, i, light(lname, v.bands, v.dtype), s, e, cam(v.resolution, v.dtype))
-                per_light[lname].append(image_error(img, refs_r[i][lname], masks_r[i]))
-                per_light_f[lname].append(image_error(img, refs_f[i][lname], masks_f[i]))
+                per_light[lname].append(masked_rms(img, refs_r[i][lname], masks_r[i]))
+                per_light_f[lname].append(masked_rms(img, refs_f[i][lname], masks_f[i]))
                 if i == 0 and lname == first_light and v.name in example_names:
                     label = ("MoMo-PRT (baseline)" if v.knob == BASELINE else "local" if v.pipeline == LOCAL
                              else f"full PRT, {v.setting} rays")
@@ -1052,7 +1048,7 @@ def _plot_examples(images: dict[str, torch.Tensor], reference: dict[str, torch.T
         axes[0][j].set_title(name if len(name) < 40 else name[:38] + "...", fontsize=7)
         diff = ((img - ref).norm(dim=-1) * mask).numpy()
         im = axes[1][j].imshow(diff, cmap="inferno", vmin=0, vmax=0.05)
-        axes[1][j].set_title(f"|difference| (RMS {100 * image_error(img, ref, mask):.2f} %)", fontsize=7)
+        axes[1][j].set_title(f"|difference| (RMS {100 * masked_rms(img, ref, mask):.2f} %)", fontsize=7)
         for ax in (axes[0][j], axes[1][j]):
             ax.axis("off")
     fig.colorbar(im, ax=axes[1].tolist(), fraction=0.02, label="RGB difference norm (linear)")

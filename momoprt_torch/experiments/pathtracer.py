@@ -34,19 +34,21 @@ import numpy as np
 import torch
 from tqdm.auto import tqdm
 
-from ..io import write_image
+from ..io import linear_to_srgb, write_image
+from ..metrics import masked_rms
 from ..plotting import save_figure
 from ..prt import bake_transfer
 from ..render import mitsuba as mb
-from ..render import render, to_srgb
-from ..render.compare import difference_norm, masked_rms, model_camera, save_comparison_figure
+from ..render import render
+from ..render.camera import framing_camera
+from ..render.compare import difference_norm, save_comparison_figure
 from ..timing import machine_info, time_once, time_round_robin
 from .reconstruction import ensure_transfer
 from .training import vertex_selection
 
 log = logging.getLogger(__name__)
 
-__all__ = ["face_coefficients", "interpolate_loglog", "masked_rms", "plot_time_vs_error", "run_mitsuba_comparison"]
+__all__ = ["face_coefficients", "interpolate_loglog", "plot_time_vs_error", "run_mitsuba_comparison"]
 
 
 # --------------------------------------------------------------------------------------------- helpers
@@ -238,7 +240,7 @@ def run_mitsuba_comparison(
         albedo = model.albedo(coeffs["color"], clamp=True)[0].to(dtype)
         normals = model.vertex_normals(verts[None])[0]
     faces = model.faces
-    cam = model_camera(verts, int(width), **{"distance": 600.0, "field_of_view_mm": 260.0, **dict(camera or {})})
+    cam = framing_camera(verts, int(width), **{"distance": 600.0, "field_of_view_mm": 260.0, **dict(camera or {})})
     bands = 3
     if light is None:
         light = mb.lobe_light(bands=bands, dtype=torch.float64)
@@ -449,7 +451,7 @@ def run_mitsuba_comparison(
         vs_full["reference"] = f"full_prt_{ref_key[0]}_{ref_key[1]}"
 
     # ---- figures
-    srgb = {k: to_srgb(v[None])[0] for k, v in images.items() if k in ("ground truth", "local", "momo_prt")
+    srgb = {k: linear_to_srgb(v) for k, v in images.items() if k in ("ground truth", "local", "momo_prt")
             or k.startswith("full PRT") or k == f"mitsuba {spps[0]} spp" or k == f"mitsuba {spps[-1]} spp"}
     diff = difference_norm(images["momo_prt"], gt)
     save_comparison_figure(srgb, diff, "MoMo-PRT - GT (linear)", out / "comparison.png", region_px)

@@ -35,12 +35,13 @@ from ..fitting.landmarks import landmark_face_mask
 from ..fitting.layers import fit_transfer, light_envmap, light_sphere, shading_layers, vertex_ao
 from ..io import linear_to_srgb, read_image, srgb_to_linear, write_image
 from ..mesh import vertex_normals
+from ..metrics import masked_rms
 from ..plotting import save_figure
 from ..prt import bake_transfer
 from ..render import face_camera, interpolate, render
 from ..render.shading import SHADING_MODES
 from ..sh import ambient_light, light_preset
-from .reconstruction import albedo_error, ensure_transfer, image_error, shape_error, sphere_light_error
+from .reconstruction import albedo_error, ensure_transfer, shape_error, sphere_light_error
 
 __all__ = [
     "ASTRONAUT_LANDMARKS",
@@ -396,7 +397,7 @@ def fit_metrics(result, target: torch.Tensor, truth: Mapping[str, Any] | None = 
     """Image error of the fit (on its face pixels, and on the truth's when known) and, for synthetic
     targets, the shape / texture / illumination errors of :mod:`.reconstruction`."""
     weight = result.image_weight[0] > 0.5
-    out = {"image_rms_fit_face": image_error(result.image[0], target, weight),
+    out = {"image_rms_fit_face": masked_rms(result.image[0], target, weight),
            "final_loss": result.final_loss, "timings": result.timings}
     if truth is not None:
         fv = truth["face_vertices"]
@@ -404,7 +405,7 @@ def fit_metrics(result, target: torch.Tensor, truth: Mapping[str, Any] | None = 
             "shape_rms_mm": shape_error(result.vertices[0], truth["vertices"], fv),
             "texture_rms": albedo_error(result.albedo[0], truth["albedo"], fv),
             "illumination_rms": sphere_light_error(result.light[0], truth["light"]),
-            "image_rms": image_error(result.image[0], target, truth["face_pixels"]),
+            "image_rms": masked_rms(result.image[0], target, truth["face_pixels"]),
         })
     return out
 

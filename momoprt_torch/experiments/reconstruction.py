@@ -40,13 +40,13 @@ from ..fitting import Schedule, fit
 from ..fitting.fitter import default_camera
 from ..fitting.landmarks import landmark_face_mask, read_landmarks, write_landmarks_json
 from ..io import read_image, write_image
+from ..metrics import masked_rms
 from ..morphable.albedo import with_smooth_albedo
 from ..plotting import save_figure
 from ..prt import bake_transfer
 from ..regression import fit_from_training_set
 from ..render import face_camera, interpolate, render
 from ..render import mitsuba as mb
-from ..render.compare import masked_rms
 from ..render.mitsuba import lobe_light, mitsuba_available
 from ..sh import ambient_light, irradiance, light_preset
 from ..timing import machine_info
@@ -57,7 +57,6 @@ __all__ = [
     "METRICS",
     "albedo_error",
     "ensure_transfer",
-    "image_error",
     "paired_plot",
     "run_reconstruction",
     "shape_error",
@@ -129,12 +128,6 @@ def sphere_light_error(light: torch.Tensor, reference: torch.Tensor, size: int =
     a, mask = sphere_image(light, size)
     b, _ = sphere_image(reference, size)
     return float((a - b)[mask].square().mean().sqrt())
-
-
-def image_error(image: torch.Tensor, target: torch.Tensor, mask: torch.Tensor) -> float:
-    """RMS per-channel difference of ``(H, W, 3)`` images over the ``(H, W)`` mask."""
-    check_tensor(image, ("H", "W", 3), "image")
-    return masked_rms(image, target, mask)
 
 
 # --------------------------------------------------------------------------------------------- statistics
@@ -269,7 +262,7 @@ def _face_rows(i: int, truth: dict, fits: dict, face_mask_v: torch.Tensor, targe
             "shape": shape_error(res.vertices[0], truth["vertices"], face_mask_v),
             "texture": albedo_error(res.albedo[0], truth["albedo"], face_mask_v),
             "illumination": sphere_light_error(res.light[0], truth["light"]),
-            "image": image_error(res.image[0], target, target_mask),
+            "image": masked_rms(res.image[0], target, target_mask),
         }
         row["seconds"][name] = res.timings["total_s"]
     return row
@@ -954,7 +947,7 @@ def evaluate_fit(model, result, target: Mapping[str, Any], face_mask_v: torch.Te
         out["iterations"] = int(result.timings["iterations"])
         out["coefficients"] = {"shape": result.shape[0].tolist(), "expression": result.expression[0].tolist()}
         if photometric:
-            out["image"] = image_error(result.image[0], target["image"].to(result.image.dtype), target["face_mask"])
+            out["image"] = masked_rms(result.image[0], target["image"].to(result.image.dtype), target["face_mask"])
             alb = result.albedo[0][face_mask_v].double().mean(0)
             out["light"] = apparent_light_error(result.light[0], alb, torch.tensor(truth["light"]["sh3"]),
                                                 torch.tensor(truth["albedo"]["face_mean"]))
@@ -1119,13 +1112,13 @@ def transfer_error_at_truth(model, target: Mapping[str, Any], camera, transfer, 
         full = render(verts, model.faces, albedo, light, cam, shading="full_prt", transfer=baked.transfer.to(dt),
                       transfer_vertices=baked.vertex_index)
         local = render(verts, model.faces, albedo, light, cam, shading="local")
-        out = {"local": image_error(local.image[0], full.image[0], target["face_mask"] & full.mask[0])}
+        out = {"local": masked_rms(local.image[0], full.image[0], target["face_mask"] & full.mask[0])}
         if transfer is not None:
             theta = transfer.theta_from_coefficients(torch.tensor(truth["coefficients"]["shape"], dtype=dt)[None],
                                                      torch.tensor(truth["coefficients"]["expression"], dtype=dt)[None])
             momo = render(verts, model.faces, albedo, light, cam, shading="momo_prt", transfer=transfer(theta),
                           transfer_vertices=transfer.vertex_index)
-            out["momo_prt"] = image_error(momo.image[0], full.image[0], target["face_mask"] & full.mask[0])
+            out["momo_prt"] = masked_rms(momo.image[0], full.image[0], target["face_mask"] & full.mask[0])
     return out
 
 

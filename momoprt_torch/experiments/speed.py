@@ -42,20 +42,20 @@ from typing import Any
 
 import torch
 
-from ..io import write_image
+from ..io import linear_to_srgb, write_image
 from ..mesh import vertex_normals
+from ..metrics import masked_rms, relative_rms
 from ..plotting import save_figure
 from ..prt import BakePool, bake_training_set, bake_transfer, training_set_dir
 from ..radiance import transfer_irradiance
-from ..prt.benchmark import relative_rms
 from ..regression import fit_from_training_set
 from ..render.antialias import antialias as antialias_image
 from ..render.antialias import edge_neighbours
-from ..render.camera import Camera
-from ..render.compare import difference_norm, masked_rms, model_camera, save_comparison_figure
+from ..render.camera import Camera, framing_camera
+from ..render.compare import difference_norm, save_comparison_figure
 from ..render.interpolation import scatter_pixels
 from ..render.rasterizer import rasterize
-from ..render.renderer import RenderOutput, expand_transfer, shade_fragments, to_srgb
+from ..render.renderer import RenderOutput, expand_transfer, shade_fragments
 from ..sh import light_preset
 from ..timing import TimingStats, machine_info, process_cpu_seconds, time_round_robin
 from ..transfer import TransferRegression
@@ -130,10 +130,6 @@ def select_ray_count(errors: Mapping[int, float], tolerance: float = 0.01) -> di
     return {"num_rays": n, "error": table[n], "met": met, "tolerance": float(tolerance), "counts": counts}
 
 
-def _relative_rms(estimate: torch.Tensor, reference: torch.Tensor) -> float:
-    return relative_rms(estimate, reference)
-
-
 def ray_count_errors(
     vertices: torch.Tensor,
     faces: torch.Tensor,
@@ -192,8 +188,8 @@ def ray_count_errors(
         dt = time.perf_counter() - t0
         e = transfer_irradiance(res.transfer.double(), lt, kind, res.normals.double())
         rows.append({
-            "num_rays": int(n), "seconds": dt, "rel_rms": _relative_rms(e, ref_e),
-            "shadowed_rel_rms": _relative_rms(e[shadowed], ref_e[shadowed]) if bool(shadowed.any()) else 0.0,
+            "num_rays": int(n), "seconds": dt, "rel_rms": relative_rms(e, ref_e),
+            "shadowed_rel_rms": relative_rms(e[shadowed], ref_e[shadowed]) if bool(shadowed.any()) else 0.0,
         })
     return {
         "kind": kind, "reference_rays": int(reference_rays), "reference_seed": int(reference_seed),
@@ -524,7 +520,7 @@ def run_table1(
     vertex_index = vertex_selection(model, regions).cpu()
     lt = (light_preset(light, bands, dtype=dtype) if isinstance(light, str) else torch.as_tensor(light)).to(dtype)
     bg = float(background) if isinstance(background, (int, float)) else torch.as_tensor(list(background), dtype=dtype)
-    cam = model_camera(model.mean.detach(), int(width), None if height is None else int(height), **dict(camera or {}))
+    cam = framing_camera(model.mean.detach(), int(width), None if height is None else int(height), **dict(camera or {}))
     common = {"sigma": sigma, "seed": seed, "per_pixel": per_pixel, "antialias": antialias,
               "cull_backfaces": cull_backfaces, "background": bg}
     log.info("Table 1 on %s: %d vertices, %d triangles, %d shadowed (regions %s), %dx%d px", model.name,
@@ -698,7 +694,7 @@ def _save_images(images: dict[str, torch.Tensor], region_px: torch.Tensor, out: 
     srgb = {}
     for name, img in images.items():
         files.append(str(write_image(out / "renders" / f"{name}.png", img)))
-        srgb[name] = to_srgb(img.unsqueeze(0))[0]
+        srgb[name] = linear_to_srgb(img)
     a, b = ("momo_prt_matrix", "full_prt_matrix") if "momo_prt_matrix" in srgb else ("momo_prt_vector",
                                                                                       "full_prt_vector")
     diff = difference_norm(srgb[a], srgb[b]) if a in srgb and b in srgb else None

@@ -28,11 +28,11 @@ from pathlib import Path
 
 import torch
 
+from ..metrics import masked_rms
 from ..morphable import MorphableModel
 from ..plotting import save_figure
 from ..prt import bake_transfer
 from ..render import face_camera, render
-from ..render.compare import masked_rms
 from ..sh import light_preset
 from ..timing import machine_info, time_once, time_round_robin, torch_threads
 from ..transfer import TransferRegression

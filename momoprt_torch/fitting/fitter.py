@@ -82,7 +82,7 @@ from ..render import (
     Camera,
     antialias,
     edge_neighbours,
-    face_camera,
+    framing_camera,
     interpolate_pixels,
     rasterize,
     scatter_pixels,
@@ -444,12 +444,8 @@ def default_camera(model, width: int, height: int | None = None, distance: float
     ``field_of_view_mm`` defaults to 1.1 x the larger of the mean shape's width and height, so the whole
     model fits the image.
     """
-    v = model.mean.detach()
-    lo, hi = v.amin(0), v.amax(0)
-    if field_of_view_mm is None and fov_degrees is None:
-        field_of_view_mm = 1.1 * float((hi - lo)[:2].max())
-    kw = {"fov_degrees": fov_degrees} if fov_degrees is not None else {"field_of_view_mm": field_of_view_mm}
-    return face_camera(width, height, distance=distance, target=((lo + hi) / 2).tolist(), dtype=v.dtype, **kw)
+    return framing_camera(model.mean, width, height, margin=1.1, distance=distance,
+                          field_of_view_mm=field_of_view_mm, fov_degrees=fov_degrees)
 
 
 def pose_from_landmarks(

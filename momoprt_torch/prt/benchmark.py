@@ -15,20 +15,15 @@ from collections.abc import Sequence
 import numpy as np
 import torch
 
+from ..metrics import relative_rms
+from ..radiance import transfer_irradiance
 from ..sh import light_preset
 from ..timing import process_cpu_seconds
 from . import trace
-from ..radiance import transfer_irradiance
 from .bake import MAX_RAYS_PER_BLOCK, BakePool, bake_transfer
 from .sampling import local_directions, vertex_rotations_np
 
-__all__ = ["convergence", "markdown_tables", "raw_trace_seconds", "relative_rms", "scaling", "throughput"]
-
-
-def relative_rms(estimate: torch.Tensor, reference: torch.Tensor) -> float:
-    """``sqrt(mean((a - b)^2)) / sqrt(mean(b^2))`` in float64."""
-    a, b = estimate.double(), reference.double()
-    return float(torch.sqrt(((a - b) ** 2).mean()) / torch.sqrt((b**2).mean()).clamp_min(1e-300))
+__all__ = ["convergence", "markdown_tables", "raw_trace_seconds", "scaling", "throughput"]
 
 
 def raw_trace_seconds(vertices, faces, normals, index, kind, num_rays, seed, offset, chunk_size) -> float:

@@ -29,9 +29,9 @@ from pathlib import Path
 
 import torch
 
+from ..plotting import save_figure
 from ..timing import time_round_robin
 from ..transfer import TransferRegression, choose_shading_order, transfer_dim
-from ..plotting import save_figure
 
 __all__ = ["GOAL_RATIO", "benchmark_regression", "benchmark_table", "bytes_moved", "plot_benchmark", "run_benchmark"]
 

@@ -15,11 +15,11 @@ import sys as _sys
 import types as _types
 
 from .antialias import antialias, edge_neighbours
-from .camera import Camera, apply_pose, face_camera, look_at, pose_matrix
+from .camera import Camera, apply_pose, face_camera, framing_camera, look_at, pose_matrix
 from .interpolation import interpolate, interpolate_pixels, scatter_pixels
 from .rasterizer import SUBPIXEL_BITS, Fragments, pixel_barycentrics, rasterize, rasterize_triangle_ids
 from .reference import rasterize_reference
-from .renderer import Renderer, RenderOutput, expand_transfer, render, shade_fragments, to_srgb
+from .renderer import Renderer, RenderOutput, expand_transfer, render, shade_fragments
 from .shading import (
     SHADING_MODES,
     irradiance_from_transferred,
@@ -44,6 +44,7 @@ __all__ = [
     "edge_neighbours",
     "expand_transfer",
     "face_camera",
+    "framing_camera",
     "interpolate",
     "interpolate_pixels",
     "irradiance_from_transferred",
@@ -59,7 +60,6 @@ __all__ = [
     "resolve_transfer",
     "scatter_pixels",
     "shade_fragments",
-    "to_srgb",
     "transfer_kind",
     "transferred_light",
     "unshadowed_transfer",

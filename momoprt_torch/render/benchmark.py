@@ -10,7 +10,6 @@ from __future__ import annotations
 
 import logging
 import platform
-import time
 from collections.abc import Callable
 
 import numpy as np
@@ -18,28 +17,21 @@ import torch
 
 from ..morphable import load_model
 from ..sh import light_preset
+from ..timing import time_call
 from ..transfer import TransferRegression
-from .camera import Camera
-from .compare import model_camera
+from .camera import Camera, framing_camera
 from .rasterizer import rasterize, rasterize_triangle_ids
 from .renderer import render
 
-__all__ = ["embree_primary_rays", "markdown_report", "run_benchmark", "time_call"]
+__all__ = ["embree_primary_rays", "markdown_report", "median_ms", "run_benchmark"]
 
 logger = logging.getLogger(__name__)
 
 
-def time_call(fn: Callable[[], object], repeats: int) -> dict[str, float]:
+def median_ms(fn: Callable[[], object], repeats: int) -> dict[str, float]:
     """Median wall and CPU milliseconds of ``fn()`` over ``repeats`` runs after two warm-ups."""
-    fn()
-    fn()
-    wall, cpu = [], []
-    for _ in range(max(1, repeats)):
-        w, c = time.perf_counter(), time.process_time()
-        fn()
-        cpu.append(time.process_time() - c)
-        wall.append(time.perf_counter() - w)
-    return {"wall_ms": float(np.median(wall) * 1e3), "cpu_ms": float(np.median(cpu) * 1e3)}
+    stats = time_call(fn, repeats, warmup=2)
+    return {"wall_ms": stats["wall"].median * 1e3, "cpu_ms": stats["cpu"].median * 1e3}
 
 
 def embree_primary_rays(vertices: torch.Tensor, faces: torch.Tensor, camera: Camera):
@@ -142,12 +134,12 @@ def run_benchmark(
             regs = {k: _transfer(model, k, params, checkpoint) for k in kinds}
             light = light_preset("side", dtype=model.dtype)
             for res in resolutions:
-                cam = model_camera(v, res, distance=700.0, field_of_view_mm=1.06 * ext)
+                cam = framing_camera(v, res, distance=700.0, field_of_view_mm=1.06 * ext)
                 trace = embree_primary_rays(v, model.faces, cam)
                 hits = trace().reshape(res, res)
                 for nt in threads:
                     torch.set_num_threads(int(nt))
-                    emb = time_call(trace, repeats)
+                    emb = median_ms(trace, repeats)
                     vc = cam.world_to_camera(v)
                     for cull in cull_backfaces:
                         row = {"mesh": name, "vertices": model.num_vertices, "faces": model.num_faces,
@@ -156,17 +148,17 @@ def run_benchmark(
                         faces = model.faces
                         ids = rasterize_triangle_ids(vc, faces, cam, cull_backfaces=cull)[0].numpy()
                         row["agreement_with_embree"] = float((ids == hits).mean())
-                        row["rasterize_ids"] = time_call(
+                        row["rasterize_ids"] = median_ms(
                             lambda vc=vc, f=faces, c=cam, k=cull: rasterize_triangle_ids(vc, f, c, cull_backfaces=k), repeats)
-                        row["rasterize"] = time_call(
+                        row["rasterize"] = median_ms(
                             lambda v=v, f=faces, c=cam, k=cull: rasterize(v, f, c, cull_backfaces=k), repeats)
                         for kind, reg in regs.items():
                             fwd, step = _fit_step(model, reg, light, cam, res, cull)
-                            row[f"forward_momo_prt_{kind}"] = time_call(fwd, repeats)
-                            row[f"forward_backward_momo_prt_{kind}"] = time_call(step, repeats)
+                            row[f"forward_momo_prt_{kind}"] = median_ms(fwd, repeats)
+                            row[f"forward_backward_momo_prt_{kind}"] = median_ms(step, repeats)
                         fwd, step = _fit_step(model, None, light, cam, res, cull, shading="local")
-                        row["forward_local"] = time_call(fwd, repeats)
-                        row["forward_backward_local"] = time_call(step, repeats)
+                        row["forward_local"] = median_ms(fwd, repeats)
+                        row["forward_backward_local"] = median_ms(step, repeats)
                         # one thread: CPU time (robust to other jobs); more threads: wall time (CPU time
                         # adds the threads up). Embree traces on one thread: wall = CPU.
                         clock = "cpu_ms" if nt == 1 else "wall_ms"

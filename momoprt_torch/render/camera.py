@@ -22,7 +22,7 @@ import torch
 
 from ..checks import ShapeError, check_finite, check_shape, check_tensor
 
-__all__ = ["ROTATION_TOLERANCE", "Camera", "apply_pose", "face_camera", "look_at", "pose_matrix"]
+__all__ = ["ROTATION_TOLERANCE", "Camera", "apply_pose", "face_camera", "framing_camera", "look_at", "pose_matrix"]
 
 #: Largest ``|R R^T - I|`` entry a camera rotation may have (loose enough for float16 cameras).
 ROTATION_TOLERANCE = 1e-2
@@ -382,3 +382,30 @@ def face_camera(
     cam = Camera.create(f, f, width / 2.0, height / 2.0, rot, t, width=width, height=height,
                         orthographic=orthographic, near=near, batch=batch, dtype=dtype)
     return cam.to(device=device) if device is not None else cam
+
+
+def framing_camera(vertices: torch.Tensor, width: int, height: int | None = None, *, margin: float | None = None,
+                   **camera_kwargs) -> Camera:
+    """:func:`face_camera` aimed at the centre of the bounding box of the ``(..., 3)`` vertices (unless a
+    ``target`` is given), in their dtype.
+
+    With ``margin`` (and neither ``field_of_view_mm`` nor ``fov_degrees`` given), the field of view is
+    ``margin`` x the larger of the box's width and height, so that the whole mesh fits the image.
+
+    Example:
+        >>> v = torch.tensor([[-50.0, -80.0, 0.0], [50.0, 100.0, 20.0]])
+        >>> cam = framing_camera(v, 64, margin=1.1)  # aimed at (0, 10, 10), 198 mm across
+        >>> cam.project_points(torch.tensor([[[0.0, 10.0, 10.0]]])).tolist()
+        [[[32.0, 32.0]]]
+    """
+    kw = {k: val for k, val in camera_kwargs.items() if not (k in ("field_of_view_mm", "fov_degrees") and val is None)}
+    fit_view = margin is not None and "field_of_view_mm" not in kw and "fov_degrees" not in kw
+    if kw.get("target") is None or fit_view:
+        v = vertices.detach().reshape(-1, 3)
+        lo, hi = v.amin(0), v.amax(0)
+        if kw.get("target") is None:
+            kw["target"] = ((lo + hi) / 2).tolist()
+        if fit_view:
+            kw["field_of_view_mm"] = float(margin) * float((hi - lo)[:2].max())
+    return face_camera(width, height, dtype=vertices.dtype, **kw)
+

@@ -18,48 +18,14 @@ from typing import Any
 import numpy as np
 import torch
 
-from ..checks import check_shape
-from ..io import write_image
+from ..io import linear_to_srgb, write_image
 from ..transfer import TransferRegression
-from .camera import Camera, face_camera, pose_matrix
-from .renderer import render, to_srgb
+from .camera import framing_camera, pose_matrix
+from .renderer import render
 
-__all__ = ["difference_norm", "masked_rms", "model_camera", "render_shading_comparison", "save_comparison_figure"]
+__all__ = ["difference_norm", "render_shading_comparison", "save_comparison_figure"]
 
 logger = logging.getLogger(__name__)
-
-
-def masked_rms(image: torch.Tensor, reference: torch.Tensor, mask: torch.Tensor, white: float = 1.0) -> float:
-    """RMS over the masked pixels and channels of ``image - reference`` ``(H, W, C)``, relative to ``white``:
-    the image error every experiment reports (NaN when the mask is empty). Accumulates in float64.
-
-    Args:
-        image, reference: ``(H, W, C)``.
-        mask: ``(H, W)``, boolean or weights (non-zero pixels count).
-        white: the value errors are relative to.
-
-    Example:
-        >>> a = torch.zeros(2, 2, 3); b = torch.full((2, 2, 3), 0.1)
-        >>> round(masked_rms(a, b, torch.ones(2, 2, dtype=torch.bool)), 6)
-        0.1
-    """
-    sizes = check_shape(image, ("H", "W", "C"), "image")
-    check_shape(reference, ("H", "W", "C"), "reference", sizes)
-    check_shape(mask, ("H", "W"), "mask", sizes)
-    mask = mask.bool()
-    if not bool(mask.any()):
-        return float("nan")
-    d = image.double()[mask] - reference.double()[mask]
-    return float(d.square().mean().sqrt()) / white
-
-
-def model_camera(vertices: torch.Tensor, width: int, height: int | None = None, **camera_kwargs) -> Camera:
-    """:func:`face_camera` aimed at the centre of the bounding box of ``(V, 3)`` vertices (unless a
-    ``target`` is given)."""
-    if camera_kwargs.get("target") is None:
-        v = vertices.detach().reshape(-1, 3)
-        camera_kwargs["target"] = ((v.amin(0) + v.amax(0)) / 2).tolist()
-    return face_camera(width, height, dtype=vertices.dtype, **camera_kwargs)
 
 
 def difference_norm(a: torch.Tensor, b: torch.Tensor) -> torch.Tensor:
@@ -153,7 +119,7 @@ def render_shading_comparison(
         vertices = model(shape, expression)[:1]
         albedo = model.albedo(coefficients.get("color"), clamp=True)[:1]
         normals = model.vertex_normals(vertices)
-    cam = model_camera(vertices[0], width, height, **dict(camera or {}))
+    cam = framing_camera(vertices[0], width, height, **dict(camera or {}))
     pose = dict(pose or {})
     aa = torch.as_tensor(pose.get("axis_angle", (0.0, 0.0, 0.0)), dtype=dtype).reshape(1, 3)
     tr = torch.as_tensor(pose.get("translation", (0.0, 0.0, 0.0)), dtype=dtype).reshape(1, 3)
@@ -217,7 +183,7 @@ def render_shading_comparison(
             metrics["files"].append(str(write_image(out_dir / f"{mode}.{ext}", img)))
         metrics["modes"][mode] = {"render_seconds": dt, "transfer_seconds": extra.get("seconds", 0.0)}
 
-    srgb = {m: to_srgb(img.unsqueeze(0))[0] for m, img in images.items()}
+    srgb = {m: linear_to_srgb(img) for m, img in images.items()}
     if srgb:
         side = torch.cat(list(srgb.values()), dim=1)
         metrics["files"].append(str(write_image(out_dir / "side_by_side.png", side, linear=False)))

@@ -10,6 +10,7 @@ import torch
 from torch import nn
 
 from ..checks import ShapeError, check_finite, check_tensor, check_unit_vectors
+from ..io import linear_to_srgb
 from ..mesh import check_faces, safe_normalize, vertex_normals
 from ..radiance import cosine_lobe
 from .antialias import antialias as antialias_image
@@ -30,7 +31,7 @@ from .shading import (
     vertex_irradiance,
 )
 
-__all__ = ["RenderOutput", "Renderer", "expand_transfer", "render", "shade_fragments", "to_srgb"]
+__all__ = ["RenderOutput", "Renderer", "expand_transfer", "render", "shade_fragments"]
 
 
 @dataclass
@@ -54,13 +55,6 @@ class RenderOutput:
     def irradiance(self) -> torch.Tensor | None:
         e = self.pixel_irradiance
         return None if e is None else scatter_pixels(e, self.fragments)
-
-
-def to_srgb(image: torch.Tensor) -> torch.Tensor:
-    """Linear ``(B, H, W, 3)`` to sRGB (clamped to [0, 1]) with kornia's curve."""
-    import kornia.color
-
-    return kornia.color.linear_rgb_to_rgb(image.clamp(0.0, 1.0).permute(0, 3, 1, 2)).permute(0, 2, 3, 1)
 
 
 def shade_fragments(
@@ -299,7 +293,7 @@ def render(
     if antialias:
         image = antialias_image(image, frags, vertices, faces, camera, neighbours)
     if srgb:
-        image = to_srgb(image)
+        image = linear_to_srgb(image)
     return RenderOutput(image=image, mask=frags.mask, fragments=frags, pixel_irradiance=e)
 
 
