@@ -20,11 +20,11 @@ defaults:
 threads: 1            # torch intra-op threads (1 is fastest on a busy 2-core box)
 bands: 3
 width: 256            # square images
-# The light, in model space. `lobe` (momoprt_torch.render.mitsuba.lobe_light) is non-negative and
+# The light, in model space. `lobe` (momoprt_torch.rendering.mitsuba.lobe_light) is non-negative and
 # exactly band-limited, so Mitsuba's env map and the SH renderers see the same light; any
 # momoprt_torch.sh.light_preset name works too (side/directional go negative: set `negative`).
 light:
-  _target_: momoprt_torch.render.mitsuba.comparison_light
+  _target_: momoprt_torch.rendering.mitsuba.comparison_light
   name: lobe
   bands: ${bands}
 negative: error       # error | clamp (SH side shaded with the projection of the clamped map) | allow
@@ -34,7 +34,7 @@ face:                 # momoprt_torch.experiments.pathtracer.face_coefficients
   num_shape: null     # only the first n shape / expression components (null = all)
   num_expression: null
   color_sigma: null
-camera:               # momoprt_torch.render.face_camera options (target: the face's centre)
+camera:               # momoprt_torch.rendering.face_camera options (target: the face's centre)
   distance: 600.0
   field_of_view_mm: 260.0
 regions: [face]       # baked / regressed vertices; the error is over their pixels

@@ -29,10 +29,10 @@ _EXPORTS = {
     # MoMo-PRT regression
     "TransferRegression": "momoprt_torch.transfer",
     # rendering
-    "Camera": "momoprt_torch.render",
-    "rasterize": "momoprt_torch.render",
-    "interpolate": "momoprt_torch.render",
-    "render": "momoprt_torch.render",
+    "Camera": "momoprt_torch.rendering",
+    "rasterize": "momoprt_torch.rendering",
+    "interpolate": "momoprt_torch.rendering",
+    "render": "momoprt_torch.rendering",
     # fitting
     "estimate_illumination": "momoprt_torch.fitting",
     "fit": "momoprt_torch.fitting",

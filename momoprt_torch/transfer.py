@@ -888,7 +888,7 @@ class TransferRegression(nn.Module):
         The deviation is :meth:`shadow_deviation` on coefficient samples ``theta (N, P)`` when given (faces as
         they occur), else the worst-case :meth:`shadow_bound` over ``ranges`` (default +-3 standard
         deviations; :meth:`coefficient_ranges` gives 1 for blendshape weights in [0, 1]). The dropped
-        vertices are shaded by the local model wherever the transfer is used (:func:`~momoprt_torch.render.render`,
+        vertices are shaded by the local model wherever the transfer is used (:func:`~momoprt_torch.rendering.render`,
         the fitter), so a scene pays for shadows only where they are. Time and error against ``tolerance``:
         ``scripts/transfer_limit.py``.
         """

@@ -3,7 +3,7 @@
     python scripts/benchmark_render.py [resolutions=[256]] [threads=[1]] [repeats=5]
 
 Writes ``benchmark_render.json`` and ``benchmark_render.md`` to the Hydra run dir
-(``outputs/benchmark_render/<time>/``); see :func:`momoprt_torch.render.benchmark.run_benchmark`.
+(``outputs/benchmark_render/<time>/``); see :func:`momoprt_torch.rendering.benchmark.run_benchmark`.
 """
 
 from __future__ import annotations
@@ -15,7 +15,7 @@ from pathlib import Path
 import hydra
 from omegaconf import DictConfig, OmegaConf
 
-from momoprt_torch.render.benchmark import markdown_report, run_benchmark
+from momoprt_torch.rendering.benchmark import markdown_report, run_benchmark
 
 log = logging.getLogger(__name__)
 

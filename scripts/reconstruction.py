@@ -38,7 +38,7 @@ def _container(node) -> dict:
 
 def _independent(cfg: DictConfig, model) -> dict:
     if cfg.get("mitsuba_threads") is not None:
-        from momoprt_torch.render.mitsuba import MitsubaUnavailableError, import_mitsuba
+        from momoprt_torch.rendering.mitsuba import MitsubaUnavailableError, import_mitsuba
 
         try:
             import_mitsuba(threads=int(cfg.mitsuba_threads))

@@ -17,7 +17,7 @@ import torch
 from hydra.utils import instantiate
 from omegaconf import DictConfig, OmegaConf
 
-from momoprt_torch.render.compare import render_shading_comparison
+from momoprt_torch.rendering.compare import render_shading_comparison
 
 log = logging.getLogger(__name__)
 

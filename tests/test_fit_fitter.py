@@ -14,7 +14,7 @@ from momoprt_torch.fitting import FitLoss, FitResult, Fitter, Schedule, Stage, f
 from momoprt_torch.fitting.fitter import default_camera
 from momoprt_torch.prt import bake_training_set, bake_transfer
 from momoprt_torch.regression import fit_from_training_set
-from momoprt_torch.render import render
+from momoprt_torch.rendering import render
 from momoprt_torch.sh import side_light
 
 CONFIGS = Path(__file__).resolve().parents[1] / "configs"

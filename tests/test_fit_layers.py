@@ -11,7 +11,7 @@ from momoprt_torch.fitting.export import albedo_texture, pack_udim, uv_vertex_ma
 from momoprt_torch.fitting.fitter import default_camera
 from momoprt_torch.fitting.layers import fit_transfer, light_envmap, light_sphere, shading_layers, vertex_ao
 from momoprt_torch.prt import bake_transfer
-from momoprt_torch.render import render
+from momoprt_torch.rendering import render
 from momoprt_torch.sh import irradiance, light_preset, project_envmap, sh_basis
 
 pytestmark = pytest.mark.usefixtures("one_thread")

@@ -1,4 +1,4 @@
-"""Mitsuba 3 backend (momoprt_torch.render.mitsuba) and the path-tracer comparison (experiments.pathtracer).
+"""Mitsuba 3 backend (momoprt_torch.rendering.mitsuba) and the path-tracer comparison (experiments.pathtracer).
 
 Mitsuba is optional: everything that renders is skipped (with the reason) when mitsuba or a recent LLVM is
 missing. Monte Carlo checks compare against the noise measured from two independent renders, so they are
@@ -21,8 +21,8 @@ import torch
 from momoprt_torch.checks import ShapeError
 from momoprt_torch.experiments.pathtracer import interpolate_loglog
 from momoprt_torch.metrics import masked_rms
-from momoprt_torch.render import Camera, face_camera, look_at, render
-from momoprt_torch.render import mitsuba as mb
+from momoprt_torch.rendering import Camera, face_camera, look_at, render
+from momoprt_torch.rendering import mitsuba as mb
 from momoprt_torch.sh import ambient_light, irradiance, light_preset, sh_basis, sh_to_envmap
 
 ROOT = Path(__file__).resolve().parents[1]

@@ -10,7 +10,7 @@ import torch
 
 from momoprt_torch.experiments import reconstruction as R
 from momoprt_torch.fitting.landmarks import landmark_face_mask
-from momoprt_torch.render import mitsuba as mb
+from momoprt_torch.rendering import mitsuba as mb
 
 ROOT = Path(__file__).resolve().parents[1]
 pytestmark = pytest.mark.usefixtures("one_thread")
@@ -159,7 +159,7 @@ def test_sampled_lights_are_positive_and_span_hardness():
 
 @needs_mitsuba
 def test_points_visible_and_primitives(mi):
-    from momoprt_torch.render import face_camera
+    from momoprt_torch.rendering import face_camera
 
     # two parallel squares: the back one's centre is hidden from a camera in front
     v = torch.tensor([[-50.0, -50, 0], [50, -50, 0], [50, 50, 0], [-50, 50, 0]])

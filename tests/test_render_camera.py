@@ -6,7 +6,7 @@ import pytest
 import torch
 
 from momoprt_torch.checks import ShapeError
-from momoprt_torch.render import Camera, apply_pose, face_camera, look_at, pose_matrix
+from momoprt_torch.rendering import Camera, apply_pose, face_camera, look_at, pose_matrix
 
 
 def test_project_pixel_centre_convention():

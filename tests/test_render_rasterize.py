@@ -7,7 +7,7 @@ import torch
 import trimesh
 
 from momoprt_torch.checks import ShapeError
-from momoprt_torch.render import (
+from momoprt_torch.rendering import (
     Camera,
     face_camera,
     interpolate,
@@ -322,7 +322,7 @@ def test_interpolate_pixels_matches_explicit_gather_with_gradients():
     """The fused embedding_bag path against the obvious per-corner gather, batched, float64, gradients to
     the attributes and (through the barycentrics) to the vertices."""
     from momoprt_torch import load_model
-    from momoprt_torch.render import face_camera, interpolate_pixels
+    from momoprt_torch.rendering import face_camera, interpolate_pixels
 
     model = load_model("synthetic", resolution=16, dtype=torch.float64)
     gen = torch.Generator().manual_seed(0)

@@ -59,7 +59,7 @@ def test_comparison_skips_momo_prt_without_checkpoint_and_full_prt_without_bake(
     import trimesh
 
     from momoprt_torch.morphable import MorphableModel
-    from momoprt_torch.render.compare import render_shading_comparison
+    from momoprt_torch.rendering.compare import render_shading_comparison
     from momoprt_torch.sh import side_light
 
     m = trimesh.creation.icosphere(2, radius=80.0)

@@ -9,7 +9,7 @@ import trimesh
 from momoprt_torch.checks import ShapeError
 from momoprt_torch.io import linear_to_srgb
 from momoprt_torch.mesh import vertex_normals
-from momoprt_torch.render import (
+from momoprt_torch.rendering import (
     Renderer,
     antialias,
     edge_neighbours,
@@ -53,7 +53,7 @@ def test_interpolate_gradients_reach_vertices_and_camera():
     vv = v.clone().requires_grad_(True)
     cam = face_camera(24, distance=300.0, field_of_view_mm=160.0, dtype=D)
     trans = cam.translation.clone().requires_grad_(True)
-    from momoprt_torch.render import Camera
+    from momoprt_torch.rendering import Camera
 
     c = Camera(cam.focal, cam.principal, cam.rotation, trans, 24, 24)
     img = interpolate(vertex_normals(vv, f), rasterize(vv, f, c))
@@ -225,22 +225,22 @@ def test_hdr_environment_map_read_with_openimageio_lights_a_render(tmp_path):
     assert torch.isfinite(out.image).all() and float(out.image.max()) > 0
 
 
-def test_top_level_exports_and_callable_render_package():
+def test_top_level_exports_and_render_is_the_function():
     import momoprt_torch
     from momoprt_torch import Camera, interpolate, rasterize
     from momoprt_torch import render as top_render
-    from momoprt_torch.render import render as fn
+    from momoprt_torch.rendering import render as fn
 
-    assert Camera is momoprt_torch.render.Camera and rasterize is momoprt_torch.render.rasterize
-    assert interpolate is momoprt_torch.render.interpolate
+    assert Camera is momoprt_torch.rendering.Camera and rasterize is momoprt_torch.rendering.rasterize
+    assert interpolate is momoprt_torch.rendering.interpolate
     v, f = head(1)
     args = (v, f, torch.full((v.shape[0], 3), 0.5, dtype=D), ambient_light(dtype=D), face_camera(12, dtype=D))
-    # the name is both the subpackage and the function: calling either renders the same image
+    # the subpackage is momoprt_torch.rendering, so the top-level name is just the function
+    assert top_render is fn and momoprt_torch.render is fn
     assert torch.equal(top_render(*args).image, fn(*args).image)
-    assert torch.equal(momoprt_torch.render(*args).image, fn(*args).image)
 
 def test_expand_transfer_fills_unshadowed_rows():
-    from momoprt_torch.render import expand_transfer, unshadowed_transfer
+    from momoprt_torch.rendering import expand_transfer, unshadowed_transfer
 
     n = torch.nn.functional.normalize(torch.randn(2, 6, 3, dtype=torch.float64), dim=-1)
     index = torch.tensor([1, 4])

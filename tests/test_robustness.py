@@ -38,7 +38,7 @@ from momoprt_torch.fitting.fitter import default_camera
 from momoprt_torch.io import write_image
 from momoprt_torch.mesh import vertex_normals
 from momoprt_torch.prt import TrainingSetError, bake_training_set, bake_transfer
-from momoprt_torch.render import Camera, render
+from momoprt_torch.rendering import Camera, render
 from momoprt_torch.sh import side_light
 from momoprt_torch.transfer import CheckpointError, TransferRegression
 

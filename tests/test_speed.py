@@ -22,8 +22,8 @@ from momoprt_torch.experiments.speed import (
     train_small_regression,
 )
 from momoprt_torch.prt import bake_transfer
-from momoprt_torch.render import face_camera, render
-from momoprt_torch.render.camera import framing_camera
+from momoprt_torch.rendering import face_camera, render
+from momoprt_torch.rendering.camera import framing_camera
 from momoprt_torch.sh import side_light
 from momoprt_torch.transfer import TransferRegression
 

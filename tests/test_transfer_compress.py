@@ -7,8 +7,8 @@ import pytest
 import torch
 
 from momoprt_torch import TransferRegression, load_model
-from momoprt_torch.render import face_camera, render
-from momoprt_torch.render.renderer import expand_transfer
+from momoprt_torch.rendering import face_camera, render
+from momoprt_torch.rendering.renderer import expand_transfer
 from momoprt_torch.sh import light_preset
 
 EYE = torch.eye(9).reshape(81)

@@ -1,4 +1,4 @@
-# momoprt_torch.render.face_camera arguments: a camera on the model's +z axis looking at the face.
+# momoprt_torch.rendering.face_camera arguments: a camera on the model's +z axis looking at the face.
 distance: 600.0           # mm from the target
 field_of_view_mm: 260.0   # extent at the target spanned by the smaller image side
 fov_degrees: null         # alternatively the angle spanned by the smaller side

@@ -1,4 +1,4 @@
-# Renderer settings (momoprt_torch.render.render).
+# Renderer settings (momoprt_torch.rendering.render).
 width: 256
 height: null          # null = width
 per_pixel: true       # interpolate normals/transfer and shade per pixel (the paper); false = Gouraud

@@ -43,7 +43,7 @@ from ..fitting.fitter import default_camera
 from ..fitting.layers import fit_transfer
 from ..plotting import save_figure
 from ..prt import bake_transfer
-from ..render import render
+from ..rendering import render
 from ..sh import light_preset
 from .photo import SHADING_SHORT, albedo_view, srgb_array
 from .reconstruction import ensure_transfer

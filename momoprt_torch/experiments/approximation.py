@@ -37,7 +37,7 @@ from ..plotting import save_figure
 from ..prt import BakePool, bake_transfer
 from ..prt.bake import resolve_workers
 from ..radiance import lambertian_radiance, transfer_irradiance
-from ..render import face_camera, render
+from ..rendering import face_camera, render
 from ..sh import ambient_light, irradiance
 
 log = logging.getLogger(__name__)

@@ -49,7 +49,7 @@ from ..prt import bake_training_set, bake_transfer, training_set_dir
 from ..radiance import cosine_lobe
 from ..regression import NormalEquations, fit_ridge, split_holdout
 from ..regression.ridge import ridge_path
-from ..render import face_camera, rasterize
+from ..rendering import face_camera, rasterize
 from ..sh import light_preset
 from ..timing import machine_info, time_round_robin
 from ..transfer import (

@@ -60,8 +60,8 @@ from ..metrics import masked_rms
 from ..morphable import MorphableModel
 from ..prt import bake_training_set, bake_transfer, training_set_dir
 from ..regression import fit_ridge
-from ..render import render
-from ..render.camera import framing_camera
+from ..rendering import render
+from ..rendering.camera import framing_camera
 from ..sh import light_preset
 from ..timing import time_once, time_round_robin
 from ..transfer import parse_coefficients

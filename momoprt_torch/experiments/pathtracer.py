@@ -38,10 +38,10 @@ from ..io import linear_to_srgb, write_image
 from ..metrics import masked_rms
 from ..plotting import save_figure
 from ..prt import bake_transfer
-from ..render import mitsuba as mb
-from ..render import render
-from ..render.camera import framing_camera
-from ..render.compare import difference_norm, save_comparison_figure
+from ..rendering import mitsuba as mb
+from ..rendering import render
+from ..rendering.camera import framing_camera
+from ..rendering.compare import difference_norm, save_comparison_figure
 from ..timing import machine_info, time_once, time_round_robin
 from .reconstruction import ensure_transfer
 from .training import vertex_selection
@@ -188,16 +188,16 @@ def run_mitsuba_comparison(
     Args:
         model: a :class:`~momoprt_torch.MorphableModel`.
         output_dir: where ``pathtracer.csv/.md/.json/.png``, ``metrics.json`` and the images go.
-        light: ``(K, 3)`` SH light in model space (default :func:`~momoprt_torch.render.mitsuba.lobe_light`,
+        light: ``(K, 3)`` SH light in model space (default :func:`~momoprt_torch.rendering.mitsuba.lobe_light`,
             non-negative and exactly band-limited, so both renderers see the same light).
         light_name: its label.
         negative: ``"error"``, ``"clamp"`` or ``"allow"`` for a light with negative radiance (see
-            :func:`~momoprt_torch.render.mitsuba.mitsuba_scene`); with ``"clamp"`` the SH renderers use the
-            SH projection of the clamped map (:func:`~momoprt_torch.render.mitsuba.clamped_light`).
+            :func:`~momoprt_torch.rendering.mitsuba.mitsuba_scene`); with ``"clamp"`` the SH renderers use the
+            SH projection of the clamped map (:func:`~momoprt_torch.rendering.mitsuba.clamped_light`).
         face: :func:`face_coefficients` options (``seed``, ``sigma``, ``num_shape``, ``num_expression``,
             ``color_sigma``).
         width: square image size.
-        camera: :func:`~momoprt_torch.render.face_camera` options (target: the face's bounding-box centre).
+        camera: :func:`~momoprt_torch.rendering.face_camera` options (target: the face's bounding-box centre).
         regions: baked / regressed vertices; the error is measured over the pixels of their triangles.
         checkpoint: a MoMo-PRT checkpoint; None trains a small one in-process (cached training set) with
             ``train`` (options of :func:`momoprt_torch.experiments.reconstruction.ensure_transfer`).

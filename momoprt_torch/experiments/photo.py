@@ -38,8 +38,8 @@ from ..mesh import vertex_normals
 from ..metrics import masked_rms
 from ..plotting import save_figure
 from ..prt import bake_transfer
-from ..render import face_camera, interpolate, render
-from ..render.shading import SHADING_MODES
+from ..rendering import face_camera, interpolate, render
+from ..rendering.shading import SHADING_MODES
 from ..sh import ambient_light, light_preset
 from .reconstruction import albedo_error, ensure_transfer, shape_error, sphere_light_error
 

@@ -45,9 +45,9 @@ from ..morphable.albedo import with_smooth_albedo
 from ..plotting import save_figure
 from ..prt import bake_transfer
 from ..regression import fit_from_training_set
-from ..render import face_camera, interpolate, render
-from ..render import mitsuba as mb
-from ..render.mitsuba import lobe_light, mitsuba_available
+from ..rendering import face_camera, interpolate, render
+from ..rendering import mitsuba as mb
+from ..rendering.mitsuba import lobe_light, mitsuba_available
 from ..sh import ambient_light, irradiance, light_preset
 from ..timing import machine_info
 from ..transfer import TransferRegression

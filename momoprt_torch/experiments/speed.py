@@ -49,13 +49,13 @@ from ..plotting import save_figure
 from ..prt import BakePool, bake_training_set, bake_transfer, training_set_dir
 from ..radiance import transfer_irradiance
 from ..regression import fit_from_training_set
-from ..render.antialias import antialias as antialias_image
-from ..render.antialias import edge_neighbours
-from ..render.camera import Camera, framing_camera
-from ..render.compare import difference_norm, save_comparison_figure
-from ..render.interpolation import scatter_pixels
-from ..render.rasterizer import rasterize
-from ..render.renderer import RenderOutput, expand_transfer, shade_fragments
+from ..rendering.antialias import antialias as antialias_image
+from ..rendering.antialias import edge_neighbours
+from ..rendering.camera import Camera, framing_camera
+from ..rendering.compare import difference_norm, save_comparison_figure
+from ..rendering.interpolation import scatter_pixels
+from ..rendering.rasterizer import rasterize
+from ..rendering.renderer import RenderOutput, expand_transfer, shade_fragments
 from ..sh import light_preset
 from ..timing import TimingStats, machine_info, process_cpu_seconds, time_round_robin
 from ..transfer import TransferRegression
@@ -221,7 +221,7 @@ class SampleRenderer:
         sigma: standard deviation of the drawn coefficients.
         seed: seed of the sample sequence.
         per_pixel, antialias, cull_backfaces, background: renderer settings (see
-            :func:`momoprt_torch.render.render`).
+            :func:`momoprt_torch.rendering.render`).
 
     Attributes:
         stage_seconds: stage name -> wall seconds of every call so far, in order.
@@ -231,7 +231,7 @@ class SampleRenderer:
 
     Example:
         >>> from momoprt_torch import load_model
-        >>> from momoprt_torch.render import face_camera
+        >>> from momoprt_torch.rendering import face_camera
         >>> from momoprt_torch.sh import side_light
         >>> m = load_model("synthetic", resolution=16)
         >>> r = SampleRenderer(m, face_camera(32), side_light(3), "local")
@@ -325,7 +325,7 @@ class SampleRenderer:
 
     @torch.no_grad()
     def __call__(self) -> RenderOutput:
-        """Draw the next sample and render it; returns the :class:`~momoprt_torch.render.RenderOutput`."""
+        """Draw the next sample and render it; returns the :class:`~momoprt_torch.rendering.RenderOutput`."""
         now = time.perf_counter
         w0 = self._worker_cpu()
         c0 = time.process_time()
@@ -480,7 +480,7 @@ def run_table1(
         bands: SH bands.
         light: the render light (preset name or ``(K, 3)``).
         width, height, per_pixel, antialias, cull_backfaces, background: render settings.
-        camera: :func:`~momoprt_torch.render.face_camera` options (aimed at the mean shape's centre).
+        camera: :func:`~momoprt_torch.rendering.face_camera` options (aimed at the mean shape's centre).
         sigma, seed: the sample sequence (sample ``i`` is the same for every method).
         repeats, warmup, min_time: round-robin timing of local and MoMo-PRT (medians of ``repeats``).
         cpu_clock: also time local and MoMo-PRT on the process CPU clock (ratios robust to machine load).

@@ -32,7 +32,7 @@ from ..metrics import masked_rms
 from ..morphable import MorphableModel
 from ..plotting import save_figure
 from ..prt import bake_transfer
-from ..render import face_camera, render
+from ..rendering import face_camera, render
 from ..sh import light_preset
 from ..timing import machine_info, time_once, time_round_robin, torch_threads
 from ..transfer import TransferRegression

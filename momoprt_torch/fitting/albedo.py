@@ -35,7 +35,7 @@ from scipy.spatial import cKDTree
 
 from ..checks import check_shape, check_tensor
 from ..mesh import safe_normalize, vertex_normals
-from ..render import Camera, interpolate_pixels, rasterize, shade_fragments
+from ..rendering import Camera, interpolate_pixels, rasterize, shade_fragments
 from .illumination import saturation_weights
 
 __all__ = ["delit_albedo", "mesh_laplacian", "mirror_vertices"]

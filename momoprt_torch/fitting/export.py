@@ -18,7 +18,7 @@ import torch
 
 from ..checks import check_tensor
 from ..io import linear_to_srgb, write_image
-from ..render import Camera, interpolate, rasterize
+from ..rendering import Camera, interpolate, rasterize
 
 __all__ = ["albedo_texture", "pack_udim", "uv_vertex_map", "write_obj", "write_ply"]
 

@@ -48,7 +48,7 @@ Example:
     >>> import torch
     >>> from momoprt_torch import load_model
     >>> from momoprt_torch.fitting import fit
-    >>> from momoprt_torch.render import render
+    >>> from momoprt_torch.rendering import render
     >>> from momoprt_torch.fitting.fitter import default_camera
     >>> from momoprt_torch.sh import side_light
     >>> model = load_model("synthetic", resolution=24)
@@ -78,7 +78,7 @@ from ..checks import ShapeError, check_keys, check_number, check_shape, check_te
 from ..mesh import safe_normalize, vertex_normals
 from ..prt import bake_transfer
 from ..prt.sampling import KINDS
-from ..render import (
+from ..rendering import (
     Camera,
     antialias,
     edge_neighbours,
@@ -88,8 +88,8 @@ from ..render import (
     scatter_pixels,
     shade_fragments,
 )
-from ..render.renderer import expand_transfer
-from ..render.shading import SHADING_MODES, transfer_kind, unshadowed_transfer
+from ..rendering.renderer import expand_transfer
+from ..rendering.shading import SHADING_MODES, transfer_kind, unshadowed_transfer
 from ..sh import ambient_light, num_coeffs
 from .illumination import estimate_illumination, saturation_weights
 from .landmarks import LandmarkError, check_landmarks, landmarks_in_image
@@ -439,7 +439,7 @@ class FitResult:
 # --------------------------------------------------------------------------------------------- helpers
 def default_camera(model, width: int, height: int | None = None, distance: float = 600.0,
                    field_of_view_mm: float | None = None, fov_degrees: float | None = None) -> Camera:
-    """A frontal :func:`~momoprt_torch.render.face_camera` aimed at the centre of the model's mean shape.
+    """A frontal :func:`~momoprt_torch.rendering.face_camera` aimed at the centre of the model's mean shape.
 
     ``field_of_view_mm`` defaults to 1.1 x the larger of the mean shape's width and height, so the whole
     model fits the image.
@@ -630,7 +630,7 @@ class Fitter(nn.Module):
         if expression_mode not in EXPRESSION_MODES:
             raise ValueError(f"expression_mode: expected one of {EXPRESSION_MODES}, got {expression_mode!r}")
         if not isinstance(camera, Camera):
-            raise TypeError(f"camera: expected a momoprt_torch.render.Camera, got {type(camera).__name__}")
+            raise TypeError(f"camera: expected a momoprt_torch.rendering.Camera, got {type(camera).__name__}")
         if model.dtype not in (torch.float32, torch.float64):
             # Adam's epsilon (1e-8) and the squared moments underflow in half precision: the first step is NaN.
             raise TypeError(f"model: fitting needs a float32 or float64 model, got {model.dtype}; "

@@ -20,7 +20,14 @@ import torch
 from ..checks import check_tensor
 from ..mesh import vertex_normals
 from ..prt import bake_transfer
-from ..render import Camera, expand_transfer, interpolate_pixels, rasterize, scatter_pixels, shade_fragments
+from ..rendering import (
+    Camera,
+    expand_transfer,
+    interpolate_pixels,
+    rasterize,
+    scatter_pixels,
+    shade_fragments,
+)
 from ..sh import irradiance, sh_to_envmap
 
 __all__ = [

@@ -16,7 +16,7 @@ def interpolate_pixels(attributes: torch.Tensor, fragments: Fragments) -> torch.
 
     Args:
         attributes: ``(B, V, C)`` per-batch or ``(V, C)`` shared attributes.
-        fragments: from :func:`~momoprt_torch.render.rasterize`.
+        fragments: from :func:`~momoprt_torch.rendering.rasterize`.
 
     Returns:
         ``(P, C)`` in the order of ``fragments.pixel_index``; differentiable with respect to the
@@ -74,7 +74,7 @@ def interpolate(
     positions and camera parameters. Background pixels get ``background``.
 
     Example:
-        >>> from momoprt_torch.render import Camera, rasterize
+        >>> from momoprt_torch.rendering import Camera, rasterize
         >>> cam = Camera.create(100.0, width=8, height=8, translation=torch.tensor([0.0, 0.0, 5.0]))
         >>> v = torch.tensor([[-1.0, -1, 0], [1, -1, 0], [0, 1, 0]])
         >>> frags = rasterize(v, torch.tensor([[0, 1, 2]]), cam)

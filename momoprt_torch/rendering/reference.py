@@ -63,7 +63,7 @@ def rasterize_reference(
     cull_backfaces: bool = False,
     snap: bool = True,
 ) -> Fragments:
-    """Brute-force rasterization with the conventions of :func:`~momoprt_torch.render.rasterize`.
+    """Brute-force rasterization with the conventions of :func:`~momoprt_torch.rendering.rasterize`.
 
     Args:
         vertices: ``(B, V, 3)`` or ``(V, 3)`` world vertices.

@@ -225,7 +225,7 @@ def render(
 
     Example:
         >>> import torch
-        >>> from momoprt_torch.render import face_camera, render
+        >>> from momoprt_torch.rendering import face_camera, render
         >>> from momoprt_torch.sh import ambient_light
         >>> v = torch.tensor([[-50.0, -50, 0], [50, -50, 0], [0, 50, 0]])
         >>> out = render(v, torch.tensor([[0, 1, 2]]), torch.full((3, 3), 0.5), ambient_light(), face_camera(32))
@@ -349,7 +349,7 @@ class Renderer(nn.Module):
 
     Example:
         >>> import torch
-        >>> from momoprt_torch.render import Renderer, face_camera
+        >>> from momoprt_torch.rendering import Renderer, face_camera
         >>> from momoprt_torch.sh import ambient_light
         >>> r = Renderer(torch.tensor([[0, 1, 2]]))
         >>> v = torch.tensor([[[-50.0, -50, 0], [50, -50, 0], [0, 50, 0]]])

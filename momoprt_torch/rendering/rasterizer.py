@@ -622,7 +622,7 @@ def vertices_to_camera(vertices: torch.Tensor, faces: torch.Tensor,
     """Validated camera-space vertices ``(B, V, 3)`` (broadcast to the cameras' batch) and int64 faces:
     the common first step of :func:`rasterize` and :func:`~.reference.rasterize_reference`."""
     if not isinstance(camera, Camera):
-        raise TypeError(f"camera: expected a momoprt_torch.render.Camera, got {type(camera).__name__}")
+        raise TypeError(f"camera: expected a momoprt_torch.rendering.Camera, got {type(camera).__name__}")
     if vertices.dim() == 2:
         vertices = vertices.unsqueeze(0)
     check_tensor(vertices, (None, None, 3), "vertices")

@@ -11,9 +11,6 @@ The pipeline is ``camera -> rasterize -> interpolate -> shade -> (antialias) -> 
 * :func:`render` and :class:`Renderer` compose everything.
 """
 
-import sys as _sys
-import types as _types
-
 from .antialias import antialias, edge_neighbours
 from .camera import Camera, apply_pose, face_camera, framing_camera, look_at, pose_matrix
 from .interpolation import interpolate, interpolate_pixels, scatter_pixels
@@ -66,14 +63,3 @@ __all__ = [
     "vertex_irradiance",
 ]
 
-
-class _CallableRenderModule(_types.ModuleType):
-    """``momoprt_torch.render`` is both this subpackage and the top-level ``render`` function: once the
-    subpackage is imported, ``from momoprt_torch import render`` yields the module, so calling the module
-    renders (``momoprt_torch.render(...) == momoprt_torch.render.render(...)``)."""
-
-    def __call__(self, *args, **kwargs):
-        return render(*args, **kwargs)
-
-
-_sys.modules[__name__].__class__ = _CallableRenderModule

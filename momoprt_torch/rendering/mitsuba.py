@@ -1,7 +1,7 @@
 """Optional Mitsuba 3 backend: the same scene rendered by the path tracer a user would otherwise pick.
 
 :func:`mitsuba_scene` turns what our renderer takes (vertices, faces, per-vertex albedo, an SH light in
-model space, an OpenCV :class:`~momoprt_torch.render.Camera`) into a Mitsuba 3 scene dictionary: an
+model space, an OpenCV :class:`~momoprt_torch.rendering.Camera`) into a Mitsuba 3 scene dictionary: an
 in-memory ``mi.Mesh`` with our vertex normals and a ``vertex_color`` attribute read by a ``diffuse`` BSDF
 through a ``mesh_attribute`` texture, an ``envmap`` emitter rasterised from the SH light, a ``perspective``
 sensor with exactly our intrinsics and extrinsics, and the ``direct`` integrator (direct light only,
@@ -33,7 +33,7 @@ Conventions checked numerically by ``tests/test_mitsuba.py``:
 
 Example:
     >>> import torch
-    >>> from momoprt_torch.render import face_camera
+    >>> from momoprt_torch.rendering import face_camera
     >>> from momoprt_torch.sh import ambient_light
     >>> v = torch.tensor([[-50.0, -50, 0], [50, -50, 0], [0, 50, 0]])
     >>> scene = mitsuba_scene(v, torch.tensor([[0, 1, 2]]), torch.full((3, 3), 0.5), face_camera(32),
@@ -319,7 +319,7 @@ def camera_to_sensor(camera: Camera, index: int = 0, *, far: float = 1e7, film: 
         ValueError: an orthographic camera, non-square pixels or an index out of range.
     """
     if not isinstance(camera, Camera):
-        raise TypeError(f"camera: expected a momoprt_torch.render.Camera, got {type(camera).__name__}")
+        raise TypeError(f"camera: expected a momoprt_torch.rendering.Camera, got {type(camera).__name__}")
     if camera.orthographic:
         raise ValueError("camera: the Mitsuba backend supports perspective cameras only (orthographic=False)")
     if not 0 <= index < camera.batch_size:
