@@ -104,7 +104,12 @@ def select_ray_count(errors: Mapping[int, float], tolerance: float = 0.01) -> di
             a tolerance that is not positive.
 
     Example:
-        >>> select_ray_count({64: 0.03, 128: 0.02}, 0.01)["met"]  # doctest: +SKIP (warns)
+        >>> select_ray_count({64: 0.03, 128: 0.008, 256: 0.004}, 0.01)["num_rays"]
+        128
+        >>> import warnings
+        >>> with warnings.catch_warnings():
+        ...     warnings.simplefilter("ignore")  # none meets 1 %: the largest, flagged (and a warning)
+        ...     select_ray_count({64: 0.03, 128: 0.02}, 0.01)["met"]
         False
     """
     if not errors:
