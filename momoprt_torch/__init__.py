@@ -39,7 +39,7 @@ _EXPORTS = {
     "detect_landmarks": "momoprt_torch.fitting",
 }
 
-__all__ = ["__version__", *_EXPORTS]
+__all__ = ["__version__"] + list(_EXPORTS)
 
 
 def __getattr__(name: str) -> Any:

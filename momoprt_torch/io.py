@@ -16,7 +16,7 @@ import torch
 
 from .checks import ShapeError
 
-__all__ = ["srgb_to_linear", "linear_to_srgb", "read_image", "write_image", "is_float_format"]
+__all__ = ["is_float_format", "linear_to_srgb", "read_image", "srgb_to_linear", "write_image"]
 
 _FLOAT_EXTS = {".exr", ".hdr", ".pfm", ".tif", ".tiff"}
 

@@ -25,8 +25,8 @@ Everything here is differentiable where the math is and works for float32 and fl
 from __future__ import annotations
 
 import math
-from functools import lru_cache
-from typing import Callable
+from collections.abc import Callable
+from functools import cache, lru_cache
 
 import torch
 
@@ -34,29 +34,29 @@ from .checks import ShapeError, check_finite, check_shape
 from .io import read_image
 
 __all__ = [
-    "num_coeffs",
+    "ambient_light",
     "bands_from_coeffs",
-    "sh_index",
-    "sh_basis",
-    "lambert_band",
-    "lambert_coefficients",
-    "irradiance",
-    "fibonacci_sphere",
-    "sphere_quadrature",
-    "project_function",
-    "project_samples",
+    "directional_light",
     "envmap_directions",
     "envmap_solid_angles",
+    "fibonacci_sphere",
+    "irradiance",
+    "lambert_band",
+    "lambert_coefficients",
+    "light_preset",
+    "num_coeffs",
     "project_envmap",
     "project_envmap_file",
-    "sh_to_envmap",
-    "sh_rotation_matrix",
-    "rotate_sh",
-    "ambient_light",
-    "directional_light",
-    "side_light",
+    "project_function",
+    "project_samples",
     "random_light",
-    "light_preset",
+    "rotate_sh",
+    "sh_basis",
+    "sh_index",
+    "sh_rotation_matrix",
+    "sh_to_envmap",
+    "side_light",
+    "sphere_quadrature",
 ]
 
 
@@ -82,7 +82,7 @@ def sh_index(l: int, m: int) -> int:
     return l * (l + 1) + m
 
 
-@lru_cache(maxsize=None)
+@cache
 def _normalisation(l: int, m: int) -> float:
     """``K_lm`` (with the sqrt(2) of the real basis folded in for m != 0)."""
     am = abs(m)

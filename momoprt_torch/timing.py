@@ -19,10 +19,10 @@ import math
 import os
 import statistics
 import time
+from collections.abc import Callable, Iterator, Mapping
 from dataclasses import asdict, dataclass, field
-from typing import Callable, Iterator, Mapping
 
-__all__ = ["TimingStats", "time_round_robin", "time_once", "time_call", "torch_threads", "machine_info", "process_cpu_seconds", "CLOCKS"]
+__all__ = ["CLOCKS", "TimingStats", "machine_info", "process_cpu_seconds", "time_call", "time_once", "time_round_robin", "torch_threads"]
 
 #: ``wall``: elapsed time (what a user waits); ``cpu``: CPU time of this process (all its threads), far
 #: less sensitive to other jobs on the machine but blind to work done in child processes.
@@ -57,7 +57,7 @@ class TimingStats:
         return d
 
     @classmethod
-    def from_samples(cls, samples: list[float], clock: str = "wall") -> "TimingStats":
+    def from_samples(cls, samples: list[float], clock: str = "wall") -> TimingStats:
         if not samples:
             raise ValueError("samples: expected at least one timing, got none")
         s = sorted(samples)

@@ -10,8 +10,8 @@ from pathlib import Path
 import hydra
 from omegaconf import DictConfig, OmegaConf
 
-from momoprt_torch.experiments.knobs import knob_sweep
 from momoprt_torch.checks import name_list
+from momoprt_torch.experiments.knobs import knob_sweep
 
 log = logging.getLogger("knobs")
 

@@ -15,9 +15,9 @@ import hydra
 import torch
 from omegaconf import DictConfig, OmegaConf
 
+from momoprt_torch.checks import name_list
 from momoprt_torch.experiments.pathtracer import run_mitsuba_comparison
 from momoprt_torch.timing import torch_threads
-from momoprt_torch.checks import name_list
 
 log = logging.getLogger("mitsuba_compare")
 

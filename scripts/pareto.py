@@ -11,9 +11,9 @@ import logging
 import hydra
 from omegaconf import DictConfig, OmegaConf
 
+from momoprt_torch.checks import name_list
 from momoprt_torch.experiments.pareto import run_pareto
 from momoprt_torch.timing import torch_threads
-from momoprt_torch.checks import name_list
 
 log = logging.getLogger("pareto")
 

@@ -17,8 +17,8 @@ from pathlib import Path
 import hydra
 from omegaconf import DictConfig, OmegaConf
 
-from momoprt_torch.timing import torch_threads
 from momoprt_torch.checks import name_list
+from momoprt_torch.timing import torch_threads
 
 log = logging.getLogger("table1")
 

@@ -14,7 +14,7 @@ def test_knob_sweep_writes_table_and_pareto_plot(tmp_path):
            "bake.num_rays=16", "evaluation.per_distance=1", "evaluation.distances=[1,2]", "evaluation.num_rays=32",
            "knobs.sample_counts=[6,10]", "knobs.ray_counts=[16]", "knobs.ridges=[0,1]", "progress=false",
            "workers=1", f"hydra.run.dir={run}", f"paths.cache_dir={tmp_path / 'cache'}"]
-    out = subprocess.run(cmd, cwd=tmp_path, capture_output=True, text=True, timeout=600)
+    out = subprocess.run(cmd, check=False, cwd=tmp_path, capture_output=True, text=True, timeout=600)
     assert out.returncode == 0, out.stderr[-3000:]
     rows = json.loads((run / "knobs.json").read_text())
     knobs = {r["knob"] for r in rows}

@@ -176,18 +176,18 @@ def test_recommend_per_knob_with_explicit_baseline_rows():
 # ------------------------------------------------------------------------------------------ the experiment
 def _tiny_run(tmp_path, **overrides):
     model = load_model("synthetic", resolution=20)
-    kw = dict(
-        baseline={"kind": "vector", "bands": 3, "num_rays": 16, "n": 8, "resolution": 24},
-        training={"k": 1, "shard_size": 4},
-        ground_truth={"kind": "vector", "bands": 3, "num_rays": 256, "resolution": 24},
-        evaluation={"distances": [1.0], "per_distance": 2},
-        knobs={"full_prt_rays": [4, 64], "full_prt_bands": [], "full_prt_kinds": [], "training_rays": [], "bands": [],
+    kw = {
+        "baseline": {"kind": "vector", "bands": 3, "num_rays": 16, "n": 8, "resolution": 24},
+        "training": {"k": 1, "shard_size": 4},
+        "ground_truth": {"kind": "vector", "bands": 3, "num_rays": 256, "resolution": 24},
+        "evaluation": {"distances": [1.0], "per_distance": 2},
+        "knobs": {"full_prt_rays": [4, 64], "full_prt_bands": [], "full_prt_kinds": [], "training_rays": [], "bands": [],
                "kinds": [], "coefficients": [],
                "training_sizes": [], "per_pixel": [], "resolutions": [], "dtypes": ["float32", "float64"],
                "references": ["local"]},
-        timing={"repeats": 3, "warmup": 1},
-        workers=1, progress=False,
-    )
+        "timing": {"repeats": 3, "warmup": 1},
+        "workers": 1, "progress": False,
+    }
     kw.update(overrides)
     return run_pareto(model, tmp_path / "run", tmp_path / "cache", **kw)
 
@@ -243,7 +243,7 @@ def test_script_runs_with_tiny_overrides(tmp_path):
     run = tmp_path / "run"
     cmd = [sys.executable, str(ROOT / "scripts" / "pareto.py"), "experiment=pareto_synthetic", *TINY,
            f"hydra.run.dir={run}", f"paths.cache_dir={tmp_path / 'cache'}"]
-    out = subprocess.run(cmd, cwd=tmp_path, capture_output=True, text=True, timeout=300)
+    out = subprocess.run(cmd, check=False, cwd=tmp_path, capture_output=True, text=True, timeout=300)
     assert out.returncode == 0, out.stderr[-3000:]
     with open(run / "pareto.csv") as f:
         rows = list(csv.DictReader(f))
@@ -281,7 +281,7 @@ def test_ict_preset_runs_tiny(tmp_path):
     run = tmp_path / "run"
     cmd = [sys.executable, str(ROOT / "scripts" / "pareto.py"), "experiment=pareto_ict",
            *TINY[2:], f"hydra.run.dir={run}", f"paths.cache_dir={tmp_path / 'cache'}"]
-    out = subprocess.run(cmd, cwd=tmp_path, capture_output=True, text=True, timeout=900)
+    out = subprocess.run(cmd, check=False, cwd=tmp_path, capture_output=True, text=True, timeout=900)
     assert out.returncode == 0, out.stderr[-3000:]
     flat = json.loads((run / "metrics.json").read_text())
     assert flat["model"] == "ict-facekit" and flat["baked_vertices"] == 9409

@@ -1,10 +1,10 @@
 import matplotlib
 
 matplotlib.use("Agg")
-import matplotlib.pyplot as plt  # noqa: E402
+import matplotlib.pyplot as plt
 
-from momoprt_torch.io import read_image  # noqa: E402
-from momoprt_torch.plotting import save_figure  # noqa: E402
+from momoprt_torch.io import read_image
+from momoprt_torch.plotting import save_figure
 
 
 def test_save_figure_writes_closes_and_creates_parents(tmp_path):

@@ -3,7 +3,13 @@ import torch
 
 from momoprt_torch import sh
 from momoprt_torch.checks import ShapeError
-from momoprt_torch.radiance import lambertian_radiance, transfer_dim, transfer_irradiance, unshadowed_transfer
+from momoprt_torch.radiance import (
+    cosine_lobe,
+    lambertian_radiance,
+    transfer_dim,
+    transfer_irradiance,
+    unshadowed_transfer,
+)
 
 
 def _normals(b, v, dtype=torch.float64):
@@ -37,6 +43,8 @@ def test_bad_input():
     n = _normals(1, 4)
     with pytest.raises(ValueError, match="kind"):
         transfer_irradiance(torch.zeros(1, 4, 9), torch.zeros(9, 3), "tensor")
+    with pytest.raises(ValueError, match="kind"):  # the normals where the kind goes
+        transfer_irradiance(torch.zeros(1, 4, 9, 9), torch.zeros(9, 3), n, "matrix")
     with pytest.raises(ValueError, match="normals"):
         transfer_irradiance(torch.zeros(1, 4, 9, 9), torch.zeros(9, 3), "matrix")
     with pytest.raises(ShapeError, match="transfer"):
@@ -44,3 +52,15 @@ def test_bad_input():
     with pytest.raises(ShapeError, match="RGB"):
         lambertian_radiance(torch.zeros(4, 2), torch.zeros(4, 3))
     assert lambertian_radiance(torch.ones(4, 3), torch.full((4, 3), torch.pi)).allclose(torch.ones(4, 3))
+
+
+def test_kind_is_inferred_and_the_lobe_is_the_unshadowed_transfer():
+    n = _normals(2, 5)
+    light = torch.randn(9, 3, dtype=torch.float64)
+    lobe = cosine_lobe(n, 3)
+    torch.testing.assert_close(lobe, unshadowed_transfer(n, 3, "vector"))
+    eye = unshadowed_transfer(n, 3, "matrix")
+    torch.testing.assert_close(transfer_irradiance(lobe, light), sh.irradiance(n, light))
+    torch.testing.assert_close(transfer_irradiance(eye, light, normals=n), sh.irradiance(n, light))
+    # light and normals follow the transfer's dtype
+    torch.testing.assert_close(transfer_irradiance(lobe, light.float()), sh.irradiance(n, light))

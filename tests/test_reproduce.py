@@ -26,7 +26,7 @@ CONFIG = OmegaConf.load(ROOT / "configs" / "reproduce.yaml")
 def test_quick_reproduction_runs_every_experiment_and_resumes(tmp_path):
     run = tmp_path / "quick"
     cmd = [sys.executable, str(ROOT / "scripts" / "reproduce.py"), "--quick", "progress=false", f"hydra.run.dir={run}"]
-    out = subprocess.run(cmd, cwd=tmp_path, capture_output=True, text=True, timeout=1200)
+    out = subprocess.run(cmd, check=False, cwd=tmp_path, capture_output=True, text=True, timeout=1200)
     assert out.returncode == 0, out.stderr[-3000:]
     summary = json.loads((run / "metrics.json").read_text())
     names = list(CONFIG.experiments)
@@ -40,7 +40,7 @@ def test_quick_reproduction_runs_every_experiment_and_resumes(tmp_path):
     assert "train_error_vs_distance.png" in figures and "table1_ict_table1.png" in figures
     for link in [line for line in results.splitlines() if line.startswith("![")]:
         assert (run / "docs" / link.split("](")[1].rstrip(")")).is_file(), link
-    again = subprocess.run(cmd, cwd=tmp_path, capture_output=True, text=True, timeout=600)
+    again = subprocess.run(cmd, check=False, cwd=tmp_path, capture_output=True, text=True, timeout=600)
     assert again.returncode == 0, again.stderr[-3000:]
     resumed = json.loads((run / "metrics.json").read_text())
     assert {r["status"] for r in resumed["records"].values()} == {"skipped"}

@@ -119,7 +119,7 @@ def test_envmap_file_roundtrip(tmp_path):
 
 
 def test_project_samples_and_function_agree():
-    fn = lambda d: torch.exp(d[:, 2])  # noqa: E731
+    fn = lambda d: torch.exp(d[:, 2])
     c1 = sh.project_function(fn, 4)
     dirs = sh.fibonacci_sphere(20000, torch.float64)
     c2 = sh.project_samples(dirs, fn(dirs), 4)

@@ -65,9 +65,8 @@ def test_torch_threads_restores_count_even_on_error():
     with torch_threads(1):
         assert torch.get_num_threads() == 1
     assert torch.get_num_threads() == before
-    with pytest.raises(RuntimeError):
-        with torch_threads(1):
-            raise RuntimeError("boom")
+    with pytest.raises(RuntimeError), torch_threads(1):
+        raise RuntimeError("boom")
     assert torch.get_num_threads() == before
     with torch_threads(None):
         assert torch.get_num_threads() == before

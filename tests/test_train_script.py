@@ -18,7 +18,7 @@ def test_train_script_writes_checkpoint_metrics_report_and_plot(tmp_path):
     run = tmp_path / "run"
     cmd = [sys.executable, str(ROOT / "scripts" / "train.py"), *TINY, "compare_adam=true", f"hydra.run.dir={run}",
            f"paths.cache_dir={tmp_path / 'cache'}"]
-    out = subprocess.run(cmd, cwd=tmp_path, capture_output=True, text=True, timeout=600)
+    out = subprocess.run(cmd, check=False, cwd=tmp_path, capture_output=True, text=True, timeout=600)
     assert out.returncode == 0, out.stderr[-3000:]
     metrics = json.loads((run / "metrics.json").read_text())
     assert set(metrics["error_within_2sigma"]) >= {"momo_prt/side", "local/side", "momo_prt/ambient", "local/ambient",
@@ -45,7 +45,7 @@ def test_train_script_writes_checkpoint_metrics_report_and_plot(tmp_path):
     # a second run reuses the cached training set
     out2 = subprocess.run(cmd[:-2] + ["compare_adam=false", "evaluation.distances=[1]", "evaluation.image_size=0",
                                       f"hydra.run.dir={tmp_path / 'run2'}", f"paths.cache_dir={tmp_path / 'cache'}"],
-                          cwd=tmp_path, capture_output=True, text=True, timeout=600)
+                          check=False, cwd=tmp_path, capture_output=True, text=True, timeout=600)
     assert out2.returncode == 0, out2.stderr[-3000:]
     m2 = json.loads((tmp_path / "run2" / "metrics.json").read_text())
     assert m2["timings"]["bake_training_set_s"] < metrics["timings"]["bake_training_set_s"]

@@ -14,8 +14,10 @@ import hashlib
 import json
 import logging
 import time
+from collections.abc import Iterator, Sequence
+from functools import partial
 from pathlib import Path
-from typing import Any, Iterator, Sequence
+from typing import Any
 
 import torch
 from safetensors.torch import load_file, save_file
@@ -32,7 +34,7 @@ from .training import vertex_selection
 
 log = logging.getLogger(__name__)
 
-__all__ = ["knob_sweep", "cached_reference_transfers", "training_batches", "plot_pareto", "write_table"]
+__all__ = ["cached_reference_transfers", "knob_sweep", "plot_pareto", "training_batches", "write_table"]
 
 
 def cached_reference_transfers(
@@ -84,7 +86,7 @@ def _fit(training_set, coefficients, n: int, ridge, holdout_fraction: float = 0.
     """Ridge fit on the first ``n`` samples; the last ``holdout_fraction`` of them choose the ridge."""
     n_val = max(1, int(round(holdout_fraction * n))) if not isinstance(ridge, (int, float)) else 0
     t0 = time.perf_counter()
-    fit = fit_ridge(training_batches(training_set, coefficients, range(0, n - n_val)), ridge=ridge,
+    fit = fit_ridge(training_batches(training_set, coefficients, range(n - n_val)), ridge=ridge,
                     validation=training_batches(training_set, coefficients, range(n - n_val, n)) if n_val else None)
     seconds = time.perf_counter() - t0
     module = fit.to_module(training_set.bands, training_set.kind, coefficients,
@@ -214,8 +216,8 @@ def knob_sweep(
         normals = torch.nn.functional.normalize(torch.randn(1, module.num_vertices, 3), dim=-1).to(module.dtype)
         theta = torch.zeros(1, module.num_params, dtype=module.dtype)
         with torch.no_grad():
-            shade = time_call(lambda: module.irradiance(theta, light, normals if kind == "matrix" else None),
-                              warmup=1)["wall"].median
+            irradiance = partial(module.irradiance, theta, light, normals if kind == "matrix" else None)
+            shade = time_call(irradiance, warmup=1)["wall"].median
         rows.append({"knob": "transfer kind", "value": kind, "time_s": shade, "time_of": "shaded irradiance per frame",
                      "fit_s": secs, "ridge": ridge, **errors(module, kind)})
         bar.update()
@@ -245,8 +247,8 @@ def write_table(rows: list[dict], output_dir: Path) -> None:
         w = csv.DictWriter(f, fieldnames=keys)
         w.writeheader()
         w.writerows(rows)
-    lines = ["| knob | value | time | time of | MoMo-PRT error, side (%) | MoMo-PRT error, ambient (%) |"
-             " local, side (%) | local, ambient (%) |", "| --- | --- | --- | --- | --- | --- | --- | --- |"]
+    lines = [("| knob | value | time | time of | MoMo-PRT error, side (%) | MoMo-PRT error, ambient (%) |"
+             " local, side (%) | local, ambient (%) |"), "| --- | --- | --- | --- | --- | --- | --- | --- |"]
     for r in rows:
         lines.append(f"| {r['knob']} | {r['value']} | {_fmt_time(r['time_s'])} | {r['time_of']} | "
                      f"{r.get('error_side', float('nan')):.3f} | {r.get('error_ambient', float('nan')):.3f} | "

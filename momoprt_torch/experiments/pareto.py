@@ -724,8 +724,8 @@ def run_pareto(
         full_specs.append(("bake rays (full PRT)", str(knob_rays), full_spec()))
     full_specs += full_knobs
     if "full_prt_ground_truth_settings" in refs:
-        full_specs.append((REFERENCE, f"full PRT with the ground truth's settings ({gt['kind']}, {gt_bands} bands, "
-                                      f"{int(gt['num_rays'])} rays, another seed)",
+        full_specs.append((REFERENCE, (f"full PRT with the ground truth's settings ({gt['kind']}, {gt_bands} bands, "
+                                      f"{int(gt['num_rays'])} rays, another seed)"),
                            {"kind": str(gt["kind"]), "bands": gt_bands, "num_rays": int(gt["num_rays"]), "seed": 0}))
     unknown = set(refs) - {"local", "full_prt_ground_truth_settings"}
     if unknown:
@@ -835,7 +835,7 @@ def run_pareto(
             return loss
         return step
 
-    reps = dict(repeats=int(tm["repeats"]), warmup=int(tm["warmup"]), min_time=float(tm["min_time"]), clock=clock)
+    reps = {"repeats": int(tm["repeats"]), "warmup": int(tm["warmup"]), "min_time": float(tm["min_time"]), "clock": clock}
     frame_stats = time_round_robin({v.name: frame_fn(v) for v in timed}, **reps)
     fit_stats = time_round_robin({v.name: fit_fn(v) for v in timed}, **reps) if tm["fit_iterations"] else {}
     steps.update()
@@ -971,7 +971,7 @@ def write_outputs(rows: list[dict], picks: dict, per_knob: dict, setup: dict, ou
     gt = setup["gt"]
     intro = [
         f"# Speed against error: {setup['model']} ({setup['baked_vertices']} baked vertices)", "",
-        f"Ground truth: full PRT, {gt['kind']} transfer, {gt['bands']} bands (the lights' bands), {gt['num_rays']} rays "
+        (f"Ground truth: full PRT, {gt['kind']} transfer, {gt['bands']} bands (the lights' bands), {gt['num_rays']} rays "
         f"(seed {gt['seed']}), float64, per-pixel, rendered at every tested resolution. Error: RMS over the baked "
         f"region's pixels and RGB of the linear radiance difference, % of white, mean over {setup['held_out_shapes']} "
         f"held-out shapes (distances {setup['distances']}), against the ground truth rendered at the image's own "
@@ -980,7 +980,7 @@ def write_outputs(rows: list[dict], picks: dict, per_knob: dict, setup: dict, ou
         f"pixels whose whole footprint is in the region (adds what a coarser pixel grid misses). Times: median "
         f"{setup['clock']} time over {setup['repeats']} round-robin repeats, {setup['threads']} torch thread(s); full PRT "
         f"adds its bake of the shape (one process) to every frame and a 1/{setup['rebake_every']} of it to every "
-        f"fitting iteration. 'Pareto' = not beaten in both frame time and error by any other row.", "",
+        f"fitting iteration. 'Pareto' = not beaten in both frame time and error by any other row."), "",
     ]
     head = ("| knob | setting | pipeline | frame [ms] | fit iteration [ms] | offline cost | "
             + " | ".join(f"error {lt} [%]" for lt in lights) + " | error [%] | vs anti-aliased [%] | Pareto front |")
@@ -999,8 +999,8 @@ def _recommendations_md(rows, picks, per_knob, setup) -> str:
     names = {"interactive": "interactive rendering", "fitting": "fitting (analysis by synthesis)",
              "ground_truth": "ground truth"}
     lines = ["# Which settings to pick", "",
-             "Derived from the measured table (pareto.md) by these rules; error = "
-             f"{setup['error']} over the lights, % of white, against the ground truth.", "",
+             ("Derived from the measured table (pareto.md) by these rules; error = "
+             f"{setup['error']} over the lights, % of white, against the ground truth."), "",
              "| use case | rule | pick | frame [ms] | fit iteration [ms] | error [%] | offline cost |",
              "| --- | --- | --- | --- | --- | --- | --- |"]
     for use, p in picks.items():
@@ -1011,9 +1011,9 @@ def _recommendations_md(rows, picks, per_knob, setup) -> str:
             lines.append(f"| {names[use]} | {p['rule']} | {p['name']} | {_fmt(r['frame_ms'])} | {_fmt(r['fit_ms'])} | "
                          f"{_fmt(r['error'])} | {_offline(r)} |")
     lines += ["", "## Per knob (the others at the baseline)", "",
-              "The same rules (without the resolution restriction) applied to each knob's rows and the row holding "
+              ("The same rules (without the resolution restriction) applied to each knob's rows and the row holding "
               "the knob's baseline value (the MoMo-PRT baseline; for the full-PRT knobs the full PRT row with "
-              f"{setup.get('full_prt_knob_rays', '')} rays); the picks of different knobs were not measured together.",
+              f"{setup.get('full_prt_knob_rays', '')} rays); the picks of different knobs were not measured together."),
               "",
               "| knob | " + " | ".join(names[u] for u in USE_CASES) + " |", "| --- |" + " --- |" * len(USE_CASES)]
     base = next((r for r in rows if r["knob"] == BASELINE), None)

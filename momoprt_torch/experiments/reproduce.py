@@ -37,8 +37,19 @@ from .collect import METRICS_FILES, STATUS_FILE, flatten_metrics
 
 log = logging.getLogger(__name__)
 
-__all__ = ["Experiment", "README_BEGIN", "README_END", "environment", "experiment_command", "read_run",
-           "results_markdown", "run_experiment", "run_reproduction", "summary_markdown", "update_readme"]
+__all__ = [
+    "README_BEGIN",
+    "README_END",
+    "Experiment",
+    "environment",
+    "experiment_command",
+    "read_run",
+    "results_markdown",
+    "run_experiment",
+    "run_reproduction",
+    "summary_markdown",
+    "update_readme",
+]
 
 README_BEGIN = "<!-- results:begin -->"
 README_END = "<!-- results:end -->"
@@ -215,8 +226,8 @@ def results_markdown(experiments: Sequence[Experiment], runs: Mapping[str, dict]
         "Written by `python scripts/reproduce.py`" + (" (quick: tiny settings, not the published numbers)"
                                                       if quick else "") + "; do not edit by hand.", "",
         f"- commit {env['commit']}, {env['date']}",
-        f"- machine: {m.get('cpu_count')} CPUs ({m.get('processor')}), {m.get('platform')}; torch threads "
-        f"{m.get('torch_threads')}; load average at the start {_format(m.get('loadavg_1m'))} (1 min)",
+        (f"- machine: {m.get('cpu_count')} CPUs ({m.get('processor')}), {m.get('platform')}; torch threads "
+        f"{m.get('torch_threads')}; load average at the start {_format(m.get('loadavg_1m'))} (1 min)"),
         "- versions: " + ", ".join(f"{k} {v}" for k, v in env["versions"].items()),
         f"- runs: `{run_root}`", "",
         "| experiment | status | minutes |", "|---|---|---|",

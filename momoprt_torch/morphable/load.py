@@ -12,7 +12,7 @@ from .ict import load_ict_facekit
 from .model import MorphableModel
 from .synthetic import synthetic_model
 
-__all__ = ["load_model", "MODEL_FORMATS"]
+__all__ = ["MODEL_FORMATS", "load_model"]
 
 MODEL_FORMATS = ("synthetic", "ict", "bfm2017", "bfm2009")
 

@@ -25,7 +25,7 @@ import torch
 from ..timing import torch_threads
 from .model import MorphableModel
 
-__all__ = ["synthetic_model", "synthetic_head_mesh", "SYNTHETIC_REGIONS"]
+__all__ = ["SYNTHETIC_REGIONS", "synthetic_head_mesh", "synthetic_model"]
 
 SYNTHETIC_REGIONS = ("face", "narrow_face", "nose", "mouth", "eye_socket_left", "eye_socket_right", "scalp")
 
@@ -229,7 +229,7 @@ def _pca(samples: torch.Tensor, k: int) -> tuple[torch.Tensor, torch.Tensor]:
 def _albedo_samples(mean: torch.Tensor, n: int, gen: torch.Generator) -> torch.Tensor:
     X, Y = mean[:, 0], mean[:, 1]
     base = torch.tensor([0.55, 0.31, 0.22], dtype=torch.float64)
-    r = lambda *s: torch.randn(*s, generator=gen, dtype=torch.float64)  # noqa: E731
+    r = lambda *s: torch.randn(*s, generator=gen, dtype=torch.float64)
     tone = 1.0 + 0.25 * r(n, 1, 1) + 0.06 * r(n, 1, 3)
     out = base * tone.expand(n, mean.shape[0], 3)
     lips = sum(_gauss(X, Y, 0.0, c, 20.0, 6.0) for c in (-63.0, -77.0))

@@ -5,7 +5,7 @@ from __future__ import annotations
 
 import math
 import time
-from typing import Callable, Iterable
+from collections.abc import Callable, Iterable
 
 import torch
 
@@ -13,7 +13,7 @@ from ..checks import ShapeError, check_tensor
 from ..transfer import TransferRegression
 from .ridge import regression_metrics
 
-__all__ = ["fit_adam", "evaluate_regression"]
+__all__ = ["evaluate_regression", "fit_adam"]
 
 Batches = Iterable[tuple[torch.Tensor, torch.Tensor]]
 

@@ -13,7 +13,8 @@ from __future__ import annotations
 import json
 import os
 import time
-from typing import Any, Iterator, Sequence
+from collections.abc import Iterator, Sequence
+from typing import Any
 
 import torch
 
@@ -31,7 +32,7 @@ from ..transfer import (
 from .adam import fit_adam
 from .ridge import DEFAULT_RIDGE_GRID, fit_ridge
 
-__all__ = ["fit_from_training_set", "split_holdout", "open_training_set"]
+__all__ = ["fit_from_training_set", "open_training_set", "split_holdout"]
 
 
 def open_training_set(training_set: Any) -> Any:

@@ -22,7 +22,7 @@ from typing import Union
 import torch
 
 from ..checks import ShapeError, check_tensor
-from ..radiance import cosine_lobe, unshadowed_transfer  # noqa: F401 (unshadowed_transfer: re-exported)
+from ..radiance import cosine_lobe, unshadowed_transfer
 from ..sh import bands_from_coeffs
 
 __all__ = [
