@@ -167,7 +167,8 @@ def as_tensor(x: Any, name: str, dtype: torch.dtype | None = None, device=None) 
                                    device=device)
         except (TypeError, ValueError) as err:
             raise TypeError(f"{name}: expected numbers (a tensor, list or numpy array), got {x!r}") from err
-    raise TypeError(f"{name}: expected a torch.Tensor (or a list / numpy array of numbers), got {type(x).__name__}")
+    raise TypeError(f"{name}: expected a torch.Tensor (or a list / numpy array of numbers), got "
+                    f"{type(x).__name__}")
 
 
 def check_number(
@@ -181,7 +182,8 @@ def check_number(
     allow_none: bool = False,
 ) -> float | int | None:
     """A finite real number (an ``int`` with ``integer``) ``>= minimum`` (``> minimum`` with ``strict``) and
-    ``<= maximum``; returns it as ``float`` / ``int``. Raises ``TypeError`` / ``ValueError`` naming ``name``."""
+    ``<= maximum``; returns it as ``float`` / ``int``. Raises ``TypeError`` / ``ValueError`` naming
+    ``name``."""
     if value is None and allow_none:
         return None
     what = "an int" if integer else "a number"
@@ -261,7 +263,8 @@ def vertex_mask_indices(vertex_mask, num_vertices: int) -> torch.Tensor:
                          f"{m.dtype} {tuple(m.shape)}")
     m = m.cpu().long()
     if m.numel() and (int(m.min()) < 0 or int(m.max()) >= num_vertices):
-        raise ShapeError(f"vertex_mask: expected indices in [0, {num_vertices}), got [{int(m.min())}, {int(m.max())}]")
+        raise ShapeError(f"vertex_mask: expected indices in [0, {num_vertices}), got [{int(m.min())}, "
+                         f"{int(m.max())}]")
     if torch.unique(m).numel() != m.numel():
         raise ValueError("vertex_mask: indices must be unique")
     return m

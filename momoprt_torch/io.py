@@ -46,7 +46,8 @@ def is_float_format(path: str | os.PathLike) -> bool:
     return Path(path).suffix.lower() in _FLOAT_EXTS
 
 
-def read_image(path: str | os.PathLike, linear: bool = True, dtype: torch.dtype = torch.float32) -> torch.Tensor:
+def read_image(path: str | os.PathLike, linear: bool = True,
+               dtype: torch.dtype = torch.float32) -> torch.Tensor:
     """Read an image with OpenImageIO as ``(H, W, C)``.
 
     Args:
@@ -74,7 +75,8 @@ def read_image(path: str | os.PathLike, linear: bool = True, dtype: torch.dtype 
             raise OSError(f"OpenImageIO cannot read pixels of {path}: {inp.geterror()}")
     finally:
         inp.close()
-    img = torch.from_numpy(np.ascontiguousarray(pixels, dtype=np.float32).reshape(spec.height, spec.width, spec.nchannels))
+    img = torch.from_numpy(np.ascontiguousarray(pixels, dtype=np.float32).reshape(spec.height, spec.width,
+                                                                                  spec.nchannels))
     if linear and not is_float:
         colour = min(3, img.shape[-1])
         img = img.clone()

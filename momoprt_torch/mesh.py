@@ -16,7 +16,8 @@ def check_faces(faces: torch.Tensor, num_vertices: int, name: str = "faces") -> 
         raise TypeError(f"{name}: expected int64 or int32 indices, got {faces.dtype}")
     if faces.numel() and (int(faces.min()) < 0 or int(faces.max()) >= num_vertices):
         raise ShapeError(
-            f"{name}: expected indices in [0, {num_vertices}), got range [{int(faces.min())}, {int(faces.max())}]"
+            f"{name}: expected indices in [0, {num_vertices}), got range [{int(faces.min())}, "
+            f"{int(faces.max())}]"
         )
 
 

@@ -1,4 +1,5 @@
-"""Saving matplotlib figures of the experiments the same way everywhere (tight layout, 110 dpi, parents created,
+"""Saving matplotlib figures of the experiments the same way everywhere (tight layout, 110 dpi, parents
+created,
 figure closed so long sweeps do not accumulate open figures)."""
 
 from __future__ import annotations

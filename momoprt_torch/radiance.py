@@ -3,7 +3,8 @@
 * vector transfer ``t (..., V, K)``: ``E_i = t_i . l``;
 * matrix transfer ``T (..., V, K, K)``: ``E_i = sum_j A_l(j) Y_j(n_i) (T_i l)_j`` with the normal of the
   current shape;
-* unoccluded geometry: ``t_i = A_l Y(n_i)`` and ``T_i = I``, which reproduces :func:`momoprt_torch.sh.irradiance`.
+* unoccluded geometry: ``t_i = A_l Y(n_i)`` and ``T_i = I``, which reproduces
+  :func:`momoprt_torch.sh.irradiance`.
 
 Light is ``(..., K, 3)`` (RGB) and broadcasts over leading batch dimensions.
 """

@@ -71,7 +71,8 @@ def bands_from_coeffs(k: int) -> int:
     """Inverse of :func:`num_coeffs`; raises if ``k`` is not a perfect square."""
     b = int(round(math.sqrt(k)))
     if b * b != k or b < 1:
-        raise ShapeError(f"expected a number of SH coefficients that is a perfect square (1, 4, 9, ...), got {k}")
+        raise ShapeError("expected a number of SH coefficients that is a perfect square (1, 4, 9, "
+                         f"...), got {k}")
     return b
 
 
@@ -243,7 +244,8 @@ def project_samples(
     """
     sizes = check_shape(directions, ("S", 3), "directions")
     if values.dim() not in (1, 2) or values.shape[0] != sizes["S"]:
-        raise ShapeError(f"values: expected shape (S,) or (S, C) with S={sizes['S']}, got {tuple(values.shape)}")
+        raise ShapeError(f"values: expected shape (S,) or (S, C) with S={sizes['S']}, got "
+                         f"{tuple(values.shape)}")
     check_finite(values, "values")
     if weights is None:
         weights = torch.full((sizes["S"],), 4.0 * math.pi / sizes["S"], dtype=directions.dtype,
@@ -437,7 +439,8 @@ def side_light(
 ) -> torch.Tensor:
     """The strong side light of the paper's shadow scene: a light from the subject's left and a little
     above and in front, with weak ambient, so that the nose and eye sockets cast shadows."""
-    return directional_light((0.85, 0.35, 0.4), bands, intensity=1.0, ambient=0.15, dtype=dtype, device=device)
+    return directional_light((0.85, 0.35, 0.4), bands, intensity=1.0, ambient=0.15, dtype=dtype,
+                             device=device)
 
 
 def random_light(
@@ -467,7 +470,8 @@ def random_light(
     return res[0] if batch is None else res
 
 
-def light_preset(name: str, bands: int = 3, dtype: torch.dtype | None = None, device=None, **kwargs) -> torch.Tensor:
+def light_preset(name: str, bands: int = 3, dtype: torch.dtype | None = None, device=None,
+                 **kwargs) -> torch.Tensor:
     """Lighting by name: ``"ambient"``, ``"side"`` (shadow scene), ``"directional"``, ``"random"``."""
     presets = {
         "ambient": lambda: ambient_light(bands, dtype=dtype, device=device, **kwargs),

@@ -22,7 +22,8 @@ import time
 from collections.abc import Callable, Iterator, Mapping
 from dataclasses import asdict, dataclass, field
 
-__all__ = ["CLOCKS", "TimingStats", "machine_info", "process_cpu_seconds", "time_call", "time_once", "time_round_robin", "torch_threads"]
+__all__ = ["CLOCKS", "TimingStats", "machine_info", "process_cpu_seconds", "time_call", "time_once",
+           "time_round_robin", "torch_threads"]
 
 #: ``wall``: elapsed time (what a user waits); ``cpu``: CPU time of this process (all its threads), far
 #: less sensitive to other jobs on the machine but blind to work done in child processes.
@@ -149,7 +150,8 @@ def time_round_robin(
 
 @contextlib.contextmanager
 def torch_threads(threads: int | None) -> Iterator[None]:
-    """Run a block with ``threads`` torch intra-op threads (``None``/0: leave as is), restoring the count after.
+    """Run a block with ``threads`` torch intra-op threads (``None``/0: leave as is), restoring the count
+    after.
 
     The scripts default to one thread: on a shared 2-core machine two OpenMP threads competing with another
     process make every op wait for a time slice, and the paper times MoMo-PRT on one thread.
@@ -184,6 +186,7 @@ def machine_info() -> dict:
     import torch
 
     load = os.getloadavg() if hasattr(os, "getloadavg") else (float("nan"),) * 3
-    return {"python": platform.python_version(), "torch": torch.__version__, "torch_threads": torch.get_num_threads(),
+    return {"python": platform.python_version(), "torch": torch.__version__,
+            "torch_threads": torch.get_num_threads(),
             "cpu_count": os.cpu_count(), "processor": platform.processor() or platform.machine(),
             "platform": platform.platform(), "loadavg_1m": load[0], "loadavg_5m": load[1]}

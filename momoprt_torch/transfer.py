@@ -96,14 +96,16 @@ def _parse_one(item: Any, limits: dict[str, int | None] | None = None) -> list[t
     if isinstance(item, str):
         part, sep, idx = item.partition(":")
         if not sep:
-            raise ValueError(f"coefficient {item!r}: expected 'shape:<i>', 'expression:<i>', 'shape:<i>-<j>', "
+            raise ValueError(f"coefficient {item!r}: expected 'shape:<i>', 'expression:<i>', "
+                             "'shape:<i>-<j>', "
                              "'shape:all' or 'all'")
         item = (part.strip(), idx.strip())
     if not isinstance(item, (tuple, list)) or len(item) != 2:
         raise ValueError(f"coefficient {item!r}: expected ('shape', i), ('expression', i) or 'shape:i'")
     part, idx = str(item[0]).strip().lower(), item[1]
     if part not in ("shape", "expression"):
-        raise ValueError(f"coefficient {item!r}: expected the part to be 'shape' or 'expression', got {part!r}")
+        raise ValueError(f"coefficient {item!r}: expected the part to be 'shape' or 'expression', "
+                         f"got {part!r}")
     if idx == "all":
         limit = (limits or {}).get(part)
         if limit is None:
@@ -223,7 +225,7 @@ def theta_from_coefficients(
     return pool[:, torch.tensor(idx, dtype=torch.long, device=pool.device)]
 
 
-# ---------------------------------------------------------------------------------------------- pure functions
+# --------------------------------------------------------------------------------------------- pure functions
 def pack_basis(weight: torch.Tensor, offset: torch.Tensor) -> torch.Tensor:
     """Pack ``weight (P, V, D)`` and ``offset (V, D)`` into the ``(P + 1, V, D)`` basis (offset last)."""
     sizes = check_tensor(weight, ("P", "V", "D"), "weight")
@@ -304,7 +306,8 @@ def _check_light(light: torch.Tensor, k: int, batch: int) -> torch.Tensor:
         return light.unsqueeze(0)
     check_tensor(light, (None, k, 3), "light")
     if light.shape[0] not in (1, batch):
-        raise ShapeError(f"light: expected shape ({k}, 3), (1, {k}, 3) or ({batch}, {k}, 3), got {tuple(light.shape)}")
+        raise ShapeError(f"light: expected shape ({k}, 3), (1, {k}, 3) or ({batch}, {k}, 3), got "
+                         f"{tuple(light.shape)}")
     return light
 
 
@@ -402,7 +405,8 @@ def regression_irradiance(
     u = None
     if kind == "matrix":
         if normals is None:
-            raise ValueError("regression_irradiance: matrix transfer needs normals (B, V, 3) of the current shape")
+            raise ValueError("regression_irradiance: matrix transfer needs normals (B, V, 3) of the "
+                             "current shape")
         check_tensor(normals, (b, nv, 3), "normals", finite=False)
         check_unit_vectors(normals, "normals")  # zero normals would shade as a constant, NaN ones as NaN
         u = cosine_lobe(normals.to(dtype), bands)  # (B, V, K)
@@ -565,7 +569,8 @@ class TransferRegression(nn.Module):
         vertex_index = torch.as_tensor(vertex_index, dtype=torch.int64)
         check_shape(vertex_index, (nv,), "vertex_index")
         if int(vertex_index.min()) < 0:
-            raise ValueError(f"vertex_index: expected model vertex ids >= 0, got {int((vertex_index < 0).sum())} "
+            raise ValueError("vertex_index: expected model vertex ids >= 0, got "
+                             f"{int((vertex_index < 0).sum())} "
                              f"negative (min {int(vertex_index.min())})")
         self.bands = int(bands)
         self.kind = kind
@@ -577,7 +582,8 @@ class TransferRegression(nn.Module):
         # (R, P) low-rank code of a compressed regression (see compress); empty = none, and then not in the
         # state_dict, which stays {basis, vertex_index} as for every uncompressed checkpoint.
         mix = torch.zeros(0, len(coeffs)) if mixing is None else mixing.detach()
-        self.register_buffer("mixing", mix.to(device=device, dtype=dtype).contiguous(), persistent=mixing is not None)
+        self.register_buffer("mixing", mix.to(device=device, dtype=dtype).contiguous(),
+                             persistent=mixing is not None)
 
     # ------------------------------------------------------------------ sizes and views
     @property
@@ -643,7 +649,8 @@ class TransferRegression(nn.Module):
         return self.basis.device
 
     def _theta(self, theta: torch.Tensor) -> torch.Tensor:
-        theta = as_tensor(theta, "theta", None if isinstance(theta, torch.Tensor) else self.dtype, self.device)
+        theta = as_tensor(theta, "theta", None if isinstance(theta, torch.Tensor) else self.dtype,
+                          self.device)
         if theta.dim() == 1:
             theta = theta.unsqueeze(0)
         if theta.dim() != 2 or theta.shape[1] != self.num_params or theta.shape[0] == 0:
@@ -676,7 +683,8 @@ class TransferRegression(nn.Module):
             return t.view(t.shape[0], self.num_vertices, k, k)
         return t
 
-    def transfer(self, shape: torch.Tensor | None = None, expression: torch.Tensor | None = None) -> torch.Tensor:
+    def transfer(self, shape: torch.Tensor | None = None,
+                 expression: torch.Tensor | None = None) -> torch.Tensor:
         """``forward(theta_from_coefficients(shape, expression))``."""
         return self(self.theta_from_coefficients(shape, expression))
 
@@ -793,7 +801,8 @@ class TransferRegression(nn.Module):
         Evaluation then reads ``(R + 1) V D`` numbers instead of ``(P + 1) V D``: an all-component
         regression (``P`` in the hundreds) costs what an ``R``-coefficient one does. The truncation is
         optimal for coefficients of RMS ``scale`` (default 1 for every coefficient: the model's standard
-        deviations; blendshape weights live in [0, 1]). Time and error against rank: ``scripts/transfer_limit.py``.
+        deviations; blendshape weights live in [0, 1]). Time and error against rank:
+        ``scripts/transfer_limit.py``.
 
         Args:
             rank: ``R``, ``1 <= R`` (``R >= P`` returns an uncompressed copy).
@@ -827,10 +836,13 @@ class TransferRegression(nn.Module):
             sv = sv[keep]
             u = (vt @ ws) / sv[:, None]  # (R, V*D), orthonormal rows
             mix = sv[:, None] * vt / s[None, :]  # W ~= u^T mix
-        basis = torch.cat([u.to(self.dtype).view(-1, self.num_vertices, self.dim), self.offset.detach()[None]])
-        meta = {**self.metadata, "compressed": {"rank": int(basis.shape[0] - 1), "from_params": self.num_params}}
+        basis = torch.cat([u.to(self.dtype).view(-1, self.num_vertices, self.dim),
+                           self.offset.detach()[None]])
+        meta = {**self.metadata,
+                "compressed": {"rank": int(basis.shape[0] - 1), "from_params": self.num_params}}
         return TransferRegression(
-            self.num_vertices, self.bands, self.kind, self.coefficients, basis=basis, vertex_index=self.vertex_index,
+            self.num_vertices, self.bands, self.kind, self.coefficients, basis=basis,
+            vertex_index=self.vertex_index,
             model_hash=self.model_hash, metadata=meta, mixing=mix.to(self.dtype), dtype=self.dtype,
             device=self.device,
         )
@@ -883,12 +895,14 @@ class TransferRegression(nn.Module):
 
     def prune(self, tolerance: float, ranges: torch.Tensor | Sequence[float] | float = 3.0,
               theta: torch.Tensor | None = None) -> TransferRegression:
-        """Keep only the rows that get shadowed: deviation from ``T = I`` above ``tolerance`` (matrix transfer).
+        """Keep only the rows that get shadowed: deviation from ``T = I`` above ``tolerance`` (matrix
+        transfer).
 
         The deviation is :meth:`shadow_deviation` on coefficient samples ``theta (N, P)`` when given (faces as
         they occur), else the worst-case :meth:`shadow_bound` over ``ranges`` (default +-3 standard
         deviations; :meth:`coefficient_ranges` gives 1 for blendshape weights in [0, 1]). The dropped
-        vertices are shaded by the local model wherever the transfer is used (:func:`~momoprt_torch.rendering.render`,
+        vertices are shaded by the local model wherever the transfer is used
+        (:func:`~momoprt_torch.rendering.render`,
         the fitter), so a scene pays for shadows only where they are. Time and error against ``tolerance``:
         ``scripts/transfer_limit.py``.
         """
@@ -1029,8 +1043,10 @@ class TransferRegression(nn.Module):
             if other != meta["model_hash"]:
                 name = getattr(model, "name", "given")
                 raise ModelMismatchError(
-                    f"{path}: checkpoint was trained for model hash {meta['model_hash']}, but the {name} model "
-                    f"has hash {other}; retrain it for this model (python scripts/train.py model=...) or load "
+                    f"{path}: checkpoint was trained for model hash {meta['model_hash']}, but the "
+                    f"{name} model "
+                    f"has hash {other}; retrain it for this model (python scripts/train.py "
+                    "model=...) or load "
                     "the model it was trained on"
                 )
         try:
@@ -1042,7 +1058,8 @@ class TransferRegression(nn.Module):
                 raise CheckpointError(f"{path}: checksum mismatch: the checkpoint's tensors are corrupt (a "
                                       "changed or truncated file); retrain it or restore a good copy")
         else:
-            warnings.warn(f"{path}: checkpoint has no checksum (written by an older version), so its integrity "
+            warnings.warn(f"{path}: checkpoint has no checksum (written by an older version), so its "
+                          "integrity "
                           "cannot be verified; save it again to add one", stacklevel=2)
         out = cls(
             meta["num_vertices"], meta["bands"], meta["kind"], meta["coefficients"],

@@ -20,12 +20,15 @@ def run(cfg: DictConfig) -> dict:
     model = hydra.utils.instantiate(cfg.model)
     with torch_threads(cfg.threads):
         return run_albedo_study(
-            model, cfg.paths.output_dir, cfg.paths.cache_dir, num_targets=int(cfg.num_targets), seed=int(cfg.seed),
-            sigma=float(cfg.sigma), width=int(cfg.width), light=str(cfg.light), amplitude=float(cfg.amplitude),
+            model, cfg.paths.output_dir, cfg.paths.cache_dir, num_targets=int(cfg.num_targets),
+            seed=int(cfg.seed),
+            sigma=float(cfg.sigma), width=int(cfg.width), light=str(cfg.light),
+            amplitude=float(cfg.amplitude),
             target_rays=int(cfg.target_rays), shadings=list(cfg.shadings), modes=list(cfg.modes),
             momo_prt=OmegaConf.to_container(cfg.momo_prt, resolve=True),
             fit_options={"schedule": Schedule.from_dict(OmegaConf.to_container(cfg.fit, resolve=True)),
-                         "loss": hydra.utils.instantiate(cfg.loss), **OmegaConf.to_container(cfg.fitter, resolve=True)},
+                         "loss": hydra.utils.instantiate(cfg.loss),
+                         **OmegaConf.to_container(cfg.fitter, resolve=True)},
             albedo=OmegaConf.to_container(cfg.albedo, resolve=True), regions=list(cfg.regions),
             progress=bool(cfg.progress), figure=cfg.figure)
 

@@ -23,8 +23,10 @@ log = logging.getLogger(__name__)
 @hydra.main(config_path="../configs", config_name="benchmark_render", version_base="1.3")
 def main(cfg: DictConfig) -> dict:
     results = run_benchmark(
-        meshes=list(cfg.meshes), ict_path=cfg.ict_path, resolutions=list(cfg.resolutions), threads=list(cfg.threads),
-        repeats=int(cfg.repeats), transfer=OmegaConf.to_container(cfg.transfer), cull_backfaces=list(cfg.cull_backfaces),
+        meshes=list(cfg.meshes), ict_path=cfg.ict_path, resolutions=list(cfg.resolutions),
+        threads=list(cfg.threads),
+        repeats=int(cfg.repeats), transfer=OmegaConf.to_container(cfg.transfer),
+        cull_backfaces=list(cfg.cull_backfaces),
     )
     out = Path(cfg.paths.output_dir)
     (out / "benchmark_render.json").write_text(json.dumps(results, indent=2))

@@ -30,9 +30,10 @@ def main(cfg: DictConfig) -> None:
         progress=cfg.progress,
     )
     for row in metrics["rows"]:
-        log.info("%s (P=%d): image error side %.3f %%, ambient %.3f %%; irradiance %.2f ms", row["set"], row["P"],
-                 row.get("momo_prt_image/side", float("nan")), row.get("momo_prt_image/ambient", float("nan")),
-                 row["irradiance_ms"])
+        log.info("%s (P=%d): image error side %.3f %%, ambient %.3f %%; irradiance %.2f ms", row["set"],
+                 row["P"],
+                 row.get("momo_prt_image/side", float("nan")),
+                 row.get("momo_prt_image/ambient", float("nan")), row["irradiance_ms"])
     log.info("ranking: %s", ",".join(metrics["ranking_params"][:20]))
 
 

@@ -34,9 +34,11 @@ def main(cfg: DictConfig) -> None:
     # metrics.json like every script (scripts/collect.py reads it): one entry per knob setting
     metrics = {"knobs": {f"{r['knob']}={r['value']}": {k: v for k, v in r.items() if k not in ("knob", "value")}
                          for r in rows}}
-    (Path(cfg.paths.output_dir) / "metrics.json").write_text(json.dumps(metrics, indent=1, default=str) + "\n")
+    (Path(cfg.paths.output_dir) / "metrics.json").write_text(json.dumps(metrics, indent=1,
+                                                                        default=str) + "\n")
     for r in rows:
-        log.info("%s = %s: %.4g s (%s), error side %.3f %%, ambient %.3f %%", r["knob"], r["value"], r["time_s"],
+        log.info("%s = %s: %.4g s (%s), error side %.3f %%, ambient %.3f %%", r["knob"], r["value"],
+                 r["time_s"],
                  r["time_of"], r.get("error_side", float("nan")), r.get("error_ambient", float("nan")))
 
 

@@ -51,8 +51,10 @@ def run(cfg: DictConfig) -> dict:
 def main(cfg: DictConfig) -> dict:
     metrics = run(cfg)
     log.info("MoMo-PRT error %.3f %% in %.1f ms per frame; Mitsuba at equal error: %s spp, %s s (%sx, %s)",
-             100 * metrics["error_momo_prt"], 1e3 * metrics["time_momo_prt_s"], metrics["equal_error_mitsuba_spp"],
-             metrics["equal_error_mitsuba_time_s"], metrics["equal_error_speedup"], metrics["equal_error_how"])
+             100 * metrics["error_momo_prt"], 1e3 * metrics["time_momo_prt_s"],
+             metrics["equal_error_mitsuba_spp"],
+             metrics["equal_error_mitsuba_time_s"], metrics["equal_error_speedup"],
+             metrics["equal_error_how"])
     return metrics
 
 

@@ -42,7 +42,8 @@ def _independent(cfg: DictConfig, model) -> dict:
 
         try:
             import_mitsuba(threads=int(cfg.mitsuba_threads))
-        except MitsubaUnavailableError as exc:  # cached targets need no renderer; make_targets says when it does
+        # cached targets need no renderer; make_targets says when it does
+        except MitsubaUnavailableError as exc:
             log.warning("mitsuba unavailable (%s); only cached targets can be used", exc)
     metrics = run_benchmark(
         model,

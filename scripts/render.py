@@ -31,7 +31,8 @@ def _coefficients(cfg: DictConfig, model) -> dict[str, torch.Tensor]:
         if given is not None:
             vals = torch.as_tensor(list(given), dtype=c.dtype)
             if vals.numel() > c.shape[1]:
-                raise ValueError(f"coefficients.{name}: the model has only {c.shape[1]} components, got {vals.numel()}")
+                raise ValueError(f"coefficients.{name}: the model has only {c.shape[1]} components, got "
+                                 f"{vals.numel()}")
             c.zero_()
             c[0, : vals.numel()] = vals
         out[name] = c
@@ -62,7 +63,8 @@ def main(cfg: DictConfig) -> dict:
     )
     path = Path(cfg.paths.output_dir) / "metrics.json"
     path.write_text(json.dumps(metrics, indent=2))
-    log.info("rendered %s (skipped: %s); wrote %s", metrics["rendered"], metrics["skipped"] or "none", path.parent)
+    log.info("rendered %s (skipped: %s); wrote %s", metrics["rendered"], metrics["skipped"] or "none",
+             path.parent)
     return metrics
 
 

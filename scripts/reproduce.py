@@ -31,7 +31,8 @@ def main(cfg: DictConfig) -> dict:
                                readme=None if cfg.quick else REPO / "README.md",
                                only=list(cfg.only) if cfg.only else None, force=list(cfg.force),
                                timeout_s=timeout, progress=cfg.progress)
-    log.info("wrote %s (%d figures); failed: %s", summary["results"], len(summary["figures"]), summary["failed"])
+    log.info("wrote %s (%d figures); failed: %s", summary["results"], len(summary["figures"]),
+             summary["failed"])
     if summary["failed"]:
         raise SystemExit(f"reproduce: {len(summary['failed'])} experiment(s) failed: {summary['failed']}; "
                          f"see their reproduce.log under {run_root}")

@@ -2,7 +2,8 @@
 
     python scripts/table1.py experiment=table1_ict          # ICT-FaceKit, face region shadowed
     python scripts/table1.py experiment=table1_synthetic    # 50,248 vertices / 100,492 triangles
-    python scripts/table1.py model=synthetic model.resolution=16 render.width=32 repeats=2 full_prt.repeats=1   # smoke test
+    python scripts/table1.py model=synthetic model.resolution=16 render.width=32 repeats=2 full_prt.repeats=1
+    # smoke test
 
 Artefacts (``table1.json``, ``table1.md``, ``table1.png``, ``renders/``, ``metrics.json``) go to the Hydra
 run dir under ``outputs/table1/``.

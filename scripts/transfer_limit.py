@@ -19,7 +19,8 @@ def main(cfg: DictConfig) -> dict:
     model = hydra.utils.instantiate(cfg.model)
     reg = TransferRegression.load(cfg.momo_prt.checkpoint, model=model)
     settings = hydra.utils.instantiate(cfg.study, _convert_="all")
-    metrics = run_transfer_limit(model, reg, cfg.paths.output_dir, settings, checkpoint=cfg.momo_prt.checkpoint)
+    metrics = run_transfer_limit(model, reg, cfg.paths.output_dir, settings,
+                                 checkpoint=cfg.momo_prt.checkpoint)
     log.info("pick: %s", metrics["pick"])
     return metrics
 

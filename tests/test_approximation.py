@@ -56,7 +56,8 @@ def test_mean_within_two_sigma():
         def __init__(self):
             from momoprt_torch.experiments.approximation import EvaluationShapes
 
-            self.shapes = EvaluationShapes(torch.tensor([1.0, 1.0, 2.0, 3.0]), torch.zeros(4, 1), torch.zeros(4, 1))
+            self.shapes = EvaluationShapes(torch.tensor([1.0, 1.0, 2.0, 3.0]), torch.zeros(4, 1),
+                                           torch.zeros(4, 1))
             self.errors = {("momo_prt", "side"): torch.tensor([0.1, 0.3, 0.4, 9.0])}
 
     summary = summarise_by_distance(Result())
@@ -85,8 +86,10 @@ def test_momo_prt_beats_local_shading_on_faces_as_they_occur(ict, tmp_path):
         ts = bake_training_set(ict, tmp_path / "set", kind="matrix", num_rays=32, n=24, k=0, shard_size=6,
                                faces_fraction=1.0, faces_sigma=(0.0, 1.5), vertex_mask=mask, progress=False)
         reg, _ = fit_from_training_set(ts, params="shape:0-1,expression:26", model=ict, progress=False)
-        shapes = evaluation_shapes(ict, reg.coefficients, distances=[1.0], per_distance=4, seed=9, setting="faces")
-        refs, _ = reference_transfers(ict, shapes, 3, "matrix", reg.vertex_index, {"num_rays": 128}, progress=False)
+        shapes = evaluation_shapes(ict, reg.coefficients, distances=[1.0], per_distance=4, seed=9,
+                                   setting="faces")
+        refs, _ = reference_transfers(ict, shapes, 3, "matrix", reg.vertex_index, {"num_rays": 128},
+                                      progress=False)
         lights = {n: light_preset(n, bands=3, dtype=torch.float64) for n in ("side", "ambient")}
         res = evaluate_approximation(ict, reg, shapes, lights, refs, image_size=64)
     for light in ("side", "ambient"):

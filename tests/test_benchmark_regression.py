@@ -58,15 +58,16 @@ def test_summarise_goal_groups():
 
 
 def test_run_benchmark_tiny_writes_files(tmp_path):
-    res = run_benchmark(tmp_path, threads=1, vertices=[200, 800], params=[3], batch=[1], kinds=["vector", "matrix"],
-                        repeats=2, warmup=1, min_time=0.0, progress=False)
+    res = run_benchmark(tmp_path, threads=1, vertices=[200, 800], params=[3], batch=[1],
+                        kinds=["vector", "matrix"], repeats=2, warmup=1, min_time=0.0, progress=False)
     assert len(res["rows"]) == 4
     for r in res["rows"]:
         assert r["ratio"]["matmul"] == 1.0 and r["ratio"]["matmul_p"] > 0
         assert r["forward_gb_s"] > 0 and r["matmul_gb_s"] > 0 and math.isfinite(r["forward_gb_s"])
         assert r["bytes"] == bytes_moved(r["V"], r["P"], r["B"], r["D"])
         assert r["weight_mb"] == pytest.approx((r["P"] + 1) * r["V"] * r["D"] * 4 / 2**20, abs=0.01)
-    for name in ("benchmark_regression.json", "benchmark_regression.md", "benchmark_regression.png", "metrics.json"):
+    for name in ("benchmark_regression.json", "benchmark_regression.md", "benchmark_regression.png",
+                 "metrics.json"):
         assert (tmp_path / name).stat().st_size > 0
     metrics = json.loads((tmp_path / "metrics.json").read_text())
     assert 0 <= metrics["goal/forward_within_1.3x_fraction"] <= 1
@@ -77,8 +78,8 @@ def test_run_benchmark_tiny_writes_files(tmp_path):
 
 
 def test_run_benchmark_skips_oversized(tmp_path):
-    res = run_benchmark(tmp_path, vertices=[100], params=[2], batch=[1], kinds=["matrix"], repeats=1, warmup=1,
-                        min_time=0.0, max_weight_mb=1e-6, progress=False)
+    res = run_benchmark(tmp_path, vertices=[100], params=[2], batch=[1], kinds=["matrix"], repeats=1,
+                        warmup=1, min_time=0.0, max_weight_mb=1e-6, progress=False)
     assert res["rows"] == [] and len(res["skipped"]) == 1
     assert not (tmp_path / "benchmark_regression.png").exists()
     assert torch.get_num_threads() >= 1

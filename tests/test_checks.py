@@ -39,7 +39,8 @@ def test_numbers_keys_unit_vectors_and_tensors():
     check_unit_vectors(n, "normals")
     n[2] = 0.0
     n[4, 1] = float("nan")
-    with pytest.raises(ValueError, match=r"normals: expected unit vectors, found 2 .*1 NaN/inf, 1 \(near\) zero; "
+    with pytest.raises(ValueError,
+                       match=r"normals: expected unit vectors, found 2 .*1 NaN/inf, 1 \(near\) zero; "
                                          r"first at index \(2,\)"):
         check_unit_vectors(n, "normals")
     assert torch.equal(as_tensor([1, 2], "c", torch.float32), torch.tensor([1.0, 2.0]))

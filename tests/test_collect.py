@@ -72,7 +72,8 @@ def sweep(tmp_path):
     """6 expected jobs (dataset.n = 8, 16, 32 x seed = 0, 1): 0, 1, 5 ok; 2 failed (traceback); 3 missing;
     4 corrupt metrics.json; plus job 6, a leftover not in the sweep definition, still running."""
     root = tmp_path / "multirun" / "train" / "2026-01-01_10-00-00"
-    _multirun_yaml(root, {"dataset.n": "8,16,32"}, ["seed=0,1", "progress=false", "experiment=sweep_training_size"])
+    _multirun_yaml(root, {"dataset.n": "8,16,32"},
+                   ["seed=0,1", "progress=false", "experiment=sweep_training_size"])
     common = ["progress=False", "experiment=sweep_training_size"]
     combos = [(n, s) for n in (8, 16, 32) for s in (0, 1)]
 
@@ -83,7 +84,8 @@ def sweep(tmp_path):
     _job(root / "0", ov(0), num=0, experiment="sweep_training_size", metrics=_metrics(0.03, 0.05, 8))
     _job(root / "1", ov(1), num=1, experiment="sweep_training_size", metrics=_metrics(0.025, 0.045, 8))
     _job(root / "2", ov(2), num=2, experiment="sweep_training_size", log=TRACEBACK)
-    _job(root / "4", ov(4), num=4, experiment="sweep_training_size", raw_metrics='{"error_within_2sigma": {"mom')
+    _job(root / "4", ov(4), num=4, experiment="sweep_training_size",
+         raw_metrics='{"error_within_2sigma": {"mom')
     m5 = _metrics(0.01, 0.02, 32)
     m5["error_within_2sigma"]["momo_prt/side"] = "n/a"  # mixed types in one column
     m5["extra"] = {"only": 1}
@@ -100,7 +102,8 @@ def test_flatten_metrics_nested_lists_and_types():
                             "longtext": ["s"] * 30, "path": Path("/x")}, max_list=16)
     assert flat["a.b"] == 1.5 and flat["a.c.0"] == 1 and flat["a.c.1"] == 2
     assert flat["t"] == "x" and flat["f"] is False and flat["n"] is None and flat["e"] == "[]" and flat["d"] == "{}"
-    assert flat["long.len"] == 21 and flat["long.mean"] == pytest.approx(9.5)  # NaN left out of the statistics
+    # NaN left out of the statistics
+    assert flat["long.len"] == 21 and flat["long.mean"] == pytest.approx(9.5)
     assert (flat["long.min"], flat["long.max"]) == (0.0, 19.0)
     assert flat["objs.0.k"] == 1 and flat["objs.1.k"] == 2 and flat["longtext.len"] == 30 and flat["path"] == "/x"
     assert flatten_metrics(3.0) == {"value": 3.0} and flatten_metrics([1, 2]) == {"value.0": 1, "value.1": 2}
@@ -113,12 +116,14 @@ def test_expected_jobs_follow_hydra_basic_sweeper():
     assert note == "" and len(jobs) == 6
     assert jobs[0] == ["a=1", "b=x", "c=True", "d=[1,2]"] and jobs[-1] == ["a=2", "b=z", "c=True", "d=[1,2]"]
     # the command line replaces a preset's sweep of the same key
-    jobs, _ = expected_sweep_jobs({"hydra": {"sweeper": {"params": {"a": "1,2,3"}}, "overrides": {"task": ["a=7"]}}})
+    jobs, _ = expected_sweep_jobs({"hydra": {"sweeper": {"params": {"a": "1,2,3"}},
+                                             "overrides": {"task": ["a=7"]}}})
     assert jobs == [["a=7"]]
     jobs, note = expected_sweep_jobs({"hydra": {"sweeper": {"_target_": "hydra_plugins.optuna.OptunaSweeper"},
                                                 "overrides": {"task": []}}})
     assert jobs is None and "Optuna" in note
-    jobs, note = expected_sweep_jobs({"hydra": {"sweeper": {"params": {"a": "glob(*)"}}, "overrides": {"task": []}}})
+    jobs, note = expected_sweep_jobs({"hydra": {"sweeper": {"params": {"a": "glob(*)"}},
+                                                "overrides": {"task": []}}})
     assert jobs is None and "cannot expand" in note
 
 
@@ -154,11 +159,13 @@ def test_collect_partial_sweep_statuses_and_rows(sweep):
 def test_write_collection_tables_and_plots(sweep, tmp_path):
     c = collect_runs(sweep)
     out = write_collection(c, tmp_path / "report", x="dataset.n", y=["error_within_2sigma.*", "kind"])
-    assert out["metrics"] == ["error_within_2sigma.momo_prt/side", "error_within_2sigma.momo_prt/ambient", "kind"]
+    assert out["metrics"] == ["error_within_2sigma.momo_prt/side", "error_within_2sigma.momo_prt/ambient",
+                              "kind"]
     with open(out["csv"], newline="") as f:
         rows = list(csv.DictReader(f))
     assert len(rows) == 7 and rows[2]["status"] == "failed" and rows[3]["status"] == "missing"
-    assert rows[0]["training_set.samples"] == "8" and rows[0]["per_sample.mean"] != ""  # the CSV has every metric
+    # the CSV has every metric
+    assert rows[0]["training_set.samples"] == "8" and rows[0]["per_sample.mean"] != ""
     assert rows[5]["extra.only"] == "1" and rows[0]["extra.only"] == ""
     md = out["markdown"].read_text()
     assert "| status | job | dataset.n | seed | error_within_2sigma.momo_prt/side |" in md
@@ -174,7 +181,8 @@ def test_write_collection_tables_and_plots(sweep, tmp_path):
     # defaults: x is the first numeric swept parameter, metrics the shallow error columns
     auto = write_collection(c, tmp_path / "auto")
     assert auto["x"] == "dataset.n"
-    assert auto["metrics"][:2] == ["error_within_2sigma.momo_prt/side", "error_within_2sigma.momo_prt/ambient"]
+    assert auto["metrics"][:2] == ["error_within_2sigma.momo_prt/side",
+                                   "error_within_2sigma.momo_prt/ambient"]
     assert not any(m.startswith("per_sample") for m in auto["metrics"])
 
 
@@ -213,7 +221,8 @@ def test_status_files_single_runs_and_problems(tmp_path):
     # several roots, the same run twice: collected once; an excluded folder is skipped
     two = collect_runs([base / "fit", base / "fit" / "a", base / "train"], exclude=[base / "train" / "f"])
     assert sorted(r.dir.name for r in two.runs) == ["a", "b", "c", "d", "e"]
-    out = write_collection(c, tmp_path / "r", x="seed")  # no run with both a seed and metrics: no plot, no crash
+    # no run with both a seed and metrics: no plot, no crash
+    out = write_collection(c, tmp_path / "r", x="seed")
     assert out["plots"] == [] and "| failed | a |  | 1 |" in out["markdown"].read_text()
     out = write_collection(c, tmp_path / "r2")  # x: the first numeric parameter; one point is still a plot
     assert out["x"] == "repeats" and [p.name for p in out["plots"]] == ["value.0.ms_vs_repeats.png",
@@ -249,7 +258,8 @@ def test_select_metrics_patterns(sweep):
 def test_collect_script_reports_partial_sweep_and_exits_zero(sweep, tmp_path):
     run = tmp_path / "collect_run"
     env = {**os.environ, "PYTHONPATH": os.pathsep.join([str(ROOT), os.environ.get("PYTHONPATH", "")])}
-    proc = subprocess.run([sys.executable, str(ROOT / "scripts" / "collect.py"), f"root={sweep}", "x=dataset.n",
+    proc = subprocess.run([sys.executable, str(ROOT / "scripts" / "collect.py"), f"root={sweep}",
+                           "x=dataset.n",
                            "metrics=[error_within_2sigma.momo_prt/side]", f"hydra.run.dir={run}"],
                           cwd=tmp_path, env=env, capture_output=True, text=True, timeout=120, check=False)
     assert proc.returncode == 0, proc.stderr[-3000:]

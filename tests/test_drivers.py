@@ -28,7 +28,8 @@ def _stats(theta, y, split=150):
 
 def test_select_equals_accumulating_the_subset():
     g = torch.Generator().manual_seed(0)
-    theta, y = torch.randn(40, 5, generator=g, dtype=torch.float64), torch.randn(40, 3, generator=g, dtype=torch.float64)
+    theta, y = torch.randn(40, 5, generator=g, dtype=torch.float64), torch.randn(40, 3, generator=g,
+                                                                                 dtype=torch.float64)
     full, part = NormalEquations.empty(5, 3), NormalEquations.empty(2, 3)
     for s in (slice(0, 25), slice(25, 40)):
         full.update(theta[s], y[s])
@@ -113,9 +114,11 @@ def test_driver_study_end_to_end(ict, tmp_path):
         assert 0 < r["momo_prt_image/side"] < 100 and r["basis_mb"] > 0 and r["irradiance_ms"] > 0
     assert m["local"]["local_image/side"] > 0
     assert m["recommended"]["P"] == 2 and m["recommended"]["params"] == ",".join(m["ranking_params"])
-    assert [(r["set"], r["n"], r["num_rays"]) for r in m["training"]] == [("first 8 shapes", 8, 32), ("48 rays", 12, 48)]
+    assert [(r["set"], r["n"], r["num_rays"]) for r in m["training"]] == [("first 8 shapes", 8, 32),
+                                                                          ("48 rays", 12, 48)]
     assert all(r["bake_cpu_s_per_shape"] > 0 and 0 < r["momo_prt_image/side"] < 100 for r in m["training"])
-    assert len(list((tmp_path / "cache" / "drivers").glob("ranking-*.json"))) == 1  # a rerun reuses the ranking
+    # a rerun reuses the ranking
+    assert len(list((tmp_path / "cache" / "drivers").glob("ranking-*.json"))) == 1
     md = (tmp_path / "run" / "drivers.md").read_text()
     assert "| greedy 2 | 2 |" in md and "Ranking as `regression.params`" in md
     assert json.loads((tmp_path / "run" / "metrics.json").read_text())["ranking_params"] == m["ranking_params"]

@@ -1,5 +1,6 @@
 """Faces as they occur (momoprt_torch.morphable.faces_as_they_occur): determinism, ranges, sparsity,
-incompatible and required blendshapes, the distance knob; on the shipped ICT-FaceKit and the synthetic head."""
+incompatible and required blendshapes, the distance knob; on the shipped ICT-FaceKit and the synthetic
+head."""
 
 import pytest
 import torch
@@ -108,7 +109,8 @@ def test_training_sets_of_faces(ict):
     assert 0.3 < float(rms.min()) and float(rms.max()) < 2.6  # distances drawn from [0.5, 2]
     active = (c["expression"][1:] > 0).sum(1)
     assert int(active.min()) >= 1 and int(active.max()) <= 4
-    part = training_coefficients(ict, n=40, k=0, seed=2, faces_fraction=1.0, faces_sigma=(0.5, 2.0), indices=[7])
+    part = training_coefficients(ict, n=40, k=0, seed=2, faces_fraction=1.0, faces_sigma=(0.5, 2.0),
+                                 indices=[7])
     assert torch.equal(part["expression"][0], c["expression"][7])
     half = training_coefficients(ict, n=400, k=0, seed=2, faces_fraction=0.5)
     share = float((half["sample_type"] == SAMPLE_FACE).float().mean())

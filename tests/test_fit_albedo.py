@@ -42,7 +42,8 @@ def test_local_shading_recovers_a_locally_shaded_albedo():
     light = light_preset("side")
     img = render(m.mean, m.faces, alb, light, cam).image[0]
     face = m.region_mask(["face"]).float()
-    r = delit_albedo(img, m.mean, m.faces, cam, light, None, vertex_weight=face, smoothness=0.05, prior_weight=1e-3)
+    r = delit_albedo(img, m.mean, m.faces, cam, light, None, vertex_weight=face, smoothness=0.05,
+                     prior_weight=1e-3)
     seen = (r["confidence"] > 0.5) & (face > 0)
     assert int(seen.sum()) > 200
     rms = float((r["albedo"] - alb)[seen].square().mean().sqrt())

@@ -77,14 +77,15 @@ def test_closed_form_light_recovers_the_true_light_exactly(model, regression, sc
     if shading == "local":
         kw, fkw = {}, {}
     elif shading == "momo_prt":
-        kw = {"transfer": regression, "theta": regression.theta_from_coefficients(c["shape"], c["expression"])}
+        kw = {"transfer": regression,
+              "theta": regression.theta_from_coefficients(c["shape"], c["expression"])}
         fkw = {"transfer": regression}
     else:
         kw = fkw = {"transfer": scene["transfer"]}
     target = render(scene["vertices"], model.faces, scene["albedo"], light, scene["camera"], shading=shading,
                     cull_backfaces=True, **kw).image
-    fitter = Fitter(model, scene["camera"], shading=shading, illumination={"prior_weight": 0.0, "saturation": None},
-                    **fkw).initialise(**c)
+    fitter = Fitter(model, scene["camera"], shading=shading,
+                    illumination={"prior_weight": 0.0, "saturation": None}, **fkw).initialise(**c)
     step = fitter(target)
     assert torch.allclose(step.light[0], light, atol=2e-4, rtol=1e-4)
     assert torch.allclose(step.image, target, atol=1e-4)
@@ -93,7 +94,8 @@ def test_closed_form_light_recovers_the_true_light_exactly(model, regression, sc
 
 def test_closed_form_light_ignores_saturated_pixels(model, scene):
     light = side_light(3)
-    target = render(scene["vertices"], model.faces, scene["albedo"], 3.0 * light, scene["camera"], cull_backfaces=True).image
+    target = render(scene["vertices"], model.faces, scene["albedo"], 3.0 * light, scene["camera"],
+                    cull_backfaces=True).image
     clipped = target.clamp_max(0.6)
     assert float((target > 0.6).float().mean()) > 0.01
     fitter = Fitter(model, scene["camera"], illumination={"prior_weight": 0.0, "saturation": 0.6}).initialise(
@@ -120,7 +122,8 @@ def test_objective_gradcheck_through_the_closed_form_light(part):
     m64 = load_model("synthetic", resolution=12, dtype=torch.float64)
     cam = default_camera(m64, 12)
     target = torch.rand(1, 12, 12, 3, dtype=torch.float64, generator=torch.Generator().manual_seed(0))
-    loss = FitLoss(weights={"shape": 0.0, "expression": 0.0, "color": 0.0, "landmarks": 0.0}, image={"robust": "l2"})
+    loss = FitLoss(weights={"shape": 0.0, "expression": 0.0, "color": 0.0, "landmarks": 0.0},
+                   image={"robust": "l2"})
     fitter = Fitter(m64, cam, num_shape=2, num_color=2, loss=loss, illumination={"differentiable": True})
     del fitter._parameters[part]
 
@@ -157,7 +160,8 @@ def test_fit_each_shading_mode_decreases_the_loss(model, regression, scene, shad
 def test_fit_optimised_light_and_lbfgs(model, scene):
     target = render(scene["vertices"], model.faces, scene["albedo"], side_light(3), scene["camera"]).image
     for kw in ({"light_mode": "optimise"}, {"optimizer": "lbfgs"}):
-        res = fit(target, model, scene["camera"], scene["landmarks"], schedule=tiny_schedule(5, 2), progress=False, **kw)
+        res = fit(target, model, scene["camera"], scene["landmarks"], schedule=tiny_schedule(5, 2),
+                  progress=False, **kw)
         img = [v for v in res.history["image"] if math.isfinite(v)]
         assert img[-1] < img[0] and _finite_history(res), kw
 
@@ -167,7 +171,8 @@ def test_fit_recovers_a_shape_better_than_the_mean(model, scene):
     the mean face the fit starts from (a tiny image constrains the 24 shape components only loosely)."""
     target = render(scene["vertices"], model.faces, scene["albedo"], side_light(3), scene["camera"]).image
     sched = Schedule(stages=[Stage("photometric", 100, ("shape", "expression", "color"),
-                                   {"image": 1.0, "landmarks": 1e-3, "shape": 2e-5, "expression": 2e-5, "color": 2e-5})],
+                                   {"image": 1.0, "landmarks": 1e-3, "shape": 2e-5, "expression": 2e-5,
+                                    "color": 2e-5})],
                      lr={"shape": 0.1}, min_iterations=1000)
     res = fit(target, model, scene["camera"], scene["landmarks"], schedule=sched, init_pose="none",
               image_regions=["face"], progress=False)
@@ -192,8 +197,8 @@ def test_landmarks_outside_the_image_or_missing(model, scene):
     assert _finite_history(res) and torch.isfinite(res.translation).all()
     # nothing usable: the pose initialisation is skipped with a warning, the landmark stage does nothing
     with pytest.warns(UserWarning, match="no pose from the landmarks"):
-        res = fit(target, model, scene["camera"], torch.full((68, 2), float("nan")), schedule=tiny_schedule(4, 4),
-                  progress=False)
+        res = fit(target, model, scene["camera"], torch.full((68, 2), float("nan")),
+                  schedule=tiny_schedule(4, 4), progress=False)
     assert _finite_history(res)
     assert all(v == 0.0 for v, s in zip(res.history["landmarks"], res.history["stage"]) if s == 0)
 
@@ -208,8 +213,8 @@ def test_fit_a_target_the_model_cannot_explain(model, scene):
 
 def test_fit_is_deterministic_and_module_equals_function(model, scene):
     target = render(scene["vertices"], model.faces, scene["albedo"], side_light(3), scene["camera"]).image
-    runs = [fit(target, model, scene["camera"], scene["landmarks"], schedule=tiny_schedule(4, 3), progress=False,
-                seed=7) for _ in range(2)]
+    runs = [fit(target, model, scene["camera"], scene["landmarks"], schedule=tiny_schedule(4, 3),
+                progress=False, seed=7) for _ in range(2)]
     assert runs[0].history["total"] == runs[1].history["total"]
     for name in ("shape", "expression", "color", "axis_angle", "translation", "light", "image"):
         assert torch.equal(getattr(runs[0], name), getattr(runs[1], name)), name
@@ -232,10 +237,12 @@ def test_blendshape_expressions_stay_in_range(model, scene):
     blend = load_model("synthetic", resolution=16)
     blend.expression_range = (0.0, 1.0)
     cam = default_camera(blend, 24)
-    c = {"shape": torch.zeros(1, blend.num_shape), "expression": torch.tensor([[0.9, 0.0, 0.6, 0, 0, 0, 0, 0]])}
+    c = {"shape": torch.zeros(1, blend.num_shape),
+         "expression": torch.tensor([[0.9, 0.0, 0.6, 0, 0, 0, 0, 0]])}
     v = blend(c["shape"], c["expression"])
     target = render(v, blend.faces, blend.albedo(), side_light(3), cam).image
-    sched = Schedule(stages=[Stage("p", 15, ("expression",), {"image": 1.0})], lr={"expression": 0.3}, min_iterations=100)
+    sched = Schedule(stages=[Stage("p", 15, ("expression",), {"image": 1.0})], lr={"expression": 0.3},
+                     min_iterations=100)
     for mode in ("project", "sigmoid"):
         res = fit(target, blend, cam, schedule=sched, expression_mode=mode, init_pose="none", progress=False)
         assert float(res.expression.min()) >= 0.0 and float(res.expression.max()) <= 1.0, mode
@@ -259,7 +266,8 @@ def test_pose_from_landmarks_recovers_a_known_pose(model):
     res = fitter.fit(None, noisy, schedule=Schedule(stages=[Stage("lm", 60, ("rotation", "translation"),
                                                                 {"landmarks": 1.0})], min_iterations=1000),
                      progress=False)
-    assert torch.allclose(res.axis_angle[0], aa, atol=0.02) and torch.allclose(res.translation[0], tr, atol=5.0)
+    assert torch.allclose(res.axis_angle[0], aa, atol=0.02) and torch.allclose(res.translation[0], tr,
+                                                                               atol=5.0)
 
 
 def test_batch_of_targets(model, scene):

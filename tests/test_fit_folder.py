@@ -23,7 +23,8 @@ from momoprt_torch.io import write_image
 ROOT = Path(__file__).resolve().parents[1]
 AVAILABLE, REASON = photo_extra_available()
 needs_photo = pytest.mark.skipif(not AVAILABLE, reason=f"photo extra not installed: {REASON}")
-TINY = ["model=synthetic", "model.resolution=24", "fit=fast", "width=32", "shadings=[local]", "progress=false",
+TINY = ["model=synthetic", "model.resolution=24", "fit=fast", "width=32", "shadings=[local]",
+        "progress=false",
         "layers.texture_size=32", "layers.ao_rays=16", "layers.envmap_height=8", "layers.sphere_size=16"]
 FAST = {"schedule": "fast", "seed": 0}
 LAYERS = {"texture_size": 32, "ao_rays": 16, "envmap_height": 8, "sphere_size": 16}
@@ -51,7 +52,8 @@ def photos(tmp_path_factory):
 def test_list_images_and_unique_names(photos, tmp_path):
     files = list_images(photos)
     assert [f.name for f in files] == ["astronaut.png", "broken.jpg", "grey.png", "shifted.png"]
-    assert list_images(str(photos / "*.png")) == [photos / "astronaut.png", photos / "grey.png", photos / "shifted.png"]
+    assert list_images(str(photos / "*.png")) == [photos / "astronaut.png", photos / "grey.png",
+                                                  photos / "shifted.png"]
     with pytest.raises(FileNotFoundError, match="no image matches"):
         list_images(str(tmp_path / "*.jpg"))
     assert item_names([Path("a/x.jpg"), Path("b/x.png"), Path("c/y.png")]) == ["x_jpg", "x_png", "y"]
@@ -63,7 +65,8 @@ def test_split_result_of_a_batched_fit_matches_its_rows(model):
     res = fit(target, model, cam, schedule="fast", progress=False)
     one = split_result(res, 1)
     assert one.image.shape == (1, 24, 24, 3) and one.vertices.shape[0] == 1 and one.camera.batch_size == 1
-    assert torch.equal(one.shape[0], res.shape[1]) and torch.equal(one.camera.translation[0], res.camera.translation[1])
+    assert torch.equal(one.shape[0], res.shape[1]) and torch.equal(one.camera.translation[0],
+                                                                   res.camera.translation[1])
 
 
 def test_folder_run_fits_reports_and_resumes(photos, tmp_path, model):
@@ -79,7 +82,8 @@ def test_folder_run_fits_reports_and_resumes(photos, tmp_path, model):
     for name in ("astronaut", "shifted"):
         assert rows[name]["status"] == "ok" and rows[name]["local.landmark_error_px"] < 10
         for f in ("target.png", "comparison.png", "result.json", "local/mesh.obj", "local/mesh.ply",
-                  "local/layers/shading.exr", "local/layers/albedo_delit.png", "local/layers/light_envmap.exr"):
+                  "local/layers/shading.exr", "local/layers/albedo_delit.png",
+                  "local/layers/light_envmap.exr"):
             assert (out / name / f).is_file(), f
     assert not (out / "grey").exists() and not (out / "broken").exists()        # nothing half-written
     # the two equal-sized crops were fitted as one batch: they share the batch's time and loss curve
@@ -87,7 +91,8 @@ def test_folder_run_fits_reports_and_resumes(photos, tmp_path, model):
     with open(out / "summary.csv") as fh:
         table = list(csv.DictReader(fh))
     assert [r["status"] for r in table] == ["ok", "failed", "failed", "ok"]
-    assert {"local.image_rms_fit_face", "local.landmark_error_px", "local.loss_total", "seconds"} <= set(table[0])
+    assert {"local.image_rms_fit_face", "local.landmark_error_px", "local.loss_total",
+            "seconds"} <= set(table[0])
     assert json.loads((out / "summary.json").read_text())["failed"] == 2
     assert (out / "contact_sheet.png").stat().st_size > 0
     # a rerun skips the finished images and retries the failed ones
@@ -151,7 +156,8 @@ def test_folder_script_exit_status_counts_failures(photos, tmp_path):
     for f in ("astronaut.png", "astronaut.json", "broken.jpg"):
         (folder / f).write_bytes((photos / f).read_bytes())
     out = tmp_path / "run"
-    cmd = [sys.executable, str(ROOT / "scripts" / "fit.py"), *TINY, f"target.images={folder}", f"hydra.run.dir={out}"]
+    cmd = [sys.executable, str(ROOT / "scripts" / "fit.py"), *TINY, f"target.images={folder}",
+           f"hydra.run.dir={out}"]
     proc = subprocess.run(cmd, cwd=ROOT, capture_output=True, text=True, timeout=300, check=False)
     assert proc.returncode != 0 and "1 of 2 images failed" in proc.stderr, proc.stderr[-2000:]
     s = json.loads((out / "summary.json").read_text())

@@ -31,7 +31,8 @@ def test_layers_decompose_the_renderer_image(scene):
     m, _, v, alb, t, cam = scene
     light = light_preset("side")
     lay = shading_layers(v, m.faces, alb, light, cam, t)
-    ref = render(v, m.faces, alb, light, cam, shading="full_prt", transfer=t).image      # the renderer's own path
+    # the renderer's own path
+    ref = render(v, m.faces, alb, light, cam, shading="full_prt", transfer=t).image
     mask = lay["mask"]
     assert torch.allclose(lay["render"][mask], ref[mask], atol=1e-5)
     assert torch.allclose(lay["render"], lay["albedo"] * lay["shading"], atol=1e-6)
@@ -110,7 +111,8 @@ def test_pack_udim_remaps_tiles_side_by_side():
     face_uv = torch.tensor([[0, 1, 2], [3, 4, 5]])
     packed, tiles = pack_udim(uv, face_uv)
     assert tiles == [1001, 1002]                        # the unused tile 1005 is not packed
-    assert torch.allclose(packed[:3, 0], uv[:3, 0] / 2) and torch.allclose(packed[3:6, 0], (uv[3:6, 0] - 1 + 1) / 2)
+    assert torch.allclose(packed[:3, 0], uv[:3, 0] / 2) and torch.allclose(packed[3:6, 0],
+                                                                           (uv[3:6, 0] - 1 + 1) / 2)
     assert torch.allclose(packed[:, 1], uv[:, 1] - uv[:, 1].floor())
     with pytest.raises(ValueError, match="spans two UDIM tiles"):
         pack_udim(uv, torch.tensor([[0, 1, 3]]))

@@ -26,10 +26,11 @@ from momoprt_torch.io import read_image, write_image
 
 ROOT = Path(__file__).resolve().parents[1]
 CONFIGS = ROOT / "configs"
-TINY = ["model=synthetic", "model.resolution=24", "fit=fast", "width=32", "target.num_rays=32", "fitter.full_prt.num_rays=16",
-        "progress=false"]
+TINY = ["model=synthetic", "model.resolution=24", "fit=fast", "width=32", "target.num_rays=32",
+        "fitter.full_prt.num_rays=16", "progress=false"]
 PER_FIT = ["parameters.json", "reconstruction.png", "reconstruction.exr", "overlay.png", "error_map.png",
-           "error_map.exr", "mesh.ply", "mesh.obj", "loss_curve.png", "albedo_mean_shape.png", "albedo_mean_shape.exr"]
+           "error_map.exr", "mesh.ply", "mesh.obj", "loss_curve.png", "albedo_mean_shape.png",
+           "albedo_mean_shape.exr"]
 
 
 pytestmark = pytest.mark.usefixtures("one_thread")
@@ -89,7 +90,8 @@ def test_fit_script_image_and_pts_file_with_momo_prt(tmp_path, model, checkpoint
     write_image(tmp_path / "face.png", tgt["image"])
     write_landmarks(tmp_path / "face.pts", tgt["landmarks"])
     cfg = _compose("fit", [*TINY, "width=40", "shadings=[momo_prt]", f"momo_prt.checkpoint={checkpoint}",
-                           f"target.image={tmp_path / 'face.png'}", f"target.landmarks={tmp_path / 'face.pts'}",
+                           f"target.image={tmp_path / 'face.png'}",
+                           f"target.landmarks={tmp_path / 'face.pts'}",
                            "camera.field_of_view_mm=170", f"paths.output_dir={tmp_path / 'out'}"])
     threads = torch.get_num_threads()
     metrics = _script("fit").run(cfg)
@@ -117,7 +119,8 @@ def test_astronaut_preset(tmp_path):
 
 def test_astronaut_target_and_crop():
     t = astronaut_target()
-    assert t["image"].shape == (512, 512, 3) and 0.0 <= float(t["image"].min()) and float(t["image"].max()) <= 1.0
+    assert t["image"].shape == (512, 512,
+                                3) and 0.0 <= float(t["image"].min()) and float(t["image"].max()) <= 1.0
     assert t["landmarks"].shape == (68, 2) and bool(torch.isfinite(t["landmarks"]).all())
     box = crop_box(t["landmarks"], (512, 512), 0.6)
     img, lm = crop_target(t["image"], t["landmarks"], box)

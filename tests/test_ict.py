@@ -390,7 +390,8 @@ def test_real_ict_matches_reference_parser(ict_full):
     assert np.array_equal(ict_full.faces.numpy(), ref_f)
     np.testing.assert_allclose(ict_full.mean.numpy(), ref_v * 10, atol=1e-4)
     id0, _ = reference_obj(folder / "identity000.obj")
-    np.testing.assert_allclose(ict_full.shape_basis[..., 0].numpy(), (id0 - ref_v) * 10, atol=GRID_TOL, rtol=0)
+    np.testing.assert_allclose(ict_full.shape_basis[..., 0].numpy(), (id0 - ref_v) * 10, atol=GRID_TOL,
+                               rtol=0)
     smile, _ = reference_obj(folder / "mouthSmile_L.obj")
     k = ict_full.expression_names.index("mouthSmile_L")
     np.testing.assert_allclose(ict_full.expression_basis[..., k].numpy(), (smile - ref_v) * 10, atol=GRID_TOL,

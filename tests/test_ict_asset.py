@@ -40,7 +40,8 @@ needs_full = pytest.mark.skipif(not (FULL / "ict_facekit_vertices.npz").is_file(
 needs_subset = pytest.mark.skipif(not (SUBSET / "FaceXModel" / "generic_neutral_mesh.obj").is_file(),
                                   reason=f"ICT-FaceKit OBJ subset not found at {SUBSET}")
 # A blendshape of every kind: jaw, mouth, eyes, brows, cheeks.
-SUBSET_EXPRESSIONS = ["browDown_L", "browDown_R", "browInnerUp_L", "browInnerUp_R", "cheekPuff_L", "cheekPuff_R",
+SUBSET_EXPRESSIONS = ["browDown_L", "browDown_R", "browInnerUp_L", "browInnerUp_R", "cheekPuff_L",
+                      "cheekPuff_R",
                       "eyeBlink_L", "eyeBlink_R", "jawOpen", "mouthFunnel", "mouthSmile_L", "mouthSmile_R"]
 
 
@@ -56,7 +57,8 @@ def test_load_without_path_is_the_whole_model():
     m = load_model("ict")
     assert (m.num_shape, m.num_expression, m.num_color) == (100, 57, 0)
     assert m.expression_names[:53] == list(ICT_EXPRESSIONS)
-    assert sorted(m.expression_names[53:]) == ["PupilDilate_L", "PupilDilate_R", "cheekRaiser_L", "cheekRaiser_R"]
+    assert sorted(m.expression_names[53:]) == ["PupilDilate_L", "PupilDilate_R", "cheekRaiser_L",
+                                               "cheekRaiser_R"]
     assert (m.num_vertices, m.num_faces) == (15156, 30168)  # the default regions
     assert int(m.landmark_mask.sum()) == 68 and m.metadata["source"] == "embedded"
     assert m.uv.shape == (28911, 2) and m.face_uv.shape == (m.num_faces, 3) and int(m.face_uv.min()) >= 0
@@ -164,7 +166,8 @@ def _copy(tmp_path) -> Path:
 def test_truncated_file_names_file_and_rebuild_command(tmp_path):
     f = _copy(tmp_path)
     f.write_bytes(f.read_bytes()[: f.stat().st_size // 2])
-    with pytest.raises(ICTAssetError, match=r"ict_facekit\.npz.*python -m momoprt_torch\.morphable\.ict_asset"):
+    with pytest.raises(ICTAssetError,
+                       match=r"ict_facekit\.npz.*python -m momoprt_torch\.morphable\.ict_asset"):
         load_ict_facekit(f)
 
 
@@ -212,7 +215,8 @@ def test_other_version_and_modified_content_are_refused(tmp_path):
 
 def test_write_is_deterministic(tmp_path):
     geom = read_ict_asset()
-    small = type(geom)(**{**geom.__dict__, "identity": geom.identity[:3], "identity_names": geom.identity_names[:3],
+    small = type(geom)(**{**geom.__dict__, "identity": geom.identity[:3],
+                          "identity_names": geom.identity_names[:3],
                           "expression": geom.expression[:2], "expression_names": geom.expression_names[:2]})
     a = write_ict_asset(small, tmp_path / "a.npz")
     time.sleep(1.1)  # a zip timestamp would change here

@@ -10,8 +10,10 @@ ROOT = Path(__file__).resolve().parents[1]
 
 def test_knob_sweep_writes_table_and_pareto_plot(tmp_path):
     run = tmp_path / "run"
-    cmd = [sys.executable, str(ROOT / "scripts" / "knobs.py"), "model=synthetic", "dataset.n=10", "dataset.k=1", "dataset.shard_size=5",
-           "bake.num_rays=16", "evaluation.per_distance=1", "evaluation.distances=[1,2]", "evaluation.num_rays=32",
+    cmd = [sys.executable, str(ROOT / "scripts" / "knobs.py"), "model=synthetic", "dataset.n=10",
+           "dataset.k=1", "dataset.shard_size=5",
+           "bake.num_rays=16", "evaluation.per_distance=1", "evaluation.distances=[1,2]",
+           "evaluation.num_rays=32",
            "knobs.sample_counts=[6,10]", "knobs.ray_counts=[16]", "knobs.ridges=[0,1]", "progress=false",
            "workers=1", f"hydra.run.dir={run}", f"paths.cache_dir={tmp_path / 'cache'}"]
     out = subprocess.run(cmd, check=False, cwd=tmp_path, capture_output=True, text=True, timeout=600)

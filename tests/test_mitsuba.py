@@ -1,4 +1,5 @@
-"""Mitsuba 3 backend (momoprt_torch.rendering.mitsuba) and the path-tracer comparison (experiments.pathtracer).
+"""Mitsuba 3 backend (momoprt_torch.rendering.mitsuba) and the path-tracer comparison
+(experiments.pathtracer).
 
 Mitsuba is optional: everything that renders is skipped (with the reason) when mitsuba or a recent LLVM is
 missing. Monte Carlo checks compare against the noise measured from two independent renders, so they are
@@ -48,7 +49,8 @@ def _sphere(subdivisions: int = 4, radius: float = 50.0, centre=(0.0, 0.0, 0.0))
 
     s = trimesh.creation.icosphere(subdivisions, radius=radius)
     v = torch.tensor(s.vertices, dtype=torch.float32)
-    return v + torch.tensor(centre), torch.tensor(s.faces, dtype=torch.int64), torch.nn.functional.normalize(v, dim=-1)
+    return v + torch.tensor(centre), torch.tensor(s.faces,
+                                                  dtype=torch.int64), torch.nn.functional.normalize(v, dim=-1)
 
 
 def _grid(n: int, size: float, y: float = 0.0):
@@ -87,7 +89,8 @@ def _wall_scene():
     return v, f, n, floor_faces
 
 
-def _mc_check(mi_a: torch.Tensor, mi_b: torch.Tensor, ref: torch.Tensor, mask: torch.Tensor, slack: float) -> tuple[float, float]:
+def _mc_check(mi_a: torch.Tensor, mi_b: torch.Tensor, ref: torch.Tensor, mask: torch.Tensor,
+              slack: float) -> tuple[float, float]:
     """(rms of the mean of two independent Mitsuba renders against ref, its expected noise)."""
     noise = masked_rms(mi_a, mi_b, mask) / 2  # rms noise of (a + b) / 2
     err = masked_rms((mi_a + mi_b) / 2, ref, mask)
@@ -95,7 +98,7 @@ def _mc_check(mi_a: torch.Tensor, mi_b: torch.Tensor, ref: torch.Tensor, mask: t
     return err, noise
 
 
-# --------------------------------------------------------------------------------------------- no mitsuba needed
+# ------------------------------------------------------------------------------------------ no mitsuba needed
 def test_missing_llvm_names_env_var(monkeypatch, tmp_path):
     monkeypatch.setenv(mb.LLVM_ENV_VAR, str(tmp_path / "no-such-libLLVM.so"))
     with pytest.raises(mb.MitsubaUnavailableError, match="DRJIT_LIBLLVM_PATH.*") as info:
@@ -188,7 +191,8 @@ def test_camera_matches_rasterizer(mi):
     assert torch.allclose(d, our_d[0], atol=1e-5)
     # Mitsuba starts rays on the near plane: on our ray, in front of the camera centre
     rel = o - our_o[0]
-    assert torch.linalg.cross(rel, our_d[0]).norm(dim=-1).max() < 1e-3 and bool(((rel * our_d[0]).sum(-1) > 0).all())
+    assert torch.linalg.cross(rel,
+                              our_d[0]).norm(dim=-1).max() < 1e-3 and bool(((rel * our_d[0]).sum(-1) > 0).all())
 
 
 @needs_mitsuba
@@ -290,7 +294,8 @@ def test_negative_light_modes(mi):
     img = mb.render_mitsuba(mb.load_scene(d), 16, seed=0)
     assert torch.isfinite(img).all() and float(img.min()) >= 0
     # "allow": the signed map is integrated without bias by the BSDF samples: the sphere matches local
-    scene = mb.load_scene(mb.mitsuba_scene(v, f, torch.full_like(v, 0.5), cam, side, normals=n, negative="allow"))
+    scene = mb.load_scene(mb.mitsuba_scene(v, f, torch.full_like(v, 0.5), cam, side, normals=n,
+                                           negative="allow"))
     out = render(v, f, torch.full_like(v, 0.5), side, cam, normals=n)
     _mc_check(mb.render_mitsuba(scene, 512, seed=5), mb.render_mitsuba(scene, 512, seed=6), out.image[0],
               out.mask[0], slack=1.5e-2)
@@ -363,7 +368,8 @@ def tiny_checkpoint(tmp_path_factory):
     with torch.no_grad():
         v = model()[0]
     res = bake_transfer(v, model.faces, kind="vector", num_rays=16, vertex_mask=mask, progress=False)
-    reg = TransferRegression.from_constant(res.transfer, vertex_index=res.vertex_index, model_hash=model.model_hash())
+    reg = TransferRegression.from_constant(res.transfer, vertex_index=res.vertex_index,
+                                           model_hash=model.model_hash())
     path = tmp_path_factory.mktemp("ckpt") / "momoprt.safetensors"
     reg.save(path)
     return path
@@ -373,16 +379,18 @@ def tiny_checkpoint(tmp_path_factory):
 def test_script_runs_and_writes_outputs(tmp_path, tiny_checkpoint):
     out = tmp_path / "run"
     cmd = [sys.executable, str(ROOT / "scripts" / "mitsuba_compare.py"), "width=32", "mitsuba.spp=[1,4]",
-           "mitsuba.reference_spp=16", "full_prt.ray_counts=[16]", "full_prt.kinds=[vector]", "timing.repeats=1",
-           "timing.budget_s=0.05", "progress=false", "model=synthetic", "model.resolution=48", f"momo_prt.checkpoint={tiny_checkpoint}",
+           "mitsuba.reference_spp=16", "full_prt.ray_counts=[16]", "full_prt.kinds=[vector]",
+           "timing.repeats=1",
+           "timing.budget_s=0.05", "progress=false", "model=synthetic", "model.resolution=48",
+           f"momo_prt.checkpoint={tiny_checkpoint}",
            f"paths.cache_dir={tmp_path / 'cache'}", f"hydra.run.dir={out}"]
     proc = subprocess.run(cmd, check=False, cwd=ROOT, capture_output=True, text=True, timeout=300,
                           env={**os.environ, "PYTHONWARNINGS": "ignore"})
     assert proc.returncode == 0, proc.stderr[-3000:]
     metrics = json.loads((out / "metrics.json").read_text())
     for key in ("error_momo_prt", "error_local", "time_momo_prt_s", "error_mitsuba_1", "time_mitsuba_4_s",
-                "error_full_prt_vector_16", "equal_error_mitsuba_spp", "mitsuba_first_frame_s", "mask_agreement",
-                "reference_noise"):
+                "error_full_prt_vector_16", "equal_error_mitsuba_spp", "mitsuba_first_frame_s",
+                "mask_agreement", "reference_noise"):
         assert key in metrics, key
     assert all(not isinstance(v, (dict, list)) for v in metrics.values())  # flat, for a collector
     assert metrics["mask_agreement"] > 0.99

@@ -108,12 +108,16 @@ def test_masked_rms_known_values_and_empty_mask():
 # ------------------------------------------------------------------------------------------ recommendations
 def _table():
     return [
-        {"knob": "baseline", "setting": "B", "pipeline": MOMO, "frame_ms": 20.0, "fit_ms": 40.0, "error": 0.80},
-        {"knob": "resolution", "setting": "128 px", "pipeline": MOMO, "frame_ms": 8.0, "fit_ms": 15.0, "error": 1.5},
-        {"knob": "resolution", "setting": "512 px", "pipeline": MOMO, "frame_ms": 60.0, "fit_ms": 120.0, "error": 0.5},
-        {"knob": "precision", "setting": "float64", "pipeline": MOMO, "frame_ms": 30.0, "fit_ms": 50.0, "error": 0.799},
-        {"knob": "bake rays (full PRT)", "setting": "4096", "pipeline": FULL, "frame_ms": 5000.0, "fit_ms": 600.0,
-         "error": 0.1},
+        {"knob": "baseline", "setting": "B", "pipeline": MOMO, "frame_ms": 20.0, "fit_ms": 40.0,
+         "error": 0.80},
+        {"knob": "resolution", "setting": "128 px", "pipeline": MOMO, "frame_ms": 8.0, "fit_ms": 15.0,
+         "error": 1.5},
+        {"knob": "resolution", "setting": "512 px", "pipeline": MOMO, "frame_ms": 60.0, "fit_ms": 120.0,
+         "error": 0.5},
+        {"knob": "precision", "setting": "float64", "pipeline": MOMO, "frame_ms": 30.0, "fit_ms": 50.0,
+         "error": 0.799},
+        {"knob": "bake rays (full PRT)", "setting": "4096", "pipeline": FULL, "frame_ms": 5000.0,
+         "fit_ms": 600.0, "error": 0.1},
         {"knob": "bake rays (full PRT)", "setting": "64", "pipeline": FULL, "frame_ms": 200.0, "fit_ms": 30.0,
          "error": float("nan")},
     ]
@@ -145,7 +149,8 @@ def test_recommend_says_so_when_nothing_qualifies():
 
 
 def test_recommend_restricted_to_an_output_resolution():
-    rows = [dict(r, resolution=int(r["setting"].split()[0]) if r["knob"] == "resolution" else 256) for r in _table()]
+    rows = [dict(r,
+                 resolution=int(r["setting"].split()[0]) if r["knob"] == "resolution" else 256) for r in _table()]
     rec = recommend(rows, ground_truth_budget_s=1.0, resolution=256)
     assert rec["ground_truth"]["name"] == "baseline (B)"   # 512 px no longer qualifies; float64 is a tie
     assert rec["ground_truth"]["rule"].endswith("at 256 px")
@@ -181,7 +186,8 @@ def _tiny_run(tmp_path, **overrides):
         "training": {"k": 1, "shard_size": 4},
         "ground_truth": {"kind": "vector", "bands": 3, "num_rays": 256, "resolution": 24},
         "evaluation": {"distances": [1.0], "per_distance": 2},
-        "knobs": {"full_prt_rays": [4, 64], "full_prt_bands": [], "full_prt_kinds": [], "training_rays": [], "bands": [],
+        "knobs": {"full_prt_rays": [4, 64], "full_prt_bands": [], "full_prt_kinds": [], "training_rays": [],
+                  "bands": [],
                "kinds": [], "coefficients": [],
                "training_sizes": [], "per_pixel": [], "resolutions": [], "dtypes": ["float32", "float64"],
                "references": ["local"]},
@@ -231,11 +237,13 @@ def test_run_pareto_rejects_bad_settings(tmp_path):
         _tiny_run(tmp_path, timing={"repeat": 3})
 
 
-TINY = ["model=synthetic", "model.resolution=20", "baseline.n=8", "baseline.num_rays=16", "baseline.resolution=24", "training.k=1",
+TINY = ["model=synthetic", "model.resolution=20", "baseline.n=8", "baseline.num_rays=16",
+        "baseline.resolution=24", "training.k=1",
         "training.shard_size=4", "ground_truth.num_rays=128", "ground_truth.resolution=48",
         "evaluation.distances=[1.0]", "evaluation.per_distance=1", "knobs.full_prt_rays=[8]",
         "knobs.full_prt_knob_rays=8",
-        "knobs.training_rays=[8]", "knobs.bands=[2,3]", "knobs.training_sizes=[6,8]", "knobs.coefficients=[2,6]",
+        "knobs.training_rays=[8]", "knobs.bands=[2,3]", "knobs.training_sizes=[6,8]",
+        "knobs.coefficients=[2,6]",
         "knobs.resolutions=[12,24]", "timing.repeats=2", "timing.warmup=1", "workers=1", "progress=false"]
 
 
@@ -247,7 +255,8 @@ def test_script_runs_with_tiny_overrides(tmp_path):
     assert out.returncode == 0, out.stderr[-3000:]
     with open(run / "pareto.csv") as f:
         rows = list(csv.DictReader(f))
-    assert {r["knob"] for r in rows} == {"baseline", "training shapes", "bake rays (training)", "driving coefficients",
+    assert {r["knob"] for r in rows} == {"baseline", "training shapes", "bake rays (training)",
+                                         "driving coefficients",
                                         "transfer kind", "SH bands", "shading", "resolution", "precision",
                                         "reference", "bake rays (full PRT)", "SH bands (full PRT)",
                                         "transfer kind (full PRT)"}

@@ -49,14 +49,17 @@ def _plane_analytic(alpha, bands):
     vector = ((w * (d @ n))[:, None] * y).sum(0)
     d_occ, w_occ = _lune(-alpha, 0.0)  # above the tangent plane but below the plane z = 0
     y_occ = sh_basis(d_occ, bands)
-    matrix = torch.eye(bands * bands, dtype=torch.float64) - (w_occ[:, None, None] * y_occ[:, :, None] * y_occ[:, None, :]).sum(0)
+    matrix = torch.eye(bands * bands,
+                       dtype=torch.float64) - (w_occ[:, None, None] * y_occ[:, :, None] * y_occ[:, None, :]).sum(0)
     return vector, matrix, (1 + math.cos(alpha)) / 2
 
 
 def _open_box(a=1.0, depth=1.0, probes=((0.0, 0.0),), h=0.01):
     """A square box without lid (floor z = 0, walls up to z = depth) and isolated probe vertices on the floor."""
-    c = [[-a, -a, 0], [a, -a, 0], [a, a, 0], [-a, a, 0], [-a, -a, depth], [a, -a, depth], [a, a, depth], [-a, a, depth]]
-    faces = [[0, 2, 1], [0, 3, 2], [0, 1, 5], [0, 5, 4], [1, 2, 6], [1, 6, 5], [2, 3, 7], [2, 7, 6], [3, 0, 4], [3, 4, 7]]
+    c = [[-a, -a, 0], [a, -a, 0], [a, a, 0], [-a, a, 0], [-a, -a, depth], [a, -a, depth], [a, a, depth],
+         [-a, a, depth]]
+    faces = [[0, 2, 1], [0, 3, 2], [0, 1, 5], [0, 5, 4], [1, 2, 6], [1, 6, 5], [2, 3, 7], [2, 7, 6],
+             [3, 0, 4], [3, 4, 7]]
     v = torch.tensor(c + [[px, py, h] for px, py in probes], dtype=torch.float64)
     n = torch.zeros_like(v)
     n[:, 2] = 1.0
@@ -145,7 +148,8 @@ def test_point_in_a_cavity_matches_the_view_factor_and_converges_with_ray_count(
     t_want, dirs, weight = _box_vector(1.0, d, 0.0, 0.0, 3)
     assert abs(float(weight @ dirs[:, 2]) / math.pi - float(want[0])) < 1e-9  # quadrature vs closed form
     torch.testing.assert_close(res.transfer[0].double(), t_want, atol=3e-3, rtol=0)
-    mat = bake_transfer(v, f, n, kind="matrix", num_rays=4096, vertex_mask=idx[:1], offset=1e-6, progress=False)
+    mat = bake_transfer(v, f, n, kind="matrix", num_rays=4096, vertex_mask=idx[:1], offset=1e-6,
+                        progress=False)
     y_h, w_h = _lune(0.0, math.pi)  # the whole upper hemisphere
     yy = sh_basis(y_h, 3)
     upper = (w_h[:, None, None] * yy[:, :, None] * yy[:, None, :]).sum(0)
@@ -158,7 +162,8 @@ def test_point_in_a_cavity_matches_the_view_factor_and_converges_with_ray_count(
 def test_open_mesh_and_its_boundary_vertices_are_unoccluded():
     g = torch.linspace(-1, 1, 9, dtype=torch.float64)
     yy, xx = torch.meshgrid(g, g, indexing="ij")
-    v = torch.stack([xx.reshape(-1), yy.reshape(-1), 0.05 * (xx.reshape(-1) ** 2)], -1)  # open, gently convex-up
+    # open, gently convex-up
+    v = torch.stack([xx.reshape(-1), yy.reshape(-1), 0.05 * (xx.reshape(-1) ** 2)], -1)
     v[:, 2] = -v[:, 2]
     idx = torch.arange(81).reshape(9, 9)
     quads = torch.stack([idx[:-1, :-1], idx[:-1, 1:], idx[1:, 1:], idx[1:, :-1]], -1).reshape(-1, 4)
@@ -192,7 +197,8 @@ def _trough_view_factor(theta):
     out = []
     for pi_, ni in zip(p, n):
         phis = []
-        for end in (torch.tensor([1.0, 0.0], dtype=torch.float64), torch.tensor([-1.0, 0.0], dtype=torch.float64)):
+        for end in (torch.tensor([1.0, 0.0], dtype=torch.float64),
+                    torch.tensor([-1.0, 0.0], dtype=torch.float64)):
             d = end - pi_
             if float(d.norm()) < 1e-12:  # the vertex is this rim: the opening starts along its tangent
                 d = torch.stack([-ni[1], ni[0]]) * (1 if end[0] < 0 else -1)

@@ -111,7 +111,8 @@ def test_bad_sample_options_raise(model):
 def test_model_vertices_match_the_model(model):
     c = training_coefficients(model, n=70, k=3)
     v = model_vertices(model, c["shape"][69], c["expression"][69])
-    torch.testing.assert_close(v.float(), model(c["shape"][69:70], c["expression"][69:70])[0], atol=1e-4, rtol=0)
+    torch.testing.assert_close(v.float(), model(c["shape"][69:70], c["expression"][69:70])[0], atol=1e-4,
+                               rtol=0)
 
 
 # ------------------------------------------------------------------------------------------ shards and reader
@@ -169,12 +170,14 @@ def test_check_model_refuses_another_model(model, other_model, tmp_path):
 
 def test_worker_split_union_is_bitwise_the_single_bake(model, tmp_path):
     bake_training_set(model, tmp_path / "one", progress=False, **TINY)
-    first = bake_training_set(model, tmp_path / "split", progress=False, worker_index=1, worker_count=2, **TINY)
+    first = bake_training_set(model, tmp_path / "split", progress=False, worker_index=1, worker_count=2,
+                              **TINY)
     assert not first.complete and first.missing_shards() == [0, 2]
     with pytest.raises(TrainingSetError, match="incomplete.*0, 2"):
         list(first.iter_shards())
     assert len(list(first.iter_shards(allow_incomplete=True))) == 1
-    second = bake_training_set(model, tmp_path / "split", progress=False, worker_index=0, worker_count=2, **TINY)
+    second = bake_training_set(model, tmp_path / "split", progress=False, worker_index=0, worker_count=2,
+                               **TINY)
     assert second.complete and first.complete  # a live view of the folder
     assert _same_sets(tmp_path / "one", tmp_path / "split")
     with pytest.raises(ValueError, match="worker_index"):
@@ -191,7 +194,8 @@ def test_two_processes_bake_the_same_set_as_one(model, tmp_path):
 
 
 def test_vector_kind_and_bands_4_shards(model, tmp_path):
-    ts = bake_training_set(model, tmp_path / "vec", progress=False, **{**TINY, "kind": "vector", "bands": 4, "n": 2})
+    ts = bake_training_set(model, tmp_path / "vec", progress=False,
+                           **{**TINY, "kind": "vector", "bands": 4, "n": 2})
     s = ts.load_shard(0)
     assert s["transfer"].shape == (2, model.num_vertices, 16) and ts.coeff_dim == 16
 
@@ -246,8 +250,8 @@ def test_killed_in_the_middle_of_a_shard_resumes_to_the_same_bits(model, tmp_pat
     assert not list(out.glob(".*tmp*")) and not (out / shard_name(2)).exists()
     stamp = (out / shard_name(0)).stat().st_mtime_ns
     events = []
-    ts = bake_training_set(model, out, progress=False, callback=lambda e, **kw: events.append((e, kw.get("shard"))),
-                           **TINY)
+    ts = bake_training_set(model, out, progress=False,
+                           callback=lambda e, **kw: events.append((e, kw.get("shard"))), **TINY)
     assert ("shard_skipped", 0) in events and ("shard_done", 1) in events and ("shard_done", 2) in events
     assert (out / shard_name(0)).stat().st_mtime_ns == stamp
     assert ts.complete and _same_sets(ref, out)

@@ -66,7 +66,8 @@ def test_tangent_frames_orthonormal_right_handed_including_poles_and_grazing():
     f = sampling.tangent_frames(n)
     eye = torch.eye(3, dtype=torch.float64).expand(len(n), 3, 3)
     torch.testing.assert_close(f.transpose(1, 2) @ f, eye, atol=1e-12, rtol=0)
-    torch.testing.assert_close(torch.linalg.det(f), torch.ones(len(n), dtype=torch.float64), atol=1e-12, rtol=0)
+    torch.testing.assert_close(torch.linalg.det(f), torch.ones(len(n), dtype=torch.float64), atol=1e-12,
+                               rtol=0)
     torch.testing.assert_close(f[:, :, 2], n)
     with pytest.raises(ShapeError):
         sampling.tangent_frames(torch.zeros(4, 2, dtype=torch.float64))
@@ -98,7 +99,8 @@ def test_sh_rotations_match_the_shared_rotation_and_rotate_the_basis(bands):
 def test_numpy_sh_basis_equals_the_shared_torch_basis(bands):
     from momoprt_torch.prt.trace import sh_basis_np
 
-    d = torch.cat([_unit(300, seed=3), torch.tensor([[0, 0, 1.0], [0, 0, -1.0], [1, 0, 0]], dtype=torch.float64)])
+    d = torch.cat([_unit(300, seed=3),
+                   torch.tensor([[0, 0, 1.0], [0, 0, -1.0], [1, 0, 0]], dtype=torch.float64)])
     np.testing.assert_allclose(sh_basis_np(d.numpy(), bands), sh_basis(d, bands).numpy(), atol=1e-14, rtol=0)
     assert sh_basis_np(d.numpy().reshape(3, 101, 3), bands).shape == (3, 101, bands * bands)
 
@@ -110,9 +112,11 @@ def test_numpy_vertex_normals_equal_the_shared_ones_including_degenerate_and_iso
     from momoprt_torch.prt.bake import vertex_normals_np
 
     s = trimesh.creation.torus(major_radius=1.0, minor_radius=0.4, major_sections=20, minor_sections=10)
-    v = torch.cat([torch.tensor(s.vertices) * 90, torch.tensor([[500.0, 0, 0], [0, 500.0, 0]], dtype=torch.float64)])
+    v = torch.cat([torch.tensor(s.vertices) * 90,
+                   torch.tensor([[500.0, 0, 0], [0, 500.0, 0]], dtype=torch.float64)])
     f = torch.cat([torch.tensor(s.faces), torch.tensor([[0, 0, 1], [3, 3, 3]])])  # degenerate triangles
-    np.testing.assert_allclose(vertex_normals_np(v.numpy(), f.numpy()), vertex_normals(v, f).numpy(), atol=1e-12, rtol=0)
+    np.testing.assert_allclose(vertex_normals_np(v.numpy(), f.numpy()), vertex_normals(v, f).numpy(),
+                               atol=1e-12, rtol=0)
     assert vertex_normals_np(v.numpy(), f.numpy())[-1].tolist() == [0.0, 0.0, 1.0]  # isolated vertex
 
 

@@ -13,7 +13,8 @@ import torch
 from momoprt_torch.prt import TrainingSet
 
 ROOT = Path(__file__).resolve().parents[1]
-TINY = ["bake=fast", "bake.num_rays=32", "dataset=tiny", "model=synthetic", "model.resolution=12", "progress=false"]
+TINY = ["bake=fast", "bake.num_rays=32", "dataset=tiny", "model=synthetic", "model.resolution=12",
+        "progress=false"]
 # Multirun jobs may run with another thread count than the parent (joblib's loky limits BLAS/OpenMP
 # threads), and the synthetic model build is not bit-stable across thread counts; pinning one thread
 # keeps the model identical in every process so that the sets can be compared bit for bit.
@@ -75,7 +76,8 @@ def test_slurm_launcher_config_composes_with_overridable_keys():
 
     from hydra import compose, initialize_config_dir
 
-    with initialize_config_dir(config_dir=str(ROOT / "configs"), version_base="1.3"), warnings.catch_warnings():
+    with initialize_config_dir(config_dir=str(ROOT / "configs"),
+                               version_base="1.3"), warnings.catch_warnings():
         # our preset shadows the plugin's schema of the same name; Hydra notes that with a UserWarning
         warnings.simplefilter("ignore", UserWarning)
         cfg = compose("bake", overrides=["hydra/launcher=submitit_slurm", "hydra.launcher.partition=cpu",

@@ -43,7 +43,8 @@ def test_error_metrics_known_values():
     a = torch.full((4, 3), 0.5)
     assert albedo_error(a + 0.1, a) == pytest.approx(0.1, abs=1e-6)
     img, mask = sphere_image(ambient_light(3, 0.7), 32)
-    assert torch.allclose(img[mask], torch.full_like(img[mask], 0.7), atol=1e-9)  # ambient: radiance = albedo x 0.7
+    # ambient: radiance = albedo x 0.7
+    assert torch.allclose(img[mask], torch.full_like(img[mask], 0.7), atol=1e-9)
     assert not bool(mask[0, 0]) and bool(mask[16, 16])
     assert sphere_light_error(ambient_light(3, 0.7), ambient_light(3, 0.5)) == pytest.approx(0.2, abs=1e-6)
     assert sphere_light_error(side_light(3), side_light(3)) == 0.0
@@ -79,14 +80,16 @@ def test_run_reconstruction_tiny(model, checkpoint, tmp_path):
     for m in METRICS:
         t = metrics["tests"][m]
         assert t["n"] == 2 and math.isfinite(t["mean_local"]) and math.isfinite(t["mean_momo_prt"])
-    assert set(metrics["goals"]) == {"shape_significant", "image_significant", "shape_at_least_15_percent_lower"}
+    assert set(metrics["goals"]) == {"shape_significant", "image_significant",
+                                     "shape_at_least_15_percent_lower"}
     for f in ("table2.md", "metrics.json", "per_face.json", "paired_errors.png", "faces/face00_target.png",
               "faces/face01_momo_prt.png", "faces/face01_local.png"):
         assert (tmp_path / f).is_file(), f
     rows = json.loads((tmp_path / "per_face.json").read_text())
     assert len(rows) == 2 and rows[0]["local"]["shape"] > 0 and rows[1]["momo_prt"]["image"] > 0
     # same seed, same faces: the fits are reproducible
-    again = run_reconstruction(model, tmp_path / "again", tmp_path / "cache", num_faces=1, width=24, transfer=reg,
+    again = run_reconstruction(model, tmp_path / "again", tmp_path / "cache", num_faces=1, width=24,
+                               transfer=reg,
                                target_bake={"num_rays": 32}, schedule=TINY, progress=False, save_images=False)
     assert again["tests"]["shape"]["mean_local"] == pytest.approx(rows[0]["local"]["shape"], rel=1e-6)
 
@@ -100,8 +103,10 @@ def test_reconstruction_script(model, checkpoint, tmp_path):
         cfg = compose(config_name="reconstruction", overrides=[
             "protocol=same_renderer", "model=synthetic", "model.resolution=24", "same_renderer.num_faces=2",
             "same_renderer.width=24", "fit=fast", "same_renderer.target_bake.num_rays=32", "progress=false",
-            "same_renderer.save_images=false", f"momo_prt.checkpoint={checkpoint}", f"paths.output_dir={tmp_path}"])
-    spec = importlib.util.spec_from_file_location("_script_reconstruction", ROOT / "scripts" / "reconstruction.py")
+            "same_renderer.save_images=false", f"momo_prt.checkpoint={checkpoint}",
+            f"paths.output_dir={tmp_path}"])
+    spec = importlib.util.spec_from_file_location("_script_reconstruction",
+                                                  ROOT / "scripts" / "reconstruction.py")
     mod = importlib.util.module_from_spec(spec)
     spec.loader.exec_module(mod)
     out = mod.run(cfg)
@@ -120,6 +125,7 @@ def test_ensure_transfer(model, checkpoint, tmp_path):
 def test_ensure_transfer_trains_in_process(model, tmp_path):
     reg, info = ensure_transfer(model, None, tmp_path, tmp_path / "cache", {
         "params": "all", "bake": {"num_rays": 16}, "dataset": {"n": 4, "k": 1, "shard_size": 2},
-        "evaluation": {"distances": [1.0], "per_distance": 1, "num_rays": 32, "lights": ["side"]}}, progress=False)
+        "evaluation": {"distances": [1.0], "per_distance": 1, "num_rays": 32, "lights": ["side"]}},
+        progress=False)
     assert info["trained"] and reg.num_params == model.num_shape + model.num_expression
     assert Path(info["checkpoint"]).is_file()

@@ -107,7 +107,8 @@ def _fake_target(width=32, seed=0):
     """A target in the benchmark's folder format, without rendering (for the folder checks)."""
     g = torch.Generator().manual_seed(seed)
     lms = torch.rand(68, 2, generator=g) * width
-    return {"image": torch.rand(width, width, 3, generator=g), "face_mask": torch.ones(width, width, dtype=torch.bool),
+    return {"image": torch.rand(width, width, 3, generator=g),
+            "face_mask": torch.ones(width, width, dtype=torch.bool),
             "landmarks": lms, "visible": torch.ones(68, dtype=torch.bool),
             "truth": {"seed": seed, "coefficients": {"shape": [], "expression": []}, "light": {}, "pose": {},
                       "camera": {"width": width}, "albedo": {}}}
@@ -190,7 +191,8 @@ def _tiny_cfg(tmp_path, run="run", *overrides):
     from hydra.core.global_hydra import GlobalHydra
 
     GlobalHydra.instance().clear()
-    with initialize_config_dir(config_dir=str(ROOT / "configs"), version_base="1.3"), warnings.catch_warnings():
+    with initialize_config_dir(config_dir=str(ROOT / "configs"),
+                               version_base="1.3"), warnings.catch_warnings():
         warnings.simplefilter("ignore", UserWarning)
         return compose(config_name="reconstruction", overrides=[
             "experiment=benchmark_tiny", "progress=false", f"paths.output_dir={tmp_path / run}",
@@ -226,7 +228,8 @@ def test_tiny_benchmark_protocol_resumes_and_refuses_bad_targets(tmp_path, mi):
         assert means[method]["shape"] < 0.95 * means["landmarks"]["shape"]
         assert 0 < means[method]["image"] < 0.1 and means[method]["cpu_seconds"] > 0
     assert out["tests"]["momo_prt_vs_local:shape"]["n"] == 3
-    for name in ("benchmark.md", "per_target.json", "shape_scatter.png", "error_maps.png", "vertex_errors.npz"):
+    for name in ("benchmark.md", "per_target.json", "shape_scatter.png", "error_maps.png",
+                 "vertex_errors.npz"):
         assert (tmp_path / "run" / name).is_file(), name
     # a rerun into the same run dir refits nothing and reports the same numbers
     fits = sorted((tmp_path / "run" / "fits").rglob("*.json"))

@@ -54,7 +54,8 @@ def test_with_pose_equals_posed_vertices():
     b = cam.world_to_camera(apply_pose(v, aa, tr))
     assert torch.allclose(a, b, atol=1e-9)
     r, _ = pose_matrix(aa, tr)
-    assert torch.allclose(r @ r.transpose(1, 2), torch.eye(3, dtype=torch.float64).expand(2, 3, 3), atol=1e-12)
+    assert torch.allclose(r @ r.transpose(1, 2), torch.eye(3, dtype=torch.float64).expand(2, 3, 3),
+                          atol=1e-12)
 
 
 def test_batched_create_broadcasts_and_expands():
@@ -90,7 +91,8 @@ def test_projection_gradcheck_in_camera_parameters():
     pts = torch.tensor([[[1.0, -2.0, 30.0], [3.0, 1.0, 25.0]]], dtype=torch.float64)
 
     def f(focal, principal, aa, tr):
-        cam = Camera(focal, principal, torch.eye(3, dtype=torch.float64).unsqueeze(0), torch.zeros(1, 3, dtype=torch.float64), 16, 16)
+        cam = Camera(focal, principal, torch.eye(3, dtype=torch.float64).unsqueeze(0),
+                     torch.zeros(1, 3, dtype=torch.float64), 16, 16)
         return cam.with_pose(aa, tr).project_points(pts)
 
     args = (

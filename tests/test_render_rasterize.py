@@ -33,7 +33,8 @@ def sphere(subdiv=2, radius=30.0):
 
 def pixel_camera(w, h, batch=1, orthographic=True):
     """World x, y in pixels: pixel (u, v) has its centre at world (u + 0.5, v + 0.5), looking along +z."""
-    return Camera.create(1.0, 1.0, 0.0, 0.0, width=w, height=h, orthographic=orthographic, batch=batch, dtype=D)
+    return Camera.create(1.0, 1.0, 0.0, 0.0, width=w, height=h, orthographic=orthographic, batch=batch,
+                         dtype=D)
 
 
 def assert_same(a, b, bary_atol=1e-9):
@@ -60,7 +61,8 @@ def test_matches_reference_on_random_meshes(orthographic, cull):
         assert_same(a, b)
         assert a.mask.any()
     v, f = sphere()
-    assert_same(rasterize(v, f, cams, cull_backfaces=cull), rasterize_reference(v, f, cams, cull_backfaces=cull))
+    assert_same(rasterize(v, f, cams, cull_backfaces=cull),
+                rasterize_reference(v, f, cams, cull_backfaces=cull))
 
 
 def test_gradients_match_reference():
@@ -191,7 +193,8 @@ def test_triangle_covering_whole_image_and_huge_coordinates():
 def test_mesh_partly_behind_the_camera():
     # a floor that extends from far in front of the camera to behind it, seen at a grazing angle
     n = 8
-    ys, xs = torch.meshgrid(torch.linspace(-200, 200, n, dtype=D), torch.linspace(-200, 200, n, dtype=D), indexing="ij")
+    ys, xs = torch.meshgrid(torch.linspace(-200, 200, n, dtype=D), torch.linspace(-200, 200, n, dtype=D),
+                            indexing="ij")
     floor = torch.stack([xs, torch.full_like(xs, -20.0), ys], -1).reshape(-1, 3)
     i = torch.arange(n - 1)
     a = (i.view(-1, 1) * n + i.view(1, -1)).reshape(-1)
@@ -223,7 +226,8 @@ def test_empty_view_is_clean():
         fr = rasterize(vv, f, cam)
         assert fr.is_empty and not fr.mask.any()
         assert (fr.triangle_id == -1).all()
-        assert torch.equal(fr.bary, torch.zeros_like(fr.bary)) and torch.equal(fr.depth, torch.zeros_like(fr.depth))
+        assert torch.equal(fr.bary, torch.zeros_like(fr.bary)) and torch.equal(fr.depth,
+                                                                               torch.zeros_like(fr.depth))
         img = interpolate(torch.ones(v.shape[0], 3, dtype=D), fr, background=0.25)
         assert torch.equal(img, torch.full_like(img, 0.25))
         (img.sum() + fr.bary.sum() + fr.depth.sum()).backward()
@@ -241,7 +245,8 @@ def test_batch_of_differently_posed_heads_equals_single_renders():
     cams = face_camera(48, distance=400.0, field_of_view_mm=200.0, dtype=D).with_pose(aa, tr)
     batch = rasterize(v, f, cams, cull_backfaces=True)
     for b in range(3):
-        single = rasterize(v, f, Camera(cams.focal[b : b + 1], cams.principal[b : b + 1], cams.rotation[b : b + 1],
+        single = rasterize(v, f,
+                           Camera(cams.focal[b : b + 1], cams.principal[b : b + 1], cams.rotation[b : b + 1],
                                         cams.translation[b : b + 1], 48, 48), cull_backfaces=True)
         assert torch.equal(batch.triangle_id[b], single.triangle_id[0])
         assert torch.allclose(batch.bary[b], single.bary[0])
@@ -328,7 +333,8 @@ def test_interpolate_pixels_matches_explicit_gather_with_gradients():
     gen = torch.Generator().manual_seed(0)
     verts = model(0.5 * torch.randn(2, model.num_shape, generator=gen, dtype=torch.float64),
                   torch.zeros(2, model.num_expression, dtype=torch.float64)).requires_grad_(True)
-    frags = rasterize(verts, model.faces, face_camera(24, distance=600.0, field_of_view_mm=260.0, dtype=torch.float64))
+    frags = rasterize(verts, model.faces,
+                      face_camera(24, distance=600.0, field_of_view_mm=260.0, dtype=torch.float64))
     attrs = torch.randn(2, verts.shape[1], 5, generator=gen, dtype=torch.float64, requires_grad=True)
     out = interpolate_pixels(attrs, frags)
     flat, pv = attrs.reshape(-1, 5), frags.pixel_vertices + (frags.pixel_batch * verts.shape[1])[:, None]

@@ -35,7 +35,8 @@ def test_render_script_writes_every_mode_and_the_comparison(tmp_path):
     assert metrics["rendered"] == ["local", "momo_prt", "full_prt"] and not metrics["skipped"]
     assert "momo_prt_vs_full_prt" in metrics
     tmp_path = out
-    for name in ("local.png", "local.exr", "full_prt.png", "side_by_side.png", "comparison.png", "difference.exr"):
+    for name in ("local.png", "local.exr", "full_prt.png", "side_by_side.png", "comparison.png",
+                 "difference.exr"):
         assert (tmp_path / name).exists(), name
     local = read_image(tmp_path / "local.exr")
     assert local.shape == (48, 48, 3) and float(local.max()) > 0.05
@@ -45,8 +46,8 @@ def test_render_script_writes_every_mode_and_the_comparison(tmp_path):
 
 
 def test_benchmark_script_reports_ratios(tmp_path):
-    run("benchmark_render.py", f"hydra.run.dir={tmp_path}", "meshes=[synthetic,nonexistent]", "resolutions=[32]",
-        "threads=[1]", "repeats=1", "cull_backfaces=[true]", "transfer.kinds=[vector]")
+    run("benchmark_render.py", f"hydra.run.dir={tmp_path}", "meshes=[synthetic,nonexistent]",
+        "resolutions=[32]", "threads=[1]", "repeats=1", "cull_backfaces=[true]", "transfer.kinds=[vector]")
     res = json.loads((tmp_path / "benchmark_render.json").read_text())
     (row,) = res["rows"]
     assert row["resolution"] == 32 and row["agreement_with_embree"] > 0.95
@@ -72,6 +73,7 @@ def test_comparison_skips_momo_prt_without_checkpoint_and_full_prt_without_bake(
     # a full-PRT bake of a convex shape equals local shading up to the sampling error
     from momoprt_torch.prt import bake_transfer
 
-    both = render_shading_comparison(model, side_light(), tmp_path / "b", width=32, modes=["local", "full_prt"],
+    both = render_shading_comparison(model, side_light(), tmp_path / "b", width=32,
+                                     modes=["local", "full_prt"],
                                      full_prt={"num_rays": 64, "progress": False}, bake_fn=bake_transfer)
     assert both["local_vs_full_prt"]["rms_relative"] < 0.03

@@ -92,7 +92,8 @@ def test_ambient_white_light_shows_albedo_and_srgb_output():
     out = render(v, f, albedo, ambient_light(dtype=D), cam, background=torch.tensor([0.1, 0.2, 0.3], dtype=D))
     fr = out.fragments
     assert torch.allclose(out.image[fr.mask], interpolate(albedo, fr)[fr.mask], atol=1e-12)
-    assert torch.allclose(out.image[~fr.mask], torch.tensor([0.1, 0.2, 0.3], dtype=D).expand(int((~fr.mask).sum()), 3))
+    assert torch.allclose(out.image[~fr.mask],
+                          torch.tensor([0.1, 0.2, 0.3], dtype=D).expand(int((~fr.mask).sum()), 3))
     srgb = render(v, f, albedo, ambient_light(dtype=D), cam, srgb=True).image
     assert torch.allclose(srgb, linear_to_srgb(out.image.clamp(0, 1).permute(0, 3, 1, 2)).permute(0, 2, 3, 1)
                           * fr.mask.unsqueeze(-1), atol=1e-6)
@@ -117,8 +118,8 @@ def test_shadowed_transfer_darkens_and_callable_transfer():
     assert theta.grad.abs() > 0
     # a transfer over a vertex subset: the other vertices are shaded unshadowed
     idx = torch.arange(0, v.shape[0], 2)
-    sub = render(v, f, albedo, light, cam, shading="full_prt", transfer=unshadowed_transfer(n, 3, "matrix")[:, idx],
-                 transfer_vertices=idx)
+    sub = render(v, f, albedo, light, cam, shading="full_prt",
+                 transfer=unshadowed_transfer(n, 3, "matrix")[:, idx], transfer_vertices=idx)
     assert torch.allclose(sub.image, render(v, f, albedo, light, cam).image, atol=1e-12)
 
 
@@ -155,7 +156,8 @@ def test_renderer_module_equals_function_and_state_dict():
     light = side_light(dtype=D)
     r = Renderer(f, antialias=True, background=(0.2, 0.2, 0.2), per_pixel=False)
     a = r(v, albedo, light, cam).image
-    b = render(v, f, albedo, light, cam, antialias=True, background=torch.tensor([0.2, 0.2, 0.2]), per_pixel=False).image
+    b = render(v, f, albedo, light, cam, antialias=True, background=torch.tensor([0.2, 0.2, 0.2]),
+               per_pixel=False).image
     assert torch.allclose(a, b)
     assert set(r.state_dict()) == {"faces", "neighbours", "background"}
     r2 = Renderer(f, antialias=True)
@@ -221,7 +223,8 @@ def test_hdr_environment_map_read_with_openimageio_lights_a_render(tmp_path):
     assert back.shape == (32, 64, 3) and torch.allclose(back, env, rtol=2e-2, atol=2e-2)
     v, f = head(2, dtype=torch.float32)
     lit = project_envmap_file(str(path), 3)
-    out = render(v, f, torch.full((v.shape[0], 3), 0.5), lit, face_camera(24, distance=400.0, field_of_view_mm=200.0))
+    out = render(v, f, torch.full((v.shape[0], 3), 0.5), lit,
+                 face_camera(24, distance=400.0, field_of_view_mm=200.0))
     assert torch.isfinite(out.image).all() and float(out.image.max()) > 0
 
 

@@ -25,7 +25,8 @@ CONFIG = OmegaConf.load(ROOT / "configs" / "reproduce.yaml")
 
 def test_quick_reproduction_runs_every_experiment_and_resumes(tmp_path):
     run = tmp_path / "quick"
-    cmd = [sys.executable, str(ROOT / "scripts" / "reproduce.py"), "--quick", "progress=false", f"hydra.run.dir={run}"]
+    cmd = [sys.executable, str(ROOT / "scripts" / "reproduce.py"), "--quick", "progress=false",
+           f"hydra.run.dir={run}"]
     out = subprocess.run(cmd, check=False, cwd=tmp_path, capture_output=True, text=True, timeout=1200)
     assert out.returncode == 0, out.stderr[-3000:]
     summary = json.loads((run / "metrics.json").read_text())
@@ -47,7 +48,8 @@ def test_quick_reproduction_runs_every_experiment_and_resumes(tmp_path):
 
 
 def test_a_failing_experiment_is_reported_and_fails_the_run(tmp_path):
-    good = Experiment("cost", "Regression cost", "benchmark_regression", quick=["vertices=[100]", "params=[2]",
+    good = Experiment("cost", "Regression cost", "benchmark_regression",
+                      quick=["vertices=[100]", "params=[2]",
                       "batch=[1]", "kinds=[vector]", "repeats=1", "warmup=0", "min_time=0"],
                       report="benchmark_regression.md", summary={"rows": "rows.len"})
     bad = Experiment("broken", "A broken one", "benchmark_regression", quick=["no_such_key=1"])

@@ -127,7 +127,8 @@ def test_failed_detector_landmarks_are_refused_before_fitting(model, scene, case
         fit(scene["target"], model, scene["camera"], lm, schedule="fast", init_pose="none", progress=False)
     # the pose solve alone: collapsed points are a LandmarkError, points outside the image are not usable
     with pytest.raises(ValueError, match="collapsed landmarks" if case != "outside" else
-                       r"need at least 4 valid landmarks \(finite, on the model, visible, inside the 32x32 image\)"):
+                       r"need at least 4 valid landmarks \(finite, on the model, visible, inside the "
+                       r"32x32 image\)"):
         pose_from_landmarks(model.mean[model.landmarks], lm, scene["camera"])
 
 
@@ -178,7 +179,8 @@ def _fit_config(tmp_path, *overrides):
 
     GlobalHydra.instance().clear()
     with initialize_config_dir(config_dir=str(ROOT / "configs"), version_base="1.3"):
-        return compose(config_name="fit", overrides=["model=synthetic", "model.resolution=24", "fit=fast", "target.num_rays=32",
+        return compose(config_name="fit",
+                       overrides=["model=synthetic", "model.resolution=24", "fit=fast", "target.num_rays=32",
                                                      "progress=false", f"paths.output_dir={tmp_path}",
                                                      *overrides])
 
@@ -200,14 +202,16 @@ def test_fit_script_refuses_collapsed_landmarks_before_any_work(tmp_path, scene)
     write_image(tmp_path / "photo.png", scene["target"][0])
     write_landmarks(tmp_path / "photo.json", torch.zeros(68, 2))
     # the missing checkpoint would fail first if the landmarks were checked after loading the transfer
-    cfg = _fit_config(tmp_path / "out", "width=32", "shadings=[momo_prt]", f"target.image={tmp_path / 'photo.png'}",
-                      f"target.landmarks={tmp_path / 'photo.json'}", f"momo_prt.checkpoint={tmp_path / 'none.st'}")
+    cfg = _fit_config(tmp_path / "out", "width=32", "shadings=[momo_prt]",
+                      f"target.image={tmp_path / 'photo.png'}",
+                      f"target.landmarks={tmp_path / 'photo.json'}",
+                      f"momo_prt.checkpoint={tmp_path / 'none.st'}")
     with pytest.raises(LandmarkError, match="collapsed landmarks"):
         _fit_script().run(cfg)
     assert not (tmp_path / "out" / "momo_prt").exists()
 
 
-# ------------------------------------------------------------------------------------------ NaN / degenerate inputs
+# ------------------------------------------------------------------------------------ NaN / degenerate inputs
 @pytest.fixture(scope="module")
 def regression(model):
     g = torch.Generator().manual_seed(0)
@@ -236,7 +240,8 @@ def test_transfer_regression_refuses_nan_theta_normals_and_light(model, regressi
     with pytest.raises(ValueError, match=r"normals: expected unit vectors, found 1 .*1 NaN/inf"):
         regression.irradiance(ok, light, _with(n, (0, 5, 1), NAN))
     # zero normals shaded every vertex with the same constant before
-    with pytest.raises(ValueError, match=rf"normals: expected unit vectors, found {model.num_vertices} .*zero"):
+    with pytest.raises(ValueError,
+                       match=rf"normals: expected unit vectors, found {model.num_vertices} .*zero"):
         regression.irradiance(ok, light, torch.zeros_like(n))
     with pytest.raises(ValueError, match="light: expected finite values"):
         regression.irradiance(ok, _with(light, (4, 0), NAN), n)
@@ -249,7 +254,8 @@ def test_render_refuses_nan_transfer_and_bad_normals(model, regression):
     alb = model.albedo()
     t = regression(torch.zeros(1, 2)).detach()
     with pytest.raises(ValueError, match="transfer: expected finite values"):
-        render(model.mean, model.faces, alb, side_light(), cam, shading="full_prt", transfer=_with(t, (0, 0), NAN))
+        render(model.mean, model.faces, alb, side_light(), cam, shading="full_prt",
+               transfer=_with(t, (0, 0), NAN))
     with pytest.raises(ValueError, match="theta: expected finite values"):
         render(model.mean, model.faces, alb, side_light(), cam, shading="momo_prt", transfer=regression,
                theta=torch.tensor([[NAN, 0.0]]))
@@ -262,7 +268,8 @@ def test_render_refuses_nan_transfer_and_bad_normals(model, regression):
 @pytest.mark.parametrize("field, value, match", [
     ("translation", torch.full((1, 3), NAN), "translation: expected finite values"),
     ("rotation", torch.zeros(1, 3, 3), r"rotation: expected proper rotation matrices"),
-    ("rotation", torch.diag(torch.tensor([1.0, 1.0, -1.0])).unsqueeze(0), r"rotation: expected proper rotation"),
+    ("rotation", torch.diag(torch.tensor([1.0, 1.0, -1.0])).unsqueeze(0),
+     r"rotation: expected proper rotation"),
     ("focal", torch.full((1, 2), NAN), "focal: expected finite values"),
     ("near", NAN, r"near: expected a finite value > 0"),
 ])
@@ -274,9 +281,10 @@ def test_degenerate_cameras_are_refused(model, field, value, match):
 
 def test_render_batch_mismatches(model, regression):
     cam = default_camera(model, 16)
-    with pytest.raises(ShapeError, match=r"transfer: got a batch of 2 transfers \(e.g. 2 thetas\) for 1 mesh"):
-        render(model.mean, model.faces, model.albedo(), side_light(), cam, shading="momo_prt", transfer=regression,
-               theta=torch.zeros(2, 2))
+    with pytest.raises(ShapeError,
+                       match=r"transfer: got a batch of 2 transfers \(e.g. 2 thetas\) for 1 mesh"):
+        render(model.mean, model.faces, model.albedo(), side_light(), cam, shading="momo_prt",
+               transfer=regression, theta=torch.zeros(2, 2))
     with pytest.raises(ShapeError, match=r"vertices: expected at least one mesh \(B >= 1\)"):
         render(model.mean.expand(0, -1, -1), model.faces, model.albedo(), side_light(), cam)
     with pytest.raises(ShapeError, match=r"transfer_vertices: expected mesh vertex ids in \[0, "):
@@ -336,7 +344,8 @@ def test_checkpoint_bit_flip_is_detected_and_old_checkpoints_warn(checkpoint, mo
 # ------------------------------------------------------------------------------------------ bake
 def test_bake_refuses_zero_or_nan_normals(model):  # already handled before this change
     n = model.vertex_normals(model.mean)
-    cases = ((_with(n, 7, 0.0), r"normals: expected non-zero vectors, found 1 zero normals \(first at vertex 7\)"),
+    cases = ((_with(n, 7, 0.0),
+              r"normals: expected non-zero vectors, found 1 zero normals \(first at vertex 7\)"),
              (_with(n, (7, 0), NAN), "normals: expected finite values"))
     for bad, match in cases:
         with pytest.raises(ValueError, match=match):
@@ -505,7 +514,8 @@ def test_failed_writes_leave_no_temporary(model, tmp_path):
 
 
 @pytest.mark.parametrize("kw, match", [({"n": -1}, r"n: expected an int >= 1, got -1"),
-                                       ({"n": 0}, r"n: expected an int >= 1"), ({"k": -1}, r"k: expected an int >= 0")])
+                                       ({"n": 0}, r"n: expected an int >= 1"),
+                                       ({"k": -1}, r"k: expected an int >= 0")])
 def test_training_set_sizes_are_checked_before_baking(model, tmp_path, kw, match):
     with pytest.raises(ValueError, match=match):
         bake_training_set(model, tmp_path / "set", **{**TINY_SET, **kw})
@@ -527,7 +537,8 @@ def test_training_job_options_fail_before_baking(model, tmp_path, kw, match):
 
     with pytest.raises(ValueError, match=match):  # evaluation.distances=[] failed only after training
         run_training(model, tmp_path / "out", tmp_path / "cache", **{
-            "bake": {"num_rays": 16}, "dataset": {"n": 2, "k": 0}, "compare_adam": False, "progress": False, **kw})
+            "bake": {"num_rays": 16}, "dataset": {"n": 2, "k": 0}, "compare_adam": False, "progress": False,
+            **kw})
     assert not (tmp_path / "cache").exists()
 
 
@@ -537,12 +548,15 @@ def test_train_script_passes_empty_regions_through(tmp_path):
 
     GlobalHydra.instance().clear()
     with initialize_config_dir(config_dir=str(ROOT / "configs"), version_base="1.3"):
-        cfg = compose(config_name="train", overrides=["regions=[]", "model=synthetic", "model.resolution=12", "progress=false",
-                                                      f"paths.output_dir={tmp_path}", f"paths.cache_dir={tmp_path}/c"])
+        cfg = compose(config_name="train",
+                      overrides=["regions=[]", "model=synthetic", "model.resolution=12", "progress=false",
+                                                      f"paths.output_dir={tmp_path}",
+                                                      f"paths.cache_dir={tmp_path}/c"])
     spec = importlib.util.spec_from_file_location("_train_script", ROOT / "scripts" / "train.py")
     mod = importlib.util.module_from_spec(spec)
     spec.loader.exec_module(mod)
-    with pytest.raises(ValueError, match="regions: expected one or more names"):  # silently every vertex before
+    # silently every vertex before
+    with pytest.raises(ValueError, match="regions: expected one or more names"):
         mod.main(cfg)
 
 
@@ -554,12 +568,14 @@ def test_negative_bfm_variances_are_refused(tmp_path):
 
     truth = tiny_model()
     truth.shape_var[2] = -5.0  # clipped to 0 before: a component that silently vanished
-    with pytest.raises(ValueError, match=r"m.h5: shape/model/pcaVariance: expected finite variances >= 0, found 1 "
+    with pytest.raises(ValueError,
+                       match=r"m.h5: shape/model/pcaVariance: expected finite variances >= 0, found 1 "
                                          r"negative \(components \[2\]"):
         load_bfm2017(write_bfm2017(tmp_path / "m.h5", truth))
     truth.shape_var[2] = -1e-9  # PCA round-off is still clipped
     assert load_bfm2017(write_bfm2017(tmp_path / "ok.h5", truth)).num_shape == truth.shape_var.size
     ev = bfm2009_arrays(tiny_model())["shapeEV"].copy()
     ev[1] = -3.0
-    with pytest.raises(ValueError, match=r"shapeEV: expected finite standard deviations >= 0, found 1 .*\[1\]"):
+    with pytest.raises(ValueError,
+                       match=r"shapeEV: expected finite standard deviations >= 0, found 1 .*\[1\]"):
         load_bfm2009(write_bfm2009(tmp_path / "m.mat", tiny_model(), shapeEV=ev))

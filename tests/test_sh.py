@@ -127,7 +127,8 @@ def test_project_samples_and_function_agree():
 
 
 def test_gradients_finite_at_poles():
-    d = torch.tensor([[0.0, 0.0, 1.0], [0.0, 0.0, -1.0], [1.0, 0.0, 0.0]], dtype=torch.float64, requires_grad=True)
+    d = torch.tensor([[0.0, 0.0, 1.0], [0.0, 0.0, -1.0], [1.0, 0.0, 0.0]], dtype=torch.float64,
+                     requires_grad=True)
     sh.sh_basis(d, 5).sum().backward()
     assert torch.isfinite(d.grad).all()
 

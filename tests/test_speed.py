@@ -113,7 +113,8 @@ def test_sample_renderer_equals_render(tiny, per_pixel):
     index = torch.nonzero(tiny.region_mask(["face"])).squeeze(1)
     assert 0 < index.numel() < tiny.num_vertices  # exercises the unshadowed rest
     kw = {"per_pixel": per_pixel, "background": torch.tensor([0.1, 0.2, 0.3])}
-    for method, extra in [("local", {}), ("momo_prt", {"regression": _random_regression(tiny, "matrix", index)}),
+    for method, extra in [("local", {}),
+                          ("momo_prt", {"regression": _random_regression(tiny, "matrix", index)}),
                           ("momo_prt", {"regression": _random_regression(tiny, "vector", index)}),
                           ("full_prt", {"bake": {"kind": "matrix", "num_rays": 32}, "vertex_index": index})]:
         r = SampleRenderer(tiny, cam, light, method, seed=3, **kw, **extra)
@@ -224,7 +225,8 @@ def test_run_table1_tiny(tiny, tmp_path):
 def test_run_table1_flags_unmet_tolerance_and_given_rays(tiny, tmp_path):
     with pytest.warns(UserWarning, match="no ray count"):
         m = run_table1(tiny, tmp_path / "a", cache_dir=tmp_path / "cache", save_images=False, cpu_clock=False,
-                       **{**_TINY, "repeats": 1, "ray_selection": {**_TINY["ray_selection"], "tolerance": 1e-9},
+                       **{**_TINY, "repeats": 1,
+                          "ray_selection": {**_TINY["ray_selection"], "tolerance": 1e-9},
                           "momo_prt": {**_TINY["momo_prt"], "kinds": ["matrix"]}})
     assert m["full_prt/num_rays"] == 16 and m["full_prt/selection_met"] is False
     assert "NO count meets" in (tmp_path / "a" / "table1.md").read_text()
@@ -244,26 +246,31 @@ def test_run_table1_bad_input(tiny, tmp_path):
     with pytest.raises(ValueError, match="repeats"):
         run_table1(tiny, tmp_path, **{**_TINY, "repeats": 0})
     with pytest.raises(FileNotFoundError):
-        run_table1(tiny, tmp_path, **{**_TINY, "momo_prt": {"checkpoint": str(tmp_path / "missing.safetensors")}})
+        run_table1(tiny, tmp_path,
+                   **{**_TINY, "momo_prt": {"checkpoint": str(tmp_path / "missing.safetensors")}})
 
 
 # ------------------------------------------------------------------------------------ script and presets
 _TINY_OVERRIDES = ["render.width=24", "repeats=2", "warmup=1", "cpu_clock=false", "full_prt.repeats=1",
-                   "full_prt.default_rays=16", "ray_selection.ray_counts=[8,16]", "ray_selection.reference_rays=64",
+                   "full_prt.default_rays=16", "ray_selection.ray_counts=[8,16]",
+                   "ray_selection.reference_rays=64",
                    "momo_prt.train.num_rays=16", "momo_prt.train.n=8", "momo_prt.train.k=1",
-                   "momo_prt.train.shard_size=4", "momo_prt.train.workers=1", "progress=false", "save_images=false"]
+                   "momo_prt.train.shard_size=4", "momo_prt.train.workers=1", "progress=false",
+                   "save_images=false"]
 
 
 def test_table1_script(tmp_path):
     # the paper-size preset with a tiny mesh, through the script (spawned bake pool: the main guard)
     out = tmp_path / "run"
-    cmd = [sys.executable, str(REPO / "scripts" / "table1.py"), "experiment=table1_synthetic", "model=synthetic", "model.resolution=16",
-           *_TINY_OVERRIDES, "save_images=true", "full_prt.workers=2", f"paths.cache_dir={tmp_path / 'cache'}",
-           f"hydra.run.dir={out}"]
+    cmd = [sys.executable, str(REPO / "scripts" / "table1.py"), "experiment=table1_synthetic",
+           "model=synthetic", "model.resolution=16",
+           *_TINY_OVERRIDES, "save_images=true", "full_prt.workers=2",
+           f"paths.cache_dir={tmp_path / 'cache'}", f"hydra.run.dir={out}"]
     res = subprocess.run(cmd, check=False, cwd=REPO, capture_output=True, text=True, timeout=300)
     assert res.returncode == 0, res.stderr[-3000:]
     metrics = json.loads((out / "metrics.json").read_text())
-    assert metrics["full_prt/workers"] == 2 and metrics["mesh/vertices"] == load_model("synthetic", resolution=16).num_vertices
+    assert metrics["full_prt/workers"] == 2 and metrics["mesh/vertices"] == load_model("synthetic",
+                                                                                       resolution=16).num_vertices
     assert metrics["speedup/momo_prt_matrix"] > 0 and metrics["time_ms/full_prt"] > 0
     # the bake ran in the two workers: their CPU time is counted (this process alone would see ~0)
     cpu = metrics["methods"]["full_prt"]["cpu_time_ms"]["median"]
@@ -273,7 +280,8 @@ def test_table1_script(tmp_path):
 
 @pytest.mark.filterwarnings("ignore::UserWarning")
 def test_ict_preset_runs_tiny(tmp_path):
-    cfg = _compose(["experiment=table1_ict", *_TINY_OVERRIDES, "full_prt.workers=1", "momo_prt.kinds=[matrix]",
+    cfg = _compose(["experiment=table1_ict", *_TINY_OVERRIDES, "full_prt.workers=1",
+                    "momo_prt.kinds=[matrix]",
                     "ray_selection.ray_counts=[8]", "repeats=1", f"paths.cache_dir={tmp_path / 'cache'}"])
     from omegaconf import open_dict
 

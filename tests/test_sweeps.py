@@ -27,18 +27,20 @@ PRESETS = sorted(p.stem for p in (CONFIGS / "experiment").glob("*.yaml"))
 PREFIX_PRIMARY = [("fig3_", "train"), ("sweep_fit", "fit"), ("sweep_", "train"), ("astronaut", "fit"),
                   ("table1_", "table1"), ("same_renderer_", "reconstruction"),
                   ("benchmark_", "reconstruction"), ("pareto_", "pareto"), ("mitsuba_", "mitsuba")]
-TINY_TRAIN = ["model=synthetic", "model.resolution=24", "dataset.k=1", "dataset.shard_size=4", "bake.num_rays=16",
+TINY_TRAIN = ["model=synthetic", "model.resolution=24", "dataset.k=1", "dataset.shard_size=4",
+              "bake.num_rays=16",
               "evaluation.per_distance=1", "evaluation.distances=[1,2]", "evaluation.num_rays=16",
               "evaluation.image_size=0", "progress=false", "regression.progress=false"]
-TINY_FIT = ["model=synthetic", "model.resolution=24", "fit=fast", "width=32", "target.num_rays=32", "fitter.full_prt.num_rays=16",
-            "progress=false"]
+TINY_FIT = ["model=synthetic", "model.resolution=24", "fit=fast", "width=32", "target.num_rays=32",
+            "fitter.full_prt.num_rays=16", "progress=false"]
 TINY_TRAINING_IN_PROCESS = ["momo_prt.train.bake.num_rays=8", "momo_prt.train.dataset.n=4",
                             "momo_prt.train.dataset.k=1", "momo_prt.train.dataset.shard_size=2",
-                            "momo_prt.train.evaluation.distances=[1]", "momo_prt.train.evaluation.per_distance=1",
+                            "momo_prt.train.evaluation.distances=[1]",
+                            "momo_prt.train.evaluation.per_distance=1",
                             "momo_prt.train.evaluation.num_rays=8"]
 TINY_RECONSTRUCTION = ["same_renderer.num_faces=1", "same_renderer.width=24", "fit=fast",
-                       "same_renderer.target_bake.num_rays=8", "progress=false", "same_renderer.save_images=false",
-                       *TINY_TRAINING_IN_PROCESS]
+                       "same_renderer.target_bake.num_rays=8", "progress=false",
+                       "same_renderer.save_images=false", *TINY_TRAINING_IN_PROCESS]
 # One thread everywhere: fast on a shared 2-core machine, and the same synthetic model hash in every process.
 ENV = {**os.environ, "OMP_NUM_THREADS": "1", "HYDRA_FULL_ERROR": "1",
        "PYTHONPATH": os.pathsep.join(p for p in [str(ROOT), os.environ.get("PYTHONPATH", "")] if p)}
@@ -75,8 +77,8 @@ def _script(name):
 
 
 def _multirun(script, *args, cwd, ok=True):
-    proc = subprocess.run([sys.executable, str(ROOT / "scripts" / f"{script}.py"), "-m", *args], cwd=cwd, env=ENV,
-                          capture_output=True, text=True, timeout=300, check=False)
+    proc = subprocess.run([sys.executable, str(ROOT / "scripts" / f"{script}.py"), "-m", *args], cwd=cwd,
+                          env=ENV, capture_output=True, text=True, timeout=300, check=False)
     if ok:
         assert proc.returncode == 0, proc.stderr[-3000:]
     return proc
@@ -114,8 +116,8 @@ EXPECTED_SWEEPS = {  # preset -> primary, swept values (written out: a changed p
     "sweep_training_size": ("train", {"dataset.n": ["32", "64", "128", "256"]}, 4, "dataset.n=7", 1),
     "sweep_bake_rays": ("train", {"bake.num_rays": ["128", "256", "512", "1024"]}, 4, "bake.num_rays=7", 1),
     "sweep_coefficients": ("train", {"regression.params": None}, 3, "regression.params=[shape:0]", 1),
-    "sweep_fit_shading": ("fit", {"shadings": ["[local]", "[momo_prt]"], "target.seed": ["1", "2", "3", "4"]}, 8,
-                          "target.seed=7", 2),
+    "sweep_fit_shading": ("fit", {"shadings": ["[local]", "[momo_prt]"], "target.seed": ["1", "2", "3", "4"]},
+                          8, "target.seed=7", 2),
 }
 
 
@@ -155,8 +157,8 @@ def test_same_renderer_presets_pin_the_readme_settings():
         assert cfg.fit.stages[0].iterations == 300 and sr.target_bake.regions is None
     assert syn.model.name_or_path == "synthetic" and syn.momo_prt.train.params == "all"
     assert ict.model.name_or_path == "ict" and ict.fit.stages[0].lr_scale == 0.5
-    assert list(ict.momo_prt.train.params) == ["shape:0", "shape:1", "shape:2", "expression:0", "expression:1",
-                                               "expression:2"]
+    assert list(ict.momo_prt.train.params) == ["shape:0", "shape:1", "shape:2", "expression:0",
+                                               "expression:1", "expression:2"]
 
 
 # ------------------------------------------------------------------------------------------ single runs
@@ -168,13 +170,15 @@ def test_presets_run_in_process_with_tiny_overrides(tmp_path):
     assert cfg.bake.kind == "matrix" and cfg.evaluation.num_rays == 16  # preset, then the tiny overrides
     err = _script("train").main(cfg)
     assert 0 < err < 1 and (tmp_path / "fig3" / "metrics.json").is_file()
-    cfg = _compose("reconstruction", ["experiment=same_renderer_synthetic", "model=synthetic", "model.resolution=24",
+    cfg = _compose("reconstruction",
+                   ["experiment=same_renderer_synthetic", "model=synthetic", "model.resolution=24",
                                       *TINY_RECONSTRUCTION, f"paths.output_dir={tmp_path / 't2'}",
                                       f"paths.cache_dir={tmp_path / 'cache'}"], hydra=False)
     out = _script("reconstruction").run(cfg)
     assert set(out) == {"means", "goals", "tests"}
     metrics = json.loads((tmp_path / "t2" / "metrics.json").read_text())
-    assert (metrics["num_faces"], metrics["width"], metrics["light"]) == (1, 24, "side")  # tiny, preset's light
+    # tiny, preset's light
+    assert (metrics["num_faces"], metrics["width"], metrics["light"]) == (1, 24, "side")
     assert metrics["transfer"]["trained"]  # no checkpoint given: trained in-process with the preset's params
 
 
@@ -198,8 +202,10 @@ def test_train_multirun_partial_sweep_is_collected(tmp_path):
     launcher runs them in the one process, cheaper than spawning workers); one fails. Collected as an ok row
     and a failed row whose reason is the job's exception, logged by the job_status callback."""
     sweep = tmp_path / "sweep"
-    proc = _multirun("train", "experiment=sweep_training_size", "dataset.n=6,0", *TINY_TRAIN, "hydra/launcher=basic",
-                     f"hydra.sweep.dir={sweep}", f"paths.cache_dir={tmp_path / 'cache'}", cwd=tmp_path, ok=False)
+    proc = _multirun("train", "experiment=sweep_training_size", "dataset.n=6,0", *TINY_TRAIN,
+                     "hydra/launcher=basic",
+                     f"hydra.sweep.dir={sweep}", f"paths.cache_dir={tmp_path / 'cache'}", cwd=tmp_path,
+                     ok=False)
     # dataset.n=0 fails before baking; Hydra re-raises the failure
     assert proc.returncode != 0 and "n: expected an int >= 1, got 0" in proc.stderr
     assert sorted(p.name for p in tmp_path.iterdir()) == ["cache", "sweep"]  # nothing else written
@@ -224,12 +230,13 @@ def test_train_multirun_joblib_runs_the_presets_own_job_list(tmp_path):
     (1+1, 3+3, 6+6 driving coefficients), all from the one training set baked beforehand by a single run
     of the same preset."""
     tiny = [*TINY_TRAIN, "dataset.n=8", f"paths.cache_dir={tmp_path / 'cache'}"]
-    single = _compose("train", ["experiment=sweep_coefficients", *tiny, f"paths.output_dir={tmp_path / 'single'}"],
+    single = _compose("train",
+                      ["experiment=sweep_coefficients", *tiny, f"paths.output_dir={tmp_path / 'single'}"],
                       hydra=False)
     _script("train").main(single)  # bakes the shared set (the preset's documented first step)
     sweep = tmp_path / "sweep"
-    _multirun("train", "experiment=sweep_coefficients", *tiny, "hydra.launcher.n_jobs=2", f"hydra.sweep.dir={sweep}",
-              cwd=tmp_path)
+    _multirun("train", "experiment=sweep_coefficients", *tiny, "hydra.launcher.n_jobs=2",
+              f"hydra.sweep.dir={sweep}", cwd=tmp_path)
     c = collect_runs(sweep)
     assert [r.status for r in c.runs] == ["ok"] * 3 and c.sweeps[0].expected_count == 3
     assert [sum(k.startswith("coefficients.") for k in r.metrics) for r in c.runs] == [2, 6, 12]
@@ -259,7 +266,8 @@ def test_fit_multirun_joblib_is_collected(tmp_path):
 def test_train_job_through_submitit_local(tmp_path):
     """The submitit code path (as on Slurm) with its local executor: one job, collected as ok."""
     sweep = tmp_path / "sweep"
-    _multirun("train", "experiment=sweep_training_size", "dataset.n=6", *TINY_TRAIN, "hydra/launcher=submitit_local",
+    _multirun("train", "experiment=sweep_training_size", "dataset.n=6", *TINY_TRAIN,
+              "hydra/launcher=submitit_local",
               f"hydra.sweep.dir={sweep}", f"paths.cache_dir={tmp_path / 'cache'}", cwd=tmp_path)
     c = collect_runs(sweep)
     assert [r.status for r in c.runs] == ["ok"] and c.sweeps[0].expected_count == 1

@@ -24,7 +24,8 @@ def test_round_robin_orders_and_warms_up():
 
 
 def test_min_time_adds_rounds_up_to_cap():
-    stats = time_round_robin({"f": lambda: time.sleep(0.001)}, repeats=2, warmup=1, min_time=0.02, max_repeats=8)
+    stats = time_round_robin({"f": lambda: time.sleep(0.001)}, repeats=2, warmup=1, min_time=0.02,
+                             max_repeats=8)
     assert 2 < stats["f"].repeats <= 8
 
 

@@ -9,20 +9,23 @@ from pathlib import Path
 import torch
 
 ROOT = Path(__file__).resolve().parents[1]
-TINY = ["dataset.n=12", "dataset.k=1", "dataset.shard_size=4", "bake.num_rays=32", "evaluation.per_distance=1",
+TINY = ["dataset.n=12", "dataset.k=1", "dataset.shard_size=4", "bake.num_rays=32",
+        "evaluation.per_distance=1",
         "evaluation.distances=[1,3]", "evaluation.num_rays=64", "evaluation.image_size=32", "adam.epochs=2",
         "progress=false", "workers=1"]
 
 
 def test_train_script_writes_checkpoint_metrics_report_and_plot(tmp_path):
     run = tmp_path / "run"
-    cmd = [sys.executable, str(ROOT / "scripts" / "train.py"), *TINY, "compare_adam=true", f"hydra.run.dir={run}",
-           f"paths.cache_dir={tmp_path / 'cache'}"]
+    cmd = [sys.executable, str(ROOT / "scripts" / "train.py"), *TINY, "compare_adam=true",
+           f"hydra.run.dir={run}", f"paths.cache_dir={tmp_path / 'cache'}"]
     out = subprocess.run(cmd, check=False, cwd=tmp_path, capture_output=True, text=True, timeout=600)
     assert out.returncode == 0, out.stderr[-3000:]
     metrics = json.loads((run / "metrics.json").read_text())
-    assert set(metrics["error_within_2sigma"]) >= {"momo_prt/side", "local/side", "momo_prt/ambient", "local/ambient",
-                                                    "momo_prt_adam/side", "momo_prt_image/side", "local_image/side"}
+    assert set(metrics["error_within_2sigma"]) >= {"momo_prt/side", "local/side", "momo_prt/ambient",
+                                                   "local/ambient",
+                                                    "momo_prt_adam/side", "momo_prt_image/side",
+                                                    "local_image/side"}
     assert all(0 <= v < 1 for v in metrics["error_within_2sigma"].values())
     # two held-out settings, each with its own table: faces as they occur (the main one) and the paper's
     assert metrics["main_setting"] == "faces" and set(metrics["evaluations"]) == {"faces", "paper"}
@@ -43,8 +46,10 @@ def test_train_script_writes_checkpoint_metrics_report_and_plot(tmp_path):
     # artefacts only under the run dir and the cache: nothing else appeared in the working directory
     assert sorted(p.name for p in tmp_path.iterdir()) == ["cache", "run"]
     # a second run reuses the cached training set
-    out2 = subprocess.run(cmd[:-2] + ["compare_adam=false", "evaluation.distances=[1]", "evaluation.image_size=0",
-                                      f"hydra.run.dir={tmp_path / 'run2'}", f"paths.cache_dir={tmp_path / 'cache'}"],
+    out2 = subprocess.run(cmd[:-2] + ["compare_adam=false", "evaluation.distances=[1]",
+                                      "evaluation.image_size=0",
+                                      f"hydra.run.dir={tmp_path / 'run2'}",
+                                      f"paths.cache_dir={tmp_path / 'cache'}"],
                           check=False, cwd=tmp_path, capture_output=True, text=True, timeout=600)
     assert out2.returncode == 0, out2.stderr[-3000:]
     m2 = json.loads((tmp_path / "run2" / "metrics.json").read_text())

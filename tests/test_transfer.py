@@ -108,15 +108,16 @@ def _write_training_set(path, truth: TransferRegression, num_samples=48, shard_s
         n = min(shard_size, num_samples - start)
         shape = torch.randn(n, ks, generator=g, dtype=F64)
         expr = torch.randn(n, ke, generator=g, dtype=F64)
-        t = truth(truth.theta_from_coefficients(shape, expr).to(truth.dtype)).reshape(n, truth.num_vertices, -1)
+        t = truth(truth.theta_from_coefficients(shape, expr).to(truth.dtype)).reshape(n, truth.num_vertices,
+                                                                                      -1)
         t = t + noise * torch.randn(t.shape, generator=g, dtype=t.dtype)
         save_file({
             "shape": shape.float(), "expression": expr.float(), "transfer": t.float().contiguous(),
             "ao": t[..., 0].float().contiguous(), "index": torch.arange(start, start + n),
         }, str(path / f"shard_{s:05d}.safetensors"))
     (path / "settings.json").write_text(json.dumps({
-        "bands": truth.bands, "kind": truth.kind, "model_hash": "abcdef0123456789", "num_samples": num_samples,
-        "num_vertices": truth.num_vertices, "rays": 64,
+        "bands": truth.bands, "kind": truth.kind, "model_hash": "abcdef0123456789",
+        "num_samples": num_samples, "num_vertices": truth.num_vertices, "rays": 64,
     }))
     return ShardFolder(path)
 
@@ -126,14 +127,16 @@ def test_parse_coefficients_forms():
     assert parse_coefficients(None) == list(DEFAULT_COEFFICIENTS)
     assert parse_coefficients(["shape:0", ("expression", 2)]) == [("shape", 0), ("expression", 2)]
     assert parse_coefficients("shape:1, expression:0") == [("shape", 1), ("expression", 0)]
-    assert parse_coefficients({"shape": 2, "expression": [3]}) == [("shape", 0), ("shape", 1), ("expression", 3)]
+    assert parse_coefficients({"shape": 2, "expression": [3]}) == [("shape", 0), ("shape", 1),
+                                                                   ("expression", 3)]
     assert len(parse_coefficients({"shape": "all", "expression": "all"}, 24, 8)) == 32
     # Command-line forms: "all", ranges, "part:all" (strings replace a list or mapping in a Hydra config).
     assert len(parse_coefficients("all", 24, 8)) == 32
     assert parse_coefficients("shape:0-2,expression:all", 24, 2) == [
         ("shape", 0), ("shape", 1), ("shape", 2), ("expression", 0), ("expression", 1)]
     assert parse_coefficients(["shape:3-4"]) == [("shape", 3), ("shape", 4)]
-    for bad in (["colour:0"], ["shape"], ["shape:x"], ["shape:0", "shape:0"], ["shape:-1"], ["shape:3-1"], [], ""):
+    for bad in (["colour:0"], ["shape"], ["shape:x"], ["shape:0", "shape:0"], ["shape:-1"], ["shape:3-1"], [],
+                ""):
         with pytest.raises(ValueError):
             parse_coefficients(bad)
     with pytest.raises(ValueError, match="needs the model's num_shape"):
@@ -315,7 +318,8 @@ def test_order_rule_follows_the_memory_traffic():
     for b in (1, 2, 8):
         for p in (6, 60):
             costs = {o: shading_cost(o, b, p, 100, 3, "matrix", True) for o in ("theta_first", "light_first")}
-            assert choose_shading_order(b, p, 100, 3, "matrix", True) == min(costs, key=lambda o: (costs[o], o != "theta_first"))
+            assert choose_shading_order(b, p, 100, 3, "matrix", True) == min(costs,
+                                                                             key=lambda o: (costs[o], o != "theta_first"))
 
 
 @pytest.mark.parametrize("kind", ["vector", "matrix"])
@@ -401,7 +405,8 @@ def test_ridge_grid_is_chosen_on_held_out_data_and_refit_on_all():
     # few noisy samples: some shrinkage must beat plain least squares on held-out data
     theta, y, _, _ = _linear_problem(200, 8, 30, noise=3.0, seed=6)
     grid = [0.0, 1e-2, 1e-1, 1.0, 10.0]
-    fit = fit_ridge(_batches(theta[:14], y[:14], 7), ridge=grid, validation=_batches(theta[100:], y[100:], 50))
+    fit = fit_ridge(_batches(theta[:14], y[:14], 7), ridge=grid,
+                    validation=_batches(theta[100:], y[100:], 50))
     curve = [c["validation"]["mse"] for c in fit.report["curve"]]
     assert [c["ridge"] for c in fit.report["curve"]] == grid
     assert fit.ridge == grid[int(np.argmin(curve))] and fit.ridge > 0
@@ -543,7 +548,8 @@ def test_fit_from_a_real_baked_training_set_matches_a_dense_solve(tmp_path, smal
     reg2, report2 = fit_from_training_set(ts, params=params, ridge_grid=[0.0, 1e-3, 1e-1], progress=False)
     assert report2["holdout"]["validation_shards"] == [3] and len(report2["curve"]) == 3
     path = reg2.save(tmp_path / "transfer.safetensors", metadata={"report": report2})
-    assert TransferRegression.load(path, model=model).metadata["training"]["bake_settings"]["bake"]["kind"] == kind
+    assert TransferRegression.load(path,
+                                   model=model).metadata["training"]["bake_settings"]["bake"]["kind"] == kind
     with pytest.raises(ModelMismatchError):
         TransferRegression.load(path, model=_tiny_model())
     with pytest.raises(ModelMismatchError):
@@ -577,14 +583,15 @@ def test_loading_against_another_model_is_refused(tmp_path):
     with pytest.raises(ModelMismatchError):
         TransferRegression.load(path, model="0000000000000000")
     with pytest.raises(ModelMismatchError, match="vertices"):
-        TransferRegression(20, 2, model_hash=model.model_hash()).check_model(model)  # covers too many vertices
+        # covers too many vertices
+        TransferRegression(20, 2, model_hash=model.model_hash()).check_model(model)
     (tmp_path / "junk.safetensors").write_bytes(b"")
     save_file({"x": torch.zeros(1)}, str(tmp_path / "other.safetensors"))
     with pytest.raises(ValueError, match="not a"):
         TransferRegression.load(tmp_path / "other.safetensors")
 
 
-# ---------------------------------------------------------------------------------------------- README example
+# --------------------------------------------------------------------------------------------- README example
 README_EXAMPLE = Path("/work/helpers/readme_regression.md")
 
 
@@ -625,12 +632,13 @@ def test_readme_example_runs(tmp_path, monkeypatch):
     monkeypatch.setattr(morphable, "load_model",
                         lambda *a, **k: model if (a, k) == (("synthetic",), {}) else real_load(*a, **k))
     scope = {}
-    exec(compile(code, "README example", "exec"), scope)  # noqa: S102 (running the documented example is the test)
+    # running the documented example is the test
+    exec(compile(code, "README example", "exec"), scope)  # noqa: S102
     assert scope["loss"].item() < 1e-3 * scope["first_loss"]
     torch.testing.assert_close(scope["shape"][0, :3].detach(), scope["true_shape"][0, :3], atol=0.05, rtol=0)
 
 
-# ---------------------------------------------------------------------------------------------- configs, scripts
+# ------------------------------------------------------------------------------------------- configs, scripts
 REPO = Path(__file__).resolve().parents[1]
 
 
@@ -647,7 +655,8 @@ def test_regression_configs_instantiate_and_fit(tmp_path, name):
 
     GlobalHydra.instance().clear()
     with initialize_config_dir(config_dir=str(REPO / "configs"), version_base="1.3"):
-        cfg = compose(config_name="train", overrides=[f"regression={name}"]).regression  # adam inherits ridge's
+        # adam inherits ridge's
+        cfg = compose(config_name="train", overrides=[f"regression={name}"]).regression
     OmegaConf.set_struct(cfg, False)
     cfg.params = ["shape:0", "expression:1"]
     cfg.progress = False
@@ -670,6 +679,7 @@ def test_benchmark_script_writes_json_and_table(tmp_path):
     assert res.returncode == 0, res.stderr[-2000:]
     result = json.loads((out / "benchmark_regression.json").read_text())
     assert len(result["rows"]) == 4 and {r["kind"] for r in result["rows"]} == {"vector", "matrix"}
-    assert all(r["seconds"]["matmul"] > 0 and r["auto_order"] in ("theta_first", "light_first") for r in result["rows"])
+    assert all(r["seconds"]["matmul"] > 0 and r["auto_order"] in ("theta_first",
+                                                                  "light_first") for r in result["rows"])
     table = (out / "benchmark_regression.md").read_text()
     assert table.startswith("| kind | V | P | B |") and table.count("\n| vector") == 2

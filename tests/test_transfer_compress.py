@@ -33,7 +33,8 @@ def test_compress_is_exact_at_the_weights_rank_and_keeps_the_api(tmp_path):
     theta = torch.randn(5, 12, requires_grad=True)
     torch.testing.assert_close(small(theta), reg(theta), atol=2e-6, rtol=0)
     light, n = torch.randn(9, 3), torch.nn.functional.normalize(torch.randn(5, 120, 3), dim=-1)
-    torch.testing.assert_close(small.irradiance(theta, light, n), reg.irradiance(theta, light, n), atol=1e-5, rtol=0)
+    torch.testing.assert_close(small.irradiance(theta, light, n), reg.irradiance(theta, light, n), atol=1e-5,
+                               rtol=0)
     small.irradiance(theta, light, n).sum().backward()
     assert theta.grad is not None and bool(torch.isfinite(theta.grad).all())
     torch.testing.assert_close(small.W, reg.W, atol=2e-6, rtol=0)
@@ -124,8 +125,10 @@ def test_transfer_limit_study_runs_tiny_and_measures(tmp_path, checkpoint):
                                      bake_rays=16, reference_rays=32, prune_samples=4, repeats=2)
     m = run_transfer_limit(model, reg, tmp_path, settings, checkpoint=str(checkpoint))
     rows = {r["variant"]: r for r in m["rows"]}
-    assert list(rows) == ["local", "full", "rank 1", "prune 0.05", "rank 1, prune 0.05", "full | vertex shadow",
-                          "rank 1 | vertex shadow", "prune 0.05 | vertex shadow", "rank 1, prune 0.05 | vertex shadow"]
+    assert list(rows) == ["local", "full", "rank 1", "prune 0.05", "rank 1, prune 0.05",
+                          "full | vertex shadow",
+                          "rank 1 | vertex shadow", "prune 0.05 | vertex shadow",
+                          "rank 1, prune 0.05 | vertex shadow"]
     assert rows["full | vertex shadow"]["error_side"] > 0.0  # not the same shading as per pixel
     full = rows["full"]
     assert full["error_side"] == 0.0 and full["cost"] == 0.0 and full["rows"] == reg.num_vertices
@@ -176,6 +179,6 @@ def test_shadow_per_vertex_is_close_to_per_pixel_and_exact_without_shadows(head)
     assert 0 < diff < 0.25 * shadow  # measured 0.157 of the (random) shadow term on this seeded head
     nothing = TransferRegression.from_constant(EYE.view(9, 9).expand(idx.numel(), 9, 9), {"shape": 2},
                                                vertex_index=idx)
-    flat = render(v, model.faces, model.albedo(), light, cam, shading="momo_prt", transfer=nothing, theta=theta,
-                  shadow_per_pixel=False)
+    flat = render(v, model.faces, model.albedo(), light, cam, shading="momo_prt", transfer=nothing,
+                  theta=theta, shadow_per_pixel=False)
     torch.testing.assert_close(flat.image, local.image, atol=1e-6, rtol=0)

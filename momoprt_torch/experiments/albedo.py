@@ -73,8 +73,8 @@ def smooth_albedo(vertices: torch.Tensor, seed: int = 0, amplitude: float = 0.3,
     return alb.clamp(0.02, 1.0).to(vertices.dtype)
 
 
-def albedo_target(model, camera, *, seed: int = 0, sigma: float = 1.0, light: str = "side", num_rays: int = 1024,
-                  kind: str = "matrix", amplitude: float = 0.3) -> dict:
+def albedo_target(model, camera, *, seed: int = 0, sigma: float = 1.0, light: str = "side",
+                  num_rays: int = 1024, kind: str = "matrix", amplitude: float = 0.3) -> dict:
     """A model sample with :func:`smooth_albedo`, rendered with full PRT (all vertices baked).
 
     Returns:
@@ -92,8 +92,8 @@ def albedo_target(model, camera, *, seed: int = 0, sigma: float = 1.0, light: st
     lm = camera.project_points(verts[model.landmarks.clamp_min(0)].unsqueeze(0))[0]
     exists = model.landmarks >= 0
     lm = torch.where(exists[:, None], lm, torch.full_like(lm, float("nan")))
-    truth = {"shape": c["shape"], "expression": c["expression"], "vertices": verts, "albedo": alb, "light": lt,
-             "transfer": bake.transfer.to(dt), "ao": bake.ao.to(dt)}
+    truth = {"shape": c["shape"], "expression": c["expression"], "vertices": verts, "albedo": alb,
+             "light": lt, "transfer": bake.transfer.to(dt), "ao": bake.ao.to(dt)}
     return {"image": out.image[0].detach().clamp_min(0), "landmarks": lm, "visible": exists, "truth": truth}
 
 
@@ -136,13 +136,16 @@ def _figure(model, target: dict, recovered: Mapping[str, torch.Tensor], path: Pa
     import matplotlib.pyplot as plt
 
     t = target["truth"]
-    panels = [("target (full PRT)", srgb_array(target["image"])), ("true albedo", srgb_array(albedo_view(model, t["albedo"], size))),
+    panels = [("target (full PRT)", srgb_array(target["image"])),
+              ("true albedo", srgb_array(albedo_view(model, t["albedo"], size))),
               ("true AO", albedo_view(model, t["ao"][:, None].expand(-1, 3), size)[..., 0].numpy())]
-    panels += [(f"de-lit, {k.replace('_', ' ')}", srgb_array(albedo_view(model, v, size))) for k, v in recovered.items()]
+    panels += [(f"de-lit, {k.replace('_', ' ')}",
+                srgb_array(albedo_view(model, v, size))) for k, v in recovered.items()]
     fig, axes = plt.subplots(1, len(panels), figsize=(2.4 * len(panels), 2.8), squeeze=False)
     for ax, (title, img) in zip(axes[0], panels):
         ax.imshow(img, cmap="gray", vmin=0, vmax=1) if img.ndim == 2 else ax.imshow(img)
-        ax.set_title(title.replace("momo prt", SHADING_SHORT["momo_prt"]).replace("full prt", "full PRT"), fontsize=8)
+        ax.set_title(title.replace("momo prt", SHADING_SHORT["momo_prt"]).replace("full prt", "full PRT"),
+                     fontsize=8)
         ax.axis("off")
     return save_figure(fig, path)
 
@@ -233,7 +236,8 @@ def run_albedo_study(
             log.info("target %d %s %s: %s", i, mode, s, {k: round(v, 4) for k, v in sc.items()})
     bar.close()
     table = study_table(rows, shadings, modes)
-    head = (f"# De-lit albedo: shadow left by local vs MoMo-PRT vs full PRT\n\n{model.name}, {num_targets} targets "
+    head = (f"# De-lit albedo: shadow left by local vs MoMo-PRT vs full PRT\n\n{model.name}, "
+            f"{num_targets} targets "
             f"(sigma {sigma}, smooth albedo amplitude {amplitude}), full-PRT targets ({target_rays} rays), "
             f"light {light}, {width} x {width}; mean (min..max) over the targets.\n\n")
     (out / "albedo_study.md").write_text(head + table)
@@ -251,7 +255,8 @@ def run_albedo_study(
             if sel:
                 summary[f"{mode}/{s}"] = {k: sum(r[k] for r in sel) / len(sel)
                                           for k in ("albedo_rms", "albedo_rms_scaled", "shadow_corr", "shadow_slope")}
-    metrics = {"summary": summary, "rows": rows, "seconds": time.perf_counter() - t0, "model": model.summary()}
+    metrics = {"summary": summary, "rows": rows, "seconds": time.perf_counter() - t0,
+               "model": model.summary()}
     (out / "metrics.json").write_text(json.dumps(metrics, indent=1, default=float))
     print(table)
     return metrics

@@ -177,7 +177,8 @@ def reference_transfers(
     pool = BakePool(workers) if workers > 1 else None  # one pool for every bake, not one per shape
     out, secs = [], []
     try:
-        for i in tqdm(range(shapes.distance.numel()), desc="reference bakes (full PRT)", disable=not progress):
+        for i in tqdm(range(shapes.distance.numel()), desc="reference bakes (full PRT)",
+                      disable=not progress):
             with torch.no_grad():
                 verts = model(shapes.shape[i : i + 1], shapes.expression[i : i + 1])[0].cpu()
                 normals = model.vertex_normals(verts)
@@ -232,7 +233,8 @@ def evaluate_approximation(
     t_momo, t_local = [], []
     n = shapes.distance.numel()
     if len(references) != n:
-        raise ValueError(f"references: expected {n} reference transfers (one per shape), got {len(references)}")
+        raise ValueError(f"references: expected {n} reference transfers (one per shape), got "
+                         f"{len(references)}")
     for i in range(n):
         with torch.no_grad():
             verts = model(shapes.shape[i : i + 1], shapes.expression[i : i + 1])[0].cpu()
@@ -278,8 +280,8 @@ def _image_errors(model, regression, shapes, lights, references, albedo, idx, si
                 continue
             for lname, light in lights.items():
                 lf = light.float()
-                ref = render(verts, faces, alb, lf, cam, shading="full_prt", transfer=references[i][None].float(),
-                             transfer_vertices=idx).image[0][region]
+                ref = render(verts, faces, alb, lf, cam, shading="full_prt",
+                             transfer=references[i][None].float(), transfer_vertices=idx).image[0][region]
                 momo = render(verts, faces, alb, lf, cam, shading="momo_prt", transfer=momo_t,
                               transfer_vertices=idx).image[0][region]
                 local = render(verts, faces, alb, lf, cam, shading="local").image[0][region]
@@ -304,7 +306,8 @@ def summarise_by_distance(result: ApproximationResult) -> dict[str, dict[str, li
 
 
 def mean_within(summary: dict[str, dict[str, list[float]]], limit: float = 2.0) -> dict[str, float]:
-    """Per key of :func:`summarise_by_distance`: the mean over distances ``<= limit`` of the per-distance means
+    """Per key of :func:`summarise_by_distance`: the mean over distances ``<= limit`` of the per-distance
+    means
     (``nan`` when no distance is that close)."""
     out = {}
     for key, s in summary.items():
@@ -329,7 +332,8 @@ def plot_error_vs_distance(result: ApproximationResult, path: str | Path, title:
         m, light = key.split("/")
         style = "--" if m.startswith("local") else "-"
         marker = "s" if m.endswith("image") else "o"
-        ax.plot(s["distance"], [100 * v for v in s["mean"]], style, marker=marker, label=f"{names.get(m, m)} ({light})")
+        ax.plot(s["distance"], [100 * v for v in s["mean"]], style, marker=marker,
+                label=f"{names.get(m, m)} ({light})")
     ax.axvline(2.0, color="grey", lw=0.8, ls=":")
     ax.text(2.02, ax.get_ylim()[1] * 0.95, "2 sigma", fontsize=8, color="grey", va="top")
     ax.set_xlabel(xlabel)

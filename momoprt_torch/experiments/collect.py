@@ -66,7 +66,8 @@ METRICS_FILES = ("metrics.json", "bake_metrics.json", "{job}.json")
 STATUS_FILE = "job_status.json"
 # Metric columns shown by default: errors, RMS values and losses, shallowest keys first.
 DEFAULT_METRIC_PATTERNS = ("*error*", "*rms*", "*loss*")
-_ERROR_LINE = re.compile(r"Traceback \(most recent call last\)|\]\[ERROR\]|^\s*[\w.]*(Error|Exception)\b[:\s]|"
+_ERROR_LINE = re.compile(r"Traceback \(most recent call "
+                         r"last\)|\]\[ERROR\]|^\s*[\w.]*(Error|Exception)\b[:\s]|"
                          r"\b(TIMEOUT|CANCELLED|OUT_OF_MEMORY|oom-kill)\b", re.MULTILINE)
 
 
@@ -351,9 +352,11 @@ def read_run(path: str | Path, *, sweep: Path | None = None, metrics_files: Sequ
     path = Path(path)
     problems = [] if problems is None else problems
     hydra_dir = path / ".hydra"
-    overrides = _load_yaml(hydra_dir / "overrides.yaml", problems) if (hydra_dir / "overrides.yaml").is_file() else []
+    overrides = _load_yaml(hydra_dir / "overrides.yaml",
+                           problems) if (hydra_dir / "overrides.yaml").is_file() else []
     overrides = [str(o) for o in overrides] if isinstance(overrides, list) else []
-    hydra_cfg = _load_yaml(hydra_dir / "hydra.yaml", problems) if (hydra_dir / "hydra.yaml").is_file() else None
+    hydra_cfg = _load_yaml(hydra_dir / "hydra.yaml",
+                           problems) if (hydra_dir / "hydra.yaml").is_file() else None
     h = (hydra_cfg or {}).get("hydra", {}) if isinstance(hydra_cfg, dict) else {}
     job = h.get("job") or {}
     name = job.get("name")
@@ -403,7 +406,9 @@ def read_run(path: str | Path, *, sweep: Path | None = None, metrics_files: Sequ
     if sub := _submitit_error(sweep, num):
         run.status, run.reason, run.log = "failed", sub[0], sub[1]
         return run
-    if isinstance(status, dict) and status.get("host") == socket.gethostname() and isinstance(status.get("pid"), int) \
+    if isinstance(status,
+                  dict) and status.get("host") == socket.gethostname() and isinstance(status.get("pid"),
+                                                                                      int) \
             and not _pid_alive(status["pid"]):
         run.status, run.reason = "failed", f"process {status['pid']} ended without finishing (killed?)"
         return run
@@ -457,7 +462,8 @@ def collect_runs(root: str | Path | Sequence[str | Path], *, metrics_files: Sequ
     roots = [Path(root)] if isinstance(root, (str, os.PathLike)) else [Path(r) for r in root]
     for r in roots:
         if not r.exists():
-            raise FileNotFoundError(f"collect_runs: {r} does not exist (expected a multirun dir, a run dir or outputs/)")
+            raise FileNotFoundError(f"collect_runs: {r} does not exist (expected a multirun dir, a run dir "
+                                    "or outputs/)")
     excluded = {Path(e).resolve() for e in exclude}
     problems: list[str] = []
     job_dirs: dict[Path, Path] = {}
@@ -511,7 +517,8 @@ def collect_runs(root: str | Path | Sequence[str | Path], *, metrics_files: Sequ
             if any(r.num == num for r in mine):
                 continue
             missing = Run(status="missing", dir=None, sweep=sweep.root, num=num, name=sweep.name,
-                          overrides=list(job), experiment=dict(_split_override(o) for o in job).get("experiment"))
+                          overrides=list(job),
+                          experiment=dict(_split_override(o) for o in job).get("experiment"))
             sub = _submitit_error(sweep.root, num)
             if sub:
                 missing.status, missing.reason, missing.log = "failed", sub[0], sub[1]
@@ -669,7 +676,8 @@ def write_collection(collected: CollectedRuns, output_dir: str | Path, x: str | 
     params = collected.parameters
     if x is None and params:  # swept parameters (over every run, ok or not): the first numeric one
         values = {k: {r.params.get(k) for r in collected.runs if r.params.get(k) not in (None, "")} for k in params}
-        x = next((k for k in params if values[k] and all(_as_float(v) is not None for v in values[k])), params[0])
+        x = next((k for k in params if values[k] and all(_as_float(v) is not None for v in values[k])),
+                 params[0])
     plots = []
     if x is not None:
         for m in metrics:
@@ -725,7 +733,8 @@ class JobStatusCallback(_HydraCallback):
             exc = job_return._return_value
             tb = "".join(traceback.format_exception(type(exc), exc, exc.__traceback__))
             data.update(status="failed", error=f"{type(exc).__name__}: {exc}", traceback=tb)
-            logging.getLogger(str(getattr(config.hydra.job, "name", "job"))).error("job failed:\n%s", tb.rstrip())
+            logging.getLogger(str(getattr(config.hydra.job, "name", "job"))).error("job failed:\n%s",
+                                                                                   tb.rstrip())
         else:
             data["status"] = "completed"
         self._write(config, data)

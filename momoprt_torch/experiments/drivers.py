@@ -98,7 +98,8 @@ def frontal_pixel_weights(model: MorphableModel, shape: torch.Tensor, expression
     total = torch.zeros(model.num_vertices, dtype=torch.float64)
     with torch.no_grad():
         for i in range(shape.shape[0]):  # one render per face
-            frags = rasterize(model(shape[i: i + 1], expression[i: i + 1]).cpu().float(), model.faces.cpu(), cam)
+            frags = rasterize(model(shape[i: i + 1], expression[i: i + 1]).cpu().float(), model.faces.cpu(),
+                              cam)
             tri, bary = frags.triangle_id[0], frags.bary[0]
             hit = (tri >= 0) & face_in[tri.clamp_min(0)]
             total.index_add_(0, model.faces.cpu()[tri[hit]].reshape(-1), bary[hit].reshape(-1).double())
@@ -134,7 +135,8 @@ def _projected_statistics(ts, projection: torch.Tensor, coefficients, train_ids,
     """One pass: normal equations of the projected radiance on every coefficient, training and held-out shards."""
     proj = projection.float()
     stats = {"train": None, "validation": None}
-    for i in tqdm(range(ts.num_shards), desc="drivers: projected statistics", disable=not progress, leave=False):
+    for i in tqdm(range(ts.num_shards), desc="drivers: projected statistics", disable=not progress,
+                  leave=False):
         part = "validation" if i in val_ids else "train" if i in train_ids else None
         if part is None:
             continue
@@ -143,7 +145,8 @@ def _projected_statistics(ts, projection: torch.Tensor, coefficients, train_ids,
         y = torch.einsum("nvd,vdl->nlv", shard["transfer"], proj).reshape(theta.shape[0], -1)
         if stats[part] is None:
             ref = stats["train"] if part == "validation" else stats["validation"]
-            stats[part] = NormalEquations.empty(theta.shape[1], y.shape[1], x_shift=None if ref is None else ref.x_shift,
+            stats[part] = NormalEquations.empty(theta.shape[1], y.shape[1],
+                                                x_shift=None if ref is None else ref.x_shift,
                                                 y_shift=None if ref is None else ref.y_shift)
         stats[part].update(theta, y)
     return stats["train"], stats["validation"]
@@ -190,7 +193,8 @@ def greedy_selection(train: NormalEquations, validation: NormalEquations, max_pa
 def _transfer_statistics(ts, coefficients, train_ids, val_ids, progress: bool):
     """One pass: full-transfer normal equations of ``coefficients`` (training and held-out shards)."""
     stats = {"train": None, "validation": None}
-    for i in tqdm(range(ts.num_shards), desc="drivers: transfer statistics", disable=not progress, leave=False):
+    for i in tqdm(range(ts.num_shards), desc="drivers: transfer statistics", disable=not progress,
+                  leave=False):
         part = "validation" if i in val_ids else "train" if i in train_ids else None
         if part is None:
             continue
@@ -199,7 +203,8 @@ def _transfer_statistics(ts, coefficients, train_ids, val_ids, progress: bool):
         y = shard["transfer"].reshape(theta.shape[0], -1)
         if stats[part] is None:
             ref = stats["train"] if part == "validation" else stats["validation"]
-            stats[part] = NormalEquations.empty(theta.shape[1], y.shape[1], x_shift=None if ref is None else ref.x_shift,
+            stats[part] = NormalEquations.empty(theta.shape[1], y.shape[1],
+                                                x_shift=None if ref is None else ref.x_shift,
                                                 y_shift=None if ref is None else ref.y_shift)
         stats[part].update(theta, y)
     return stats["train"], stats["validation"]
@@ -245,7 +250,8 @@ def _costs(reg: TransferRegression, repeats: int) -> dict[str, float]:
 
 def _subsets(order: list[int], table: Sequence[int], compare: dict[str, Any], model) -> dict[str, list[tuple[str, int]]]:
     """Driver sets to fit for real: greedy prefixes of the table's sizes, then the comparison sets."""
-    names = [("shape", i) for i in range(model.num_shape)] + [("expression", j) for j in range(model.num_expression)]
+    names = [("shape", i) for i in range(model.num_shape)] + [("expression",
+                                                               j) for j in range(model.num_expression)]
     out = {f"greedy {p}": [names[c] for c in order[:p]] for p in table if p <= len(order)}
     for label, spec in (compare or {}).items():
         out[label] = parse_coefficients(spec, model.num_shape, model.num_expression)
@@ -254,21 +260,23 @@ def _subsets(order: list[int], table: Sequence[int], compare: dict[str, Any], mo
 
 def fit_prefix(training_set, coefficients, n: int, ridge_grid: Sequence[float], holdout_fraction: float = 0.2,
                ) -> tuple[TransferRegression, float]:
-    """Ridge fit on the first ``n`` samples of a training set: the last ``holdout_fraction`` of them choose the
+    """Ridge fit on the first ``n`` samples of a training set: the last ``holdout_fraction`` of them choose
+    the
     ridge weight, then all ``n`` are refitted. Returns the module and the chosen weight."""
     n = min(int(n), training_set.num_samples)
     n_val = max(1, round(holdout_fraction * n))
     fit = fit_ridge(training_batches(training_set, coefficients, range(n - n_val)), ridge=list(ridge_grid),
                     validation=training_batches(training_set, coefficients, range(n - n_val, n)))
-    module = fit.to_module(training_set.bands, training_set.kind, coefficients, vertex_index=training_set.vertex_index,
-                           model_hash=training_set.model_hash)
+    module = fit.to_module(training_set.bands, training_set.kind, coefficients,
+                           vertex_index=training_set.vertex_index, model_hash=training_set.model_hash)
     return module, fit.ridge
 
 
 def _ranking_key(ts, sel: dict, light_names: list[str]) -> str:
     keep = {k: sel.get(k) for k in ("max_params", "holdout_fraction", "ridge", "goals", "candidates",
                                      "weights_image_size")}
-    blob = json.dumps({"set": str(Path(ts.path).name), "lights": light_names, **keep}, sort_keys=True, default=str)
+    blob = json.dumps({"set": str(Path(ts.path).name), "lights": light_names, **keep}, sort_keys=True,
+                      default=str)
     return hashlib.sha256(blob.encode()).hexdigest()[:16]
 
 
@@ -290,10 +298,11 @@ def _ranking(ts, model, sel, lights, everything, progress, cache_dir) -> dict:
     ridge = float(sel.get("ridge", 1e-3))
     pool = None if sel.get("candidates") is None else [everything.index(c) for c in parse_coefficients(
         sel["candidates"], model.num_shape, model.num_expression)]
-    order, curve = greedy_selection(p_train, p_val, int(sel.get("max_params", 60)), [goals[n] for n in light_names],
-                                    ridge, pool, progress)
+    order, curve = greedy_selection(p_train, p_val, int(sel.get("max_params", 60)),
+                                    [goals[n] for n in light_names], ridge, pool, progress)
     out = {"order": order, "curve": curve,
-           "all": subset_error(p_train, p_val, list(range(len(everything))), ridge, len(light_names)).tolist()}
+           "all": subset_error(p_train, p_val, list(range(len(everything))), ridge,
+                               len(light_names)).tolist()}
     path.parent.mkdir(parents=True, exist_ok=True)
     tmp = path.with_suffix(".tmp")
     tmp.write_text(json.dumps(out))
@@ -327,8 +336,8 @@ def _training_rows(model, ts, coeffs, training: dict, bake: dict, dataset: dict,
     for label, change in (training.get("variants") or {}).items():
         b, d = dict(bake, **(change.get("bake") or {})), dict(dataset, **(change.get("dataset") or {}))
         opts = dict(**b, **d, vertex_mask=mask)
-        vts = bake_training_set(model, training_set_dir(cache_dir, model, opts), workers=workers, progress=progress,
-                                **opts)
+        vts = bake_training_set(model, training_set_dir(cache_dir, model, opts), workers=workers,
+                                progress=progress, **opts)
         reg, lam = fit_prefix(vts, coeffs, vts.num_samples, ridge_grid)
         rows.append({"set": label, "n": vts.num_samples, "num_rays": int(b.get("num_rays", 0)),
                      "bake_cpu_s_per_shape": _bake_seconds(model, b, mask, repeats), "ridge": lam,
@@ -356,7 +365,8 @@ def run_driver_study(
         output_dir: where ``drivers.md``, ``drivers.json``, ``drivers.png`` and ``metrics.json`` go.
         cache_dir: the training set (the main job's, with the same ``bake`` / ``dataset``) and the
             validation references are cached here.
-        bake, dataset: the training set, as :func:`momoprt_torch.experiments.training.run_training` takes them.
+        bake, dataset: the training set, as :func:`momoprt_torch.experiments.training.run_training` takes
+            them.
         regions: baked and regressed vertices.
         evaluation: validation faces: ``distances``, ``per_distance``, ``seed`` (not the main job's),
             ``num_rays`` (references), ``lights``, ``image_size``, ``faces`` (sampler options), ``within``.
@@ -386,7 +396,8 @@ def run_driver_study(
     table = [int(p) for p in sel.get("table", (6, 10, 20, 30, 40, 60))]
     goals = dict(sel.get("goals", {"side": 0.005, "ambient": 0.007}))
     if max_params < 1 or any(p < 1 for p in table):
-        raise ValueError(f"selection: expected max_params >= 1 and table sizes >= 1, got {max_params} and {table}")
+        raise ValueError(f"selection: expected max_params >= 1 and table sizes >= 1, got {max_params} "
+                         f"and {table}")
     light_names = list(evaluation.get("lights", ["side", "ambient"]))
     if set(goals) != set(light_names):
         raise ValueError(f"selection.goals: expected one goal per light {light_names}, got {sorted(goals)}")
@@ -413,14 +424,16 @@ def run_driver_study(
     union = list(dict.fromkeys(c for s in subsets.values() for c in s))
     t_train, t_val = _transfer_statistics(ts, union, train_ids, val_ids, progress)
     shapes = evaluation_shapes(model, union, distances=evaluation.get("distances", (0.5, 1.0, 1.5, 2.0)),
-                               per_distance=int(evaluation.get("per_distance", 4)), seed=int(evaluation.get("seed", 77)),
+                               per_distance=int(evaluation.get("per_distance", 4)),
+                               seed=int(evaluation.get("seed", 77)),
                                setting="faces", faces=evaluation.get("faces"))
     ref_options = {k: v for k, v in bake.items() if k not in ("bands", "kind", "num_rays")}
     ref_options.update(num_rays=int(evaluation.get("num_rays", 1024)), workers=workers)
-    refs, _ = cached_reference_transfers(model, shapes, ts.bands, ts.kind, vertex_index, ref_options, cache_dir,
-                                         progress)
+    refs, _ = cached_reference_transfers(model, shapes, ts.bands, ts.kind, vertex_index, ref_options,
+                                         cache_dir, progress)
     within = float(evaluation.get("within", 2.0))
-    evaluate = functools.partial(_errors, model, shapes, lights, refs, int(evaluation.get("image_size", 256)), within)
+    evaluate = functools.partial(_errors, model, shapes, lights, refs, int(evaluation.get("image_size", 256)),
+                                 within)
     ridge_grid = list(sel.get("ridge_grid", (1e-4, 1e-3, 1e-2, 1e-1, 1.0)))
     rows = []
     for label, coeffs in tqdm(subsets.items(), desc="drivers: fit and evaluate", disable=not progress):
@@ -435,14 +448,15 @@ def run_driver_study(
     del t_train, t_val
     recommend = int(sel.get("recommend", table[-1]))
     rec = [everything[c] for c in order[:recommend]]
-    training = _training_rows(model, ts, rec, dict(sel.get("training") or {}), bake, dataset, mask, ridge_grid,
-                              evaluate, cache_dir, workers, progress)
+    training = _training_rows(model, ts, rec, dict(sel.get("training") or {}), bake, dataset, mask,
+                              ridge_grid, evaluate, cache_dir, workers, progress)
     metrics = {
         "model": model.summary(), "training_set": {"dir": str(ts.path), "samples": ts.num_samples},
         "lights": light_names, "goals": goals,
         "ranking": [names[c] for c in order],
         "ranking_params": coefficient_names([everything[c] for c in order]),
-        "proxy_curve": [{"P": i + 1, "added": names[c], **{f"proxy_{n}": 100 * e for n, e in zip(light_names, errs)}}
+        "proxy_curve": [{"P": i + 1, "added": names[c],
+                         **{f"proxy_{n}": 100 * e for n, e in zip(light_names, errs)}}
                         for i, (c, errs) in enumerate(zip(order, curve))],
         "proxy_all": {f"proxy_{n}": 100 * e for n, e in zip(light_names, proxy_all)},
         "rows": rows, "local": local, "validation": {**evaluation, "num_faces": int(shapes.distance.numel())},
@@ -463,15 +477,19 @@ def drivers_report(m: dict) -> str:
         f"per vertex, {n} (%)" for n in lights)
     lines = [f"# Driving coefficients on faces as they occur: {m['model']['name']}", "",
              f"Training set: {m['training_set']['samples']} shapes ({m['training_set']['dir']}); validation: "
-             f"{m['validation']['num_faces']} faces (seed {m['validation'].get('seed')}), mean within 2 sigma; "
+             f"{m['validation']['num_faces']} faces (seed {m['validation'].get('seed')}), mean "
+             "within 2 sigma; "
              f"local model: " + ", ".join(f"{k} {v:.3f} %" for k, v in sorted(m["local"].items())) + ".", "",
              f"| set | P | {head} | basis (MiB) | transfer (ms) | irradiance (ms) | ridge |",
-             "| --- | --- | " + " | ".join("---" for _ in range(2 * len(lights))) + " | --- | --- | --- | --- |"]
+             "| --- | --- | " + " | ".join("---" for _ in range(2 * len(lights))) + " | --- | --- | "
+                                                                                    "--- | --- |"]
     for r in m["rows"]:
-        vals = [r.get(f"momo_prt_image/{n}", float("nan")) for n in lights] + [r.get(f"momo_prt/{n}", float("nan"))
+        vals = [r.get(f"momo_prt_image/{n}", float("nan")) for n in lights] + [r.get(f"momo_prt/{n}",
+                                                                                     float("nan"))
                                                                                for n in lights]
         lines.append(f"| {r['set']} | {r['P']} | " + " | ".join(f"{v:.3f}" for v in vals)
-                     + f" | {r['basis_mb']:.1f} | {r['transfer_ms']:.2f} | {r['irradiance_ms']:.2f} | {r['ridge']:g} |")
+                     + f" | {r['basis_mb']:.1f} | {r['transfer_ms']:.2f} | {r['irradiance_ms']:.2f} | "
+                       f"{r['ridge']:g} |")
     if m.get("training"):
         lines += ["", f"## Training set knobs (the recommended {m['recommended']['P']} drivers)", "",
                   f"| training set | shapes | rays | bake CPU s / shape | offline CPU s | {head} | ridge |",
@@ -482,9 +500,11 @@ def drivers_report(m: dict) -> str:
             lines.append(f"| {r['set']} | {r['n']} | {r['num_rays']} | {r['bake_cpu_s_per_shape']:.3f} | "
                          f"{r['n'] * r['bake_cpu_s_per_shape']:.0f} | " + " | ".join(f"{v:.3f}" for v in vals)
                          + f" | {r['ridge']:g} |")
-        lines += ["", f"Recommended `regression.params` ({m['recommended']['P']}): `{m['recommended']['params']}`"]
-    lines += ["", "## Greedy ranking (proxy: held-out shards, pixel-weighted per-vertex radiance, % of white)", "",
-              "| P | added | " + " | ".join(f"proxy {n}" for n in lights) + " |",
+        lines += ["",
+                  f"Recommended `regression.params` ({m['recommended']['P']}): `{m['recommended']['params']}`"]
+    lines += ["",
+              "## Greedy ranking (proxy: held-out shards, pixel-weighted per-vertex radiance, % of white)",
+              "", "| P | added | " + " | ".join(f"proxy {n}" for n in lights) + " |",
               "| --- | --- | " + " | ".join("---" for _ in lights) + " |"]
     for r in m["proxy_curve"]:
         lines.append(f"| {r['P']} | {r['added']} | " + " | ".join(f"{r[f'proxy_{n}']:.3f}" for n in lights) + " |")
@@ -510,7 +530,8 @@ def plot_drivers(m: dict, path: Path) -> Path:
             axes[1].plot([r["irradiance_ms"] for r in rows], ys, marker=marker, ls=style, label=lab)
             if not greedy:
                 for r, y in zip(rows, ys):
-                    axes[0].annotate(r["set"], (r["P"], y), fontsize=7, xytext=(3, 3), textcoords="offset points")
+                    axes[0].annotate(r["set"], (r["P"], y), fontsize=7, xytext=(3, 3),
+                                     textcoords="offset points")
         proxy = [r[f"proxy_{light}"] for r in m["proxy_curve"]]
         axes[0].plot(range(1, len(proxy) + 1), proxy, ":", lw=1, label=f"{light}, proxy (held-out shards)")
     for ax, xl in zip(axes, ("driving coefficients P", "shaded irradiance per evaluation [ms, CPU]")):

@@ -119,7 +119,8 @@ def prepare_items(paths: Sequence[Path], names: Sequence[str], target: Mapping[s
     """Read, detect / load landmarks, crop and resize every image.
 
     Returns:
-        ``(items, rows)``: items ready to fit (``name``, ``path``, ``face``, and :func:`~.photo.prepare_photo`'s
+        ``(items, rows)``: items ready to fit (``name``, ``path``, ``face``, and
+        :func:`~.photo.prepare_photo`'s
         keys), and summary rows of the images that failed (``status="failed"``, ``error``) or were
         finished before (``status="skipped"``, the old row).
     """
@@ -127,7 +128,8 @@ def prepare_items(paths: Sequence[Path], names: Sequence[str], target: Mapping[s
     items: list[dict] = []
     rows: list[dict] = []
     # Folder runs always crop around the face (crop=null means auto here): equal-sized crops batch.
-    opts = {"width": width, "crop": tcfg.get("crop") or "auto", "crop_margin": float(tcfg.get("crop_margin", 0.6)),
+    opts = {"width": width, "crop": tcfg.get("crop") or "auto",
+            "crop_margin": float(tcfg.get("crop_margin", 0.6)),
             "detector": str(tcfg.get("detector", "hog")), "upsample": int(tcfg.get("upsample", 1))}
     for path, name in zip(paths, names):
         t0 = time.perf_counter()
@@ -144,7 +146,8 @@ def prepare_items(paths: Sequence[Path], names: Sequence[str], target: Mapping[s
                                                    upsample=opts["upsample"])
                 for k in range(pts.shape[0]):
                     ready = prepare_photo({**photo, "landmarks": pts[k], "visible": vis[k]}, **opts)
-                    items.append({**ready, "detected": True, "box": boxes[k].tolist(), "name": f"{name}_face{k}",
+                    items.append({**ready, "detected": True, "box": boxes[k].tolist(),
+                                  "name": f"{name}_face{k}",
                                   "path": str(path), "face": k, "prepare_s": time.perf_counter() - t0})
                 continue
             ready = prepare_photo(photo, face=tcfg.get("face"), **opts)
@@ -152,7 +155,8 @@ def prepare_items(paths: Sequence[Path], names: Sequence[str], target: Mapping[s
                           "prepare_s": time.perf_counter() - t0})
         except Exception as e:  # noqa: BLE001 (a bad image is a row of the report, not the end of the run)
             log.warning("%s: skipped (%s: %s)", path, type(e).__name__, e)
-            rows.append({"name": name, "path": str(path), "status": "failed", "error": f"{type(e).__name__}: {e}"})
+            rows.append({"name": name, "path": str(path), "status": "failed",
+                         "error": f"{type(e).__name__}: {e}"})
     return items, rows
 
 
@@ -161,7 +165,8 @@ def split_result(result, i: int):
     timings stay those of the batch)."""
     cam = result.camera
     cam_i = replace(cam, focal=cam.focal[i:i + 1], principal=cam.principal[i:i + 1],
-                    rotation=cam.rotation[i:i + 1], translation=cam.translation[i:i + 1]) if cam.batch_size > 1 else cam
+                    rotation=cam.rotation[i:i + 1],
+                    translation=cam.translation[i:i + 1]) if cam.batch_size > 1 else cam
     out = {}
     for f in fields(result):
         v = getattr(result, f.name)
@@ -180,8 +185,8 @@ def _groups(items: Sequence[dict], batch_size: int) -> list[list[int]]:
     return out
 
 
-def fit_items(items: Sequence[dict], model, shading: str, *, batch_size: int = 4, camera: Mapping | None = None,
-              transfer=None, fit_options: Mapping[str, Any] | None = None,
+def fit_items(items: Sequence[dict], model, shading: str, *, batch_size: int = 4,
+              camera: Mapping | None = None, transfer=None, fit_options: Mapping[str, Any] | None = None,
               progress=None) -> list[tuple[Any, float] | Exception]:
     """Fit every item with one shading mode, ``batch_size`` equal-sized images at a time.
 
@@ -327,7 +332,8 @@ def run_folder(
     names = item_names(paths)
     out.mkdir(parents=True, exist_ok=True)
     items, rows = prepare_items(paths, names, target, width, out, skip_done)
-    log.info("%d images: %d to fit, %d skipped (done before), %d failed to load / detect", len(paths), len(items),
+    log.info("%d images: %d to fit, %d skipped (done before), %d failed to load / detect", len(paths),
+             len(items),
              sum(r["status"] == "skipped" for r in rows), sum(r["status"] == "failed" for r in rows))
     fitter = dict(fitter or {})
     transfer = None
@@ -340,8 +346,8 @@ def run_folder(
     for shading in shadings:
         bar.set_postfix_str(shading)
         results[shading] = fit_items(items, model, shading, batch_size=batch_size, camera=camera,
-                                     transfer=transfer if shading == "momo_prt" else None, fit_options=fit_opts,
-                                     progress=bar)
+                                     transfer=transfer if shading == "momo_prt" else None,
+                                     fit_options=fit_opts, progress=bar)
     bar.close()
     for k, it in enumerate(items):
         row: dict[str, Any] = {"name": it["name"], "path": it["path"], "status": "ok", "error": "",
@@ -357,7 +363,8 @@ def run_folder(
         for s in shadings:
             res, secs = results[s][k]
             m, info = write_fit_outputs(res, model, it["image"], folder / s, target_landmarks=it["landmarks"],
-                                        title=f"{it['name']}: {s}", transfer=transfer if s == "momo_prt" else None,
+                                        title=f"{it['name']}: {s}",
+                                        transfer=transfer if s == "momo_prt" else None,
                                         layers=layers, albedo=albedo, full_prt=fitter.get("full_prt"),
                                         image_regions=fitter.get("image_regions"))
             fits[s], delit[s] = res, info["delit_albedo"]

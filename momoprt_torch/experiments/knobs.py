@@ -87,7 +87,8 @@ def _fit(training_set, coefficients, n: int, ridge, holdout_fraction: float = 0.
     n_val = max(1, int(round(holdout_fraction * n))) if not isinstance(ridge, (int, float)) else 0
     t0 = time.perf_counter()
     fit = fit_ridge(training_batches(training_set, coefficients, range(n - n_val)), ridge=ridge,
-                    validation=training_batches(training_set, coefficients, range(n - n_val, n)) if n_val else None)
+                    validation=training_batches(training_set, coefficients,
+                                                range(n - n_val, n)) if n_val else None)
     seconds = time.perf_counter() - t0
     module = fit.to_module(training_set.bands, training_set.kind, coefficients,
                            vertex_index=training_set.vertex_index)
@@ -126,7 +127,8 @@ def knob_sweep(
             ``seed``, ``num_rays`` (references), ``lights``, ``other_sigma``, ``coefficients`` (which
             coefficients the held-out shapes vary; default: the largest of ``coefficient_sets``).
         sample_counts: training-set sizes (prefixes of the base set).
-        coefficient_sets: name -> driving coefficients (see :func:`momoprt_torch.transfer.parse_coefficients`).
+        coefficient_sets: name -> driving coefficients (see
+            :func:`momoprt_torch.transfer.parse_coefficients`).
         ridges: fixed ridge weights.
         ridge_grid: grid searched on held-out samples for every other row.
         kinds: transfer kinds compared at the base settings (each against its own reference bakes).
@@ -164,8 +166,8 @@ def knob_sweep(
     ref_options.update(num_rays=int(evaluation.get("num_rays", 2048)), workers=workers)
     refs_by_kind = {}
     for kind in dict.fromkeys([base_kind, *kinds]):
-        refs_by_kind[kind], _ = cached_reference_transfers(model, shapes, bands, kind, vertex_index, ref_options,
-                                                           cache_dir, progress)
+        refs_by_kind[kind], _ = cached_reference_transfers(model, shapes, bands, kind, vertex_index,
+                                                           ref_options, cache_dir, progress)
 
     def training_set(**changes):
         b = dict(bake, **{k: v for k, v in changes.items() if k in ("kind", "num_rays")})
@@ -213,12 +215,14 @@ def knob_sweep(
         ts = base if kind == base.kind else training_set(kind=kind)
         module, secs, ridge = _fit(ts, base_coeffs, n_max, ridge_grid)
         light = next(iter(lights.values())).to(module.dtype)
-        normals = torch.nn.functional.normalize(torch.randn(1, module.num_vertices, 3), dim=-1).to(module.dtype)
+        normals = torch.nn.functional.normalize(torch.randn(1, module.num_vertices, 3),
+                                                dim=-1).to(module.dtype)
         theta = torch.zeros(1, module.num_params, dtype=module.dtype)
         with torch.no_grad():
             irradiance = partial(module.irradiance, theta, light, normals if kind == "matrix" else None)
             shade = time_call(irradiance, warmup=1)["wall"].median
-        rows.append({"knob": "transfer kind", "value": kind, "time_s": shade, "time_of": "shaded irradiance per frame",
+        rows.append({"knob": "transfer kind", "value": kind, "time_s": shade,
+                     "time_of": "shaded irradiance per frame",
                      "fit_s": secs, "ridge": ridge, **errors(module, kind)})
         bar.update()
     with torch.no_grad():
@@ -227,11 +231,12 @@ def knob_sweep(
         ts = base if rays == int(bake.get("num_rays", 0)) else training_set(num_rays=int(rays))
         module, secs, ridge = _fit(ts, base_coeffs, n_max, ridge_grid)
         t0 = time.perf_counter()
-        bake_transfer(mean_verts, model.faces, bands=bands, kind=base_kind, num_rays=int(rays), vertex_mask=mask,
-                      workers=workers, progress=False,
+        bake_transfer(mean_verts, model.faces, bands=bands, kind=base_kind, num_rays=int(rays),
+                      vertex_mask=mask, workers=workers, progress=False,
                       **{k: v for k, v in bake.items() if k not in ("bands", "kind", "num_rays")})
         rows.append({"knob": "bake rays", "value": int(rays), "time_s": time.perf_counter() - t0,
-                     "time_of": "bake per training shape", "fit_s": secs, "ridge": ridge, **errors(module, base_kind)})
+                     "time_of": "bake per training shape", "fit_s": secs, "ridge": ridge,
+                     **errors(module, base_kind)})
         bar.update()
     bar.close()
     write_table(rows, output_dir)
@@ -251,7 +256,8 @@ def write_table(rows: list[dict], output_dir: Path) -> None:
              " local, side (%) | local, ambient (%) |"), "| --- | --- | --- | --- | --- | --- | --- | --- |"]
     for r in rows:
         lines.append(f"| {r['knob']} | {r['value']} | {_fmt_time(r['time_s'])} | {r['time_of']} | "
-                     f"{r.get('error_side', float('nan')):.3f} | {r.get('error_ambient', float('nan')):.3f} | "
+                     f"{r.get('error_side', float('nan')):.3f} | "
+                     f"{r.get('error_ambient', float('nan')):.3f} | "
                      f"{r.get('local_side', float('nan')):.3f} | {r.get('local_ambient', float('nan')):.3f} |")
     (output_dir / "knobs.md").write_text("\n".join(lines) + "\n")
 

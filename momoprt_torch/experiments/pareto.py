@@ -97,7 +97,8 @@ DEFAULTS: dict[str, dict[str, Any]] = {
     "evaluation": {"distances": [0.5, 1.0, 1.5], "per_distance": 2, "seed": 1000, "coefficients": "all",
                    "lights": ["side", "ambient"], "error": "mean"},
     "camera": {"distance": 600.0, "margin": 1.05},
-    "knobs": {"full_prt_rays": [64, 256, 1024], "full_prt_bands": [2, 3, 4, 5], "full_prt_kinds": ["vector", "matrix"],
+    "knobs": {"full_prt_rays": [64, 256, 1024], "full_prt_bands": [2, 3, 4, 5],
+              "full_prt_kinds": ["vector", "matrix"],
               "full_prt_knob_rays": 1024, "training_rays": [64, 256, 512], "bands": [2, 3, 4],
               "kinds": ["vector", "matrix"],
               "coefficients": [2, 6, 12, "all"],
@@ -105,8 +106,8 @@ DEFAULTS: dict[str, dict[str, Any]] = {
               "dtypes": ["float32", "float64"], "references": ["local", "full_prt_ground_truth_settings"]},
     "timing": {"repeats": 15, "warmup": 2, "min_time": 0.0, "clock": "cpu", "rebake_every": 10,
                "fit_iterations": True, "bake_repeats": 3},
-    "recommend": {"frame_budget_ms": 33.0, "error_tolerance": 1.0, "ground_truth_budget_s": 60.0, "error_tie": 0.02,
-                  "resolution": "baseline"},
+    "recommend": {"frame_budget_ms": 33.0, "error_tolerance": 1.0, "ground_truth_budget_s": 60.0,
+                  "error_tie": 0.02, "resolution": "baseline"},
 }
 
 #: Use cases of :func:`recommend`.
@@ -146,7 +147,8 @@ def pareto_front(times: Sequence[float], errors: Sequence[float]) -> list[bool]:
     e = torch.tensor([float(x) for x in errors], dtype=torch.float64)
     ok = torch.isfinite(t) & torch.isfinite(e)
     if not bool(ok.all()):
-        warnings.warn(f"pareto_front: {int((~ok).sum())} of {len(times)} points have a non-finite time or error "
+        warnings.warn(f"pareto_front: {int((~ok).sum())} of {len(times)} points have a non-finite "
+                      "time or error "
                       "and are left off the front", stacklevel=2)
     # dominated[i]: some valid j with t_j <= t_i, e_j <= e_i and one of them strict
     le = (t[None, :] <= t[:, None]) & (e[None, :] <= e[:, None])
@@ -156,7 +158,8 @@ def pareto_front(times: Sequence[float], errors: Sequence[float]) -> list[bool]:
 
 
 def box_downsample(image: torch.Tensor, size: int) -> torch.Tensor:
-    """Average ``(H, W, ...)`` over ``(H / size) x (W / size)`` blocks (area filter) -> ``(size, size', ...)``.
+    """Average ``(H, W, ...)`` over ``(H / size) x (W / size)`` blocks (area filter) -> ``(size, size',
+    ...)``.
 
     ``H`` and ``W`` must be multiples of ``size`` (square images: the same factor on both axes).
 
@@ -192,7 +195,8 @@ def _rules(frame_budget_ms: float, error_tolerance: float, ground_truth_budget_s
     tie = f" (errors within {100 * error_tie:g} % of the lowest count as equal: the faster wins)" if error_tie else ""
     return {
         "interactive": f"lowest error among settings with a frame time <= {frame_budget_ms:g} ms{tie}",
-        "fitting": (f"lowest time per fitting iteration (forward + backward; the frame time where not measured) "
+        "fitting": ("lowest time per fitting iteration (forward + backward; the frame time where not "
+                    "measured) "
                     f"among settings with an error <= {error_tolerance:g} % of white"),
         "ground_truth": f"lowest error among settings with a frame time <= {ground_truth_budget_s:g} s{tie}",
     }
@@ -287,7 +291,8 @@ def recommend(
             fast = min(valid, key=lambda r: r["frame_ms"])
             msg = (f"no setting meets the {budget} frame budget; the fastest is {_name(fast)} "
                    f"({fast['frame_ms']:.3g} ms, {fast[error_key]:.3g} % error)")
-        out[use] = {"rule": rules[use], "pick": pick, "name": None if pick is None else _name(pick), "message": msg}
+        out[use] = {"rule": rules[use], "pick": pick, "name": None if pick is None else _name(pick),
+                    "message": msg}
     return out
 
 
@@ -326,7 +331,8 @@ def recommend_per_knob(
         valid = [r for r in group if _finite(r.get(error_key)) and _finite(r.get("frame_ms"))]
         picks = {}
         for use in USE_CASES:
-            p = _pick(group, use, frame_budget_ms, error_tolerance, ground_truth_budget_s, error_key, error_tie)
+            p = _pick(group, use, frame_budget_ms, error_tolerance, ground_truth_budget_s, error_key,
+                      error_tie)
             if p is not None:
                 picks[use] = label(p)
             elif not valid:
@@ -384,7 +390,8 @@ def _dtype(name: str) -> torch.dtype:
 
 def _coefficients(spec, model: MorphableModel):
     """Driving coefficients from a count ``P`` (the first ``ceil(P/2)`` shape and ``P//2`` expression
-    components, as the paper's 3 + 3), ``"all"``, or any :func:`~momoprt_torch.transfer.parse_coefficients` spec."""
+    components, as the paper's 3 + 3), ``"all"``, or any :func:`~momoprt_torch.transfer.parse_coefficients`
+    spec."""
     if spec == "all":
         spec = {"shape": "all", "expression": "all"}
     elif isinstance(spec, int) and not isinstance(spec, bool):
@@ -459,16 +466,21 @@ def run_pareto(
             ``"all"`` by default), ``lights`` (presets) and ``error`` (``"mean"`` or ``"max"`` over the
             lights, or a light name: the error the front and the rules use).
         camera: ``distance`` (mm) and ``margin`` (field of view / the region's extent) of the frontal camera.
-        knobs: the values tried per knob (see :data:`DEFAULTS`; an empty list skips a knob): ``full_prt_rays``,
+        knobs: the values tried per knob (see :data:`DEFAULTS`; an empty list skips a knob):
+            ``full_prt_rays``,
             ``full_prt_bands`` and ``full_prt_kinds`` (full PRT bakes with ``full_prt_knob_rays`` rays),
-            ``training_rays``, ``bands``, ``kinds``, ``coefficients`` (counts ``P``: the first ``ceil(P/2)`` shape
+            ``training_rays``, ``bands``, ``kinds``, ``coefficients`` (counts ``P``: the first ``ceil(P/2)``
+            shape
             and ``P//2`` expression components; ``"all"``; or explicit specs), ``training_sizes``,
             ``per_pixel``, ``resolutions``, ``dtypes``, ``references`` (``local``,
             ``full_prt_ground_truth_settings``).
-        timing: ``repeats``, ``warmup``, ``min_time``, ``clock`` (``cpu``: process CPU time, robust on a shared
+        timing: ``repeats``, ``warmup``, ``min_time``, ``clock`` (``cpu``: process CPU time, robust on a
+            shared
             machine; ``wall``), ``rebake_every`` (full PRT fitting), ``fit_iterations`` (time them),
-            ``bake_repeats`` (median of this many bakes of the mean shape per training setting, after a warm-up).
-        recommend_options: ``frame_budget_ms``, ``error_tolerance`` (%), ``ground_truth_budget_s``, ``error_tie``
+            ``bake_repeats`` (median of this many bakes of the mean shape per training setting, after a
+            warm-up).
+        recommend_options: ``frame_budget_ms``, ``error_tolerance`` (%), ``ground_truth_budget_s``,
+            ``error_tie``
             and ``resolution`` (the output size the overall picks must have: ``"baseline"``, a number, or
             ``None`` for any; see :func:`recommend`).
         workers: ray-casting processes for the training sets and ground truth (timed bakes use one).
@@ -501,14 +513,16 @@ def run_pareto(
     gt_res = int(gt["resolution"] or max(resolutions))
     for r in resolutions:
         if gt_res % r:
-            raise ValueError(f"ground_truth.resolution: {gt_res} px must be a multiple of every tested resolution "
+            raise ValueError(f"ground_truth.resolution: {gt_res} px must be a multiple of every tested "
+                             "resolution "
                              f"({resolutions}) so the ground truth can be box-filtered to it")
     all_bands = [base_bands, *[int(b) for b in kn["bands"]], *[int(b) for b in kn["full_prt_bands"]]]
     if max(all_bands) > gt_bands:
         raise ValueError(f"ground_truth.bands: {gt_bands} must be at least the largest tested band count "
                          f"({max(all_bands)}): the light is defined in the ground truth's bands")
     if ev["error"] not in ("mean", "max", *ev["lights"]):
-        raise ValueError(f"evaluation.error: expected 'mean', 'max' or one of {list(ev['lights'])}, got {ev['error']!r}")
+        raise ValueError(f"evaluation.error: expected 'mean', 'max' or one of {list(ev['lights'])}, got "
+                         f"{ev['error']!r}")
 
     vertex_index = vertex_selection(model, regions)
     mask = torch.zeros(model.num_vertices, dtype=torch.bool)
@@ -521,7 +535,8 @@ def run_pareto(
                                per_distance=int(ev["per_distance"]), seed=int(ev["seed"]))
     num_shapes = int(shapes.distance.numel())
     lights64 = {name: light_preset(name, bands=gt_bands, dtype=torch.float64) for name in ev["lights"]}
-    log.info("pareto: model %s, %d baked vertices, %d held-out shapes, ground truth %s %d bands %d rays at %d px",
+    log.info("pareto: model %s, %d baked vertices, %d held-out shapes, ground truth %s %d bands %d "
+             "rays at %d px",
              model.name, vertex_index.numel(), num_shapes, gt["kind"], gt_bands, gt["num_rays"], gt_res)
 
     # models, cameras and lights per dtype (the float64 variant runs everything in float64)
@@ -551,8 +566,8 @@ def run_pareto(
 
     # ---------------------------------------------------------------- 1. ground truth (cached bakes)
     gt_bake = {"num_rays": int(gt["num_rays"]), "seed": int(gt["seed"]), "workers": workers}
-    gt_transfers, gt_bake_s = cached_reference_transfers(model, shapes, gt_bands, str(gt["kind"]), vertex_index,
-                                                         gt_bake, cache_dir, progress)
+    gt_transfers, gt_bake_s = cached_reference_transfers(model, shapes, gt_bands, str(gt["kind"]),
+                                                         vertex_index, gt_bake, cache_dir, progress)
     m64 = models[torch.float64]
     gt_renders: dict[int, tuple[list, list]] = {}
 
@@ -566,7 +581,8 @@ def run_pareto(
                     verts = m64(s, e)
                     imgs = {}
                     for lname in ev["lights"]:
-                        out = render(verts, m64.faces, m64.albedo_mean, lights64[lname], cam(res, torch.float64),
+                        out = render(verts, m64.faces, m64.albedo_mean, lights64[lname],
+                                     cam(res, torch.float64),
                                      shading="full_prt", transfer=gt_transfers[i][None],
                                      transfer_vertices=vertex_index, per_pixel=True)
                         imgs[lname] = out.image[0]
@@ -583,7 +599,8 @@ def run_pareto(
         return render_ground_truth(res)
 
     def reference_filtered(res: int):
-        """The ground truth at ``gt_res`` box-filtered to ``res`` (the ideal anti-aliased image) and the pixels
+        """The ground truth at ``gt_res`` box-filtered to ``res`` (the ideal anti-aliased image) and the
+        pixels
         whose whole footprint lies in the baked region."""
         if res not in filtered_cache:
             images, regions = render_ground_truth(gt_res)
@@ -660,7 +677,9 @@ def run_pareto(
 
     variants: list[_Variant] = []
     pp_name = {True: "per-pixel", False: "per-vertex"}
-    base_v = momo(BASELINE, f"{MOMO}: {base_kind}, {base_bands} bands, {_coefficient_label(base_coeffs)} driving coefficients, "
+    base_v = momo(BASELINE,
+                  f"{MOMO}: {base_kind}, {base_bands} bands, {_coefficient_label(base_coeffs)} driving "
+                  "coefficients, "
                   f"{pp_name[bool(base['per_pixel'])]}, {base_res} px, {base['dtype']}, "
                   f"{base_n} shapes x {base_rays} rays")
     variants.append(base_v)
@@ -671,8 +690,8 @@ def run_pareto(
         if n == base_n:
             continue
         if n > base_n:
-            warnings.warn(f"knobs.training_sizes: {n} exceeds the baseline training set ({base_n} shapes); skipped",
-                          stacklevel=2)
+            warnings.warn(f"knobs.training_sizes: {n} exceeds the baseline training set ({base_n} "
+                          "shapes); skipped", stacklevel=2)
             continue
         variants.append(momo("training shapes", str(n), n=n, timed_as=base_name))
         fit_bar.update()
@@ -704,11 +723,12 @@ def run_pareto(
                                  offline=base_v.offline))
     for d in kn["dtypes"]:
         if _dtype(d) != base_dtype:
-            variants.append(momo("precision", str(d), dtype=_dtype(d), module=base_v.module, offline=base_v.offline))
+            variants.append(momo("precision", str(d), dtype=_dtype(d), module=base_v.module,
+                                 offline=base_v.offline))
     refs = list(kn["references"] or [])
     if "local" in refs:
-        variants.append(_Variant(REFERENCE, "local (no shadows)", LOCAL, "none", base_bands, bool(base["per_pixel"]),
-                                 base_res, base_dtype))
+        variants.append(_Variant(REFERENCE, "local (no shadows)", LOCAL, "none", base_bands,
+                                 bool(base["per_pixel"]), base_res, base_dtype))
     def full_spec(kind=base_kind, bands=base_bands, rays=int(kn["full_prt_knob_rays"])):
         return {"kind": str(kind), "bands": int(bands), "num_rays": int(rays), "seed": 0}
 
@@ -724,16 +744,18 @@ def run_pareto(
         full_specs.append(("bake rays (full PRT)", str(knob_rays), full_spec()))
     full_specs += full_knobs
     if "full_prt_ground_truth_settings" in refs:
-        full_specs.append((REFERENCE, (f"full PRT with the ground truth's settings ({gt['kind']}, {gt_bands} bands, "
+        full_specs.append((REFERENCE,
+                           (f"full PRT with the ground truth's settings ({gt['kind']}, {gt_bands} bands, "
                                       f"{int(gt['num_rays'])} rays, another seed)"),
-                           {"kind": str(gt["kind"]), "bands": gt_bands, "num_rays": int(gt["num_rays"]), "seed": 0}))
+                           {"kind": str(gt["kind"]), "bands": gt_bands, "num_rays": int(gt["num_rays"]),
+                            "seed": 0}))
     unknown = set(refs) - {"local", "full_prt_ground_truth_settings"}
     if unknown:
         raise ValueError(f"knobs.references: unknown {sorted(unknown)}; expected 'local', "
                          "'full_prt_ground_truth_settings'")
     for knob, setting, spec in full_specs:
-        variants.append(_Variant(knob, setting, FULL, spec["kind"], spec["bands"], bool(base["per_pixel"]), base_res,
-                                 base_dtype, bake=spec))
+        variants.append(_Variant(knob, setting, FULL, spec["kind"], spec["bands"], bool(base["per_pixel"]),
+                                 base_res, base_dtype, bake=spec))
     momo_knobs = list(dict.fromkeys(v.knob for v in variants if v.pipeline == MOMO and v.knob != BASELINE))
     base_v.baseline_of = momo_knobs
     for v in variants:
@@ -741,7 +763,7 @@ def run_pareto(
             v.baseline_of = list(dict.fromkeys(k for k, _, _ in full_knobs))
     steps.update()
 
-    # ---------------------------------------------------------------- 3. full PRT bakes of the held-out shapes
+    # --------------------------------------------------------------- 3. full PRT bakes of the held-out shapes
     full = [v for v in variants if v.pipeline == FULL]
     bar = tqdm(total=len(full) * num_shapes, desc="full PRT bakes", disable=not progress, leave=False)
     for v in full:
@@ -751,8 +773,8 @@ def run_pareto(
                 verts = models[torch.float32](s, e)[0].cpu()
                 normals = models[torch.float32].vertex_normals(verts)
             secs, res = time_once(lambda verts=verts, normals=normals, b=v.bake: bake_transfer(
-                verts, faces, normals=normals, bands=b["bands"], kind=b["kind"], num_rays=b["num_rays"], seed=b["seed"],
-                vertex_mask=mask, workers=1, progress=False), clock)
+                verts, faces, normals=normals, bands=b["bands"], kind=b["kind"], num_rays=b["num_rays"],
+                seed=b["seed"], vertex_mask=mask, workers=1, progress=False), clock)
             v.transfers.append(res.transfer)
             v.bake_seconds.append(secs)
             bar.update()
@@ -766,10 +788,13 @@ def run_pareto(
         normals = mdl.vertex_normals(verts)
         kw: dict[str, Any] = {"per_pixel": v.per_pixel, "normals": normals}
         if v.pipeline == MOMO:
-            kw.update(shading="momo_prt", transfer=v.module, theta=v.module.theta_from_coefficients(shape, expr))
+            kw.update(shading="momo_prt", transfer=v.module,
+                      theta=v.module.theta_from_coefficients(shape, expr))
         elif v.pipeline == FULL:
-            kw.update(shading="full_prt", transfer=v.transfers[i][None].to(v.dtype), transfer_vertices=vertex_index)
-        return render(verts, mdl.faces, mdl.albedo_mean if albedo is None else albedo, light_t, camera, **kw).image[0]
+            kw.update(shading="full_prt", transfer=v.transfers[i][None].to(v.dtype),
+                      transfer_vertices=vertex_index)
+        return render(verts, mdl.faces, mdl.albedo_mean if albedo is None else albedo, light_t, camera,
+                      **kw).image[0]
 
     errors: dict[str, dict[str, float]] = {}
     first_light = next(iter(ev["lights"]))
@@ -835,7 +860,8 @@ def run_pareto(
             return loss
         return step
 
-    reps = {"repeats": int(tm["repeats"]), "warmup": int(tm["warmup"]), "min_time": float(tm["min_time"]), "clock": clock}
+    reps = {"repeats": int(tm["repeats"]), "warmup": int(tm["warmup"]), "min_time": float(tm["min_time"]),
+            "clock": clock}
     frame_stats = time_round_robin({v.name: frame_fn(v) for v in timed}, **reps)
     fit_stats = time_round_robin({v.name: fit_fn(v) for v in timed}, **reps) if tm["fit_iterations"] else {}
     steps.update()
@@ -857,7 +883,8 @@ def run_pareto(
             "driving_coefficients": v.module.num_params if v.module is not None else "",
             "frame_ms": frame_ms + bake_ms, "render_ms": frame_ms, "bake_ms": bake_ms,
             "fit_ms": fit_ms + bake_ms / max(int(tm["rebake_every"]), 1),
-            "frame_q1_ms": 1e3 * frame_stats[src].q1 + bake_ms, "frame_q3_ms": 1e3 * frame_stats[src].q3 + bake_ms,
+            "frame_q1_ms": 1e3 * frame_stats[src].q1 + bake_ms,
+            "frame_q3_ms": 1e3 * frame_stats[src].q3 + bake_ms,
             "time_note": ("same per-frame work as the baseline (the knob changes the offline cost only)"
                           if v.timed_as else "bake of the shape + render" if v.pipeline == FULL else "measured"),
             "training_shapes": v.offline.get("training_shapes", ""),
@@ -874,7 +901,8 @@ def run_pareto(
         }
         rows.append(row)
     front = pareto_front([r["frame_ms"] for r in rows], [r["error"] for r in rows])
-    fit_front = pareto_front([r["fit_ms"] for r in rows], [r["error"] for r in rows]) if tm["fit_iterations"] \
+    fit_front = pareto_front([r["fit_ms"] for r in rows],
+                             [r["error"] for r in rows]) if tm["fit_iterations"] \
         else [False] * len(rows)
     for r, f, ff in zip(rows, front, fit_front):
         r["pareto"] = bool(f)
@@ -890,8 +918,8 @@ def run_pareto(
         "error": agg, "gt": {**{k: gt[k] for k in ("kind", "num_rays", "seed")}, "bands": gt_bands,
                              "resolution": gt_res, "bake_s_per_shape": gt_bake_s},
         "clock": clock, "repeats": int(tm["repeats"]), "threads": torch.get_num_threads(), "workers": workers,
-        "rebake_every": int(tm["rebake_every"]), "rules": _rules(**rules), **rules, "pick_resolution": pick_res,
-        "full_prt_knob_rays": knob_rays,
+        "rebake_every": int(tm["rebake_every"]), "rules": _rules(**rules), **rules,
+        "pick_resolution": pick_res, "full_prt_knob_rays": knob_rays,
     }
     write_outputs(rows, picks, per_knob, setup, output_dir)
     _plot_examples(examples, *[x[0] for x in reference(base_res)], first_light, output_dir / "examples.png")
@@ -955,7 +983,8 @@ def _fmt(x: Any, digits: int = 3) -> str:
 def _offline(r: Mapping) -> str:
     if not _finite(r.get("offline_s")):
         return "-"
-    return (f"{r['training_shapes']} x {_fmt(r['offline_bake_s_per_shape'])} s bake + {_fmt(r['offline_fit_s'])} s fit"
+    return (f"{r['training_shapes']} x {_fmt(r['offline_bake_s_per_shape'])} s bake + "
+            f"{_fmt(r['offline_fit_s'])} s fit"
             f" = {_fmt(r['offline_s'])} s")
 
 
@@ -971,24 +1000,36 @@ def write_outputs(rows: list[dict], picks: dict, per_knob: dict, setup: dict, ou
     gt = setup["gt"]
     intro = [
         f"# Speed against error: {setup['model']} ({setup['baked_vertices']} baked vertices)", "",
-        (f"Ground truth: full PRT, {gt['kind']} transfer, {gt['bands']} bands (the lights' bands), {gt['num_rays']} rays "
-        f"(seed {gt['seed']}), float64, per-pixel, rendered at every tested resolution. Error: RMS over the baked "
-        f"region's pixels and RGB of the linear radiance difference, % of white, mean over {setup['held_out_shapes']} "
-        f"held-out shapes (distances {setup['distances']}), against the ground truth rendered at the image's own "
-        f"resolution (same pixel centres: shading error only); 'error' = {setup['error']} over the lights. 'vs "
-        f"anti-aliased': against the {gt['resolution']}-px ground truth box-filtered to the image's resolution, over "
-        f"pixels whose whole footprint is in the region (adds what a coarser pixel grid misses). Times: median "
-        f"{setup['clock']} time over {setup['repeats']} round-robin repeats, {setup['threads']} torch thread(s); full PRT "
-        f"adds its bake of the shape (one process) to every frame and a 1/{setup['rebake_every']} of it to every "
+        (f"Ground truth: full PRT, {gt['kind']} transfer, {gt['bands']} bands (the lights' bands), "
+         f"{gt['num_rays']} rays "
+        f"(seed {gt['seed']}), float64, per-pixel, rendered at every tested resolution. Error: RMS over "
+        "the baked "
+        "region's pixels and RGB of the linear radiance difference, % of white, mean over "
+        f"{setup['held_out_shapes']} "
+        f"held-out shapes (distances {setup['distances']}), against the ground truth rendered at the "
+        "image's own "
+        f"resolution (same pixel centres: shading error only); 'error' = {setup['error']} over the "
+        "lights. 'vs "
+        f"anti-aliased': against the {gt['resolution']}-px ground truth box-filtered to the image's "
+        "resolution, over "
+        "pixels whose whole footprint is in the region (adds what a coarser pixel grid misses). "
+        "Times: median "
+        f"{setup['clock']} time over {setup['repeats']} round-robin repeats, {setup['threads']} torch "
+        "thread(s); full PRT "
+        f"adds its bake of the shape (one process) to every frame and a 1/{setup['rebake_every']} of "
+        "it to every "
         f"fitting iteration. 'Pareto' = not beaten in both frame time and error by any other row."), "",
     ]
     head = ("| knob | setting | pipeline | frame [ms] | fit iteration [ms] | offline cost | "
-            + " | ".join(f"error {lt} [%]" for lt in lights) + " | error [%] | vs anti-aliased [%] | Pareto front |")
+            + " | ".join(f"error {lt} [%]" for lt in lights) + " | error [%] | vs anti-aliased [%] | "
+                                                               "Pareto front |")
     lines = intro + [head, "|" + " --- |" * (9 + len(lights))]
     for r in rows:
-        lines.append(f"| {r['knob']} | {r['setting']} | {r['pipeline']} | {_fmt(r['frame_ms'])} | {_fmt(r['fit_ms'])} | "
+        lines.append(f"| {r['knob']} | {r['setting']} | {r['pipeline']} | {_fmt(r['frame_ms'])} | "
+                     f"{_fmt(r['fit_ms'])} | "
                      f"{_offline(r)} | " + " | ".join(_fmt(r[f'error_{lt}']) for lt in lights)
-                     + f" | {_fmt(r['error'])} | {_fmt(r.get('error_filtered'))} | {'yes' if r['pareto'] else 'no'} |")
+                     + f" | {_fmt(r['error'])} | {_fmt(r.get('error_filtered'))} | "
+                       f"{'yes' if r['pareto'] else 'no'} |")
     (output_dir / "pareto.md").write_text("\n".join(lines) + "\n")
     (output_dir / "recommendations.md").write_text(_recommendations_md(rows, picks, per_knob, setup))
     plot_pareto(rows, output_dir / "pareto.png", frame_budget_ms=setup["frame_budget_ms"],
@@ -1008,14 +1049,18 @@ def _recommendations_md(rows, picks, per_knob, setup) -> str:
         if r is None:
             lines.append(f"| {names[use]} | {p['rule']} | none: {p['message']} | - | - | - | - |")
         else:
-            lines.append(f"| {names[use]} | {p['rule']} | {p['name']} | {_fmt(r['frame_ms'])} | {_fmt(r['fit_ms'])} | "
+            lines.append(f"| {names[use]} | {p['rule']} | {p['name']} | {_fmt(r['frame_ms'])} | "
+                         f"{_fmt(r['fit_ms'])} | "
                          f"{_fmt(r['error'])} | {_offline(r)} |")
     lines += ["", "## Per knob (the others at the baseline)", "",
-              ("The same rules (without the resolution restriction) applied to each knob's rows and the row holding "
-              "the knob's baseline value (the MoMo-PRT baseline; for the full-PRT knobs the full PRT row with "
-              f"{setup.get('full_prt_knob_rays', '')} rays); the picks of different knobs were not measured together."),
-              "",
-              "| knob | " + " | ".join(names[u] for u in USE_CASES) + " |", "| --- |" + " --- |" * len(USE_CASES)]
+              ("The same rules (without the resolution restriction) applied to each knob's rows and the "
+               "row holding "
+              "the knob's baseline value (the MoMo-PRT baseline; for the full-PRT knobs the full "
+              "PRT row with "
+              f"{setup.get('full_prt_knob_rays', '')} rays); the picks of different knobs were not "
+              "measured together."), "",
+              "| knob | " + " | ".join(names[u] for u in USE_CASES) + " |",
+              "| --- |" + " --- |" * len(USE_CASES)]
     base = next((r for r in rows if r["knob"] == BASELINE), None)
     for knob, p in per_knob.items():
         cells = []
@@ -1069,7 +1114,8 @@ def plot_pareto(rows: list[dict], path: str | Path, *, frame_budget_ms: float | 
 
     knobs = list(dict.fromkeys(r["knob"] for r in rows))
     markers = "o^sDv<>pP*XhH8d"
-    colours = ["#000000", "#1f77b4", "#ff7f0e", "#2ca02c", "#d62728", "#9467bd", "#8c564b", "#e377c2", "#7f7f7f",
+    colours = ["#000000", "#1f77b4", "#ff7f0e", "#2ca02c", "#d62728", "#9467bd", "#8c564b", "#e377c2",
+               "#7f7f7f",
                "#bcbd22", "#17becf", "#1b9e77", "#d95f02", "#7570b3", "#e7298a", "#66a61e"]
     panels = [("frame_ms", "pareto", "time per frame [ms]")]
     if any(_finite(r.get("fit_ms")) for r in rows):
@@ -1080,8 +1126,10 @@ def plot_pareto(rows: list[dict], path: str | Path, *, frame_budget_ms: float | 
             sel = [r for r in rows if r["knob"] == knob and _finite(r.get(tkey)) and _finite(r.get("error"))]
             if not sel:
                 continue
-            ax.scatter([r[tkey] for r in sel], [max(r["error"], 1e-6) for r in sel], marker=markers[j % len(markers)],
-                       color=colours[j % len(colours)], s=70 if knob == BASELINE else 36, label=knob, zorder=3)
+            ax.scatter([r[tkey] for r in sel], [max(r["error"], 1e-6) for r in sel],
+                       marker=markers[j % len(markers)],
+                       color=colours[j % len(colours)], s=70 if knob == BASELINE else 36, label=knob,
+                       zorder=3)
             for r in sel:
                 text = ("baseline" if knob == BASELINE else
                         "local" if r.get("pipeline") == LOCAL else "full PRT, GT settings" if knob == REFERENCE
@@ -1091,11 +1139,12 @@ def plot_pareto(rows: list[dict], path: str | Path, *, frame_budget_ms: float | 
         pts = sorted((r[tkey], r["error"]) for r in rows if r.get(fkey) and _finite(r.get(tkey)))
         if pts:
             xs, ys = zip(*pts)
-            ax.step(xs, [max(y, 1e-6) for y in ys], where="post", color="k", ls="--", lw=1, label="Pareto front",
-                    zorder=2)
+            ax.step(xs, [max(y, 1e-6) for y in ys], where="post", color="k", ls="--", lw=1,
+                    label="Pareto front", zorder=2)
         if frame_budget_ms and tkey == "frame_ms":
             ax.axvline(frame_budget_ms, color="grey", ls=":", lw=1)
-            ax.text(frame_budget_ms, ax.get_ylim()[1], f" {frame_budget_ms:g} ms", fontsize=7, color="grey", va="top")
+            ax.text(frame_budget_ms, ax.get_ylim()[1], f" {frame_budget_ms:g} ms", fontsize=7, color="grey",
+                    va="top")
         if error_tolerance:
             ax.axhline(error_tolerance, color="grey", ls=":", lw=1)
         ax.set_xscale("log")

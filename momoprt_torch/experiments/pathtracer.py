@@ -123,7 +123,8 @@ def plot_time_vs_error(rows: list[dict], path: str | Path, title: str = "", equa
     styles = {"mitsuba": ("o-", "C0"), "full_prt_vector": ("s-", "C1"), "full_prt_matrix": ("^-", "C2"),
               "momo_prt": ("*", "C3"), "local": ("D", "C7")}
     labels = {"mitsuba": "Mitsuba 3 (direct, spp)", "full_prt_vector": "full PRT vector (rays)",
-              "full_prt_matrix": "full PRT matrix (rays)", "momo_prt": "MoMo-PRT", "local": "local (no shadows)"}
+              "full_prt_matrix": "full PRT matrix (rays)", "momo_prt": "MoMo-PRT",
+              "local": "local (no shadows)"}
     for method, (marker, color) in styles.items():
         pts = [r for r in rows if r["method"] == method]
         if not pts:
@@ -134,8 +135,8 @@ def plot_time_vs_error(rows: list[dict], path: str | Path, title: str = "", equa
         if method in ("mitsuba", "full_prt_vector", "full_prt_matrix"):
             offset = (4, -11) if method == "full_prt_matrix" else (4, 4)
             for r, xi, yi in zip(pts, x, y):
-                ax.annotate(str(r["samples"]), (xi, yi), textcoords="offset points", xytext=offset, fontsize=7,
-                            color=color)
+                ax.annotate(str(r["samples"]), (xi, yi), textcoords="offset points", xytext=offset,
+                            fontsize=7, color=color)
     if equal and math.isfinite(equal.get("time_s", float("nan"))):
         ax.axhline(100 * equal["error"], color="C3", lw=0.8, ls="--")
         ax.plot([equal["time_s"]], [100 * equal["error"]], "x", color="C0", markersize=10,
@@ -188,7 +189,8 @@ def run_mitsuba_comparison(
     Args:
         model: a :class:`~momoprt_torch.MorphableModel`.
         output_dir: where ``pathtracer.csv/.md/.json/.png``, ``metrics.json`` and the images go.
-        light: ``(K, 3)`` SH light in model space (default :func:`~momoprt_torch.rendering.mitsuba.lobe_light`,
+        light: ``(K, 3)`` SH light in model space (default
+            :func:`~momoprt_torch.rendering.mitsuba.lobe_light`,
             non-negative and exactly band-limited, so both renderers see the same light).
         light_name: its label.
         negative: ``"error"``, ``"clamp"`` or ``"allow"`` for a light with negative radiance (see
@@ -219,7 +221,8 @@ def run_mitsuba_comparison(
     out = Path(output_dir)
     out.mkdir(parents=True, exist_ok=True)
     (out / "images").mkdir(exist_ok=True)
-    mcfg = {"spp": [1, 4, 16, 64, 256, 1024], "reference_spp": 4096, "threads": 1, "variant": mb.DEFAULT_VARIANT,
+    mcfg = {"spp": [1, 4, 16, 64, 256, 1024], "reference_spp": 4096, "threads": 1,
+            "variant": mb.DEFAULT_VARIANT,
             "envmap_size": [128, 256], "pixel_sampling": "center", "emitter_samples": 1, "bsdf_samples": 1,
             "max_lanes": 1 << 22, "seed": 0, **dict(mitsuba or {})}
     pcfg = {"kinds": ["vector", "matrix"], "ray_counts": [64, 256, 1024, 4096], "workers": 1, "seed": 0,
@@ -228,7 +231,8 @@ def run_mitsuba_comparison(
     spps = sorted({int(s) for s in mcfg["spp"]})
     ref_spp = int(mcfg["reference_spp"])
     if ref_spp < 2 or any(s < 1 for s in spps):
-        raise ValueError(f"mitsuba.spp: expected positive sample counts and reference_spp >= 2, got {spps}, {ref_spp}")
+        raise ValueError("mitsuba.spp: expected positive sample counts and reference_spp >= 2, got "
+                         f"{spps}, {ref_spp}")
     t_all = time.perf_counter()
     mb.import_mitsuba(str(mcfg["variant"]), threads=mcfg["threads"])
     dtype = torch.float32
@@ -240,7 +244,8 @@ def run_mitsuba_comparison(
         albedo = model.albedo(coeffs["color"], clamp=True)[0].to(dtype)
         normals = model.vertex_normals(verts[None])[0]
     faces = model.faces
-    cam = framing_camera(verts, int(width), **{"distance": 600.0, "field_of_view_mm": 260.0, **dict(camera or {})})
+    cam = framing_camera(verts, int(width),
+                         **{"distance": 600.0, "field_of_view_mm": 260.0, **dict(camera or {})})
     bands = 3
     if light is None:
         light = mb.lobe_light(bands=bands, dtype=torch.float64)
@@ -269,7 +274,8 @@ def run_mitsuba_comparison(
     t0 = time.perf_counter()
     scene_dict = mb.mitsuba_scene(verts, faces, albedo, cam, light, normals=normals,
                                   envmap_size=tuple(int(s) for s in mcfg["envmap_size"]), negative=negative,
-                                  emitter_samples=int(mcfg["emitter_samples"]), bsdf_samples=int(mcfg["bsdf_samples"]))
+                                  emitter_samples=int(mcfg["emitter_samples"]),
+                                  bsdf_samples=int(mcfg["bsdf_samples"]))
     scene = mb.load_scene(scene_dict)
     scene_build_s = time.perf_counter() - t0
     ms_kwargs = {"pixel_sampling": str(mcfg["pixel_sampling"]), "max_lanes": int(mcfg["max_lanes"])}
@@ -333,7 +339,8 @@ def run_mitsuba_comparison(
 
     for spp in spps:
         stats, img = _time(mitsuba_frame(spp), reps, budget, clock)
-        rows.append({"method": "mitsuba", "samples": spp, "time_s": stats["median"], "first_s": stats["first"],
+        rows.append({"method": "mitsuba", "samples": spp, "time_s": stats["median"],
+                     "first_s": stats["first"],
                      "repeats": stats["repeats"], "q1_s": stats["q1"], "q3_s": stats["q3"], **errors(img)})
         write_image(out / "images" / f"mitsuba_{spp}.exr", img)
         write_image(out / "images" / f"mitsuba_{spp}.png", img)
@@ -373,7 +380,8 @@ def run_mitsuba_comparison(
                                     seed=int(pcfg["seed"]), workers=int(pcfg["workers"]), progress=False)
                 bake_results[(kind, rays)] = res
                 with torch.no_grad():
-                    return render(v, faces, albedo, light_ours, cam, shading="full_prt", transfer=res.transfer,
+                    return render(v, faces, albedo, light_ours, cam, shading="full_prt",
+                                  transfer=res.transfer,
                                   transfer_vertices=res.vertex_index, normals=n).image[0]
 
             stats, img = _time(full_frame, reps, budget, clock)
@@ -402,7 +410,8 @@ def run_mitsuba_comparison(
     target = max(momo["error_true"], 1e-12)
     curve = [(r["samples"], max(r["error_true"], 1e-12), r["time_s"]) for r in mit]
     spp_eq, how = interpolate_loglog([c[0] for c in curve], [c[1] for c in curve], target, slope=-0.5)
-    time_eq = _interp_log([c[0] for c in curve], [c[2] for c in curve], spp_eq) if math.isfinite(spp_eq) else float("inf")
+    time_eq = _interp_log([c[0] for c in curve], [c[2] for c in curve],
+                          spp_eq) if math.isfinite(spp_eq) else float("inf")
     equal = {"error": target, "spp": spp_eq, "time_s": time_eq, "how": how,
              "speedup": time_eq / momo["time_s"] if momo["time_s"] > 0 else float("nan")}
     # the same for full PRT (vector) if its curve gets there
@@ -416,7 +425,8 @@ def run_mitsuba_comparison(
             if how_f == "extrapolated" and ys[-1] > 0.8 * ys[0]:
                 how_f = "unreachable (error floor)"
                 rays_eq = float("inf")
-            t_f = _interp_log(xs, [r["time_s"] for r in fr], rays_eq) if math.isfinite(rays_eq) else float("inf")
+            t_f = _interp_log(xs, [r["time_s"] for r in fr],
+                              rays_eq) if math.isfinite(rays_eq) else float("inf")
             equal_full[kind] = {"rays": rays_eq, "time_s": t_f, "how": how_f}
 
     # ---- full PRT against the ground truth: where do they differ (interpolation across triangles)
@@ -434,7 +444,8 @@ def run_mitsuba_comparison(
         top = max(1, sq.numel() // 100)
         interp_top = {"top1pct_share": float(sq[:top].sum() / sq.sum().clamp_min(1e-30)),
                       "without_top1pct": math.sqrt(max(float(sq[top:].mean()) - noise * noise, 0.0))}
-        for label, sel in (("smooth", region_px & (px_range < 0.05)), ("crease", region_px & (px_range >= 0.05))):
+        for label, sel in (("smooth", region_px & (px_range < 0.05)),
+                           ("crease", region_px & (px_range >= 0.05))):
             if bool(sel.any()):
                 e = masked_rms(img, gt, sel)
                 interp[label] = {"pixels": int(sel.sum()), "fraction": float(sel.sum() / region_px.sum()),
@@ -459,14 +470,16 @@ def run_mitsuba_comparison(
     if best_full is not None:
         dfull = difference_norm(full_images[best_full], gt)
         write_image(out / "difference_full_prt.exr", dfull.unsqueeze(-1))
-        _heatmaps(out / "difference.png", {"MoMo-PRT - GT": diff, f"full PRT {best_full[0]} {best_full[1]} - GT": dfull,
+        _heatmaps(out / "difference.png",
+                  {"MoMo-PRT - GT": diff, f"full PRT {best_full[0]} {best_full[1]} - GT": dfull,
                                            "local - GT": difference_norm(images["local"], gt)}, region_px)
     title = (f"{model.name}, {width}x{width}, light {light_name}, mitsuba {_machine().get('mitsuba', '?')} "
              f"({mcfg['threads']} thread{'s' if mcfg['threads'] != 1 else ''}), torch 1 thread")
     plot_time_vs_error(rows, out / "pathtracer.png", title, equal, clock=clock)
 
     # ---- tables and metrics
-    keys = ["method", "samples", "time_s", "first_s", "repeats", "q1_s", "q3_s", "error", "error_true", "bias"]
+    keys = ["method", "samples", "time_s", "first_s", "repeats", "q1_s", "q3_s", "error", "error_true",
+            "bias"]
     with open(out / "pathtracer.csv", "w", newline="") as f:
         w = csv.DictWriter(f, fieldnames=keys)
         w.writeheader()
@@ -538,7 +551,8 @@ def _heatmaps(path: Path, diffs: dict[str, torch.Tensor], mask: torch.Tensor) ->
     vmax = max(float(d[mask].max()) for d in diffs.values()) if bool(mask.any()) else 1.0
     fig, axes = plt.subplots(1, len(diffs), figsize=(3.6 * len(diffs), 3.5), squeeze=False)
     for ax, (name, d) in zip(axes[0], diffs.items()):
-        im = ax.imshow(np.where(mask.numpy(), d.numpy(), np.nan), cmap="inferno", vmin=0, vmax=max(vmax, 1e-6))
+        im = ax.imshow(np.where(mask.numpy(), d.numpy(), np.nan), cmap="inferno", vmin=0,
+                       vmax=max(vmax, 1e-6))
         ax.set_title(name, fontsize=9)
         ax.axis("off")
     fig.colorbar(im, ax=axes[0].tolist(), fraction=0.03, pad=0.02, label="|RGB difference| (linear)")
@@ -559,30 +573,37 @@ def _markdown(d: dict) -> str:
         f"# Time per frame against error: {m['model']}, {m['width']}x{m['width']}, light `{m['light']}`",
         "",
         (f"Ground truth: Mitsuba {m['mitsuba_version']} `direct` integrator at {m['reference_spp']} spp "
-         f"({m['reference_seconds']:.1f} s), its own noise {100 * m['reference_noise']:.3f} % (measured from two "
-         f"independent halves) taken out of every error. Error: RMS over {m['region_pixels']} face-region pixels "
+         f"({m['reference_seconds']:.1f} s), its own noise {100 * m['reference_noise']:.3f} % "
+         "(measured from two "
+         f"independent halves) taken out of every error. Error: RMS over {m['region_pixels']} "
+         "face-region pixels "
          f"and RGB, % of white. Mask agreement rasterizer / Mitsuba: {100 * m['mask_agreement']:.2f} %. "
          f"Mitsuba: {m['mitsuba_threads']} thread(s), pixel sampling `{m['pixel_sampling']}`, scene build "
          f"{_fmt_t(m['scene_build_s'])}; first frame (1 spp) {_fmt_t(m['mitsuba_first_frame_s'])} against "
-         f"{_fmt_t(m['mitsuba_second_frame_s'])} for the next: {m['mitsuba_kernels_compiled']} kernel(s) compiled "
+         f"{_fmt_t(m['mitsuba_second_frame_s'])} for the next: {m['mitsuba_kernels_compiled']} "
+         "kernel(s) compiled "
          f"by LLVM in {_fmt_t(m['mitsuba_jit_compile_s'])} wall (+ {_fmt_t(m['mitsuba_jit_codegen_s'])} IR "
-         f"generation), {m['mitsuba_kernels_cached']} loaded from Dr.Jit's kernel cache; this one-off cost is not "
+         f"generation), {m['mitsuba_kernels_cached']} loaded from Dr.Jit's kernel cache; this one-off "
+         "cost is not "
          "in the times below."),
         "",
-        (f"Times: median {d['settings']['timing']['clock']} time per frame (a new shape each frame: model, then "
+        (f"Times: median {d['settings']['timing']['clock']} time per frame (a new shape each frame: "
+         "model, then "
          "render; Mitsuba: mesh upload + BVH rebuild + render; full PRT: bake + render)."),
         "",
-        "| method | samples (spp / rays) | time per frame | error (% of white, GT noise removed) | error vs GT as measured | mean bias |",
-        "|---|---|---|---|---|---|",
+        ("| method | samples (spp / rays) | time per frame | error (% of white, GT noise removed) | error vs "
+        "GT as measured | mean bias |"), "|---|---|---|---|---|---|",
     ]
     for r in rows:
-        lines.append(f"| {r['method']} | {r['samples']} | {_fmt_t(r['time_s'])} | {100 * r['error_true']:.3f} | "
+        lines.append(f"| {r['method']} | {r['samples']} | {_fmt_t(r['time_s'])} | "
+                     f"{100 * r['error_true']:.3f} | "
                      f"{100 * r['error']:.3f} | {100 * r['bias']:+.3f} |")
     lines += [
         "",
         "## Cost at equal error",
         "",
-        (f"MoMo-PRT: {100 * eq['error']:.3f} % in {_fmt_t(m['time_momo_prt_s'])} per frame. Mitsuba reaches that "
+        (f"MoMo-PRT: {100 * eq['error']:.3f} % in {_fmt_t(m['time_momo_prt_s'])} per frame. Mitsuba "
+         "reaches that "
          f"error at about **{eq['spp']:.0f} spp ({eq['how']})**, i.e. **{_fmt_t(eq['time_s'])}** per frame: "
          f"**{eq['speedup']:.0f}x** the time of MoMo-PRT."),
     ]
@@ -597,14 +618,21 @@ def _markdown(d: dict) -> str:
         lines.append(f"Full PRT ({kind}) at that error: {rays}, {_fmt_t(e['time_s'])} per frame.")
     if d["full_prt_vs_gt"]:
         lines += ["", "## Full PRT against the path tracer", "",
-                  ("Full PRT (vector) at many rays and Mitsuba compute the same integral; they differ only where the "
-                   "per-vertex transfer, interpolated across a triangle, misses how visibility changes inside it. "
-                   "Split by triangles whose vertices' ambient occlusion differs by < 0.05 (smooth) or more (crease):"),
+                  ("Full PRT (vector) at many rays and Mitsuba compute the same integral; they differ only "
+                   "where the "
+                   "per-vertex transfer, interpolated across a triangle, misses how visibility changes "
+                   "inside it. "
+                   "Split by triangles whose vertices' ambient occlusion differs by < 0.05 (smooth) or "
+                   "more (crease):"),
                   "", "| pixels | share | error (% of white) | mean bias |", "|---|---|---|---|"]
         for label, x in d["full_prt_vs_gt"].items():
-            lines.append(f"| {label} | {100 * x['fraction']:.1f} % | {100 * x['error_true']:.3f} | {100 * x['bias']:+.3f} |")
+            lines.append(f"| {label} | {100 * x['fraction']:.1f} % | {100 * x['error_true']:.3f} | "
+                         f"{100 * x['bias']:+.3f} |")
         if m.get("full_prt_vs_gt_top1pct_share") is not None:
-            lines += ["", (f"The worst 1 % of the pixels hold {100 * m['full_prt_vs_gt_top1pct_share']:.0f} % of the squared "
-                           f"difference; without them it is {100 * m['full_prt_vs_gt_without_top1pct']:.3f} %.")]
+            lines += ["",
+                      (f"The worst 1 % of the pixels hold {100 * m['full_prt_vs_gt_top1pct_share']:.0f} % of "
+                       "the squared "
+                           "difference; without them it is "
+                           f"{100 * m['full_prt_vs_gt_without_top1pct']:.3f} %.")]
     lines += ["", f"Machine: {d['machine']}", ""]
     return "\n".join(lines)

@@ -65,7 +65,8 @@ __all__ = [
 
 log = logging.getLogger(__name__)
 
-SHADING_NAMES = {"local": "local illumination", "momo_prt": "MoMo-PRT (self-shadowing)", "full_prt": "full PRT"}
+SHADING_NAMES = {"local": "local illumination", "momo_prt": "MoMo-PRT (self-shadowing)",
+                 "full_prt": "full PRT"}
 SHADING_SHORT = {"local": "local", "momo_prt": "MoMo-PRT", "full_prt": "full PRT"}
 ASTRONAUT_LANDMARKS = Path(__file__).resolve().parents[1] / "data" / "astronaut_landmarks.json"
 
@@ -121,7 +122,8 @@ def crop_box(landmarks: torch.Tensor, size: tuple[int, int], margin: float = 0.6
     return x0, y0, min(x0 + side, w), min(y0 + side, h)
 
 
-def crop_target(image: torch.Tensor, landmarks: torch.Tensor | None, box: Sequence[int]) -> tuple[torch.Tensor, torch.Tensor | None]:
+def crop_target(image: torch.Tensor, landmarks: torch.Tensor | None,
+                box: Sequence[int]) -> tuple[torch.Tensor, torch.Tensor | None]:
     """Crop ``(H, W, 3)`` to ``box = (x0, y0, x1, y1)`` (pixels, end exclusive) and shift the landmarks."""
     check_tensor(image, ("H", "W", 3), "image")
     x0, y0, x1, y1 = (int(v) for v in box)
@@ -133,7 +135,8 @@ def crop_target(image: torch.Tensor, landmarks: torch.Tensor | None, box: Sequen
     return out, landmarks
 
 
-def resize_target(image: torch.Tensor, landmarks: torch.Tensor | None, width: int | None) -> tuple[torch.Tensor, torch.Tensor | None]:
+def resize_target(image: torch.Tensor, landmarks: torch.Tensor | None,
+                  width: int | None) -> tuple[torch.Tensor, torch.Tensor | None]:
     """Resize ``(H, W, 3)`` to ``width`` columns (aspect kept; kornia, antialiased) and scale landmarks.
 
     Landmarks are continuous pixel coordinates (pixel ``u`` spans ``[u, u + 1)``), so they scale with
@@ -280,7 +283,8 @@ def synthetic_target(
 
 
 # --------------------------------------------------------------------------------------------- outputs
-def albedo_view(model, albedo: torch.Tensor, width: int, height: int | None = None, background: float = 1.0) -> torch.Tensor:
+def albedo_view(model, albedo: torch.Tensor, width: int, height: int | None = None,
+                background: float = 1.0) -> torch.Tensor:
     """The paper's Fig. 5 view: ``(V, 3)`` albedo on the model's mean shape, frontal, under ambient light
     of radiance 1 with local shading (an unshadowed surface then shows exactly its albedo).
 
@@ -298,7 +302,8 @@ def srgb_array(img: torch.Tensor):
     return linear_to_srgb(img.detach().cpu().float().clamp(0, 1)).numpy()
 
 
-def _composite(target: torch.Tensor, render: torch.Tensor, weight: torch.Tensor, alpha: float = 1.0) -> torch.Tensor:
+def _composite(target: torch.Tensor, render: torch.Tensor, weight: torch.Tensor,
+               alpha: float = 1.0) -> torch.Tensor:
     w = (alpha * weight.clamp(0, 1)).unsqueeze(-1).to(target.dtype)
     return target * (1 - w) + render.to(target.dtype) * w
 
@@ -331,7 +336,8 @@ def _loss_plot(history: dict, stages: list[dict], path: Path, title: str) -> Pat
     return path
 
 
-def _overlay_plot(target: torch.Tensor, result, target_landmarks: torch.Tensor | None, path: Path, title: str) -> Path:
+def _overlay_plot(target: torch.Tensor, result, target_landmarks: torch.Tensor | None, path: Path,
+                  title: str) -> Path:
     import matplotlib
 
     matplotlib.use("Agg")
@@ -377,7 +383,8 @@ def _error_plot(err: torch.Tensor, valid: torch.Tensor, path: Path, title: str) 
     return path
 
 
-def write_mesh(path: Path, vertices: torch.Tensor, faces: torch.Tensor, albedo: torch.Tensor | None = None) -> Path:
+def write_mesh(path: Path, vertices: torch.Tensor, faces: torch.Tensor,
+               albedo: torch.Tensor | None = None) -> Path:
     """A PLY or OBJ (by extension) of the fitted shape in model space (mm), vertex colours = sRGB albedo."""
     import numpy as np
     import trimesh
@@ -386,8 +393,8 @@ def write_mesh(path: Path, vertices: torch.Tensor, faces: torch.Tensor, albedo: 
     if albedo is not None:
         colors = (np.clip(srgb_array(albedo), 0, 1) * 255).round().astype(np.uint8)
         colors = np.concatenate([colors, np.full((colors.shape[0], 1), 255, np.uint8)], 1)
-    mesh = trimesh.Trimesh(vertices.detach().cpu().double().numpy(), faces.cpu().numpy(), vertex_colors=colors,
-                           process=False)
+    mesh = trimesh.Trimesh(vertices.detach().cpu().double().numpy(), faces.cpu().numpy(),
+                           vertex_colors=colors, process=False)
     path.parent.mkdir(parents=True, exist_ok=True)
     mesh.export(str(path))
     return path
@@ -412,7 +419,8 @@ def fit_metrics(result, target: torch.Tensor, truth: Mapping[str, Any] | None = 
 
 def write_layers(out_dir: str | Path, result, model, target: torch.Tensor, *, transfer=None,
                  layers: Mapping[str, Any] | None = None, albedo: Mapping[str, Any] | None = None,
-                 full_prt: Mapping[str, Any] | None = None, image_regions: Sequence[str] | None = None) -> dict:
+                 full_prt: Mapping[str, Any] | None = None,
+                 image_regions: Sequence[str] | None = None) -> dict:
     """The layers of one fit (``out_dir/layers/``, each as linear EXR and sRGB PNG), the de-lit albedo, and
     the meshes ``mesh.obj`` (UVs + packed albedo texture when the model has UVs) and ``mesh.ply`` (sRGB
     vertex colours + per-vertex ``ao``).
@@ -436,7 +444,8 @@ def write_layers(out_dir: str | Path, result, model, target: torch.Tensor, *, tr
     ldir = out / "layers"
     ldir.mkdir(parents=True, exist_ok=True)
     verts, alb, light = result.vertices[:1], result.albedo[:1], result.light[0]
-    t = fit_transfer(model, result.shape[:1], result.expression[:1], result.shading, transfer, verts, full_prt)
+    t = fit_transfer(model, result.shape[:1], result.expression[:1], result.shading, transfer, verts,
+                     full_prt)
     lay = shading_layers(verts, model.faces, alb, light, result.camera, t)
     info: dict[str, Any] = {"delit": False, "delit_albedo": None}
     if ao_opts.get("delight", True):
@@ -450,8 +459,8 @@ def write_layers(out_dir: str | Path, result, model, target: torch.Tensor, *, tr
         delit = r["albedo"]
         dl = shading_layers(verts, model.faces, delit, light, result.camera, t)
         lay["albedo_delit"], lay["render_delit"] = dl["albedo"], dl["render"]
-        info.update(delit=True, delit_pixels=int(r["pixels"]), seen_vertices=int((r["confidence"] > 0.5).sum()),
-                    delit_albedo=delit)
+        info.update(delit=True, delit_pixels=int(r["pixels"]),
+                    seen_vertices=int((r["confidence"] > 0.5).sum()), delit_albedo=delit)
     for name, img in lay.items():
         if name == "mask":
             continue
@@ -498,7 +507,8 @@ def write_fit_outputs(result, model, target: torch.Tensor, out_dir: str | Path, 
     img = result.image[0]
     write_image(out / "reconstruction.png", img)
     write_image(out / "reconstruction.exr", img)
-    _overlay_plot(target, result, target_landmarks, out / "overlay.png", f"{title}: reconstruction over target")
+    _overlay_plot(target, result, target_landmarks, out / "overlay.png",
+                  f"{title}: reconstruction over target")
     err = (img - target.to(img.dtype)).norm(dim=-1)
     valid = result.mask[0] | (truth["face_pixels"] if truth is not None else torch.zeros_like(result.mask[0]))
     _error_plot(err, valid, out / "error_map.png", f"{title}: error (covered pixels)")
@@ -523,7 +533,8 @@ def write_fit_outputs(result, model, target: torch.Tensor, out_dir: str | Path, 
     if info["delit"]:
         metrics.update(delit_pixels=info["delit_pixels"], delit_seen_vertices=info["seen_vertices"])
         if truth is not None:
-            metrics["delit_texture_rms"] = albedo_error(info["delit_albedo"], truth["albedo"], truth["face_vertices"])
+            metrics["delit_texture_rms"] = albedo_error(info["delit_albedo"], truth["albedo"],
+                                                        truth["face_vertices"])
     params = {**result.to_dict(), "metrics": metrics}
     (out / "parameters.json").write_text(json.dumps(params, indent=1, default=float))
     return metrics, info
@@ -590,14 +601,15 @@ def layers_figure(run_dir: str | Path, shadings: Sequence[str], path: str | Path
     import matplotlib.pyplot as plt
 
     run = Path(run_dir)
-    cols = [("render", "fit (render)"), ("albedo_delit", "de-lit albedo"), ("shading_unshadowed", "shading, unshadowed"),
+    cols = [("render", "fit (render)"), ("albedo_delit", "de-lit albedo"),
+            ("shading_unshadowed", "shading, unshadowed"),
             ("shadowing", "self-shadowing"), ("shading", "shading (shadowed)"),
             ("../albedo_delit_mean_shape", "de-lit albedo, mean shape"), ("light_sphere", "light (sphere)"),
             ("light_envmap", "light (env map)")]
     target = read_image(run / "target.exr")
     exposed = ("shading_unshadowed", "shading", "light_sphere", "light_envmap")
-    fig, axes = plt.subplots(len(shadings), len(cols) + 2, figsize=(2.1 * (len(cols) + 2), 2.3 * len(shadings) + 0.4),
-                             squeeze=False)
+    fig, axes = plt.subplots(len(shadings), len(cols) + 2,
+                             figsize=(2.1 * (len(cols) + 2), 2.3 * len(shadings) + 0.4), squeeze=False)
     for i, sh_name in enumerate(shadings):
         axes[i][0].imshow(srgb_array(target))
         axes[i][0].set_title("target", fontsize=8)
@@ -727,7 +739,8 @@ def run_fit(
     if photo is not None and tcfg.get("landmarks") == "detect":
         photo = {**photo, "landmarks": None, "visible": None}
     if photo is not None:
-        photo = prepare_photo(photo, width=width, crop=tcfg.get("crop"), crop_margin=float(tcfg.get("crop_margin", 0.6)),
+        photo = prepare_photo(photo, width=width, crop=tcfg.get("crop"),
+                              crop_margin=float(tcfg.get("crop_margin", 0.6)),
                               face=tcfg.get("face"), detector=str(tcfg.get("detector", "hog")),
                               upsample=int(tcfg.get("upsample", 1)))
     transfer = None
@@ -746,7 +759,8 @@ def run_fit(
     out.mkdir(parents=True, exist_ok=True)
     if "momo_prt" in shadings or (tgt is None and tcfg.get("shading") == "momo_prt"):
         mp = dict(momo_prt or {})
-        transfer, transfer_info = ensure_transfer(model, mp.get("checkpoint"), out, cache_dir, mp.get("train"), progress)
+        transfer, transfer_info = ensure_transfer(model, mp.get("checkpoint"), out, cache_dir,
+                                                  mp.get("train"), progress)
     if tgt is None:
         size = int(width or 256)
         cam = default_camera(model, size, **{k: float(v) for k, v in ccfg.items()})
@@ -774,21 +788,25 @@ def run_fit(
     results, fits, delit = {}, {}, {}
     for shading in shadings:
         log.info("fitting %s with %s shading", tgt["name"], shading)
-        res = fit(image, model, cam, lms, visible, shading=shading, transfer=transfer if shading == "momo_prt" else None,
+        res = fit(image, model, cam, lms, visible, shading=shading,
+                  transfer=transfer if shading == "momo_prt" else None,
                   schedule=schedule, loss=loss, optimizer=optimizer, init=init, init_pose=pose_mode,
                   progress=progress, seed=seed, pixel_mask=pixel_mask, **fitter)
         res.check()  # a fit that lost the face raises here instead of writing a black image
         results[shading] = res
         fits[shading], info = write_fit_outputs(
-            res, model, image, out / shading, target_landmarks=lms, truth=truth, title=f"{tgt['name']}: {shading}",
+            res, model, image, out / shading, target_landmarks=lms, truth=truth,
+            title=f"{tgt['name']}: {shading}",
             transfer=transfer if shading == "momo_prt" else None, layers=layers, albedo=albedo,
             full_prt=fitter.get("full_prt"), image_regions=fitter.get("image_regions"))
         delit[shading] = info["delit_albedo"]
-        log.info("%s: %s", shading, {k: round(v, 5) for k, v in fits[shading].items() if isinstance(v, float)})
+        log.info("%s: %s", shading,
+                 {k: round(v, 5) for k, v in fits[shading].items() if isinstance(v, float)})
     comp = comparison_figure(image, results, model, out / "comparison.png", lms, delit=delit,
                              title=f"{tgt['name']} ({model.name}): target, fits, and albedo on the mean shape")
     if dict(layers or {}).get("enabled", True):
-        lay_fig = layers_figure(out, shadings, out / "layers.png", title=f"{tgt['name']} ({model.name}): layers of each fit"
+        lay_fig = layers_figure(out, shadings, out / "layers.png",
+                                title=f"{tgt['name']} ({model.name}): layers of each fit"
                                 + (" (landmarks detected)" if photo and photo["detected"] else ""))
         if dict(layers or {}).get("figure"):
             import shutil

@@ -97,7 +97,8 @@ def albedo_error(albedo: torch.Tensor, reference: torch.Tensor, mask: torch.Tens
     return float(d.mean().sqrt()) if d.numel() else float("nan")
 
 
-def sphere_image(light: torch.Tensor, size: int = 64, albedo: float = 1.0) -> tuple[torch.Tensor, torch.Tensor]:
+def sphere_image(light: torch.Tensor, size: int = 64, albedo: float = 1.0) -> tuple[torch.Tensor,
+                                                                                    torch.Tensor]:
     """An orthographic frontal view of a unit-albedo Lambertian sphere under an SH light (local shading).
 
     The view looks along ``-z`` (model convention: the face looks along ``+z``), image ``y`` down.
@@ -165,7 +166,8 @@ def table_markdown(rows: list[dict], tests: dict[str, dict], alpha: float = 0.05
     paper = dict(paper or {"shape": (2.51, 2.12), "texture": (0.11, 0.11), "illumination": (0.14, 0.14),
                            "image": (0.14, 0.12)})
     units = {"shape": "shape [mm]", "texture": "texture", "illumination": "illumination", "image": "image"}
-    lines = [("| metric | local | global (MoMo-PRT) | change | MoMo-PRT lower | p (one-sided) | p (two-sided) "
+    lines = [("| metric | local | global (MoMo-PRT) | change | MoMo-PRT lower | p (one-sided) | p "
+              "(two-sided) "
               "| paper local | paper global |"),
              "| --- | --- | --- | --- | --- | --- | --- | --- | --- |"]
     for m in METRICS:
@@ -177,7 +179,8 @@ def table_markdown(rows: list[dict], tests: dict[str, dict], alpha: float = 0.05
         pl, pg = paper.get(m, (float("nan"), float("nan")))
         change = t["relative_change_of_means"]
         change = f"{100 * change:+.1f} %" if math.isfinite(change) else "n/a"
-        lines.append(f"| {units[m]} | {fmt.format(t['mean_local'])} | {fmt.format(t['mean_momo_prt'])}{star} | "
+        lines.append(f"| {units[m]} | {fmt.format(t['mean_local'])} | "
+                     f"{fmt.format(t['mean_momo_prt'])}{star} | "
                      f"{change} | {t['wins']}/{t['n']} | {t['p_less']:.3g} | "
                      f"{t['p_two_sided']:.3g} | {pl} | {pg}{'*' if m in ('shape', 'image') else ''} |")
     return "\n".join(lines) + "\n"
@@ -230,7 +233,8 @@ def ensure_transfer(
     if checkpoint:
         path = Path(str(checkpoint))
         if not path.exists():
-            raise FileNotFoundError(f"momo_prt checkpoint {path} does not exist (train one with python scripts/train.py)")
+            raise FileNotFoundError(f"momo_prt checkpoint {path} does not exist (train one with python "
+                                    "scripts/train.py)")
         return TransferRegression.load(path, model=model), {"checkpoint": str(path), "trained": False}
     from functools import partial
 
@@ -239,7 +243,8 @@ def ensure_transfer(
     if params == "all":
         params = {"shape": "all", "expression": "all"}
     out = Path(output_dir) / "momo_prt_training"
-    log.info("no MoMo-PRT checkpoint given: training one in-process into %s (training set cached in %s)", out, cache_dir)
+    log.info("no MoMo-PRT checkpoint given: training one in-process into %s (training set cached in %s)", out,
+             cache_dir)
     t0 = time.perf_counter()
     metrics = run_training(
         model, out, cache_dir,
@@ -310,7 +315,8 @@ def run_reconstruction(
         train: in-process training options (see :func:`ensure_transfer`).
         schedule: the fitting schedule (default ``configs/fit/reconstruction``: pose fixed at the truth).
         loss: a :class:`~momoprt_torch.fitting.FitLoss`.
-        fitter: further :class:`~momoprt_torch.fitting.Fitter` options (``image_regions``, ``per_pixel``, ...).
+        fitter: further :class:`~momoprt_torch.fitting.Fitter` options (``image_regions``, ``per_pixel``,
+            ...).
         use_landmarks: give the fits the exact projected landmarks (a weak anchor in the schedule).
         camera: :func:`~momoprt_torch.fitting.fitter.default_camera` options.
         face_regions: model regions of the shape and texture errors (and of the target's image mask).
@@ -327,7 +333,8 @@ def run_reconstruction(
     dt = model.dtype
     light_t = light_preset(light, dtype=dt) if isinstance(light, str) else light.to(dt)
     bands = math.isqrt(light_t.shape[0])
-    target_bake = {"kind": "matrix", "num_rays": 1024, "regions": None, "workers": 1, **dict(target_bake or {})}
+    target_bake = {"kind": "matrix", "num_rays": 1024, "regions": None, "workers": 1,
+                   **dict(target_bake or {})}
     if transfer is None:
         transfer, transfer_info = ensure_transfer(model, checkpoint, output_dir, cache_dir, train, progress)
     else:
@@ -350,7 +357,8 @@ def run_reconstruction(
         regions = target_bake.get("regions")
         mask = model.region_mask(list(regions)).cpu() if regions else None
         t0 = time.perf_counter()
-        baked = bake_transfer(verts[0].detach().cpu(), model.faces.cpu(), bands=bands, kind=target_bake["kind"],
+        baked = bake_transfer(verts[0].detach().cpu(), model.faces.cpu(), bands=bands,
+                              kind=target_bake["kind"],
                               num_rays=int(target_bake["num_rays"]), vertex_mask=mask,
                               workers=int(target_bake.get("workers", 1)), seed=1000 + i, progress=False,
                               return_ao=False)
@@ -380,7 +388,8 @@ def run_reconstruction(
             for name, r in fits.items():
                 write_image(folder / f"face{i:02d}_{name}.png", r.image[0])
 
-    tests = {m: wilcoxon_tests([r["local"][m] for r in rows], [r["momo_prt"][m] for r in rows]) for m in METRICS}
+    tests = {m: wilcoxon_tests([r["local"][m] for r in rows],
+                               [r["momo_prt"][m] for r in rows]) for m in METRICS}
     shape_t, image_t = tests["shape"], tests["image"]
     goals = {
         "shape_significant": bool(math.isfinite(shape_t["p_less"]) and shape_t["p_less"] < alpha),
@@ -402,7 +411,8 @@ def run_reconstruction(
         "fitter": fitter,
         "use_landmarks": use_landmarks,
         "tests": tests,
-        "means": {m: {"local": tests[m]["mean_local"], "momo_prt": tests[m]["mean_momo_prt"]} for m in METRICS},
+        "means": {m: {"local": tests[m]["mean_local"],
+                      "momo_prt": tests[m]["mean_momo_prt"]} for m in METRICS},
         "goals": goals,
         "table": table,
         "plot": str(plot),
@@ -450,15 +460,18 @@ class TargetSettings:
     Attributes:
         width: square image size (pixels).
         spp: Mitsuba samples per pixel (two independent halves, so the noise is measured per target).
-        max_noise: the rendering noise (per-channel RMS on face pixels, white = 1) every target must stay below.
-        max_spp: while the noise is not below ``max_noise``, the samples are doubled up to this many (``None``:
+        max_noise: the rendering noise (per-channel RMS on face pixels, white = 1) every target must stay
+            below.
+        max_spp: while the noise is not below ``max_noise``, the samples are doubled up to this many
+            (``None``:
             ``spp`` only; a target still too noisy is an error).
         identity_sigma: standard deviation of every identity (shape) coefficient.
         blendshapes: ``(min, max)`` number of active blendshapes, weights uniform in ``[0, blendshape_max]``.
         blendshape_max: the largest blendshape weight.
         jaw_open_probability: chance that ``jawOpen`` is one of the active blendshapes.
         smooth_albedo_probability: chance of a smoothly varying skin albedo (else constant).
-        albedo_scale: ``(lo, hi)`` brightness factor on the model's skin albedo (times a +-6 % tint per channel).
+        albedo_scale: ``(lo, hi)`` brightness factor on the model's skin albedo (times a +-6 % tint per
+            channel).
         albedo_variation: ``(lo, hi)`` relative amplitude (std over the face) of the smooth variation.
         albedo_wavelength_mm: ``(lo, hi)`` wavelengths of its random cosine fields.
         hardness: ``(lo, hi)`` exponent ``p`` of the light lobe ``((1 + d.w) / 2)^p`` (log-uniform; 2 =
@@ -550,7 +563,8 @@ class BenchmarkSettings:
         truth_bake_rays: rays of a full-PRT bake of each true shape, against which the MoMo-PRT and local
             renderings of the truth are compared (:func:`transfer_error_at_truth`; 0: skipped).
         fit_albedo: ``{"degree", "std", "regions"}`` of a smooth albedo basis the fits get
-            (:func:`~momoprt_torch.morphable.albedo.with_smooth_albedo`; the targets vary smoothly), or ``None``.
+            (:func:`~momoprt_torch.morphable.albedo.with_smooth_albedo`; the targets vary smoothly), or
+            ``None``.
         forehead: ``loss_pixels="landmarks"``: how far the mask reaches above the brows (x face height).
         face_regions: vertices of the shape error, pixels of the image error.
         alpha: significance level.
@@ -609,7 +623,7 @@ class BenchmarkSettings:
         return [int(s["seed"]) + i for i in range(k, n, every)]
 
 
-# --------------------------------------------------------------------------------------------- target sampling
+# -------------------------------------------------------------------------------------------- target sampling
 def benchmark_camera(model, settings: TargetSettings, dtype=None):
     """The benchmark's known camera (intrinsics and placement), aimed at the centre of the mean face's
     landmarks; the head pose of each target is composed into it (:meth:`Camera.with_pose`)."""
@@ -626,7 +640,8 @@ def _uniform(gen: torch.Generator, lo: float, hi: float) -> float:
 
 def sample_coefficients(model, gen: torch.Generator, settings: TargetSettings) -> tuple[dict, list[str]]:
     """Identity ``N(0, identity_sigma^2)`` in every mode; 1-4 random blendshapes in ``[0, blendshape_max]``
-    (``jawOpen`` with probability ``jaw_open_probability``). Returns ``({"shape", "expression"}, active names)``."""
+    (``jawOpen`` with probability ``jaw_open_probability``). Returns ``({"shape", "expression"}, active
+    names)``."""
     shape = torch.randn(model.num_shape, generator=gen, dtype=torch.float64) * float(settings.identity_sigma)
     expr = torch.zeros(model.num_expression, dtype=torch.float64)
     names = list(model.expression_names)
@@ -663,8 +678,10 @@ def smooth_field(points: torch.Tensor, gen: torch.Generator, wavelengths: tuple[
     return out, params
 
 
-def sample_albedo(model, gen: torch.Generator, settings: TargetSettings, face_regions=("face",)) -> tuple[torch.Tensor, dict]:
-    """Per-vertex linear albedo ``(V, 3)`` of a target: the model's skin albedo scaled per channel, constant or
+def sample_albedo(model, gen: torch.Generator, settings: TargetSettings,
+                  face_regions=("face",)) -> tuple[torch.Tensor, dict]:
+    """Per-vertex linear albedo ``(V, 3)`` of a target: the model's skin albedo scaled per channel, constant
+    or
     (with probability ``smooth_albedo_probability``) modulated by a smooth random field (std = the drawn
     amplitude over the face, mostly luminance); eyes, teeth and mouth get fixed part colours."""
     base = model.albedo_mean.detach().double().mean(0)
@@ -688,7 +705,8 @@ def sample_albedo(model, gen: torch.Generator, settings: TargetSettings, face_re
 
 
 def sample_light(gen: torch.Generator, settings: TargetSettings, dtype=torch.float32) -> tuple[torch.Tensor, dict]:
-    """A positive SH light: ambient plus the lobe ``((1 + d.w) / 2)^p`` (exactly ``p + 1`` bands) from the side
+    """A positive SH light: ambient plus the lobe ``((1 + d.w) / 2)^p`` (exactly ``p + 1`` bands) from the
+    side
     or from above, hardness ``p`` log-uniform in ``settings.hardness``, slightly tinted."""
     above = _uniform(gen, 0, 1) < settings.above_probability
     side = 1.0 if _uniform(gen, 0, 1) < 0.5 else -1.0
@@ -706,7 +724,8 @@ def sample_light(gen: torch.Generator, settings: TargetSettings, dtype=torch.flo
     light = lobe_light(direction, bands=p + 1, intensity=intensity, ambient=ambient, color=colour.tolist(),
                        dtype=torch.float64)
     half = math.degrees(math.acos(2 * 0.5 ** (1 / p) - 1))
-    return light.to(dtype), {"from": "above" if above else "side", "direction": direction, "elevation": elevation,
+    return light.to(dtype), {"from": "above" if above else "side", "direction": direction,
+                             "elevation": elevation,
                              "azimuth": azimuth, "hardness": p, "half_width_degrees": half, "bands": p + 1,
                              "ambient": ambient, "intensity": intensity, "colour": colour.tolist()}
 
@@ -726,7 +745,7 @@ def sample_pose(gen: torch.Generator, settings: TargetSettings) -> dict:
     return {"yaw_degrees": yaw, "pitch_degrees": pitch, "axis_angle": aa.tolist(), "translation": t}
 
 
-# --------------------------------------------------------------------------------------------- target rendering
+# ------------------------------------------------------------------------------------------- target rendering
 def make_target(model, seed: int, settings: TargetSettings, face_regions=("face",), variant: str | None = None
                 ) -> dict:
     """Draw and path-trace one target: ``image (H, W, 3)``, ``face_mask (H, W)``, ``landmarks (68, 2)``,
@@ -767,9 +786,11 @@ def make_target(model, seed: int, settings: TargetSettings, face_regions=("face"
     with torch.no_grad():
         lms = cam.project_points(verts[lm_idx][None])[0].double()
     lms = lms + float(settings.landmark_noise_px) * torch.randn(lms.shape, generator=gen, dtype=torch.float64)
-    visible = mb.mitsuba_points_visible(scene, cam.center[0], verts[lm_idx], float(settings.occlusion_tolerance_mm))
+    visible = mb.mitsuba_points_visible(scene, cam.center[0], verts[lm_idx],
+                                        float(settings.occlusion_tolerance_mm))
     visible &= (model.landmarks >= 0).cpu()
-    inside = (lms[:, 0] >= 0) & (lms[:, 0] <= settings.width) & (lms[:, 1] >= 0) & (lms[:, 1] <= settings.width)
+    inside = (lms[:, 0] >= 0) & (lms[:, 0] <= settings.width) & (lms[:, 1] >= 0) & (lms[:,
+                                                                                        1] <= settings.width)
     visible &= inside
     face = model.region_mask(list(face_regions)).cpu()
     truth = {
@@ -787,9 +808,11 @@ def make_target(model, seed: int, settings: TargetSettings, face_regions=("face"
         "landmarks": {"noise_px": float(settings.landmark_noise_px), "visible": int(visible.sum())},
     }
     if noise >= settings.max_noise:
-        raise RuntimeError(f"target seed {seed}: rendering noise {noise:.4f} at {spp} spp is not below max_noise "
+        raise RuntimeError(f"target seed {seed}: rendering noise {noise:.4f} at {spp} spp is not below "
+                           "max_noise "
                            f"{settings.max_noise} (raise spp or max_spp)")
-    return {"image": image, "face_mask": face_mask, "landmarks": lms.float(), "visible": visible, "truth": truth}
+    return {"image": image, "face_mask": face_mask, "landmarks": lms.float(), "visible": visible,
+            "truth": truth}
 
 
 def write_target(folder: str | Path, target: Mapping[str, Any]) -> Path:
@@ -843,7 +866,8 @@ def load_target(folder: str | Path, model=None, width: int | None = None) -> dic
         raise TargetError(f"{folder / 'face_mask.png'}: no face pixel")
     lms, visible = read_landmarks(folder / "landmarks.json")
     if not bool(visible.any()):
-        raise TargetError(f"{folder / 'landmarks.json'}: all 68 landmarks are invisible (nothing to fit the pose to)")
+        raise TargetError(f"{folder / 'landmarks.json'}: all 68 landmarks are invisible (nothing to fit "
+                          "the pose to)")
     if model is not None and truth.get("model", {}).get("hash") != model.model_hash():
         raise TargetError(f"{folder / 'truth.json'}: made with model {truth.get('model', {}).get('hash')}, "
                           f"not the given {model.model_hash()}")
@@ -853,7 +877,8 @@ def load_target(folder: str | Path, model=None, width: int | None = None) -> dic
 
 def downsample_target(target: Mapping[str, Any], width: int) -> dict:
     """The target at a lower resolution ``width`` (an integer divisor of its own): the image box-filtered
-    (area average), the face mask where most of a block is face, landmarks scaled (pixel-centre convention)."""
+    (area average), the face mask where most of a block is face, landmarks scaled (pixel-centre
+    convention)."""
     import torch.nn.functional as F
 
     size = int(target["image"].shape[1])
@@ -882,7 +907,8 @@ def make_targets(model, settings: TargetSettings, seeds: Sequence[int], cache_di
     if todo:
         ok, reason = mitsuba_available()
         if not ok:
-            raise RuntimeError(f"{len(todo)} benchmark targets need rendering but Mitsuba is unavailable: {reason}")
+            raise RuntimeError(f"{len(todo)} benchmark targets need rendering but Mitsuba is "
+                               f"unavailable: {reason}")
         log.info("rendering %d targets with Mitsuba (%d spp, %d px) into %s", len(todo), settings.spp,
                  settings.width, target_folder(cache_dir, model, settings, todo[0]).parent)
     for s in tqdm(list(seeds), desc="targets", disable=not progress or not todo):
@@ -907,7 +933,8 @@ def kabsch(source: torch.Tensor, target: torch.Tensor) -> tuple[torch.Tensor, to
     return r, ct - r @ cs
 
 
-def aligned_vertex_errors(vertices: torch.Tensor, reference: torch.Tensor, mask: torch.Tensor) -> torch.Tensor:
+def aligned_vertex_errors(vertices: torch.Tensor, reference: torch.Tensor,
+                          mask: torch.Tensor) -> torch.Tensor:
     """Per-vertex distances ``(M,)`` (mm) of the masked vertices after rigid (Kabsch) alignment to the reference."""
     v, r = vertices.detach().double()[mask], reference.detach().double()[mask]
     rot, t = kabsch(v, r)
@@ -928,7 +955,8 @@ def truth_vertices(model, truth: Mapping[str, Any]) -> torch.Tensor:
     dt = model.dtype
     c = truth["coefficients"]
     with torch.no_grad():
-        return model(torch.tensor(c["shape"], dtype=dt)[None], torch.tensor(c["expression"], dtype=dt)[None])[0]
+        return model(torch.tensor(c["shape"], dtype=dt)[None],
+                     torch.tensor(c["expression"], dtype=dt)[None])[0]
 
 
 def evaluate_fit(model, result, target: Mapping[str, Any], face_mask_v: torch.Tensor, photometric: bool = True
@@ -947,7 +975,8 @@ def evaluate_fit(model, result, target: Mapping[str, Any], face_mask_v: torch.Te
         out["iterations"] = int(result.timings["iterations"])
         out["coefficients"] = {"shape": result.shape[0].tolist(), "expression": result.expression[0].tolist()}
         if photometric:
-            out["image"] = masked_rms(result.image[0], target["image"].to(result.image.dtype), target["face_mask"])
+            out["image"] = masked_rms(result.image[0], target["image"].to(result.image.dtype),
+                                      target["face_mask"])
             alb = result.albedo[0][face_mask_v].double().mean(0)
             out["light"] = apparent_light_error(result.light[0], alb, torch.tensor(truth["light"]["sh3"]),
                                                 torch.tensor(truth["albedo"]["face_mean"]))
@@ -966,7 +995,8 @@ def split_schedule(schedule, loss=None):
                  len(schedule.stages))
     if first == len(schedule.stages):
         raise ValueError("schedule: no stage has an image term; the benchmark needs a photometric stage")
-    return replace(schedule, stages=schedule.stages[:first]), replace(schedule, stages=schedule.stages[first:])
+    return replace(schedule, stages=schedule.stages[:first]), replace(schedule,
+                                                                      stages=schedule.stages[first:])
 
 
 def result_init(result) -> dict:
@@ -986,7 +1016,8 @@ def fit_landmarks_only(model, camera, target: Mapping[str, Any], schedule, loss=
 LOSS_PIXELS = ("model", "landmarks", "target")
 
 
-def loss_pixel_mask(target: Mapping[str, Any], mode: str = "model", forehead: float = 0.0) -> torch.Tensor | None:
+def loss_pixel_mask(target: Mapping[str, Any], mode: str = "model",
+                    forehead: float = 0.0) -> torch.Tensor | None:
     """The target pixels of a fit's image loss: ``"model"`` (``None``: the fit's own face region),
     ``"landmarks"`` (:func:`~momoprt_torch.fitting.landmarks.landmark_face_mask` of the target's landmarks,
     what a fit of a photograph has too) or ``"target"`` (the target's true face pixels: an oracle
@@ -1036,9 +1067,11 @@ def fit_target(model, camera, target: Mapping[str, Any], out_dir: str | Path, *,
     out_dir.mkdir(parents=True, exist_ok=True)
     lm_schedule, photo_schedule = split_schedule(schedule, loss)
     truth = target["truth"]
-    row: dict[str, Any] = {"target": target["name"], "seed": truth["seed"], "hardness": truth["light"]["hardness"],
+    row: dict[str, Any] = {"target": target["name"], "seed": truth["seed"],
+                           "hardness": truth["light"]["hardness"],
                            "light_from": truth["light"]["from"], "albedo": truth["albedo"]["kind"],
-                           "active_blendshapes": truth["active_blendshapes"], "yaw": truth["pose"]["yaw_degrees"]}
+                           "active_blendshapes": truth["active_blendshapes"],
+                           "yaw": truth["pose"]["yaw_degrees"]}
 
     hashes = dict(settings_hashes or {})
 
@@ -1066,7 +1099,8 @@ def fit_target(model, camera, target: Mapping[str, Any], out_dir: str | Path, *,
     if truth_bake_rays and "momo_prt" in methods:
         path = out_dir / "transfer_at_truth.json"
         if not path.is_file():
-            path.write_text(json.dumps(transfer_error_at_truth(model, target, camera, transfer, truth_bake_rays)))
+            path.write_text(json.dumps(transfer_error_at_truth(model, target, camera, transfer,
+                                                               truth_bake_rays)))
         row["transfer_at_truth"] = json.loads(path.read_text())
     if (m := cached("landmarks")) is None:
         res = fit_landmarks_only(model, camera, target, lm_schedule, loss, fitter)
@@ -1097,7 +1131,8 @@ def transfer_error_at_truth(model, target: Mapping[str, Any], camera, transfer, 
                             face_regions=("face",)) -> dict:
     """How far the shading models are from full PRT at the target's *true* shape, pose and (three-band) light:
     image RMS on the target's face pixels of MoMo-PRT and of local shading against a full-PRT rendering with
-    a ``num_rays`` bake (our renderer, the model's albedo). The part of the fits' error no optimiser can remove."""
+    a ``num_rays`` bake (our renderer, the model's albedo). The part of the fits' error no optimiser can
+    remove."""
     truth = target["truth"]
     dt = model.dtype
     verts = truth_vertices(model, truth)[None]
@@ -1107,17 +1142,21 @@ def transfer_error_at_truth(model, target: Mapping[str, Any], camera, transfer, 
     albedo = model.albedo(None)
     mask_v = model.region_mask(list(face_regions)).cpu()
     with torch.no_grad():
-        baked = bake_transfer(verts[0].cpu(), model.faces.cpu(), bands=3, kind="matrix", num_rays=int(num_rays),
-                              vertex_mask=mask_v, workers=1, progress=False, return_ao=False, seed=int(truth["seed"]))
-        full = render(verts, model.faces, albedo, light, cam, shading="full_prt", transfer=baked.transfer.to(dt),
-                      transfer_vertices=baked.vertex_index)
+        baked = bake_transfer(verts[0].cpu(), model.faces.cpu(), bands=3, kind="matrix",
+                              num_rays=int(num_rays),
+                              vertex_mask=mask_v, workers=1, progress=False, return_ao=False,
+                              seed=int(truth["seed"]))
+        full = render(verts, model.faces, albedo, light, cam, shading="full_prt",
+                      transfer=baked.transfer.to(dt), transfer_vertices=baked.vertex_index)
         local = render(verts, model.faces, albedo, light, cam, shading="local")
         out = {"local": masked_rms(local.image[0], full.image[0], target["face_mask"] & full.mask[0])}
         if transfer is not None:
-            theta = transfer.theta_from_coefficients(torch.tensor(truth["coefficients"]["shape"], dtype=dt)[None],
-                                                     torch.tensor(truth["coefficients"]["expression"], dtype=dt)[None])
-            momo = render(verts, model.faces, albedo, light, cam, shading="momo_prt", transfer=transfer(theta),
-                          transfer_vertices=transfer.vertex_index)
+            theta = transfer.theta_from_coefficients(torch.tensor(truth["coefficients"]["shape"],
+                                                                  dtype=dt)[None],
+                                                     torch.tensor(truth["coefficients"]["expression"],
+                                                                  dtype=dt)[None])
+            momo = render(verts, model.faces, albedo, light, cam, shading="momo_prt",
+                          transfer=transfer(theta), transfer_vertices=transfer.vertex_index)
             out["momo_prt"] = masked_rms(momo.image[0], full.image[0], target["face_mask"] & full.mask[0])
     return out
 
@@ -1207,8 +1246,8 @@ def benchmark_table(summary: Mapping[str, Any], methods: Sequence[str]) -> str:
     """Markdown: one row per method (means; shape also relative to the mean-shape baseline), then the tests."""
     means = summary["means"]
     base = means["mean_shape"]["shape"]
-    lines = ["| method | n | shape RMS [mm] | / mean shape | image RMS | light error | wall s / fit | CPU s / fit |",
-             "| --- | --- | --- | --- | --- | --- | --- | --- |"]
+    lines = [("| method | n | shape RMS [mm] | / mean shape | image RMS | light error | wall s / fit | "
+             "CPU s / fit |"), "| --- | --- | --- | --- | --- | --- | --- | --- |"]
     for n in [*BASELINES, *methods]:
         m = means.get(n, {})
         if not m.get("n"):
@@ -1218,13 +1257,16 @@ def benchmark_table(summary: Mapping[str, Any], methods: Sequence[str]) -> str:
             return fmt.format(m[key]) if key in m else "-"
 
         lines.append(f"| {n} | {m['n']} | {f('shape', '{:.3f}')} | {m['shape'] / base:.1%} | {f('image')} | "
-                     f"{f('light')} | {f('total_seconds_median', '{:.1f}')} | {f('total_cpu_seconds_median', '{:.1f}')} |")
-    lines += ["", ("| comparison | metric | n | mean base | mean other | change | other lower | p (one-sided) | "
+                     f"{f('light')} | {f('total_seconds_median', '{:.1f}')} | "
+                     f"{f('total_cpu_seconds_median', '{:.1f}')} |")
+    lines += ["",
+              ("| comparison | metric | n | mean base | mean other | change | other lower | p (one-sided) | "
                    "p (two-sided) |"), "| --- | --- | --- | --- | --- | --- | --- | --- | --- |"]
     for key, t in summary["tests"].items():
         metric = key.split(":")[1]
         lines.append(f"| {t['other']} vs {t['base']} | {metric} | {t['n']} | {t['mean_local']:.4g} | "
-                     f"{t['mean_momo_prt']:.4g} | {100 * t['relative_change_of_means']:+.1f} % | {t['wins']}/{t['n']} | "
+                     f"{t['mean_momo_prt']:.4g} | {100 * t['relative_change_of_means']:+.1f} % | "
+                     f"{t['wins']}/{t['n']} | "
                      f"{t['p_less']:.3g} | {t['p_two_sided']:.3g} |")
     hb = summary.get("by_hardness") or []
     if hb:
@@ -1236,18 +1278,21 @@ def benchmark_table(summary: Mapping[str, Any], methods: Sequence[str]) -> str:
                          " | ".join(f"{e[n]:.3f}" for n in names) + " |")
     at = summary.get("transfer_at_truth") or {}
     if at:
-        lines += ["", "At the true shape, pose and light, against full PRT (image RMS on face pixels): " + ", ".join(
+        lines += ["",
+                  "At the true shape, pose and light, against full PRT (image RMS on face pixels): " + ", ".join(
             f"{k} {v:.4f}" for k, v in at.items()) + " (what the shading model itself misses)."]
     hc = summary.get("hardness_correlation") or {}
     if hc:
         lines += ["", "Spearman correlation with the light hardness p: " + "; ".join(
-            f"{k.replace('_', ' ')} shape error rho = {v['spearman_rho']:+.2f} (p = {v['p']:.2g}, n = {v['n']})"
+            f"{k.replace('_', ' ')} shape error rho = {v['spearman_rho']:+.2f} (p = {v['p']:.2g}, n "
+            f"= {v['n']})"
             for k, v in hc.items()) + "."]
     return "\n".join(lines) + "\n"
 
 
 # --------------------------------------------------------------------------------------------- plots
-def plot_shape_scatter(rows: Sequence[Mapping], path: str | Path, pairs=(("local", "momo_prt"), ("local", "full_prt")),
+def plot_shape_scatter(rows: Sequence[Mapping], path: str | Path,
+                       pairs=(("local", "momo_prt"), ("local", "full_prt")),
                        summary: Mapping | None = None) -> Path:
     """Paired scatter plots of per-target shape errors (one panel per pair; below the diagonal = ``other``
     lower), points coloured by the target's light hardness."""
@@ -1299,7 +1344,8 @@ def plot_error_maps(model, errors: Mapping[str, torch.Tensor], face_mask_v: torc
         colours = torch.tensor(cmap((full / vmax).clamp(0, 1).numpy())[:, :3], dtype=model.dtype)
         colours[~face_mask_v.cpu()] = 0.25
         with torch.no_grad():
-            img = render(model.mean, model.faces, colours, ambient_light(3, 1.0, dtype=model.dtype), cam).image[0]
+            img = render(model.mean, model.faces, colours, ambient_light(3, 1.0, dtype=model.dtype),
+                         cam).image[0]
         ax.imshow(img.clamp(0, 1).numpy())
         ax.set_title(f"{label}\nRMS {float(err.square().mean().sqrt()):.2f} mm", fontsize=9)
         ax.axis("off")
@@ -1313,7 +1359,8 @@ def transfer_fingerprint(transfer) -> str:
     """A content hash of a MoMo-PRT regression (its coefficients, kind and basis), not of where it came from."""
     import hashlib
 
-    h = hashlib.sha256(json.dumps([getattr(transfer, "coefficient_names", None), getattr(transfer, "kind", None)],
+    h = hashlib.sha256(json.dumps([getattr(transfer, "coefficient_names", None),
+                                   getattr(transfer, "kind", None)],
                                   default=str).encode())
     for t in transfer.state_dict().values():
         h.update(t.detach().cpu().contiguous().numpy().tobytes())
@@ -1341,7 +1388,8 @@ def fit_settings_hashes(schedule, loss, fitter: Mapping[str, Any], transfer_info
     lm_schedule, _ = split_schedule(schedule, loss)
     losses = {"loss": repr(loss) + json.dumps(getattr(loss, "weights", {}), sort_keys=True),
               "image_loss": repr(getattr(loss, "image", None)),
-              "landmark_loss": [getattr(getattr(loss, "landmarks", None), k, None) for k in ("robust", "scale")]}
+              "landmark_loss": [getattr(getattr(loss, "landmarks", None), k,
+                                        None) for k in ("robust", "scale")]}
     lm_fitter = {k: v for k, v in dict(fitter).items() if k not in RENDER_OPTIONS}
     hashes = {"mean_shape": "mean_shape", "landmarks": digest({"schedule": asdict(lm_schedule), **losses,
                                                                 "fitter": lm_fitter})}
@@ -1394,7 +1442,8 @@ def run_benchmark(
 
     t_start = time.perf_counter()
     targets = targets if isinstance(targets, TargetSettings) else TargetSettings(**dict(targets or {}))
-    bench = benchmark if isinstance(benchmark, BenchmarkSettings) else BenchmarkSettings(**dict(benchmark or {}))
+    bench = benchmark if isinstance(benchmark,
+                                    BenchmarkSettings) else BenchmarkSettings(**dict(benchmark or {}))
     output_dir = Path(output_dir)
     output_dir.mkdir(parents=True, exist_ok=True)
     schedule = Schedule.coerce(schedule)
@@ -1412,12 +1461,15 @@ def run_benchmark(
             trained = output_dir / "momo_prt_training" / "momoprt.safetensors"
             if not checkpoint and trained.is_file():  # a resumed run keeps the regression it trained
                 checkpoint = trained
-            transfer, transfer_info = ensure_transfer(model, checkpoint, output_dir, cache_dir, train, bench.progress)
+            transfer, transfer_info = ensure_transfer(model, checkpoint, output_dir, cache_dir, train,
+                                                      bench.progress)
         else:
             transfer_info = {"given": True}
         transfer_info.update(coefficients=len(getattr(transfer, "coefficient_names", []) or []),
                              kind=getattr(transfer, "kind", None), fingerprint=transfer_fingerprint(transfer))
-    camera = benchmark_camera(model, targets if not bench.fit_width else replace(targets, width=int(bench.fit_width)))
+    camera = benchmark_camera(model,
+                              targets if not bench.fit_width else replace(targets,
+                                                                          width=int(bench.fit_width)))
     fit_model = model
     if bench.fit_albedo:
         fit_model = with_smooth_albedo(model, **dict(bench.fit_albedo))
@@ -1427,12 +1479,13 @@ def run_benchmark(
     shash = fit_settings_hashes(Schedule.coerce(schedule), loss, fitter, transfer_info, bench.methods, extra)
     rows = []
     for tgt in tqdm(loaded, desc=f"benchmark {bench.split}", disable=not bench.progress):
-        position = int(tgt["truth"]["seed"]) - int(bench.splits[bench.split]["seed"])  # in the split, any shard
+        # in the split, any shard
+        position = int(tgt["truth"]["seed"]) - int(bench.splits[bench.split]["seed"])
         methods = [m for m in bench.methods
                    if m != "full_prt" or bench.full_prt_targets is None or position < int(bench.full_prt_targets)]
         rows.append(fit_target(fit_model, camera, tgt, output_dir / "fits" / tgt["name"], methods=methods,
-                               transfer=transfer, schedule=schedule, loss=loss, fitter=fitter, face_mask_v=face_v,
-                               settings_hashes=shash, save_images=bench.save_images,
+                               transfer=transfer, schedule=schedule, loss=loss, fitter=fitter,
+                               face_mask_v=face_v, settings_hashes=shash, save_images=bench.save_images,
                                pixel_mask=loss_pixel_mask(tgt, bench.loss_pixels, bench.forehead),
                                truth_bake_rays=bench.truth_bake_rays))
     summary = summarise_benchmark(rows, bench.methods, bench.alpha)
@@ -1449,15 +1502,16 @@ def run_benchmark(
         ref = np.load(reference_errors)
         maps = {**{f"before: {k}": torch.from_numpy(ref[k]) for k in ref.files if k in ("local", "momo_prt")},
                 **{f"after: {k}" if k in ("local", "momo_prt") else k: v for k, v in errors.items()}}
-    plots = {"shape_scatter": str(plot_shape_scatter(rows, output_dir / "shape_scatter.png", summary=summary)),
+    plots = {"shape_scatter": str(plot_shape_scatter(rows, output_dir / "shape_scatter.png",
+                                                     summary=summary)),
              "error_maps": str(plot_error_maps(model, maps, face_v, output_dir / "error_maps.png"))}
     metrics = {
         "protocol": "independent",
         "split": bench.split, "seeds": seeds, "num_targets": len(rows),
         "model": model.summary(), "targets": targets.to_dict(), "target_cache": str(Path(folders[0]).parent),
         "benchmark": {k: (list(v) if isinstance(v, tuple) else v) for k, v in bench.__dict__.items()},
-        "schedule": [{"name": s.name, "iterations": s.iterations, "lr_scale": s.lr_scale, "weights": s.weights,
-                      "optimise": list(s.optimise)} for s in schedule.stages],
+        "schedule": [{"name": s.name, "iterations": s.iterations, "lr_scale": s.lr_scale,
+                      "weights": s.weights, "optimise": list(s.optimise)} for s in schedule.stages],
         "fitter": fitter, "transfer": transfer_info, "fit_settings_hashes": shash,
         "noise": {"max": float(max(noise)), "median": float(sorted(noise)[len(noise) // 2]),
                   "below_max_noise": bool(max(noise) < targets.max_noise)},
@@ -1466,12 +1520,15 @@ def run_benchmark(
     }
     (output_dir / "per_target.json").write_text(json.dumps(rows, indent=1))
     (output_dir / "metrics.json").write_text(json.dumps(metrics, indent=2, default=str))
-    protocol = (f"Mitsuba targets ({targets.spp} spp, noise max {max(noise):.4f} of white), {targets.width} px, "
+    protocol = (f"Mitsuba targets ({targets.spp} spp, noise max {max(noise):.4f} of white), "
+                f"{targets.width} px, "
                 f"estimated pose, landmarks + N(0, {targets.landmark_noise_px} px). Shape: RMS over "
-                f"{', '.join(bench.face_regions)} after rigid alignment; image: RMS on the target's face pixels "
+                f"{', '.join(bench.face_regions)} after rigid alignment; image: RMS on the target's "
+                "face pixels "
                 "(linear); light: sphere under light x mean face albedo. Times: medians per fit (landmark "
                 "stage included).")
-    report = [f"# Reconstruction benchmark ({bench.split}, {len(rows)} targets): {model.name}", "", protocol, "", table, "", f"Goals: {summary['goals']}", "",
+    report = [f"# Reconstruction benchmark ({bench.split}, {len(rows)} targets): {model.name}", "", protocol,
+              "", table, "", f"Goals: {summary['goals']}", "",
               "![shape scatter](shape_scatter.png)", "", "![error maps](error_maps.png)", ""]
     (output_dir / "benchmark.md").write_text("\n".join(report))
     return metrics

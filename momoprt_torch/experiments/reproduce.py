@@ -150,7 +150,8 @@ def environment() -> dict:
     import importlib.metadata as md
 
     versions = {}
-    for pkg in ("torch", "numpy", "embreex", "kornia", "mitsuba", "drjit", "hydra-core", "trimesh", "OpenImageIO"):
+    for pkg in ("torch", "numpy", "embreex", "kornia", "mitsuba", "drjit", "hydra-core", "trimesh",
+                "OpenImageIO"):
         try:
             versions[pkg] = md.version(pkg)
         except md.PackageNotFoundError:
@@ -163,7 +164,8 @@ def environment() -> dict:
 
 def _git(*args: str) -> str:
     try:
-        return subprocess.run(["git", *args], cwd=REPO, capture_output=True, text=True, check=False).stdout.strip()
+        return subprocess.run(["git", *args], cwd=REPO, capture_output=True, text=True,
+                              check=False).stdout.strip()
     except OSError:
         return "unknown"
 
@@ -184,7 +186,8 @@ def _section(exp: Experiment, run: dict, record: dict, run_dir: Path, figure_pre
     if exp.about:
         lines += [exp.about, ""]
     if not run:
-        return [*lines, f"**Not available**: {record.get('status')} ({record.get('error') or 'no metrics'}).", ""]
+        return [*lines, f"**Not available**: {record.get('status')} ({record.get('error') or 'no metrics'}).",
+                ""]
     machine = run["metrics"].get("machine") if isinstance(run["metrics"], Mapping) else None
     if isinstance(machine, Mapping):
         lines += ["Run on: " + ", ".join(f"{k} {_format(v)}" for k, v in machine.items()), ""]
@@ -209,7 +212,8 @@ def summary_markdown(experiments: Sequence[Experiment], runs: Mapping[str, dict]
         flat = runs.get(exp.name, {}).get("flat", {})
         for label, key in exp.summary.items():
             value = flat.get(key, "not run")
-            rows.append(f"| {label} | {_format(value)} | [{exp.title}](docs/results.md#{_anchor(exp.title)}) |")
+            rows.append(f"| {label} | {_format(value)} | "
+                        f"[{exp.title}](docs/results.md#{_anchor(exp.title)}) |")
     return "\n".join(rows)
 
 
@@ -268,8 +272,8 @@ def _copy_figures(exp: Experiment, run_dir: Path, figures_dir: Path) -> list[str
 
 def run_reproduction(experiments: Sequence[Experiment], run_root: str | Path, *, quick: bool = False,
                      docs_dir: str | Path | None = None, readme: str | Path | None = None,
-                     only: Sequence[str] | None = None, force: Sequence[str] = (), timeout_s: float | None = None,
-                     progress: bool = True) -> dict:
+                     only: Sequence[str] | None = None, force: Sequence[str] = (),
+                     timeout_s: float | None = None, progress: bool = True) -> dict:
     """Run the experiments (all, or ``only`` these names) and write the documents.
 
     Args:
@@ -300,8 +304,8 @@ def run_reproduction(experiments: Sequence[Experiment], run_root: str | Path, *,
     for exp in tqdm(todo, desc="reproduce", disable=not progress):
         log.info("%s: %s", exp.name, " ".join(experiment_command(exp, quick)))
         records[exp.name] = run_experiment(exp, run_root / exp.name, quick, timeout_s)
-        log.info("%s: %s in %.1f min %s", exp.name, records[exp.name]["status"], records[exp.name]["seconds"] / 60,
-                 records[exp.name]["error"])
+        log.info("%s: %s in %.1f min %s", exp.name, records[exp.name]["status"],
+                 records[exp.name]["seconds"] / 60, records[exp.name]["error"])
     for exp in experiments:
         if exp.name not in records:
             done = _finished(run_root / exp.name, exp.script)

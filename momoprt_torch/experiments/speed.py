@@ -321,8 +321,10 @@ class SampleRenderer:
         else:
             b = self.bake
             res = bake_transfer(vertices[0], self.faces, normals[0], bands=self.bands, kind=b["kind"],
-                                num_rays=int(b["num_rays"]), vertex_mask=self.vertex_index, seed=int(b["seed"]),
-                                workers=int(b.get("workers", 1)), progress=False, return_ao=False, pool=self.pool)
+                                num_rays=int(b["num_rays"]), vertex_mask=self.vertex_index,
+                                seed=int(b["seed"]),
+                                workers=int(b.get("workers", 1)), progress=False, return_ao=False,
+                                pool=self.pool)
             t = res.transfer.to(vertices.dtype).unsqueeze(0)
         if self._expand:
             t = expand_transfer(t, self.vertex_index, normals)
@@ -417,14 +419,18 @@ def _regressions(model, kinds, checkpoint, train, cache_dir, vertex_index, bands
     if checkpoint:
         path = Path(str(checkpoint))
         if not path.exists():
-            raise FileNotFoundError(f"momo_prt.checkpoint {path} does not exist (train one with scripts/train.py)")
+            raise FileNotFoundError(f"momo_prt.checkpoint {path} does not exist (train one with "
+                                    "scripts/train.py)")
         reg = TransferRegression.load(path, model=model)
         if reg.kind not in kinds:
-            raise ValueError(f"momo_prt.checkpoint holds {reg.kind!r} transfer but momo_prt.kinds is {list(kinds)}")
+            raise ValueError(f"momo_prt.checkpoint holds {reg.kind!r} transfer but momo_prt.kinds is "
+                             f"{list(kinds)}")
         if reg.bands != bands:
             raise ValueError(f"momo_prt.checkpoint has {reg.bands} bands, the run renders {bands}")
-        if reg.vertex_index.numel() != vertex_index.numel() or not torch.equal(reg.vertex_index.cpu(), vertex_index):
-            log.warning("momo_prt.checkpoint covers %d vertices, full PRT bakes %d (regions): the methods shadow "
+        if reg.vertex_index.numel() != vertex_index.numel() or not torch.equal(reg.vertex_index.cpu(),
+                                                                               vertex_index):
+            log.warning("momo_prt.checkpoint covers %d vertices, full PRT bakes %d (regions): the "
+                        "methods shadow "
                         "different vertex sets", reg.vertex_index.numel(), vertex_index.numel())
         regs[reg.kind] = reg
         info[reg.kind] = {"trained": False, "checkpoint": str(path)}
@@ -432,19 +438,20 @@ def _regressions(model, kinds, checkpoint, train, cache_dir, vertex_index, bands
         if kind in regs:
             continue
         log.info("training a small MoMo-PRT regression (%s) in the run", kind)
-        regs[kind], info[kind] = train_small_regression(model, cache_dir, vertex_index, kind=kind, bands=bands,
-                                                        progress=progress, **dict(train or {}))
+        regs[kind], info[kind] = train_small_regression(model, cache_dir, vertex_index, kind=kind,
+                                                        bands=bands, progress=progress, **dict(train or {}))
     for kind, reg in regs.items():
         reg.requires_grad_(False)
         info[kind].update(vertices=int(reg.num_vertices), params=int(reg.num_params),
-                          coefficients=reg.coefficient_names, weight_mb=reg.basis.numel() * reg.basis.element_size() / 2**20)
+                          coefficients=reg.coefficient_names,
+                          weight_mb=reg.basis.numel() * reg.basis.element_size() / 2**20)
     return regs, info
 
 
 # --------------------------------------------------------------------------------------- the experiment
 def _stats_ms(s: TimingStats) -> dict:
-    return {"median": 1e3 * s.median, "q1": 1e3 * s.q1, "q3": 1e3 * s.q3, "min": 1e3 * s.min, "repeats": s.repeats,
-            "clock": s.clock}
+    return {"median": 1e3 * s.median, "q1": 1e3 * s.q1, "q3": 1e3 * s.q3, "min": 1e3 * s.min,
+            "repeats": s.repeats, "clock": s.clock}
 
 
 def run_table1(
@@ -523,9 +530,12 @@ def run_table1(
     machine_start = machine_info()
     dtype = model.dtype
     vertex_index = vertex_selection(model, regions).cpu()
-    lt = (light_preset(light, bands, dtype=dtype) if isinstance(light, str) else torch.as_tensor(light)).to(dtype)
-    bg = float(background) if isinstance(background, (int, float)) else torch.as_tensor(list(background), dtype=dtype)
-    cam = framing_camera(model.mean.detach(), int(width), None if height is None else int(height), **dict(camera or {}))
+    lt = (light_preset(light, bands, dtype=dtype) if isinstance(light,
+                                                                str) else torch.as_tensor(light)).to(dtype)
+    bg = float(background) if isinstance(background, (int, float)) else torch.as_tensor(list(background),
+                                                                                        dtype=dtype)
+    cam = framing_camera(model.mean.detach(), int(width), None if height is None else int(height),
+                         **dict(camera or {}))
     common = {"sigma": sigma, "seed": seed, "per_pixel": per_pixel, "antialias": antialias,
               "cull_backfaces": cull_backfaces, "background": bg}
     log.info("Table 1 on %s: %d vertices, %d triangles, %d shadowed (regions %s), %dx%d px", model.name,
@@ -534,8 +544,8 @@ def run_table1(
 
     # MoMo-PRT before the bake pool starts: its training set bakes with its own processes.
     t0 = time.perf_counter()
-    regs, momo_info = _regressions(model, kinds, mp["checkpoint"], mp["train"], cache_dir, vertex_index, bands,
-                                   progress)
+    regs, momo_info = _regressions(model, kinds, mp["checkpoint"], mp["train"], cache_dir, vertex_index,
+                                   bands, progress)
     momo_seconds = time.perf_counter() - t0
 
     workers = int(fp["workers"])
@@ -545,8 +555,8 @@ def run_table1(
         first()
         v0, n0 = first.last["vertices"][0], first.last["normals"][0]
         if fp["num_rays"]:
-            selection = {"num_rays": int(fp["num_rays"]), "met": None, "error": None, "tolerance": rs["tolerance"],
-                         "given": True}
+            selection = {"num_rays": int(fp["num_rays"]), "met": None, "error": None,
+                         "tolerance": rs["tolerance"], "given": True}
             sweep = None
         else:
             sweep = ray_count_errors(v0, model.faces, n0, vertex_index, kind=fp["kind"], bands=bands,
@@ -559,7 +569,8 @@ def run_table1(
         log.info("full PRT ray count: %d (%s)", n_sel, selection)
 
         def make(method, **kw):
-            return SampleRenderer(model, cam, lt, method, vertex_index=vertex_index, pool=pool, **common, **kw)
+            return SampleRenderer(model, cam, lt, method, vertex_index=vertex_index, pool=pool, **common,
+                                  **kw)
 
         bake_kw = {"kind": fp["kind"], "seed": int(fp["seed"]), "workers": workers}
         renderers = {"local": make("local")}
@@ -654,7 +665,8 @@ def run_table1(
                                                                           <= GOAL_LOCAL_RATIO)
     metrics.update({
         "mesh/name": model.name, "mesh/vertices": int(model.num_vertices), "mesh/faces": int(model.num_faces),
-        "mesh/shadowed_vertices": int(vertex_index.numel()), "image/width": cam.width, "image/height": cam.height,
+        "mesh/shadowed_vertices": int(vertex_index.numel()), "image/width": cam.width,
+        "image/height": cam.height,
     })
     methods = {}
     for name, s in timed.items():
@@ -665,8 +677,8 @@ def run_table1(
             if fast_cpu is not None:
                 m["cpu_time_ms"] = _stats_ms(fast_cpu[name])
         else:
-            m.update(method="full_prt", kind=fp["kind"], num_rays=full[name].bake["num_rays"], workers=workers,
-                     cpu_time_ms=_stats_ms(full_cpu[name]))
+            m.update(method="full_prt", kind=fp["kind"], num_rays=full[name].bake["num_rays"],
+                     workers=workers, cpu_time_ms=_stats_ms(full_cpu[name]))
         if name.startswith("momo_prt_"):
             m["kind"] = name[len("momo_prt_"):]
         methods[name] = m
@@ -708,7 +720,8 @@ def _save_images(images: dict[str, torch.Tensor], region_px: torch.Tensor, out: 
 
 
 # --------------------------------------------------------------------------------------- reports
-_LABELS = {"local": "local (no shadows)", "momo_prt_vector": "MoMo-PRT, vector", "momo_prt_matrix": "MoMo-PRT, 9x9 matrix"}
+_LABELS = {"local": "local (no shadows)", "momo_prt_vector": "MoMo-PRT, vector",
+           "momo_prt_matrix": "MoMo-PRT, 9x9 matrix"}
 
 
 def _label(name: str, m: Mapping[str, Any]) -> str:
@@ -718,7 +731,8 @@ def _label(name: str, m: Mapping[str, Any]) -> str:
 
 
 def _order(methods: Mapping[str, Any]) -> list[str]:
-    full = sorted((n for n in methods if n.startswith("full_prt")), key=lambda n: methods[n].get("num_rays", 0))
+    full = sorted((n for n in methods if n.startswith("full_prt")),
+                  key=lambda n: methods[n].get("num_rays", 0))
     rest = [n for n in ("momo_prt_matrix", "momo_prt_vector", "local") if n in methods]
     return full + rest
 
@@ -733,7 +747,8 @@ def table1_markdown(metrics: Mapping[str, Any]) -> str:
     lines = [
         (f"# Table 1: time to draw and render a model sample ({metrics['mesh/name']}, "
          f"{metrics['mesh/vertices']:,} vertices, {metrics['mesh/faces']:,} triangles, "
-         f"{metrics['mesh/shadowed_vertices']:,} shadowed; {metrics['image/width']}x{metrics['image/height']} px)"),
+         f"{metrics['mesh/shadowed_vertices']:,} shadowed; "
+         f"{metrics['image/width']}x{metrics['image/height']} px)"),
         "",
         ("| method | ms per sample (median) | q1-q3 | CPU ms | speedup vs full PRT | speedup vs full PRT "
          f"@{n_def} rays | CPU-time speedup | paper | " + " | ".join(STAGES) + " | image RMSE vs full PRT |"),
@@ -750,20 +765,30 @@ def table1_markdown(metrics: Mapping[str, Any]) -> str:
             errs = [metrics.get(f"image_rmse/local_vs_full_prt_{k}") for k in ("matrix", "vector")]
             err = next((e for e in errs if e is not None), None)
         cpu_ms = m.get("cpu_time_ms", {}).get("median")
-        sp_cpu = metrics.get(f"speedup_cpu/{name}", 1.0 if name == "full_prt" and cpu_ms is not None else None)
+        sp_cpu = metrics.get(f"speedup_cpu/{name}",
+                             1.0 if name == "full_prt" and cpu_ms is not None else None)
         lines.append(
             f"| {_label(name, m)} | {t['median']:.2f} | {t['q1']:.2f}-{t['q3']:.2f} | "
             f"{'' if cpu_ms is None else f'{cpu_ms:.2f}'} | {m['speedup']:.1f}x | "
-            f"{metrics[f'speedup_{n_def}rays/{name}']:.1f}x | {'' if sp_cpu is None else f'{sp_cpu:.1f}x'} | {p_txt} | "
+            f"{metrics[f'speedup_{n_def}rays/{name}']:.1f}x | {'' if sp_cpu is None else f'{sp_cpu:.1f}x'} | "
+            f"{p_txt} | "
             + " | ".join(f"{m['stages_ms'][s]:.2f}" for s in STAGES)
             + f" | {'' if err is None else f'{100 * err:.2f} %'} |")
-    lines += ["", ("CPU ms: median CPU time (local, MoMo-PRT: a second round robin on the process clock; full PRT: "
-                   "this process + the busiest bake worker, i.e. the time on idle cores); CPU-time speedup = full "
+    lines += ["",
+              ("CPU ms: median CPU time (local, MoMo-PRT: a second round robin on the process clock; "
+               "full PRT: "
+                   "this process + the busiest bake worker, i.e. the time on idle cores); CPU-time "
+                   "speedup = full "
                    "PRT's CPU ms / the method's, blind to other jobs on the machine."),
-              "", ("Stage columns: median ms per stage (sample_mesh = draw coefficients + mesh + albedo; transfer = "
-                   "nothing / `TransferRegression(theta)` / embree bake of the new shape). Image RMSE: linear RGB "
-                   "over the pixels of the shadowed region, relative to white, first sample, against the full-PRT "
-                   "render of the same transfer kind at the selected ray count (local: against matrix full PRT)."),
+              "",
+              ("Stage columns: median ms per stage (sample_mesh = draw coefficients + mesh + albedo; "
+               "transfer = "
+                   "nothing / `TransferRegression(theta)` / embree bake of the new shape). Image RMSE: "
+                   "linear RGB "
+                   "over the pixels of the shadowed region, relative to white, first sample, against "
+                   "the full-PRT "
+                   "render of the same transfer kind at the selected ray count (local: against matrix "
+                   "full PRT)."),
               ""]
     lines += ["## Ratios and goals", ""]
     for kind in ("matrix", "vector"):
@@ -773,14 +798,16 @@ def table1_markdown(metrics: Mapping[str, Any]) -> str:
         cpu = metrics.get(f"ratio_cpu/{name}_vs_local")
         lines.append(
             f"- {_LABELS[name]}: {metrics[f'speedup/{name}']:.1f}x faster than full PRT "
-            f"(goal {GOAL_SPEEDUP:g}x: {'met' if metrics[f'goal/{name}_{GOAL_SPEEDUP:g}x_full_prt'] else 'MISSED'}); "
+            f"(goal {GOAL_SPEEDUP:g}x: "
+            f"{'met' if metrics[f'goal/{name}_{GOAL_SPEEDUP:g}x_full_prt'] else 'MISSED'}); "
             + (f"on CPU time {metrics[f'speedup_cpu/{name}']:.1f}x; " if f"speedup_cpu/{name}" in metrics else "")
             + f"transfer stage alone {metrics[f'speedup_transfer/{name}']:.0f}x; "
             f"{metrics[f'ratio/{name}_vs_local']:.2f}x the time of local (wall"
             + (f"; CPU clock {cpu:.2f}x" if cpu is not None else "")
             + f"; goal <= {GOAL_LOCAL_RATIO:g}x: "
             + ("met" if metrics[f"goal/{name}_within_{GOAL_LOCAL_RATIO:g}x_local"] else "MISSED") + ").")
-    lines += [(f"- Paper (Table 1): MoMo-PRT {paper['momo_prt']:g}x, local {paper['local']:g}x faster than full "
+    lines += [(f"- Paper (Table 1): MoMo-PRT {paper['momo_prt']:g}x, local {paper['local']:g}x faster "
+               "than full "
                f"PRT (local {paper['local'] / paper['momo_prt']:.2f}x faster than MoMo-PRT).")]
     lines += ["", "## Full-PRT ray count", ""]
     sweep = metrics["ray_selection"].get("sweep")
@@ -805,10 +832,13 @@ def table1_markdown(metrics: Mapping[str, Any]) -> str:
         lines.append(f"Given: {sel['num_rays']} rays (not measured in this run).")
     ms, me = metrics["machine"]["start"], metrics["machine"]["end"]
     lines += ["", "## Machine", "",
-              (f"torch {ms['torch']}, {ms['torch_threads']} torch thread(s) for local and MoMo-PRT, full PRT on "
+              (f"torch {ms['torch']}, {ms['torch_threads']} torch thread(s) for local and MoMo-PRT, "
+               "full PRT on "
                f"{metrics['full_prt/workers']} process(es); {ms['cpu_count']} cores; load average (1 min) "
-               f"{ms['loadavg_1m']:.2f} at the start, {me['loadavg_1m']:.2f} at the end. Local and MoMo-PRT were "
-               "timed round-robin (same faces, in turn); the machine was shared with other jobs, so the ratios "
+               f"{ms['loadavg_1m']:.2f} at the start, {me['loadavg_1m']:.2f} at the end. Local and "
+               "MoMo-PRT were "
+               "timed round-robin (same faces, in turn); the machine was shared with other jobs, so "
+               "the ratios "
                "are what holds up, not the absolute times.")]
     return "\n".join(lines) + "\n"
 
@@ -827,11 +857,13 @@ def plot_table1(metrics: Mapping[str, Any], path: str | Path) -> Path:
     fig, (ax, ax2) = plt.subplots(1, 2, figsize=(13, 0.6 * len(names) + 2.2),
                                   gridspec_kw={"width_ratios": [1.3, 1]})
     y = range(len(names))
-    ax.barh(y, times, color=["#c44e52" if n.startswith("full") else "#4c72b0" if n.startswith("momo") else "#55a868"
+    ax.barh(y, times,
+            color=["#c44e52" if n.startswith("full") else "#4c72b0" if n.startswith("momo") else "#55a868"
                              for n in names])
     for i, n in enumerate(names):
         sp = methods[n]["speedup"]
-        ax.text(times[i] * 1.1, i, f"{times[i]:.1f} ms  ({sp:.0f}x)" if sp >= 10 else f"{times[i]:.1f} ms  ({sp:.2g}x)",
+        ax.text(times[i] * 1.1, i,
+                f"{times[i]:.1f} ms  ({sp:.0f}x)" if sp >= 10 else f"{times[i]:.1f} ms  ({sp:.2g}x)",
                 va="center", fontsize=8)
     ax.set_xscale("log")
     ax.set_yticks(list(y), labels, fontsize=8)
@@ -842,7 +874,8 @@ def plot_table1(metrics: Mapping[str, Any], path: str | Path) -> Path:
     left = [0.0] * len(names)
     colors = plt.get_cmap("tab10")
     for j, s in enumerate(STAGES):
-        share = [100 * methods[n]["stages_ms"][s] / max(sum(methods[n]["stages_ms"].values()), 1e-12) for n in names]
+        share = [100 * methods[n]["stages_ms"][s] / max(sum(methods[n]["stages_ms"].values()),
+                                                        1e-12) for n in names]
         ax2.barh(y, share, left=left, color=colors(j), label=s)
         left = [a + b for a, b in zip(left, share)]
     ax2.set_yticks(list(y), [""] * len(names))

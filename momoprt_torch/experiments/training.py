@@ -44,8 +44,8 @@ __all__ = ["EVALUATION_KEYS", "SETTING_TITLES", "check_evaluation", "evaluate_se
            "vertex_selection"]
 
 #: The options of ``run_training(evaluation=...)``, and the default held-out distances.
-EVALUATION_KEYS = ("settings", "distances", "per_distance", "within", "seed", "num_rays", "lights", "other_sigma",
-                   "faces", "image_size")
+EVALUATION_KEYS = ("settings", "distances", "per_distance", "within", "seed", "num_rays", "lights",
+                   "other_sigma", "faces", "image_size")
 DEFAULT_DISTANCES = (0.5, 1.0, 1.5, 2.0, 3.0)
 
 #: Headings of the held-out settings in reports.
@@ -120,18 +120,23 @@ def evaluate_setting(
         other_sigma=float(evaluation.get("other_sigma", 0.0)), setting=setting,
         faces=evaluation.get("faces"))
     ref_bake = {k: v for k, v in bake.items() if k not in ("bands", "kind")}
-    ref_bake.update(num_rays=int(evaluation.get("num_rays", 4 * int(bake.get("num_rays", 1024)))), workers=workers)
+    ref_bake.update(num_rays=int(evaluation.get("num_rays", 4 * int(bake.get("num_rays", 1024)))),
+                    workers=workers)
     t0 = time.perf_counter()
     refs, bake_seconds = reference_transfers(model, shapes, bands, kind, reg.vertex_index, ref_bake, progress)
     t1 = time.perf_counter()
-    result = evaluate_approximation(model, reg, shapes, lights, refs, image_size=int(evaluation.get("image_size", 0)))
+    result = evaluate_approximation(model, reg, shapes, lights, refs,
+                                    image_size=int(evaluation.get("image_size", 0)))
     result.seconds["full_prt_bake"] = bake_seconds
     for name, other in (others or {}).items():
         extra = evaluate_approximation(model, other, shapes, lights, refs)
-        result.errors.update({(name, light): err for (m, light), err in extra.errors.items() if m == "momo_prt"})
+        result.errors.update({(name,
+                               light): err for (m, light), err in extra.errors.items() if m == "momo_prt"})
     summary = summarise_by_distance(result)
-    return {"result": result, "summary": summary, "within": mean_within(summary, float(evaluation.get("within", 2.0))),
-            "seconds": {"reference_bakes": t1 - t0, "errors": time.perf_counter() - t1}, "reference_bake": ref_bake}
+    return {"result": result, "summary": summary,
+            "within": mean_within(summary, float(evaluation.get("within", 2.0))),
+            "seconds": {"reference_bakes": t1 - t0, "errors": time.perf_counter() - t1},
+            "reference_bake": ref_bake}
 
 
 def run_training(
@@ -202,7 +207,8 @@ def run_training(
     t0 = time.perf_counter()
     ts = bake_training_set(model, set_dir, workers=workers, progress=progress, **set_options)
     timings["bake_training_set_s"] = time.perf_counter() - t0
-    log.info("training set: %d samples in %s (%.1f s)", ts.num_samples, set_dir, timings["bake_training_set_s"])
+    log.info("training set: %d samples in %s (%.1f s)", ts.num_samples, set_dir,
+             timings["bake_training_set_s"])
 
     t0 = time.perf_counter()
     reg, fit_report = fit(ts, model=model)
@@ -286,7 +292,8 @@ def training_report(m: dict) -> str:
          f"({', '.join(m['coefficients'])}); basis {m['basis_bytes'] / 2**20:.1f} MiB, checkpoint "
          f"{m['checkpoint_bytes'] / 2**20:.1f} MiB."),
         (f"Training set: {m['training_set']['samples']} baked shapes. Run: {t['total_s']:.0f} s wall, "
-         f"{t['cpu_self_s'] + t['cpu_children_s']:.0f} s CPU (load average {m['machine']['loadavg_1m']:.1f} at "
+         f"{t['cpu_self_s'] + t['cpu_children_s']:.0f} s CPU (load average "
+         f"{m['machine']['loadavg_1m']:.1f} at "
          "the end)."),
     ]
     for setting, ev in m["evaluations"].items():
@@ -301,7 +308,8 @@ def training_report(m: dict) -> str:
         for part in ("train", "validation"):
             if isinstance(rep.get(part), dict):
                 flat.update({f"{part}.{k}": v for k, v in rep[part].items() if isinstance(v, (int, float))})
-        lines.append(f"- **{method}**: " + ", ".join(f"{k} = {v:.4g}" if isinstance(v, float) else f"{k} = {v}"
+        lines.append(f"- **{method}**: " + ", ".join(f"{k} = {v:.4g}" if isinstance(v,
+                                                                                    float) else f"{k} = {v}"
                                                      for k, v in flat.items()))
     lines += ["", "## Time per shape (s)", ""]
     lines += [f"- {k}: {v:.4g}" for k, v in m["seconds_per_shape"].items()]

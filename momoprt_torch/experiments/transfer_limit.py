@@ -2,7 +2,8 @@
 
 An all-component regression (``P`` = every identity and expression mode) streams ``(P + 1) V D`` numbers per
 evaluation. Two knobs make it cheap (:meth:`~momoprt_torch.TransferRegression.compress`: ``R`` shared transfer
-modes instead of ``P`` weights; :meth:`~momoprt_torch.TransferRegression.prune`: drop rows that stay unshadowed
+modes instead of ``P`` weights; :meth:`~momoprt_torch.TransferRegression.prune`: drop rows that stay
+unshadowed
 over the coefficient range, which the local model then shades), and the renderer pays for ``T l`` only on the
 remaining rows. For every setting this study measures, side by side and round robin (CPU time, one thread):
 
@@ -55,7 +56,8 @@ class TransferLimitSettings:
 
     ranks: Sequence[int] = (4, 8, 16, 32)
     tolerances: Sequence[float] = (0.005, 0.01, 0.02, 0.05)
-    prune_samples: int = 64   # faces (seeded apart from the evaluation faces) the pruning deviation is measured on
+    # faces (seeded apart from the evaluation faces) the pruning deviation is measured on
+    prune_samples: int = 64
     faces: int = 4
     seed: int = 100
     reference_rays: int = 512
@@ -95,8 +97,8 @@ def _frame(model, reg, coeffs, light, camera, shadow: str = "pixel"):
     if reg is None:
         return render(v, model.faces, model.albedo(), light, camera)
     theta = reg.theta_from_coefficients(coeffs["shape"], coeffs["expression"])
-    return render(v, model.faces, model.albedo(), light, camera, shading="momo_prt", transfer=reg, theta=theta,
-                  shadow_per_pixel=shadow == "pixel")
+    return render(v, model.faces, model.albedo(), light, camera, shading="momo_prt", transfer=reg,
+                  theta=theta, shadow_per_pixel=shadow == "pixel")
 
 
 def _split(name: str) -> tuple[str, str]:
@@ -120,8 +122,10 @@ def _reference(model, reg, coeffs, rays: int):
 
 def _errors(model, mods: dict[str, TransferRegression], faces, lights: dict, camera, rays: int,
             modes: Sequence[str] = ("pixel",)) -> dict[str, dict[str, float]]:
-    """RMS image differences (face pixels, linear, relative to white), averaged over the faces: of every module
-    to the uncompressed regression (``<light>``: what compression and pruning cost) and of every module and the
+    """RMS image differences (face pixels, linear, relative to white), averaged over the faces: of every
+    module
+    to the uncompressed regression (``<light>``: what compression and pruning cost) and of every module and
+    the
     local model to full PRT (``<light>_truth``)."""
     named = _named(mods, modes)
     names = [*named, "local"]
@@ -141,7 +145,8 @@ def _errors(model, mods: dict[str, TransferRegression], faces, lights: dict, cam
     return out
 
 
-def measure_variants(model: MorphableModel, mods: dict[str, TransferRegression], settings: TransferLimitSettings
+def measure_variants(model: MorphableModel, mods: dict[str, TransferRegression],
+                     settings: TransferLimitSettings
                      ) -> list[dict]:
     """One row per module: sizes, regression / frame / bake times, image errors (see the module doc)."""
     faces = held_out_faces(model, settings.faces, settings.seed)
@@ -166,7 +171,8 @@ def measure_variants(model: MorphableModel, mods: dict[str, TransferRegression],
                                                     num_rays=settings.bake_rays, vertex_mask=mask, workers=1,
                                                     progress=False), clock="cpu")
     local = times["local"].median
-    rows = [{"variant": "local", "shadow": "", "rows": 0, "rank": 0, "params": 0, "basis_mb": 0.0, "regression_ms": 0.0,
+    rows = [{"variant": "local", "shadow": "", "rows": 0, "rank": 0, "params": 0, "basis_mb": 0.0,
+             "regression_ms": 0.0,
              "frame_ms": 1e3 * local, "frame_ratio": 1.0, "bake_ms": 1e3 * bake_s, "bake_ratio": float("inf"),
              **{f"error_{k}": 100 * e for k, e in errors["local"].items()}}]
     for name, reg in named.items():
@@ -196,7 +202,8 @@ def _meets(row: dict, goals: dict) -> bool:
             and row["bake_ratio"] >= goals["bake_ratio"])
 
 
-def write_outputs(rows: list[dict], settings: TransferLimitSettings, info: dict, output_dir: str | Path) -> dict:
+def write_outputs(rows: list[dict], settings: TransferLimitSettings, info: dict,
+                  output_dir: str | Path) -> dict:
     """``transfer_limit.{json,md,png}`` and ``metrics.json``; returns the metrics."""
     out = Path(output_dir)
     out.mkdir(parents=True, exist_ok=True)
@@ -214,17 +221,22 @@ def write_outputs(rows: list[dict], settings: TransferLimitSettings, info: dict,
     head = ["variant", "rows", "rank", "basis MB", "regression ms", "frame ms", "frame / local", "bake ms",
             "bake / regression", *[_error_label(c) for c in err_cols], "cost %", "all goals"]
     intro = (f"Goals: regression <= {goals['regression_ms']} ms, cost <= {goals['error_percent']} % (the "
-             "increase of the worst light's image error against full PRT over the uncompressed regression's), "
+             "increase of the worst light's image error against full PRT over the uncompressed "
+             "regression's), "
              f"frame <= {goals['frame_ratio']}x local, bake / regression >= "
-             f"{goals['bake_ratio']}x (bake: {settings.bake_rays} rays, one process). CPU time, 1 thread, medians "
-             f"of {settings.repeats} round-robin repeats; {settings.faces} held-out faces, every component varying; "
-             f"full PRT: {settings.reference_rays}-ray bakes; pruning measured on {settings.prune_samples} other faces.")
+             f"{goals['bake_ratio']}x (bake: {settings.bake_rays} rays, one process). CPU time, 1 "
+             "thread, medians "
+             f"of {settings.repeats} round-robin repeats; {settings.faces} held-out faces, every "
+             "component varying; "
+             f"full PRT: {settings.reference_rays}-ray bakes; pruning measured on {settings.prune_samples} "
+             "other faces.")
     lines = [f"# The transfer at its limit: {info.get('model')} ({info.get('checkpoint')})", "", intro,
              "", "| " + " | ".join(head) + " |", "|" + "---|" * len(head)]
     for r in rows:
         lines.append("| " + " | ".join([
             r["variant"], str(r["rows"]), str(r["rank"]), f"{r['basis_mb']:.1f}", f"{r['regression_ms']:.2f}",
-            f"{r['frame_ms']:.1f}", f"{r['frame_ratio']:.2f}", f"{r['bake_ms']:.0f}", f"{r['bake_ratio']:.0f}",
+            f"{r['frame_ms']:.1f}", f"{r['frame_ratio']:.2f}", f"{r['bake_ms']:.0f}",
+            f"{r['bake_ratio']:.0f}",
             *[f"{r[c]:.4f}" for c in err_cols], f"{r['cost']:.4f}", "yes" if r in meeting else ""]) + " |")
     lines += ["", f"Pick (fastest regression meeting every goal): {best['variant'] if best else 'none'}", "",
               "![time against error](transfer_limit.png)", ""]

@@ -168,6 +168,7 @@ def delit_albedo(
             prior_np[fill] = albedo[m[fill]]
             r = 1.0 + (float(mirror_weight) / float(prior_weight)) * gain * fill
             albedo = solve(prior_np, r)
-    return {"albedo": torch.from_numpy(albedo).to(dt).clamp_min(0.0), "confidence": torch.from_numpy(conf).to(dt),
+    return {"albedo": torch.from_numpy(albedo).to(dt).clamp_min(0.0),
+            "confidence": torch.from_numpy(conf).to(dt),
             "prior": torch.from_numpy(prior_np).to(dt), "pixels": torch.tensor(npx)}
 

@@ -70,7 +70,8 @@ def detector_files() -> dict[str, Path]:
         if files["shape_predictor_68"].is_file():
             return files
     raise PhotoExtraMissing("landmark detection needs the face-recognition-models files "
-                            f"(shape_predictor_68_face_landmarks.dat), not found; install them: {INSTALL_HINT}")
+                            "(shape_predictor_68_face_landmarks.dat), not found; install them: "
+                            f"{INSTALL_HINT}")
 
 
 def photo_extra_available() -> tuple[bool, str]:
@@ -157,7 +158,8 @@ def select_faces(boxes: torch.Tensor, scores: torch.Tensor, face: int | str | No
     return torch.tensor([order[k]], dtype=torch.long)
 
 
-def predict_landmarks(image, boxes: torch.Tensor | Sequence[Sequence[float]], *, linear: bool = True) -> torch.Tensor:
+def predict_landmarks(image, boxes: torch.Tensor | Sequence[Sequence[float]], *,
+                      linear: bool = True) -> torch.Tensor:
     """The 68-point predictor on given face boxes: ``(N, 68, 2)`` landmarks in our convention.
 
     Args:
@@ -219,7 +221,8 @@ def detect_landmarks(
         found = [d for d in det(img, int(upsample)) if d.confidence >= min_score]
         rects, scores = [d.rect for d in found], [d.confidence for d in found]
     if len(rects) == 0:
-        raise NoFaceError(f"no face found in the {w}x{h} image (dlib {detector} detector, upsample={upsample}, "
+        raise NoFaceError(f"no face found in the {w}x{h} image (dlib {detector} detector, "
+                          f"upsample={upsample}, "
                           f"min_score={min_score}); give a landmark file or try detector=cnn / upsample=2")
     boxes = torch.tensor([_rect_box(r) for r in rects], dtype=torch.float32)
     keep = select_faces(boxes, torch.tensor(list(scores), dtype=torch.float32), face)

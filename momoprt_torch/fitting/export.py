@@ -117,7 +117,8 @@ def write_obj(path: str | Path, vertices: torch.Tensor, faces: torch.Tensor, uv:
     return path
 
 
-def write_ply(path: str | Path, vertices: torch.Tensor, faces: torch.Tensor, albedo: torch.Tensor | None = None,
+def write_ply(path: str | Path, vertices: torch.Tensor, faces: torch.Tensor,
+              albedo: torch.Tensor | None = None,
               ao: torch.Tensor | None = None, normals: torch.Tensor | None = None) -> Path:
     """A binary little-endian PLY: ``x y z`` (mm), optional ``nx ny nz``, ``red green blue`` (uchar, the
     sRGB-encoded linear ``albedo``) and ``ao`` (float, per-vertex ambient occlusion, 1 = unoccluded)."""

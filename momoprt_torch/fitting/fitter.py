@@ -164,12 +164,14 @@ def _full_prt_options(options: Mapping[str, Any] | None) -> dict[str, Any]:
     if opts["kind"] not in KINDS:
         raise ValueError(f"full_prt.kind: expected one of {KINDS}, got {opts['kind']!r}")
     opts["num_rays"] = check_number(opts["num_rays"], "full_prt.num_rays", minimum=1, integer=True)
-    opts["rebake_every"] = check_number(opts["rebake_every"], "full_prt.rebake_every", minimum=1, integer=True)
+    opts["rebake_every"] = check_number(opts["rebake_every"], "full_prt.rebake_every", minimum=1,
+                                        integer=True)
     opts["workers"] = check_number(opts["workers"], "full_prt.workers", integer=True)
     opts["seed"] = check_number(opts["seed"], "full_prt.seed", minimum=0, integer=True)
     opts["offset_scale"] = check_number(opts["offset_scale"], "full_prt.offset_scale", minimum=0)
     if opts["regions"] is not None and not list(opts["regions"]):
-        raise ValueError("full_prt.regions: expected region names, or None to bake every vertex; got an empty list")
+        raise ValueError("full_prt.regions: expected region names, or None to bake every vertex; got an "
+                         "empty list")
     return opts
 
 
@@ -205,8 +207,10 @@ class Stage:
         if bad:
             raise ValueError(f"stage {self.name!r}: unknown loss terms {sorted(bad)}; expected names from "
                              f"{sorted(DEFAULT_LOSS_WEIGHTS)}")
-        self.weights = {k: check_number(v, f"stage {self.name!r}: weights.{k}") for k, v in self.weights.items()}
-        self.iterations = check_number(self.iterations, f"stage {self.name!r}: iterations", minimum=0, integer=True)
+        self.weights = {k: check_number(v,
+                                        f"stage {self.name!r}: weights.{k}") for k, v in self.weights.items()}
+        self.iterations = check_number(self.iterations, f"stage {self.name!r}: iterations", minimum=0,
+                                       integer=True)
         self.lr_scale = check_number(self.lr_scale, f"stage {self.name!r}: lr_scale", minimum=0, strict=True)
         self.tolerance = check_number(self.tolerance, f"stage {self.name!r}: tolerance", minimum=0,
                                       allow_none=True)
@@ -275,7 +279,8 @@ class Schedule:
             Stage("landmarks", 150, ("rotation", "translation", "shape", "expression"),
                   {"image": 0.0, "landmarks": 1.0, "shape": 0.5, "expression": 0.5, "color": 0.0}),
             Stage("photometric", 300, ("rotation", "translation", "shape", "expression", "color", "light"),
-                  {"image": 1.0, "landmarks": 1e-4, "shape": 5e-5, "expression": 5e-5, "color": 5e-5}, lr_scale=0.5),
+                  {"image": 1.0, "landmarks": 1e-4, "shape": 5e-5, "expression": 5e-5, "color": 5e-5},
+                  lr_scale=0.5),
         ])
 
     @classmethod
@@ -285,7 +290,8 @@ class Schedule:
             Stage("landmarks", 20, ("rotation", "translation", "shape", "expression"),
                   {"image": 0.0, "landmarks": 1.0, "shape": 0.5, "expression": 0.5, "color": 0.0}),
             Stage("photometric", 30, ("rotation", "translation", "shape", "expression", "color", "light"),
-                  {"image": 1.0, "landmarks": 1e-4, "shape": 5e-5, "expression": 5e-5, "color": 5e-5}, lr_scale=0.5),
+                  {"image": 1.0, "landmarks": 1e-4, "shape": 5e-5, "expression": 5e-5, "color": 5e-5},
+                  lr_scale=0.5),
         ], lr_decay=0.3, window=10, min_iterations=10)
 
     @classmethod
@@ -296,12 +302,14 @@ class Schedule:
         elif isinstance(schedule, str):
             presets = {"default": cls.default, "fast": cls.fast}
             if schedule not in presets:
-                raise ValueError(f"schedule: expected one of {sorted(presets)}, a Schedule or a dict, got {schedule!r}")
+                raise ValueError(f"schedule: expected one of {sorted(presets)}, a Schedule or a dict, got "
+                                 f"{schedule!r}")
             schedule = presets[schedule]()
         elif isinstance(schedule, Mapping):
             schedule = cls.from_dict(schedule)
         elif not isinstance(schedule, Schedule):
-            raise TypeError(f"schedule: expected a Schedule, a preset name or a dict, got {type(schedule).__name__}")
+            raise TypeError("schedule: expected a Schedule, a preset name or a dict, got "
+                            f"{type(schedule).__name__}")
         if optimizer is not None and optimizer != schedule.optimizer:
             schedule = replace(schedule, optimizer=optimizer)
         return schedule
@@ -409,7 +417,8 @@ class FitResult:
             empty = torch.nonzero(pixels == 0).flatten().tolist()
             if empty:
                 raise FitError(
-                    f"fit ({self.shading}): no face pixel left in the fitted image of batch element(s) {empty} "
+                    f"fit ({self.shading}): no face pixel left in the fitted image of batch "
+                    f"element(s) {empty} "
                     f"(translation {self.translation[empty[0]].tolist()} mm): the face left the view; check "
                     "the landmarks, the initial pose and the camera")
         return self
@@ -423,7 +432,8 @@ class FitResult:
             "shading": self.shading,
             "light_mode": self.light_mode,
             "optimizer": self.optimizer,
-            "coefficients": {"shape": lst(self.shape), "expression": lst(self.expression), "color": lst(self.color)},
+            "coefficients": {"shape": lst(self.shape), "expression": lst(self.expression),
+                             "color": lst(self.color)},
             "pose": {"axis_angle": lst(self.axis_angle), "translation": lst(self.translation)},
             "light": lst(self.light),
             "camera": {"focal": lst(self.camera.focal), "principal": lst(self.camera.principal),
@@ -492,7 +502,8 @@ def pose_from_landmarks(
         ok = ok & valid.to(ok.device).bool()
     if int(ok.sum()) < 4:  # e.g. a model with few landmarks: fit(init_pose="auto") warns and goes on
         h, w = camera.image_size
-        raise ValueError(f"pose_from_landmarks: need at least 4 valid landmarks (finite, on the model, visible, "
+        raise ValueError("pose_from_landmarks: need at least 4 valid landmarks (finite, on the "
+                         "model, visible, "
                          f"inside the {w}x{h} image), got {int(ok.sum())}")
     check_landmarks(x2, camera.image_size, ok, "image_points")  # collapsed points: LandmarkError
     x3, x2 = x3[ok], x2[ok]
@@ -632,7 +643,8 @@ class Fitter(nn.Module):
         if not isinstance(camera, Camera):
             raise TypeError(f"camera: expected a momoprt_torch.rendering.Camera, got {type(camera).__name__}")
         if model.dtype not in (torch.float32, torch.float64):
-            # Adam's epsilon (1e-8) and the squared moments underflow in half precision: the first step is NaN.
+            # Adam's epsilon (1e-8) and the squared moments underflow in half precision: the first step is
+            # NaN.
             raise TypeError(f"model: fitting needs a float32 or float64 model, got {model.dtype}; "
                             "convert it with model.float()")
         b = check_number(batch_size, "batch_size", minimum=1, integer=True)
@@ -660,7 +672,8 @@ class Fitter(nn.Module):
                              "empty list")
         self.image_regions = list(image_regions) if image_regions is not None else None
         if self.full_prt["regions"] is not None and shading == "full_prt":
-            model.region_mask(list(self.full_prt["regions"]))  # unknown names fail here, not at the first bake
+            # unknown names fail here, not at the first bake
+            model.region_mask(list(self.full_prt["regions"]))
 
         def count(n, total, what):
             n = total if n is None else int(n)
@@ -687,7 +700,8 @@ class Fitter(nn.Module):
         self._light_initialised = False
 
         if shading == "momo_prt" and transfer is None:
-            raise ValueError("shading='momo_prt' needs transfer: a TransferRegression (or a fixed transfer tensor)")
+            raise ValueError("shading='momo_prt' needs transfer: a TransferRegression (or a fixed "
+                             "transfer tensor)")
         if shading == "full_prt" and transfer is not None and not isinstance(transfer, torch.Tensor):
             raise TypeError("shading='full_prt': transfer must be None (bake the current shape) or a fixed "
                             f"(B, V, K[, K]) tensor, got {type(transfer).__name__}")
@@ -698,13 +712,16 @@ class Fitter(nn.Module):
             self._fixed_transfer = t
         elif shading == "momo_prt":
             if not callable(transfer):
-                raise TypeError(f"transfer: expected a TransferRegression or a tensor, got {type(transfer).__name__}")
+                raise TypeError("transfer: expected a TransferRegression or a tensor, got "
+                                f"{type(transfer).__name__}")
             if hasattr(transfer, "check_model"):
                 transfer.check_model(model)
             if getattr(transfer, "bands", self.bands) != self.bands:
-                raise ValueError(f"transfer: has {transfer.bands} SH bands, the fitter uses bands={self.bands}")
+                raise ValueError(f"transfer: has {transfer.bands} SH bands, the fitter uses "
+                                 f"bands={self.bands}")
             if getattr(transfer, "kind", "matrix") == "vector":
-                warnings.warn("MoMo-PRT with vector transfer: the shading depends on the shape only through the "
+                warnings.warn("MoMo-PRT with vector transfer: the shading depends on the shape only "
+                              "through the "
                               "driving coefficients (the cosine is folded into t); matrix transfer uses the "
                               "normals of the current shape", stacklevel=2)
             self.regression = transfer
@@ -755,7 +772,8 @@ class Fitter(nn.Module):
             x = x.detach()
             return torch.cat([x, x.new_zeros(x.shape[0], n - x.shape[1])], 1)
 
-        return {"shape": pad(self.shape, m.num_shape), "expression": pad(self.expression_values(), m.num_expression),
+        return {"shape": pad(self.shape, m.num_shape),
+                "expression": pad(self.expression_values(), m.num_expression),
                 "color": pad(self.color, m.num_color)}
 
     def vertices(self) -> torch.Tensor:
@@ -815,12 +833,14 @@ class Fitter(nn.Module):
             put(self.light, light, "light")
             self._light_initialised = True
         if focal_scale is not None:
-            put(self.log_focal, torch.log(torch.as_tensor(focal_scale, dtype=self.log_focal.dtype)).reshape(-1, 1),
+            put(self.log_focal,
+                torch.log(torch.as_tensor(focal_scale, dtype=self.log_focal.dtype)).reshape(-1, 1),
                 "focal_scale")
         return self
 
     @torch.no_grad()
-    def initialise_pose_from_landmarks(self, landmarks: torch.Tensor, visible: torch.Tensor | None = None) -> Fitter:
+    def initialise_pose_from_landmarks(self, landmarks: torch.Tensor,
+                                       visible: torch.Tensor | None = None) -> Fitter:
         """Closed-form pose (:func:`pose_from_landmarks`) of the current shape from ``(B, 68, 2)`` targets."""
         lm = landmarks if landmarks.dim() == 3 else landmarks.unsqueeze(0)
         check_tensor(lm, (None, 68, 2), "landmarks", finite=False)
@@ -929,9 +949,11 @@ class Fitter(nn.Module):
                 idx = idx[torch.linspace(0, idx.numel() - 1, int(max_px), device=idx.device).round().long()]
             keep.append(idx)
         sel_all = torch.cat(keep)
-        sub = replace(fragments, pixel_index=fragments.pixel_index[sel_all], pixel_bary=fragments.pixel_bary[sel_all],
+        sub = replace(fragments, pixel_index=fragments.pixel_index[sel_all],
+                      pixel_bary=fragments.pixel_bary[sel_all],
                       pixel_faces=fragments.pixel_faces[sel_all], pixel_batch=pb[sel_all],
-                      pixel_vertices=fragments.pixel_vertices[sel_all], pixel_depth=fragments.pixel_depth[sel_all])
+                      pixel_vertices=fragments.pixel_vertices[sel_all],
+                      pixel_depth=fragments.pixel_depth[sel_all])
         obs, w = obs_all[sel_all], w_all[sel_all]
         alb = interpolate_pixels(albedo, sub)
         normals_px = None
@@ -1043,12 +1065,14 @@ class Fitter(nn.Module):
                 light = self.closed_form_light(frags, normals, albedo, transfer, target, pw)
             else:
                 light = self.light
-            radiance, _ = shade_fragments(frags, normals, albedo.expand(bsz, -1, -1), light, transfer, self.per_pixel)
+            radiance, _ = shade_fragments(frags, normals, albedo.expand(bsz, -1, -1), light, transfer,
+                                          self.per_pixel)
             image = scatter_pixels(radiance, frags, self.background)
             if self.antialias:
                 image = antialias(image, frags, verts, faces, cam, self.neighbours)
             mask = frags.mask
-            pixel_weight_img = pm if pixel_mask is not None else scatter_pixels(pw.unsqueeze(-1), frags, 0.0)[..., 0]
+            pixel_weight_img = pm if pixel_mask is not None else scatter_pixels(pw.unsqueeze(-1), frags,
+                                                                                0.0)[..., 0]
         elif self.light_mode == "optimise":
             light = self.light
         coeffs = {"shape": self.shape, "expression": self.expression_values(), "color": self.color}
@@ -1095,7 +1119,8 @@ class Fitter(nn.Module):
         if target is not None:
             target = target.to(device=self.shape.device, dtype=self.shape.dtype)
             if target.shape[1:3] != (self.base_camera.height, self.base_camera.width):
-                raise ShapeError(f"target: expected {self.base_camera.height}x{self.base_camera.width} images "
+                raise ShapeError("target: expected "
+                                 f"{self.base_camera.height}x{self.base_camera.width} images "
                                  f"(the camera's size), got {tuple(target.shape)}")
             if target.shape[0] not in (1, self.batch_size):
                 raise ShapeError(f"target: expected batch 1 or {self.batch_size}, got {tuple(target.shape)}")
@@ -1133,7 +1158,8 @@ class Fitter(nn.Module):
             image_on = weights.get("image", 0.0) != 0.0 and target is not None
             landmarks_on = weights.get("landmarks", 0.0) != 0.0 and landmarks is not None
             params = self._stage_params(stage)
-            info = {"name": stage.name, "iterations": 0, "stopped_early": False, "seconds": 0.0, "skipped": None}
+            info = {"name": stage.name, "iterations": 0, "stopped_early": False, "seconds": 0.0,
+                    "skipped": None}
             if stage.iterations == 0 or not params or not (image_on or landmarks_on):
                 info["skipped"] = ("no iterations" if stage.iterations == 0 else "no parameters to optimise"
                                    if not params else "no data term (no target / landmarks for its weights)")
@@ -1170,7 +1196,8 @@ class Fitter(nn.Module):
                 def closure(opt=opt, stage=stage, params=params, last=last):
                     nonlocal warned_grad
                     opt.zero_grad(set_to_none=True)
-                    step = self(target, landmarks, landmarks_visible, weights=stage.weights, pixel_mask=pixel_mask)
+                    step = self(target, landmarks, landmarks_visible, weights=stage.weights,
+                                pixel_mask=pixel_mask)
                     step.total.backward()
                     for _, p in params:
                         if p.grad is not None and not bool(torch.isfinite(p.grad).all()):
@@ -1215,8 +1242,8 @@ class Fitter(nn.Module):
         if self.shading == "full_prt" and self._fixed_transfer is None and target is not None and iteration > 0:
             self.rebake()  # the final render with the bake of the final shape
         with torch.no_grad():
-            final = self(target, landmarks, landmarks_visible, weights=last_weights or None, render_image=True,
-                         pixel_mask=pixel_mask)
+            final = self(target, landmarks, landmarks_visible, weights=last_weights or None,
+                         render_image=True, pixel_mask=pixel_mask)
         final_s = time.perf_counter() - t_final
         total_s = time.perf_counter() - t_start
         secs = history["seconds"]
@@ -1261,7 +1288,8 @@ class Fitter(nn.Module):
 
     def extra_repr(self) -> str:
         return (f"batch_size={self.batch_size}, shading={self.shading!r}, light_mode={self.light_mode!r}, "
-                f"shape={self.shape.shape[1]}, expression={self.expression.shape[1]}, color={self.color.shape[1]}, "
+                f"shape={self.shape.shape[1]}, expression={self.expression.shape[1]}, "
+                f"color={self.color.shape[1]}, "
                 f"per_pixel={self.per_pixel}, optimise_focal={self.optimise_focal}")
 
 
@@ -1357,7 +1385,8 @@ def fit(
         except LandmarkError:
             raise  # bad target landmarks: fitting them would push the face out of view
         except ValueError as e:  # too few landmarks on the model: keep the camera's default pose
-            warnings.warn(f"fit: no pose from the landmarks ({e}); starting from the initial pose", stacklevel=2)
+            warnings.warn(f"fit: no pose from the landmarks ({e}); starting from the initial pose",
+                          stacklevel=2)
     elif init_pose == "landmarks":
         raise ValueError("init_pose='landmarks' needs landmarks")
     return fitter.fit(target, landmarks, landmarks_visible, schedule=schedule, optimizer=optimizer,

@@ -205,7 +205,8 @@ def check_landmarks(
                 f"{need} to place the face; are they pixels of this image (after any crop or resize)?")
         raise LandmarkError(
             f"{at}: the {n_ok} points inside the image span {float(extent[i]):.3g} px, less than "
-            f"{MIN_LANDMARK_EXTENT:g} of the image's smaller side ({min(h, w)} px): collapsed landmarks, as a "
+            f"{MIN_LANDMARK_EXTENT:g} of the image's smaller side ({min(h, w)} px): collapsed "
+            "landmarks, as a "
             "failed detector gives; check the landmark file or the detection")
     return ok
 
@@ -497,7 +498,8 @@ def _convex_hull(points: list[tuple[float, float]]) -> list[tuple[float, float]]
     return lower[:-1] + upper[:-1]
 
 
-def _polygon_inside(poly: torch.Tensor, x: torch.Tensor, y: torch.Tensor, margin: float = 0.0) -> torch.Tensor:
+def _polygon_inside(poly: torch.Tensor, x: torch.Tensor, y: torch.Tensor,
+                    margin: float = 0.0) -> torch.Tensor:
     """Even-odd point-in-polygon for pixel centres ``(x, y)`` (vectorised over pixels, a loop over the
     polygon's edges), grown by ``margin`` pixels (distance to the outline)."""
     inside = torch.zeros_like(x, dtype=torch.bool)

@@ -43,7 +43,8 @@ LAYER_NAMES = ("albedo", "shading_unshadowed", "shadowing", "shading", "render")
 
 
 def fit_transfer(model, shape: torch.Tensor, expression: torch.Tensor, shading: str, regression=None,
-                 vertices: torch.Tensor | None = None, full_prt: Mapping | None = None) -> torch.Tensor | None:
+                 vertices: torch.Tensor | None = None,
+                 full_prt: Mapping | None = None) -> torch.Tensor | None:
     """The transfer of a fitted state for all ``V`` model vertices (``None`` for the local model).
 
     Args:
@@ -62,7 +63,8 @@ def fit_transfer(model, shape: torch.Tensor, expression: torch.Tensor, shading: 
             raise ValueError("fit_transfer: shading='momo_prt' needs the TransferRegression")
         with torch.no_grad():
             t = regression(regression.theta_from_coefficients(shape, expression)).to(vertices.dtype)
-        return expand_transfer(t, regression.vertex_index, normals) if regression.num_vertices != model.num_vertices else t
+        return expand_transfer(t, regression.vertex_index,
+                               normals) if regression.num_vertices != model.num_vertices else t
     if shading == "full_prt":
         opts = dict(full_prt or {})
         regions = opts.get("regions") or ["face"]
@@ -131,7 +133,8 @@ def light_envmap(light: torch.Tensor, height: int = 64, width: int | None = None
     return sh_to_envmap(light, int(height), int(width or 2 * height))
 
 
-def vertex_ao(vertices: torch.Tensor, faces: torch.Tensor, num_rays: int = 256, seed: int = 0) -> torch.Tensor:
+def vertex_ao(vertices: torch.Tensor, faces: torch.Tensor, num_rays: int = 256,
+              seed: int = 0) -> torch.Tensor:
     """Per-vertex ambient occlusion ``(V,)`` of a mesh (embree bake, 1 = unoccluded): the cosine-weighted
     visible fraction of the hemisphere, ``1/pi int V(w) max(0, n.w) dw``."""
     check_tensor(vertices, (None, 3), "vertices")

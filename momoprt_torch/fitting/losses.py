@@ -263,7 +263,8 @@ def landmark_loss(
         target: ``(B, L, 2)`` or ``(L, 2)`` target landmarks, pixels, NaN where missing.
         weights: ``(B, L)`` or ``(L,)`` non-negative weights (e.g. lower for the jaw contour).
         visible: ``(B, L)`` or ``(L,)`` bool.
-        landmark_mask: ``(L,)`` bool subset (e.g. :func:`~momoprt_torch.fitting.landmarks.landmark_group_mask`,
+        landmark_mask: ``(L,)`` bool subset (e.g.
+            :func:`~momoprt_torch.fitting.landmarks.landmark_group_mask`,
             and ``model.landmark_mask`` for landmarks the model lacks).
         image_size: ``(H, W)``; targets outside ``[0, W] x [0, H]`` are ignored.
         robust: ``"l2"``, ``"l1"`` or ``"charbonnier"``.

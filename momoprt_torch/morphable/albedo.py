@@ -59,7 +59,8 @@ def with_smooth_albedo(model: MorphableModel, degree: int = 2, std: float = 0.1,
     if not std > 0:
         raise ValueError(f"std: expected > 0, got {std}")
     dt = model.dtype
-    mask = model.region_mask(list(regions)).cpu() if regions else torch.ones(model.num_vertices, dtype=torch.bool)
+    mask = model.region_mask(list(regions)).cpu() if regions else torch.ones(model.num_vertices,
+                                                                             dtype=torch.bool)
     if not bool(mask.any()):
         raise ValueError(f"regions {regions}: select no vertex")
     p = model.mean.detach().cpu().double()
@@ -79,7 +80,8 @@ def with_smooth_albedo(model: MorphableModel, degree: int = 2, std: float = 0.1,
         extra[:, ch, ch * k:(ch + 1) * k] = basis * mean_albedo[:, ch:ch + 1] * float(std)
     albedo_basis = torch.cat([model.albedo_basis.detach().cpu().double(), extra], -1)
     meta = {**model.metadata, "smooth_albedo": {"degree": int(degree), "std": float(std),
-                                                "regions": list(regions) if regions else None, "per_channel": k}}
+                                                "regions": list(regions) if regions else None,
+                                                "per_channel": k}}
     return MorphableModel(
         mean=model.mean.detach().cpu(), shape_basis=model.shape_basis.detach().cpu(),
         expression_basis=model.expression_basis.detach().cpu(), faces=model.faces.cpu(),

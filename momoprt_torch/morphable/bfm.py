@@ -200,7 +200,8 @@ def _pca_part(mean: np.ndarray, basis: np.ndarray, sd: np.ndarray, n: int, names
         )
     if not (np.isfinite(sd).all() and (sd >= 0).all()):
         bad = np.flatnonzero(~(np.isfinite(sd) & (sd >= 0)))
-        raise ValueError(f"{names[2]}: expected finite standard deviations >= 0, found {bad.size} that are not "
+        raise ValueError(f"{names[2]}: expected finite standard deviations >= 0, found {bad.size} "
+                         "that are not "
                          f"(components {bad[:10].tolist()})")
     m = torch.from_numpy(np.ascontiguousarray(mean, dtype=np.float64)).reshape(n, 3)
     b = torch.from_numpy(np.ascontiguousarray(basis, dtype=np.float64) * sd[None, :]).reshape(n, 3, -1)
@@ -291,11 +292,13 @@ def _read_statismo_part(f, part: str, n: int | None, k: int | None, path: Path):
         # statismo 0.8 stored U * sqrt(lambda): the columns are scaled already.
         sd = np.ones_like(var)
     else:
-        # PCA round-off can leave tiny negative variances (clipped to 0); a real negative one is a broken file.
+        # PCA round-off can leave tiny negative variances (clipped to 0); a real negative one is a broken
+        # file.
         bad = var < -1e-6 * max(float(np.abs(var).max(initial=0.0)), 1e-30)
         if bad.any() or not np.isfinite(var).all():
             raise ValueError(f"{path}: {part}/model/pcaVariance: expected finite variances >= 0, found "
-                             f"{int(bad.sum())} negative (components {np.flatnonzero(bad)[:10].tolist()}, min "
+                             f"{int(bad.sum())} negative (components "
+                             f"{np.flatnonzero(bad)[:10].tolist()}, min "
                              f"{float(var.min()):.4g}) and {int((~np.isfinite(var)).sum())} non-finite")
         sd = np.sqrt(np.clip(var, 0.0, None))
         if kk and basis.shape[0] == 3 * n:

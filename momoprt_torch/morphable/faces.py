@@ -59,7 +59,8 @@ def _check_arguments(n: int, sigma, num_active, max_weight: float) -> tuple[np.n
     if sig.ndim == 0:
         sig = np.full(int(n), float(sig))
     if sig.shape != (int(n),):
-        raise ValueError(f"sigma: expected a number or one value per face ({n},), got shape {tuple(sig.shape)}")
+        raise ValueError(f"sigma: expected a number or one value per face ({n},), got shape "
+                         f"{tuple(sig.shape)}")
     if not np.all(np.isfinite(sig)) or np.any(sig < 0):
         raise ValueError("sigma: expected finite, non-negative distances")
     lo, hi = (int(x) for x in num_active)
@@ -123,7 +124,8 @@ def faces_as_they_occur(
         coefficient vectors.
 
     Raises:
-        ValueError: a negative ``n`` or ``sigma``, a bad ``num_active`` range or ``max_weight``, malformed pairs.
+        ValueError: a negative ``n`` or ``sigma``, a bad ``num_active`` range or ``max_weight``, malformed
+            pairs.
 
     Example:
         >>> from momoprt_torch import load_model
@@ -151,7 +153,8 @@ def faces_as_they_occur(
         if not 0.0 <= float(p) <= 1.0:
             raise ValueError(f"frequent[{name!r}]: expected a probability in [0, 1], got {p}")
     freq_idx = [(names.index(k), float(p)) for k, p in freq.items() if k in names]
-    pairs = _name_pairs(meta.get("expression_incompatibilities", []) if incompatible is None else incompatible,
+    pairs = _name_pairs(meta.get("expression_incompatibilities",
+                                 []) if incompatible is None else incompatible,
                         names, "incompatible")
     conflicts: list[set[int]] = [set() for _ in range(ke)]
     for a, b in pairs:
@@ -175,5 +178,6 @@ def faces_as_they_occur(
             if j in needs:
                 expr[row, j] = min(expr[row, j], expr[row, needs[j]])
     dt, dev = model.dtype, model.device
-    return {"shape": torch.from_numpy(shape).to(dt).to(dev), "expression": torch.from_numpy(expr).to(dt).to(dev),
+    return {"shape": torch.from_numpy(shape).to(dt).to(dev),
+            "expression": torch.from_numpy(expr).to(dt).to(dev),
             "sigma": torch.from_numpy(sig).to(dt).to(dev)}

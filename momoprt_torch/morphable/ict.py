@@ -1,4 +1,5 @@
-"""ICT-FaceKit ("ICT Face Model Light") loader: the shipped model or an OBJ folder -> :class:`MorphableModel` in mm.
+"""ICT-FaceKit ("ICT Face Model Light") loader: the shipped model or an OBJ folder -> :class:`MorphableModel`
+in mm.
 
 ``load_ict_facekit()`` with no path reads the copy shipped with the package
 (:mod:`~momoprt_torch.morphable.ict_asset`, MIT license of USC ICT in ``data/ict_facekit/LICENSE``).
@@ -202,8 +203,10 @@ def find_ict_folder(path: str | os.PathLike) -> Path:
             return folder
     if not path.exists():
         raise FileNotFoundError(
-            f"ICT-FaceKit folder not found: {path} (resolved from {Path.cwd()}); pass its folder as model.path=... "
-            "or set MOMOPRT_ICT_PATH (it holds FaceXModel/ or generic_neutral_mesh.obj), or leave the path out to "
+            f"ICT-FaceKit folder not found: {path} (resolved from {Path.cwd()}); pass its folder as "
+            "model.path=... "
+            "or set MOMOPRT_ICT_PATH (it holds FaceXModel/ or generic_neutral_mesh.obj), or leave the "
+            "path out to "
             "load the model shipped with the package"
         )
     raise FileNotFoundError(
@@ -316,8 +319,10 @@ def _geometry(path, identities, expressions, cache_dir) -> tuple[ICTGeometry, li
                        "missing_expressions": [n for n in known if n not in found_expr]}
             if missing["missing_identities"] or missing["missing_expressions"]:
                 logger.info(
-                    "ICT-FaceKit at %s: %d/%d identity files (missing %s), %d/%d expression files (missing %s)",
-                    folder, len(found_ids), ICT_NUM_IDENTITIES, _ranges(missing["missing_identities"]) or "none",
+                    "ICT-FaceKit at %s: %d/%d identity files (missing %s), %d/%d expression files "
+                    "(missing %s)",
+                    folder, len(found_ids), ICT_NUM_IDENTITIES,
+                    _ranges(missing["missing_identities"]) or "none",
                     len(known) - len(missing["missing_expressions"]), len(known),
                     ", ".join(missing["missing_expressions"]) or "none")
             geom = read_ict_source(folder, identities=id_list, expressions=expr_list, cache_dir=cache_dir)
@@ -409,7 +414,8 @@ def load_ict_facekit(
         lm = torch.as_tensor(lm, dtype=torch.int64)
         if lm.shape != (NUM_LANDMARKS,) or int(lm.max()) >= nv or int(lm.min()) < 0:
             raise ValueError(
-                f"vertex_indices.json: idx_to_landmark_verts: expected {NUM_LANDMARKS} vertex indices in [0, {nv})"
+                f"vertex_indices.json: idx_to_landmark_verts: expected {NUM_LANDMARKS} vertex indices "
+                f"in [0, {nv})"
             )
         landmarks = lm
 
@@ -421,7 +427,8 @@ def load_ict_facekit(
             region_masks[name] = m
     else:
         warnings.warn(
-            f"{source['source']}: {nv} vertices, not ICT-FaceKit's {ICT_NUM_VERTICES}; the region table does not "
+            f"{source['source']}: {nv} vertices, not ICT-FaceKit's {ICT_NUM_VERTICES}; the region "
+            "table does not "
             "apply and only the 'fitting'/'rigid' sets of vertex_indices.json are available as regions",
             stacklevel=2,
         )

@@ -103,7 +103,8 @@ class ICTGeometry:
 
 # --------------------------------------------------------------------------------------------- the grid
 def quantize_deltas(modes_cm: np.ndarray, neutral_cm: np.ndarray, what: str = "mode") -> np.ndarray:
-    """Deltas ``(modes - neutral)`` in mm on the :data:`GRID_MM` grid: ``(N, V, 3)`` cm -> ``(N, 3, V)`` int16.
+    """Deltas ``(modes - neutral)`` in mm on the :data:`GRID_MM` grid: ``(N, V, 3)`` cm -> ``(N, 3, V)``
+    int16.
 
     The difference is taken in float64 from the float32 source values, so it is exact before rounding.
 
@@ -114,7 +115,8 @@ def quantize_deltas(modes_cm: np.ndarray, neutral_cm: np.ndarray, what: str = "m
     q = np.rint(delta)
     limit = np.iinfo(np.int16).max
     if q.size and float(np.abs(q).max()) > limit:
-        raise ValueError(f"{what}: a vertex moves {float(np.abs(delta).max()) * GRID_MM:.1f} mm from the neutral "
+        raise ValueError(f"{what}: a vertex moves {float(np.abs(delta).max()) * GRID_MM:.1f} mm from "
+                         "the neutral "
                          f"mesh; the ICT grid holds at most {limit * GRID_MM:.0f} mm")
     return np.ascontiguousarray(q.astype(np.int16).transpose(0, 2, 1))
 
@@ -183,7 +185,8 @@ def _read_obj_folder(folder: Path, vertex_indices: dict, identities=None, expres
         for k, f in enumerate(files):
             v = read_obj_vertices(f, cache_dir)
             if v.shape != neutral.shape:
-                raise ValueError(f"{f}: expected {neutral.shape[0]} vertices like {_NEUTRAL}, got {v.shape[0]}")
+                raise ValueError(f"{f}: expected {neutral.shape[0]} vertices like {_NEUTRAL}, got "
+                                 f"{v.shape[0]}")
             out[k] = v
         return quantize_deltas(out, neutral, what)
 
@@ -225,7 +228,8 @@ def read_ict_source(path: str | os.PathLike, identities=None, expressions=None,
             return _read_obj_folder(folder, info, identities, expressions, cache)
     raise FileNotFoundError(
         f"{path}: no ict_facekit_vertices.npz or {_NEUTRAL} here or in {path / 'FaceXModel'}; expected the "
-        "FaceXModel folder of ICT-FaceKit (https://github.com/ICT-VGL/ICT-FaceKit), the folder holding it, or "
+        "FaceXModel folder of ICT-FaceKit (https://github.com/ICT-VGL/ICT-FaceKit), the folder "
+        "holding it, or "
         "its compact re-encoding (ict-facekit-full)"
     )
 
@@ -292,7 +296,8 @@ def _read_asset_cached(path: str, stamp: tuple[int, int]) -> ICTGeometry:
         with np.load(file, allow_pickle=False) as z:
             arrays = {k: z[k] for k in z.files}
     except (OSError, ValueError, EOFError, zipfile.BadZipFile, zipfile.LargeZipFile) as exc:
-        raise _asset_error(file, f"not a readable ICT-FaceKit model file ({type(exc).__name__}: {exc})") from exc
+        raise _asset_error(file,
+                           f"not a readable ICT-FaceKit model file ({type(exc).__name__}: {exc})") from exc
     except Exception as exc:  # zlib.error and CRC failures from a flipped bit
         raise _asset_error(file, f"corrupt ({type(exc).__name__}: {exc})") from exc
     try:
@@ -300,7 +305,8 @@ def _read_asset_cached(path: str, stamp: tuple[int, int]) -> ICTGeometry:
     except (KeyError, ValueError) as exc:
         raise _asset_error(file, "no format header (meta)") from exc
     if meta.get("format") != ASSET_FORMAT or meta.get("grid_mm") != GRID_MM:
-        raise _asset_error(file, f"format {meta.get('format')} (grid {meta.get('grid_mm')} mm); this version of "
+        raise _asset_error(file,
+                           f"format {meta.get('format')} (grid {meta.get('grid_mm')} mm); this version of "
                                  f"momoprt-torch reads format {ASSET_FORMAT} (grid {GRID_MM} mm)")
     try:
         content = {k: v for k, v in arrays.items() if not k.endswith(("_lo", "_hi"))}
@@ -338,7 +344,8 @@ def build_ict_asset(source: str | os.PathLike, out: str | os.PathLike = ICT_ASSE
 
 
 def main(argv: list[str] | None = None) -> None:
-    parser = argparse.ArgumentParser(description="Rebuild the ICT-FaceKit model file shipped with momoprt-torch.")
+    parser = argparse.ArgumentParser(description="Rebuild the ICT-FaceKit model file shipped with "
+                                                 "momoprt-torch.")
     parser.add_argument("--source", required=True, help="ict-facekit-full folder (ict_facekit_vertices.npz) "
                                                         "or an upstream FaceXModel/ folder")
     parser.add_argument("--out", default=str(ICT_ASSET), help=f"output file (default: {ICT_ASSET})")

@@ -33,7 +33,8 @@ def _detect(path: Path) -> str:
         return "bfm2009"
     if suffix == ".npz":
         return "ict"
-    raise ValueError(f"{path}: cannot tell the model format; expected a folder, .h5 (BFM 2017/2019), .mat (BFM 2009) "
+    raise ValueError(f"{path}: cannot tell the model format; expected a folder, .h5 (BFM 2017/2019), .mat "
+                     "(BFM 2009) "
                      "or .npz (an ICT-FaceKit model file)")
 
 
@@ -57,8 +58,10 @@ def load_model(
         path: the file or folder when ``name_or_path`` names a format.
         dtype: floating dtype of the buffers (``torch.float32`` or ``"float64"``...).
         device: device of the buffers.
-        **options: passed to the format's loader (see :func:`~momoprt_torch.morphable.synthetic.synthetic_model`,
-            :func:`~momoprt_torch.morphable.ict.load_ict_facekit`, :func:`~momoprt_torch.morphable.bfm.load_bfm2017`,
+        **options: passed to the format's loader (see
+            :func:`~momoprt_torch.morphable.synthetic.synthetic_model`,
+            :func:`~momoprt_torch.morphable.ict.load_ict_facekit`,
+            :func:`~momoprt_torch.morphable.bfm.load_bfm2017`,
             :func:`~momoprt_torch.morphable.bfm.load_bfm2009`).
 
     Returns:
@@ -80,7 +83,8 @@ def load_model(
         else:
             path = Path(name_or_path)
             if not path.exists():
-                raise FileNotFoundError(f"model {name!r}: not a known format {MODEL_FORMATS} and no such file or folder")
+                raise FileNotFoundError(f"model {name!r}: not a known format {MODEL_FORMATS} and no such "
+                                        "file or folder")
             format = _detect(path)
     elif path is None and name not in MODEL_FORMATS:
         path = name_or_path

@@ -184,10 +184,12 @@ class MorphableModel(nn.Module):
         if c.shape[-1] > k:
             raise ShapeError(f"{what}: expected at most {k} coefficients (B, <= {k}), got {tuple(c.shape)}")
         if batch is not None and c.shape[0] != batch:
-            raise ShapeError(f"{what}: expected batch size {batch} to match the other coefficients, got {c.shape[0]}")
+            raise ShapeError(f"{what}: expected batch size {batch} to match the other coefficients, got "
+                             f"{c.shape[0]}")
         return c
 
-    def forward(self, shape: torch.Tensor | None = None, expression: torch.Tensor | None = None) -> torch.Tensor:
+    def forward(self, shape: torch.Tensor | None = None,
+                expression: torch.Tensor | None = None) -> torch.Tensor:
         """Vertices for shape and expression coefficients.
 
         Args:
@@ -274,7 +276,8 @@ class MorphableModel(nn.Module):
         return mask
 
     def region_indices(self, regions: str | Iterable[str] | None) -> torch.Tensor:
-        """Sorted indices ``(M,)`` int64 of the vertices in the named regions; ``None``/``"all"``: every vertex.
+        """Sorted indices ``(M,)`` int64 of the vertices in the named regions; ``None``/``"all"``: every
+        vertex.
 
         Example:
             >>> from momoprt_torch import load_model
@@ -334,7 +337,8 @@ class MorphableModel(nn.Module):
         lms = torch.where(self.landmarks >= 0, index[self.landmarks.clamp_min(0)], self.landmarks)
         lost = ((self.landmarks >= 0) & (lms < 0)).nonzero().squeeze(1).tolist()
         if lost and warn_missing_landmarks:
-            warnings.warn(f"subset: landmarks {lost} lie on dropped vertices and are now missing (-1)", stacklevel=2)
+            warnings.warn(f"subset: landmarks {lost} lie on dropped vertices and are now missing (-1)",
+                          stacklevel=2)
         meta = dict(self.metadata)
         src = self.metadata.get("source_vertices")
         meta["source_vertices"] = (torch.as_tensor(src)[kept.cpu()] if src is not None else kept.cpu()).tolist()

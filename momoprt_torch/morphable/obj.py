@@ -6,7 +6,8 @@ located in contiguous runs with two C-level regex searches per run and converted
 ``np.fromstring`` call; ``f`` lines are parsed the same way and fan-triangulated with numpy.
 
 Positions (``v``), texture coordinates (``vt``) and polygon corners (``f``: the vertex index and, when
-given, the texture index after the first ``/``) are read; normals, groups and materials are ignored. Negative (relative) face indices are
+given, the texture index after the first ``/``) are read; normals, groups and materials are ignored. Negative
+(relative) face indices are
 resolved against the total vertex count, which is exact for the usual layout where every ``v`` line
 precedes the ``f`` lines.
 
@@ -190,7 +191,8 @@ def _parse_faces(data: bytes, num_vertices: int, num_texcoords: int, path: Path)
             raise ValueError(f"{path}: could not parse the 'f' lines (non-integer vertex indices?)")
         tex = np.zeros(corners.size, dtype=np.int64)  # 0 = no texture index (1-based in the file)
         if num_texcoords and b"//" not in block:
-            # "v/t" or "v/t/n" everywhere: every corner has the same count of numbers, the texture index second
+            # "v/t" or "v/t/n" everywhere: every corner has the same count of numbers, the texture index
+            # second
             nums, _ = _block_numbers(block.replace(b"/", b" "), b"f", np.int64, path)
             fields = nums.size // max(corners.size, 1)
             if fields in (2, 3) and nums.size == fields * corners.size:

@@ -178,7 +178,8 @@ def _expression_fields(mean: torch.Tensor, dirs: torch.Tensor) -> tuple[list[str
     # smile: corners up and out, cheeks raised, folds deepened
     corners = sum(_gauss(X, Y, s * 25.0, my, 10.0, 8.0) for s in (-1.0, 1.0))
     cheeks = sum(_gauss(X, Y, s * 40.0, -35.0, 14.0, 12.0) for s in (-1.0, 1.0))
-    fold = sum(torch.exp(-0.5 * (_segment_distance(X, Y, s * 18, -45, s * 31, -76) / 3.0) ** 2) for s in (-1.0, 1.0))
+    fold = sum(torch.exp(-0.5 * (_segment_distance(X, Y, s * 18, -45, s * 31,
+                                                   -76) / 3.0) ** 2) for s in (-1.0, 1.0))
     fields["smile"] = torch.stack([4.0 * torch.sign(X) * corners, 6.0 * corners + 3.0 * cheeks,
                                    -3.0 * corners + 4.0 * cheeks - 3.0 * fold], -1)
     # jaw open: everything below the mouth line moves down and back, the mouth line deepens
@@ -188,7 +189,8 @@ def _expression_fields(mean: torch.Tensor, dirs: torch.Tensor) -> tuple[list[str
     # brow raise: brows and forehead up, forehead creases
     brows = _smoothstep(5.0, 15.0, Y) * _smoothstep(60.0, 35.0, Y)
     fields["brow_raise"] = torch.stack(
-        [zero, 6.0 * brows, 1.0 * torch.sin(Y / 4.0) * _smoothstep(25.0, 40.0, Y) * _smoothstep(70.0, 55.0, Y)], -1)
+        [zero, 6.0 * brows,
+         1.0 * torch.sin(Y / 4.0) * _smoothstep(25.0, 40.0, Y) * _smoothstep(70.0, 55.0, Y)], -1)
     # frown: inner brows down and together, glabella bulge
     inner = sum(_gauss(X, Y, s * 16.0, 20.0, 10.0, 7.0) for s in (-1.0, 1.0))
     fields["frown"] = torch.stack([-3.0 * torch.sign(X) * inner, -4.0 * inner,

@@ -171,7 +171,8 @@ def check_spawnable_main(workers: int) -> None:
     if not os.path.isfile(os.path.join(mp_process.ORIGINAL_DIR or "", path)):
         raise RuntimeError(
             f"workers={workers}: bake worker processes are started with 'spawn', which re-imports the main "
-            f"script, but __main__ is {path!r} (e.g. code piped into 'python -'), which cannot be re-imported. "
+            f"script, but __main__ is {path!r} (e.g. code piped into 'python -'), which cannot be "
+            "re-imported. "
             "Save the code to a file, put the work under 'if __name__ == \"__main__\":' and run the file, "
             "or use workers=1.")
 
@@ -433,13 +434,15 @@ def bake_transfer(
     try:
         if pool is not None and chunks:
             key = uuid.uuid4().hex
-            futures = [pool.submit(key, verts_np, faces_np, bool(robust), *args, *shared) for args in per_chunk]
+            futures = [pool.submit(key, verts_np, faces_np, bool(robust), *args,
+                                   *shared) for args in per_chunk]
             results = (f.result() for f in futures)
         else:
             scene = trace.build_scene(verts_np, faces_np, bool(robust))
 
             def run(args):
-                p = trace.trace_chunk(scene, args[0], args[1], offset_used, local_np, basis_np, MAX_RAYS_PER_BLOCK,
+                p = trace.trace_chunk(scene, args[0], args[1], offset_used, local_np, basis_np,
+                                      MAX_RAYS_PER_BLOCK,
                                        timing)
                 return trace.finish_chunk(p, args[1], args[2], bands, kind, num_rays, quadrature, lambert)
 

@@ -146,7 +146,8 @@ def convergence(vertices, faces, normals, index, *, bands: int, kind: str, ray_c
     with BakePool(workers) if workers > 1 else _Null() as pool:
         ref = bake_transfer(vertices, faces, normals, bands=bands, kind=kind, num_rays=reference_rays,
                             vertex_mask=index, seed=reference_seed, progress=False, pool=pool)
-        ref_e = {n: transfer_irradiance(ref.transfer.double(), l, kind, ref.normals.double()) for n, l in light.items()}
+        ref_e = {n: transfer_irradiance(ref.transfer.double(), l, kind,
+                                        ref.normals.double()) for n, l in light.items()}
         # The control variate makes unoccluded vertices exact; the error on shadowed vertices is the
         # stricter number.
         shadowed_rows = ref.ao < 0.99
@@ -181,19 +182,23 @@ def markdown_tables(result: dict) -> str:
     """Markdown tables of a ``scripts/benchmark_bake.py`` result."""
     mesh = result["mesh"]
     loads = [[round(x, 2) for x in result.get(k, [])] for k in ("load_average_before", "load_average_after")]
-    out = [f"# Bake benchmark: {mesh['name']} ({mesh['vertices']} vertices baked, {mesh['faces']} triangles)", "",
-           (f"{result.get('cpu_count')} cores; load average before/after (1, 5, 15 min): {loads[0]} / {loads[1]} "
+    out = [f"# Bake benchmark: {mesh['name']} ({mesh['vertices']} vertices baked, {mesh['faces']} triangles)",
+           "",
+           (f"{result.get('cpu_count')} cores; load average before/after (1, 5, 15 min): {loads[0]} / "
+            f"{loads[1]} "
             "(other processes distort timings)."), ""]
     out += ["## Throughput (1 process): bake vs raw embree occlusion query on the same rays", "",
-            "| kind | rays/vertex | bake Mrays/s | raw Mrays/s | overhead vs raw | overhead vs in-bake trace |",
-            "|---|---|---|---|---|---|"]
+            ("| kind | rays/vertex | bake Mrays/s | raw Mrays/s | overhead vs raw | overhead vs "
+            "in-bake trace |"), "|---|---|---|---|---|---|"]
     for t in result["throughput"]:
         m = t["median"]
         out.append(f"| {t['kind']} | {t['num_rays']} | {m['bake_mrays_s']:.2f} | {m['raw_mrays_s']:.2f} | "
                    f"{100 * m['overhead_vs_raw']:.1f} % | {100 * m['overhead_vs_in_bake_trace']:.1f} % |")
     out += ["", "## Scaling 1 -> N processes", "",
-            ("Wall-clock speedup needs idle cores; the CPU columns are load-independent: total CPU of the parallel "
-             "bake / CPU of the single-process bake, and the speedup predicted on idle cores (single CPU time / "
+            ("Wall-clock speedup needs idle cores; the CPU columns are load-independent: total CPU of "
+             "the parallel "
+             "bake / CPU of the single-process bake, and the speedup predicted on idle cores (single "
+             "CPU time / "
              "busiest process)."), "",
             ("| kind | processes | median wall speedup | on an idle machine (repeats) | CPU ratio | "
              "predicted speedup (CPU) | identical bits |"),
@@ -201,12 +206,17 @@ def markdown_tables(result: dict) -> str:
     for s in result["scaling"]:
         out.append(f"| {s['kind']} | {s['workers']} | {s['median_speedup']:.2f}x | "
                    f"{s.get('median_speedup_idle', math.nan):.2f}x ({s.get('idle_repeats', 0)}) | "
-                   f"{s.get('median_cpu_ratio', math.nan):.2f} | {s.get('median_cpu_predicted_speedup', math.nan):.2f}x | "
+                   f"{s.get('median_cpu_ratio', math.nan):.2f} | "
+                   f"{s.get('median_cpu_predicted_speedup', math.nan):.2f}x | "
                    f"{s['identical']} |")
-    keys = ("side_rel_rms", "ambient_rel_rms", "side_shadowed_rel_rms", "ambient_shadowed_rel_rms", "ao_rel_rms")
+    keys = ("side_rel_rms", "ambient_rel_rms", "side_shadowed_rel_rms", "ambient_shadowed_rel_rms",
+            "ao_rel_rms")
     for c in result["convergence"]:
-        out += ["", (f"## Error against ray count: {c['kind']} (reference {c['reference_rays']} rays, independent "
-                     f"seed; mean AO {c['mean_ao']:.3f}, {100 * c['fraction_ao_below_0.99']:.1f} % of vertices "
+        out += ["",
+                (f"## Error against ray count: {c['kind']} (reference {c['reference_rays']} rays, "
+                 "independent "
+                     f"seed; mean AO {c['mean_ao']:.3f}, {100 * c['fraction_ao_below_0.99']:.1f} % "
+                     "of vertices "
                      "with AO < 0.99 = 'shadowed')"), "",
                 ("| rays | seconds | Mrays/s | side rel. RMS | ambient rel. RMS | side, shadowed vertices | "
                  "ambient, shadowed vertices | AO rel. RMS |"),

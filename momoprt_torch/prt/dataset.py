@@ -122,7 +122,8 @@ def _faces_sigma(faces_sigma) -> tuple[float, float]:
     lo, hi = (float(faces_sigma), float(faces_sigma)) if np.ndim(faces_sigma) == 0 else (
         float(x) for x in faces_sigma)
     if not 0.0 <= lo <= hi:
-        raise ValueError(f"faces_sigma: expected a distance or a range (lo, hi) with 0 <= lo <= hi, got {faces_sigma!r}")
+        raise ValueError("faces_sigma: expected a distance or a range (lo, hi) with 0 <= lo <= hi, got "
+                         f"{faces_sigma!r}")
     return lo, hi
 
 
@@ -135,7 +136,8 @@ def _sample_plan(model, n, k_shape, k_expression, corner_sigma, expression_corne
         "corner_sigma": corner_sigma,
         "expression_corners": list(_expression_corner_values(model, corner_sigma, expression_corners)),
         "random_shape": min(model.num_shape, ks if random_shape is None else random_shape),
-        "random_expression": min(model.num_expression, ke if random_expression is None else random_expression),
+        "random_expression": min(model.num_expression,
+                                 ke if random_expression is None else random_expression),
     }
     if not 0.0 <= float(faces_fraction) <= 1.0:
         raise ValueError(f"faces_fraction: expected a probability in [0, 1], got {faces_fraction}")
@@ -180,7 +182,8 @@ def training_coefficients(
         gaussian_sigma: std of the Gaussian samples.
         uniform_fraction: probability that a random sample is uniform in the cube instead of Gaussian.
         active_expressions: a random sample moves only this many expression components, chosen at random
-            among the first ``random_expression`` (``None``: all of them). Blendshape faces use a few at a time
+            among the first ``random_expression`` (``None``: all of them). Blendshape faces use a few at a
+            time
             (a smile, an open jaw); all 57 of ICT's at once is no face at all.
         faces_fraction: probability that a random sample is instead a face as it occurs
             (:func:`momoprt_torch.morphable.faces_as_they_occur`: every component varies, 1-4 active
@@ -203,7 +206,8 @@ def training_coefficients(
         raise ValueError(f"uniform_fraction: expected a probability in [0, 1], got {uniform_fraction}")
     if active_expressions is not None and (not isinstance(active_expressions, int) or active_expressions < 0):
         raise ValueError(f"active_expressions: expected a count >= 0 or None, got {active_expressions!r}")
-    plan = _sample_plan(model, n, k if k_shape is None else k_shape, k if k_expression is None else k_expression,
+    plan = _sample_plan(model, n, k if k_shape is None else k_shape,
+                        k if k_expression is None else k_expression,
                         corner_sigma, expression_corners, random_shape, random_expression, faces_fraction,
                         faces_sigma)
     idx = list(range(n)) if indices is None else [int(i) for i in indices]
@@ -273,7 +277,8 @@ def model_vertices(model, shape: torch.Tensor, expression: torch.Tensor) -> torc
     key = (model.mean.data_ptr(), model.shape_basis.data_ptr(), model.expression_basis.data_ptr())
     cache = _FLOAT64_BASES.get(model)
     if cache is None or cache[0] != key:
-        cache = (key, model.mean.detach().cpu().double().numpy(), model.shape_basis.detach().cpu().double().numpy(),
+        cache = (key, model.mean.detach().cpu().double().numpy(),
+                 model.shape_basis.detach().cpu().double().numpy(),
                  model.expression_basis.detach().cpu().double().numpy())
         _FLOAT64_BASES[model] = cache
     _, mean, sb, eb = cache
@@ -332,11 +337,12 @@ def training_set_settings(
     if chunk_size is None:
         chunk_size = max(1, MAX_RAYS_PER_BLOCK // num_rays)
     index = _vertex_index(model, vertex_mask)
-    plan = _sample_plan(model, n, k if k_shape is None else k_shape, k if k_expression is None else k_expression,
+    plan = _sample_plan(model, n, k if k_shape is None else k_shape,
+                        k if k_expression is None else k_expression,
                         corner_sigma, expression_corners, random_shape, random_expression, faces_fraction,
                         faces_sigma)
-    plan.update({"seed": seed, "gaussian_sigma": float(gaussian_sigma), "uniform_fraction": float(uniform_fraction),
-                 "corner_sigma": float(corner_sigma)})
+    plan.update({"seed": seed, "gaussian_sigma": float(gaussian_sigma),
+                 "uniform_fraction": float(uniform_fraction), "corner_sigma": float(corner_sigma)})
     if active_expressions is not None:  # only when set, so that existing sets keep their settings hash
         plan["active_expressions"] = int(active_expressions)
     return {
@@ -345,7 +351,8 @@ def training_set_settings(
         "model": {"name": model.name, "hash": model.model_hash(), "num_vertices": model.num_vertices,
                   "num_faces": model.num_faces, "num_shape": model.num_shape,
                   "num_expression": model.num_expression},
-        "bake": {"bands": int(bands), "kind": kind, "num_rays": int(num_rays), "offset_scale": float(offset_scale),
+        "bake": {"bands": int(bands), "kind": kind, "num_rays": int(num_rays),
+                 "offset_scale": float(offset_scale),
                  "robust": bool(robust), "chunk_size": int(chunk_size), "estimator": ESTIMATOR,
                  "lower_hemisphere": "visible" if kind == "matrix" else "n/a"},
         "samples": plan,
@@ -495,7 +502,8 @@ class TrainingSet:
         except (OSError, json.JSONDecodeError) as err:
             raise TrainingSetError(f"{manifest}: unreadable manifest ({err})") from err
         if self.manifest.get("format") != FORMAT:
-            raise TrainingSetError(f"{manifest}: expected format {FORMAT!r}, got {self.manifest.get('format')!r}")
+            raise TrainingSetError(f"{manifest}: expected format {FORMAT!r}, got "
+                                   f"{self.manifest.get('format')!r}")
         self.settings: dict = self.manifest["settings"]
         self.num_samples: int = int(self.settings["samples"]["n"])
         self.num_shards: int = int(self.settings["num_shards"])
@@ -550,11 +558,14 @@ class TrainingSet:
         got = model.model_hash()
         if got != self.model_hash:
             raise TrainingSetError(
-                f"{self.path}: baked from model {self.settings['model']['name']!r} with hash {self.model_hash}, "
-                f"but the given model {getattr(model, 'name', '?')!r} has hash {got}; re-bake the training set "
+                f"{self.path}: baked from model {self.settings['model']['name']!r} with hash "
+                f"{self.model_hash}, "
+                f"but the given model {getattr(model, 'name', '?')!r} has hash {got}; re-bake the "
+                "training set "
                 "for this model (scripts/bake.py) or load the model it was baked from")
         if model.num_vertices != self.settings["model"]["num_vertices"]:
-            raise TrainingSetError(f"{self.path}: baked for {self.settings['model']['num_vertices']} vertices, "
+            raise TrainingSetError(f"{self.path}: baked for {self.settings['model']['num_vertices']} "
+                                   "vertices, "
                                    f"model has {model.num_vertices}")
 
     def read_header(self, i: int) -> dict:
@@ -569,14 +580,16 @@ class TrainingSet:
         path = self.shard_paths[i]
         if not path.exists():
             raise TrainingSetError(f"{path}: shard {i} of {self.num_shards} has not been baked "
-                                   f"(missing: {_ranges(self.missing_shards())}); run the bake again to finish it")
+                                   f"(missing: {_ranges(self.missing_shards())}); run the bake again "
+                                   "to finish it")
         tensors, meta = _load(path)
         problem = _validate(tensors, meta, self.settings, i, verify)
         if problem:
             raise TrainingSetError(f"{path}: {problem}")
         return tensors
 
-    def iter_shards(self, verify: bool = True, allow_incomplete: bool = False) -> Iterator[dict[str, torch.Tensor]]:
+    def iter_shards(self, verify: bool = True,
+                    allow_incomplete: bool = False) -> Iterator[dict[str, torch.Tensor]]:
         """Yield the shards one at a time, in order (never all in memory). Raises if shards are missing
         unless ``allow_incomplete`` (then missing ones are skipped)."""
         missing = self.missing_shards()
@@ -662,11 +675,13 @@ def _validate(tensors: dict, meta: dict, settings: dict, shard: int, verify: boo
     missing = [k for k in _TENSORS if k not in tensors]
     if missing:
         return f"missing tensors {missing}"
-    n = len(range(shard * settings["shard_size"], min((shard + 1) * settings["shard_size"], settings["samples"]["n"])))
+    n = len(range(shard * settings["shard_size"],
+                  min((shard + 1) * settings["shard_size"], settings["samples"]["n"])))
     v = settings["vertices"]["count"]
     k = settings["bake"]["bands"] ** 2
     d = k if settings["bake"]["kind"] == "vector" else k * k
-    want = {"shape": (n, settings["model"]["num_shape"]), "expression": (n, settings["model"]["num_expression"]),
+    want = {"shape": (n, settings["model"]["num_shape"]),
+            "expression": (n, settings["model"]["num_expression"]),
             "transfer": (n, v, d), "ao": (n, v), "index": (n,), "vertex_index": (v,), "sample_type": (n,)}
     for name, shp in want.items():
         if tuple(tensors[name].shape) != shp:
@@ -715,7 +730,8 @@ def _check_or_write_manifest(out_dir: Path, settings: dict) -> None:
                 raise TrainingSetError(
                     f"{out_dir} holds a training set baked with other settings (existing != requested): "
                     + "; ".join(diff[:10]) + (" ..." if len(diff) > 10 else "")
-                    + ". Refusing to mix shards: use another out_dir (or training_set_dir) or delete this one.")
+                    + ". Refusing to mix shards: use another out_dir (or training_set_dir) or "
+                      "delete this one.")
             return
         warnings.warn(f"{path}: unreadable manifest, rewriting it", stacklevel=3)
     _write_manifest(out_dir, settings)
@@ -769,7 +785,8 @@ def bake_training_set(
         n, k, seed: number of samples, hypercube components per part, seed (see
             :func:`training_coefficients`).
         shard_size: samples per shard.
-        vertex_mask: bake only these vertices (bool ``(V,)`` or indices; e.g. ``model.region_mask(["face"])``);
+        vertex_mask: bake only these vertices (bool ``(V,)`` or indices; e.g.
+            ``model.region_mask(["face"])``);
             all triangles occlude.
         workers: processes per job for the ray casting.
         worker_index, worker_count: this job's share of the shards.
@@ -803,8 +820,8 @@ def bake_training_set(
             try:
                 os.remove(stale)
             except OSError as err:  # e.g. a read-only cache: a finished set is still usable
-                warnings.warn(f"{stale}: cannot remove this stale temporary file ({err.strerror}); ignoring it",
-                              stacklevel=2)
+                warnings.warn(f"{stale}: cannot remove this stale temporary file ({err.strerror}); "
+                              "ignoring it", stacklevel=2)
         status = _shard_status(out / shard_name(i), settings, i)
         if status == "done":
             logger.info("shard %d already baked, skipping", i)
@@ -816,12 +833,15 @@ def bake_training_set(
         todo.append(i)
 
     if todo and not os.access(out, os.W_OK | os.X_OK, **_EFFECTIVE_IDS):
-        raise TrainingSetError(f"{out}: shards {_ranges(todo)} of {settings['num_shards']} are missing or corrupt "
-                               "but the folder is not writable; bake into a folder you can write (out_dir=...)")
+        raise TrainingSetError(f"{out}: shards {_ranges(todo)} of {settings['num_shards']} are missing "
+                               "or corrupt "
+                               "but the folder is not writable; bake into a folder you can write "
+                               "(out_dir=...)")
     if todo:
         index = _vertex_index(model, vertex_mask)
         sample_kw = {key: sample_options[key] for key in (
-            "k_shape", "k_expression", "corner_sigma", "expression_corners", "random_shape", "random_expression",
+            "k_shape", "k_expression", "corner_sigma", "expression_corners", "random_shape",
+            "random_expression",
             "gaussian_sigma", "uniform_fraction", "active_expressions", "faces_fraction", "faces_sigma")
             if key in sample_options}
         faces = model.faces.detach().cpu()
@@ -829,7 +849,8 @@ def bake_training_set(
         pool = BakePool(resolve_workers(workers)) if resolve_workers(workers) > 1 else None
         # Work items of the bake: at least 4 per process, so that cheap bakes (few rays: one settings chunk
         # per shape) keep every process busy; chunking never changes the baked bits (tested).
-        chunk = b["chunk_size"] if pool is None else min(b["chunk_size"], max(256, -(-index.numel() // (4 * pool.workers))))
+        chunk = b["chunk_size"] if pool is None else min(b["chunk_size"],
+                                                         max(256, -(-index.numel() // (4 * pool.workers))))
         from tqdm.auto import tqdm
 
         total = sum(len(range(i * shard_size, min((i + 1) * shard_size, n))) for i in todo)

@@ -60,7 +60,8 @@ def _bake_kwargs(cfg) -> dict:
     from omegaconf import OmegaConf
 
     b, d = cfg.bake, cfg.dataset
-    kw = {"bands": int(b.bands), "kind": str(b.kind), "num_rays": int(b.num_rays), "n": int(d.n), "k": int(d.k),
+    kw = {"bands": int(b.bands), "kind": str(b.kind), "num_rays": int(b.num_rays), "n": int(d.n),
+          "k": int(d.k),
           "seed": int(d.seed), "shard_size": int(d.shard_size), "offset_scale": float(b.offset_scale),
           "robust": bool(b.robust), "chunk_size": None if b.chunk_size is None else int(b.chunk_size)}
     for key in _SAMPLE_KEYS:
@@ -106,7 +107,8 @@ def bake_from_config(cfg) -> dict:
         ts.verify()
         metrics["verified"] = True
     metrics["seconds"] = time.perf_counter() - t0
-    logger.info("training set %s: %s", out, {k: metrics[k] for k in ("complete", "shards_baked", "missing_shards")})
+    logger.info("training set %s: %s", out,
+                {k: metrics[k] for k in ("complete", "shards_baked", "missing_shards")})
     return metrics
 
 
@@ -119,15 +121,18 @@ def benchmark_from_config(cfg) -> dict:
     normals = vertex_normals(verts, faces)
     index = torch.arange(model.num_vertices) if mask is None else torch.nonzero(mask.cpu()).squeeze(1)
     result = {"mesh": {"name": model.name, "hash": model.model_hash(), "vertices": int(index.numel()),
-                       "faces": int(faces.shape[0]), "vertex_regions": name_list(cfg.get("vertex_regions"), "vertex_regions")},
+                       "faces": int(faces.shape[0]),
+                       "vertex_regions": name_list(cfg.get("vertex_regions"), "vertex_regions")},
               "cpu_count": os.cpu_count(), "load_average_before": list(os.getloadavg()),
               "throughput": [], "scaling": [], "convergence": []}
     for kind in c.kinds:
         logger.info("throughput %s", kind)
         result["throughput"].append(bm.throughput(verts, faces, normals, index, bands=int(cfg.bake.bands),
-                                                  kind=kind, num_rays=int(c.num_rays), repeats=int(c.repeats)))
+                                                  kind=kind, num_rays=int(c.num_rays),
+                                                  repeats=int(c.repeats)))
         logger.info("scaling %s", kind)
-        result["scaling"].append(bm.scaling(verts, faces, normals, index, bands=int(cfg.bake.bands), kind=kind,
+        result["scaling"].append(bm.scaling(verts, faces, normals, index, bands=int(cfg.bake.bands),
+                                            kind=kind,
                                             num_rays=int(c.num_rays), workers=int(c.scaling_workers),
                                             repeats=int(c.repeats), wait_idle=float(c.get("wait_idle", 0))))
     for kind in c.kinds if c.get("convergence", True) else []:

@@ -138,7 +138,8 @@ def _frames_np(normals: np.ndarray) -> np.ndarray:
 
 
 def tangent_frames(normals: torch.Tensor) -> torch.Tensor:
-    """Right-handed orthonormal frames ``[t, b, n]`` (as columns) for unit normals ``(V, 3)`` -> ``(V, 3, 3)``.
+    """Right-handed orthonormal frames ``[t, b, n]`` (as columns) for unit normals ``(V, 3)`` -> ``(V, 3,
+    3)``.
 
     Branchless construction of Duff et al. (2017); exact at the poles. Computed in float64 numpy
     (elementwise only, so bit-for-bit reproducible in any process).

@@ -18,8 +18,8 @@ from functools import cache
 import numpy as np
 
 __all__ = [
-    "bake_chunk", "build_scene", "chunk_rays", "finish_chunk", "occluded", "ping", "sh_basis_np", "sh_rotations_np",
-    "trace_chunk", "watch_parent", "worker_bake_chunk",
+    "bake_chunk", "build_scene", "chunk_rays", "finish_chunk", "occluded", "ping", "sh_basis_np",
+    "sh_rotations_np", "trace_chunk", "watch_parent", "worker_bake_chunk",
 ]
 
 # Bytes of working memory per ray in trace_chunk: origins + directions (float32 x 3 each), the embree
@@ -248,7 +248,8 @@ def sh_basis_np(directions: np.ndarray, bands: int) -> np.ndarray:
     return out
 
 
-def sh_rotations_np(rotations: np.ndarray, bands: int, nodes: np.ndarray, weighted_basis: np.ndarray) -> np.ndarray:
+def sh_rotations_np(rotations: np.ndarray, bands: int, nodes: np.ndarray,
+                    weighted_basis: np.ndarray) -> np.ndarray:
     """SH rotation matrices ``M = int Y(R w) Y(w)^T dw`` (so ``Y(R w) = M Y(w)``) by an exact product rule
     (``nodes`` ``(S, 3)``, ``weighted_basis`` ``(S, K)``): ``(C, 3, 3) -> (C, K, K)``, einsum only."""
     rq = np.einsum("cij,qj->cqi", rotations, nodes)

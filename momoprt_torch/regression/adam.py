@@ -130,7 +130,8 @@ def fit_adam(
                         if reset:
                             module.basis.zero_()
                         else:  # T0' = (T0 + W mu - y_mu) / y_sd,  W' = W sd / y_sd
-                            module.offset.add_(torch.einsum("pvd,p->vd", module.weight, mu)).sub_(y_mu).div_(y_sd)
+                            module.offset.add_(torch.einsum("pvd,p->vd", module.weight,
+                                                            mu)).sub_(y_mu).div_(y_sd)
                             module.weight.mul_(sd.view(-1, 1, 1)).div_(y_sd)
                     opt = torch.optim.Adam(module.parameters(), lr=lr, weight_decay=weight_decay)
                 order = torch.randperm(theta.shape[0], generator=gen).to(dev)
@@ -159,7 +160,8 @@ def fit_adam(
     finally:
         if mu is not None:
             with torch.no_grad():
-                # T = y_mu + y_sd (T0' + W' (theta - mu) / sd) == (y_mu + y_sd (T0' - W' mu / sd)) + (y_sd W' / sd) theta
+                # T = y_mu + y_sd (T0' + W' (theta - mu) / sd) == (y_mu + y_sd (T0' - W' mu / sd)) + (y_sd W'
+                # / sd) theta
                 module.weight.mul_(y_sd).div_(sd.view(-1, 1, 1))
                 module.offset.mul_(y_sd).add_(y_mu).sub_(torch.einsum("pvd,p->vd", module.weight, mu))
         module.requires_grad_(was_trainable)

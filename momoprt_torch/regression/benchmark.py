@@ -33,7 +33,8 @@ from ..plotting import save_figure
 from ..timing import time_round_robin
 from ..transfer import TransferRegression, choose_shading_order, transfer_dim
 
-__all__ = ["GOAL_RATIO", "benchmark_regression", "benchmark_table", "bytes_moved", "plot_benchmark", "run_benchmark"]
+__all__ = ["GOAL_RATIO", "benchmark_regression", "benchmark_table", "bytes_moved", "plot_benchmark",
+           "run_benchmark"]
 
 #: The goal of the issue: the forward pass within this factor of the plain matmul over the same bytes.
 GOAL_RATIO = 1.3
@@ -41,7 +42,8 @@ GOAL_RATIO = 1.3
 LARGE_MB = 32.0
 
 
-def _medians(fns: dict[str, Callable[[], object]], repeats: int, warmup: int, min_time: float = 0.0) -> dict[str, float]:
+def _medians(fns: dict[str, Callable[[], object]], repeats: int, warmup: int,
+             min_time: float = 0.0) -> dict[str, float]:
     """Median seconds per call, round robin (:func:`momoprt_torch.timing.time_round_robin`)."""
     return {k: v.median for k, v in time_round_robin(fns, repeats=repeats, warmup=warmup, min_time=min_time).items()}
 
@@ -141,8 +143,10 @@ def benchmark_regression(
             continue
         rows.append(_benchmark_one(kind, v, p, b, bands, repeats, warmup, min_time, gen))
     return {
-        "settings": {"vertices": list(vertices), "params": list(params), "batch": list(batch), "kinds": list(kinds),
-                     "bands": bands, "repeats": repeats, "warmup": warmup, "min_time": min_time, "threads": torch.get_num_threads(),
+        "settings": {"vertices": list(vertices), "params": list(params), "batch": list(batch),
+                     "kinds": list(kinds),
+                     "bands": bands, "repeats": repeats, "warmup": warmup, "min_time": min_time,
+                     "threads": torch.get_num_threads(),
                      "torch": torch.__version__, "max_weight_mb": max_weight_mb},
         "rows": rows,
         "skipped": skipped,
@@ -152,7 +156,8 @@ def benchmark_regression(
 def benchmark_table(result: dict) -> str:
     """A markdown table of :func:`benchmark_regression` (times as multiples of the plain matmul over the
     same bytes), the effective bandwidths, and the summary (goal, growth fit) when present."""
-    cols = ["forward", "forward_vdp", "forward_addmm", "theta_first", "light_first", "auto", "auto_batch_light", "auto_grad"]
+    cols = ["forward", "forward_vdp", "forward_addmm", "theta_first", "light_first", "auto",
+            "auto_batch_light", "auto_grad"]
     lines = [
         "| kind | V | P | B | W MB | matmul ms | forward ms | " + " | ".join(cols)
         + " | matmul GB/s | forward GB/s | auto order | fastest |",
@@ -163,14 +168,19 @@ def benchmark_table(result: dict) -> str:
         lines.append(
             f"| {r['kind']} | {r['V']} | {r['P']} | {r['B']} | {r['weight_mb']:.1f} | "
             f"{r['seconds']['matmul'] * 1e3:.3f} | {r['seconds']['forward'] * 1e3:.3f} | " + " | ".join(cells)
-            + f" | {r['matmul_gb_s']:.2f} | {r['forward_gb_s']:.2f} | {r['auto_order']} | {r['fastest_order']} |"
+            + f" | {r['matmul_gb_s']:.2f} | {r['forward_gb_s']:.2f} | {r['auto_order']} | "
+              f"{r['fastest_order']} |"
         )
     s = result["settings"]
     lines.append("")
-    lines.append(f"Ratios = median time / median time of `torch.matmul([theta, 1], X)` with X of the packed basis' "
-                 f"size `(P + 1, V*D)` (the same bytes read and written as the forward pass), measured round-robin "
-                 f"in the same run ({s['repeats']} repeats after {s['warmup']} warm-up, at least {s['min_time']} s per "
-                 f"function, {s['threads']} threads, torch {s['torch']}). GB/s = `(P + 1 + B) V D` float32 bytes / "
+    lines.append("Ratios = median time / median time of `torch.matmul([theta, 1], X)` with X of the "
+                 "packed basis' "
+                 "size `(P + 1, V*D)` (the same bytes read and written as the forward pass), measured "
+                 "round-robin "
+                 f"in the same run ({s['repeats']} repeats after {s['warmup']} warm-up, at least "
+                 f"{s['min_time']} s per "
+                 f"function, {s['threads']} threads, torch {s['torch']}). GB/s = `(P + 1 + B) V D` "
+                 "float32 bytes / "
                  f"median time. `auto_grad` is forward+backward to theta. W MB = the packed basis.")
     if result["skipped"]:
         lines.append(f"Skipped (basis > {s['max_weight_mb']} MB): "
@@ -183,11 +193,13 @@ def benchmark_table(result: dict) -> str:
         for g in summ["goal_by_group"]:
             lines.append(f"| {g['B']} | {g['kind']} | {g['n']} | {g['within']} | {g['median_ratio']:.2f} | "
                          f"{g['max_ratio']:.2f} | {g['worst']} |")
-        lines += ["", (f"## Growth with V and P: log-log slope of time against bytes moved ((P + 1 + B) V D; 1 = "
-                       f"proportional), overall and for configurations moving >= {summ['growth_large_mb']:g} MiB; "
+        lines += ["",
+                  (f"## Growth with V and P: log-log slope of time against bytes moved ((P + 1 + B) V D; 1 = "
+                       "proportional), overall and for configurations moving >= "
+                       f"{summ['growth_large_mb']:g} MiB; "
                        "median bandwidth below / above that size"), "",
-                  "| op | kind | B | configurations (large) | slope | slope, large | GB/s small | GB/s large |",
-                  "|---|---|---|---|---|---|---|---|"]
+                  ("| op | kind | B | configurations (large) | slope | slope, large | GB/s small | "
+                  "GB/s large |"), "|---|---|---|---|---|---|---|---|"]
 
         def fmt(x, spec):
             return "-" if x is None else format(x, spec)
@@ -227,7 +239,8 @@ def _growth(rows: list[dict], op: str, large_mb: float = 32.0) -> dict | None:
 
     return {"op": op, "n": len(rows), "n_large": len(large),
             "loglog_slope": _loglog_slope([r["bytes"] for r in rows], [r["seconds"][op] for r in rows]),
-            "loglog_slope_large": _loglog_slope([r["bytes"] for r in large], [r["seconds"][op] for r in large]),
+            "loglog_slope_large": _loglog_slope([r["bytes"] for r in large],
+                                                [r["seconds"][op] for r in large]),
             "median_gb_s_small": bw(small), "median_gb_s_large": bw(large)}
 
 
@@ -258,7 +271,8 @@ def summarise(result: dict, large_mb: float = LARGE_MB) -> dict:
                 continue
             ratios = [r["ratio"]["forward"] for r in g]
             worst = max(g, key=lambda r: r["ratio"]["forward"])
-            groups.append({"kind": kind, "B": b, "n": len(g), "within": sum(r["forward_within_goal"] for r in g),
+            groups.append({"kind": kind, "B": b, "n": len(g),
+                           "within": sum(r["forward_within_goal"] for r in g),
                            "median_ratio": statistics.median(ratios), "max_ratio": max(ratios),
                            "worst": f"({worst['V']}, {worst['P']})"})
             for op in ("forward", "matmul"):
@@ -289,12 +303,14 @@ def plot_benchmark(result: dict, path) -> Path:
         for j, kind in enumerate(kinds):
             ax = axes[i][j]
             for c, p in enumerate(params):
-                g = sorted((r for r in rows if r["kind"] == kind and r["B"] == b and r["P"] == p), key=lambda r: r["V"])
+                g = sorted((r for r in rows if r["kind"] == kind and r["B"] == b and r["P"] == p),
+                           key=lambda r: r["V"])
                 if not g:
                     continue
                 col = colors(c / max(len(params) - 1, 1))
                 vs = [r["V"] for r in g]
-                ax.plot(vs, [1e3 * r["seconds"]["forward"] for r in g], "o-", color=col, label=f"forward, P={p}")
+                ax.plot(vs, [1e3 * r["seconds"]["forward"] for r in g], "o-", color=col,
+                        label=f"forward, P={p}")
                 ax.plot(vs, [1e3 * r["seconds"]["matmul"] for r in g], "x--", color=col, alpha=0.7,
                         label=f"matmul same bytes, P={p}")
             ax.set_xscale("log")
@@ -338,7 +354,8 @@ def run_benchmark(output_dir, threads: int | None = None, **kwargs) -> dict:
     for g in summ["growth"]:
         flat[f"bandwidth_gb_s_large/{g['op']}_{g['kind']}_B{g['B']}"] = g["median_gb_s_large"]
         flat[f"loglog_slope/{g['op']}_{g['kind']}_B{g['B']}"] = g["loglog_slope"]
-    (out / "metrics.json").write_text(json.dumps({**flat, "summary": summ, "settings": result["settings"]}, indent=2))
+    (out / "metrics.json").write_text(json.dumps({**flat, "summary": summ, "settings": result["settings"]},
+                                                 indent=2))
     files.append(str(out / "metrics.json"))
     result["files"] = files
     return result

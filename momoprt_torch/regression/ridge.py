@@ -139,7 +139,8 @@ class NormalEquations:
         if other.gram.shape != self.gram.shape or other.cross.shape != self.cross.shape:
             raise ShapeError(f"NormalEquations: expected matching sizes, got {tuple(self.cross.shape)} and "
                              f"{tuple(other.cross.shape)}")
-        for a, b, what in ((self.x_shift, other.x_shift, "x_shift"), (self.y_shift, other.y_shift, "y_shift")):
+        for a, b, what in ((self.x_shift, other.x_shift, "x_shift"),
+                           (self.y_shift, other.y_shift, "y_shift")):
             if a is not None and b is not None and not torch.equal(a, b):
                 raise ValueError(f"NormalEquations: cannot add statistics with different {what}; create "
                                  "them with the same shifts")
@@ -147,7 +148,8 @@ class NormalEquations:
     def __add__(self, other: NormalEquations) -> NormalEquations:
         self._check_compatible(other)
         if other.count == 0:
-            return NormalEquations(self.gram.clone(), self.cross.clone(), self.yy.clone(), self.x_shift, self.y_shift)
+            return NormalEquations(self.gram.clone(), self.cross.clone(), self.yy.clone(), self.x_shift,
+                                   self.y_shift)
         if self.count == 0:
             return NormalEquations(other.gram.clone(), other.cross.clone(), other.yy.clone(),
                                    other.x_shift, other.y_shift)
@@ -222,7 +224,8 @@ class NormalEquations:
     def metrics(self, weight: torch.Tensor, offset: torch.Tensor) -> dict[str, float]:
         """Error summary: ``mse``, ``rmse``, ``relative`` (``sqrt(SSE / sum Y^2)``) and
         ``unexplained`` (``SSE / sum (Y - mean)^2``, 1 - R^2), plus ``count``."""
-        return regression_metrics(self.sse(weight, offset), *self.total_sum_squares(), self.count, self.num_outputs)
+        return regression_metrics(self.sse(weight, offset), *self.total_sum_squares(), self.count,
+                                  self.num_outputs)
 
 
 def regression_metrics(sse: torch.Tensor, ss_raw: torch.Tensor, ss_centred: torch.Tensor, n: int,
@@ -278,7 +281,8 @@ def _standardise(stats: NormalEquations) -> _Standardised:
     tol = _RANK_TOL * max(top, 1.0) * max(p, 1)
     evals = torch.where(evals > tol, evals, torch.zeros_like(evals))
     rank = int((evals > 0).sum())
-    return _Standardised(mx, scale, evals, evecs, evecs.T @ r, my, rank, torch.nonzero(constant).flatten().tolist())
+    return _Standardised(mx, scale, evals, evecs, evecs.T @ r, my, rank,
+                         torch.nonzero(constant).flatten().tolist())
 
 
 def _solution(st: _Standardised, stats: NormalEquations, ridge: float) -> tuple[torch.Tensor, torch.Tensor]:
@@ -301,7 +305,8 @@ def _design_messages(st: _Standardised, n: int, p: int) -> list[str]:
         msgs.append(f"driving coefficients {st.constant} are constant over the training set; their weights "
                     "are set to zero")
     if st.rank < p - len(st.constant) and n >= p + 1:
-        msgs.append(f"design matrix has rank {st.rank} < {p} (duplicated or collinear samples); weights along "
+        msgs.append(f"design matrix has rank {st.rank} < {p} (duplicated or collinear samples); "
+                    "weights along "
                     "the unidentified directions are zero (minimum norm) or shrunk by the ridge")
     return [f"ridge: {m}" for m in msgs]
 
@@ -356,7 +361,8 @@ class RidgeFit:
     validation_stats: NormalEquations | None = field(default=None, repr=False)
 
     def to_module(
-        self, bands: int, kind: str = "vector", coefficients=None, dtype: torch.dtype = torch.float32, **kwargs
+        self, bands: int, kind: str = "vector", coefficients=None, dtype: torch.dtype = torch.float32,
+        **kwargs
     ):
         """A :class:`~momoprt_torch.transfer.TransferRegression` holding this solution (``M = V * D``
         outputs in vertex-major order); ``kwargs`` go to its constructor (``vertex_index``,
@@ -366,7 +372,8 @@ class RidgeFit:
         if m % d:
             raise ShapeError(f"RidgeFit: {m} outputs are not a multiple of D={d} ({bands} bands, {kind})")
         basis = torch.cat([self.weight.to(dtype), self.offset.to(dtype).unsqueeze(0)]).view(p + 1, m // d, d)
-        return TransferRegression(m // d, bands, kind, coefficients if coefficients is not None else {"shape": p},
+        return TransferRegression(m // d, bands, kind,
+                                  coefficients if coefficients is not None else {"shape": p},
                                   basis=basis, dtype=dtype, **kwargs)
 
 
@@ -428,7 +435,8 @@ def fit_ridge(
     if validation is not None:
         val = _accumulate(validation, None, train.num_params, ref=train)
         if val is not None and val.num_outputs != train.num_outputs:
-            raise ShapeError(f"validation: expected targets with {train.num_outputs} columns, got {val.num_outputs}")
+            raise ShapeError(f"validation: expected targets with {train.num_outputs} columns, got "
+                             f"{val.num_outputs}")
     has_val = val is not None and val.count > 0
     if len(grid) > 1 and not has_val:
         raise ValueError("fit_ridge: a ridge grid needs held-out validation batches to choose from")

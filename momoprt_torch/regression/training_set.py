@@ -144,7 +144,8 @@ def fit_from_training_set(
     if model is not None and model_hash is not None:
         other = model if isinstance(model, str) else model.model_hash()
         if other != model_hash:
-            raise ModelMismatchError(f"training set was baked for model hash {model_hash}, but the given model "
+            raise ModelMismatchError(f"training set was baked for model hash {model_hash}, but the "
+                                     "given model "
                                      f"has hash {other}; bake a training set for this model")
     d = transfer_dim(bands, kind)
     first = ts.load_shard(0)
@@ -220,7 +221,8 @@ def fit_from_training_set(
         "bands": bands,
         "kind": kind,
         "num_vertices": nv,
-        "num_samples": int(getattr(ts, "num_samples", report.get("num_train", 0) + report.get("num_validation", 0))),
+        "num_samples": int(getattr(ts, "num_samples",
+                                   report.get("num_train", 0) + report.get("num_validation", 0))),
         "num_shards": num_shards,
         "holdout": {"train_shards": train_ids, "validation_shards": val_ids, "row_modulus": modulus},
         "model_hash": model_hash,

@@ -97,7 +97,8 @@ def antialias(
         # Vertices behind the camera would project through infinity: keep them at the near plane.
         z = v_cam[..., 2:3]
         safe = torch.where(z > cam.near, z, torch.full_like(z, cam.near))
-        screen = v_cam[..., :2] / safe * cam.focal.to(v_cam.dtype).unsqueeze(1) + cam.principal.to(v_cam.dtype).unsqueeze(1)
+        screen = v_cam[...,
+                       :2] / safe * cam.focal.to(v_cam.dtype).unsqueeze(1) + cam.principal.to(v_cam.dtype).unsqueeze(1)
     facing = _screen_facing(screen.detach(), faces)  # (B, F)
     ids = fragments.triangle_id
     depth = fragments.depth.detach()

@@ -40,7 +40,8 @@ def embree_primary_rays(vertices: torch.Tensor, faces: torch.Tensor, camera: Cam
     from embreex.mesh_construction import TriangleMesh
 
     scene = rtcore_scene.EmbreeScene()
-    TriangleMesh(scene, vertices.detach().cpu().numpy().astype(np.float32), faces.cpu().numpy().astype(np.int32))
+    TriangleMesh(scene, vertices.detach().cpu().numpy().astype(np.float32),
+                 faces.cpu().numpy().astype(np.int32))
     o, d = camera.pixel_rays()
     o = np.ascontiguousarray(o.reshape(-1, 3).detach().cpu().numpy().astype(np.float32))
     d = np.ascontiguousarray(d.reshape(-1, 3).detach().cpu().numpy().astype(np.float32))
@@ -59,7 +60,8 @@ def _load(name: str, ict_path: str | None):
 def _transfer(model, kind: str, params: int, checkpoint: str | None):
     if checkpoint:
         return TransferRegression.load(checkpoint, model=model)
-    coeffs = [("shape", i) for i in range(min(3, model.num_shape))] + [("expression", i) for i in range(min(3, model.num_expression))]
+    coeffs = [("shape", i) for i in range(min(3, model.num_shape))] + [("expression",
+                                                                        i) for i in range(min(3, model.num_expression))]
     coeffs = coeffs[:params]
     reg = TransferRegression(model.num_vertices, bands=3, kind=kind, coefficients=coeffs)
     with torch.no_grad():
@@ -117,7 +119,8 @@ def run_benchmark(
     kinds = list(transfer.get("kinds", ["vector", "matrix"]))
     checkpoint = transfer.get("checkpoint")
     results = {
-        "machine": {"python": platform.python_version(), "torch": torch.__version__, "cpu_count": __import__("os").cpu_count(),
+        "machine": {"python": platform.python_version(), "torch": torch.__version__,
+                    "cpu_count": __import__("os").cpu_count(),
                     "processor": platform.processor() or platform.machine()},
         "repeats": repeats, "rows": [], "skipped": {},
     }
@@ -167,9 +170,11 @@ def run_benchmark(
                                 row[key]["ratio_to_embree"] = row[key][clock] / max(emb["cpu_ms"], 1e-9)
                                 row[key]["clock"] = clock
                         results["rows"].append(row)
-                        logger.info("%s %dpx threads=%d cull=%s: raster %.1f ms (embree %.1f ms), fwd+bwd %.1f ms",
+                        logger.info("%s %dpx threads=%d cull=%s: raster %.1f ms (embree %.1f ms), "
+                                    "fwd+bwd %.1f ms",
                                     name, res, nt, cull, row["rasterize_ids"]["cpu_ms"], emb["cpu_ms"],
-                                    row.get("forward_backward_momo_prt_vector", row["forward_backward_local"])["cpu_ms"])
+                                    row.get("forward_backward_momo_prt_vector",
+                                            row["forward_backward_local"])["cpu_ms"])
     finally:
         torch.set_num_threads(old_threads)
     results["goals"] = _goals(results["rows"])
@@ -194,14 +199,17 @@ def _goals(rows: list[dict]) -> dict:
 
 def markdown_report(results: dict) -> str:
     """The results as markdown tables (CPU ms, medians; x = ratio to embree on the same camera)."""
-    intro = (f"Machine: {results['machine']}; medians of {results['repeats']} runs; CPU time (process) in ms, "
+    intro = (f"Machine: {results['machine']}; medians of {results['repeats']} runs; CPU time "
+             "(process) in ms, "
              "wall time in parentheses; `x` = ratio to embree primary rays (one thread) on the same camera, "
              "by CPU time for 1 torch thread and by wall time for more.")
     lines = ["# Renderer benchmark", "", intro, ""]
     if results["skipped"]:
         lines += [f"Skipped: {results['skipped']}", ""]
-    header = ("| mesh | px | threads | cull | coverage | ids = embree | embree | rasterize ids | rasterize (+bary) |"
-              " fwd local | fwd+bwd local | fwd MoMo-PRT vec | fwd+bwd MoMo-PRT vec | fwd MoMo-PRT mat | fwd+bwd MoMo-PRT mat |")
+    header = ("| mesh | px | threads | cull | coverage | ids = embree | embree | rasterize ids | "
+              "rasterize (+bary) |"
+              " fwd local | fwd+bwd local | fwd MoMo-PRT vec | fwd+bwd MoMo-PRT vec | fwd MoMo-PRT mat | "
+              "fwd+bwd MoMo-PRT mat |")
     lines += [header,
               "|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|"]
 
@@ -214,18 +222,22 @@ def markdown_report(results: dict) -> str:
 
     for r in results["rows"]:
         lines.append(
-            f"| {r['mesh']} ({r['faces']} tris) | {r['resolution']} | {r['threads']} | {'yes' if r['cull_backfaces'] else 'no'} "
-            f"| {r['coverage']:.0%} | {r['agreement_with_embree']:.2%} | {cell(r, 'embree')} | {cell(r, 'rasterize_ids')} "
+            f"| {r['mesh']} ({r['faces']} tris) | {r['resolution']} | {r['threads']} | "
+            f"{'yes' if r['cull_backfaces'] else 'no'} "
+            f"| {r['coverage']:.0%} | {r['agreement_with_embree']:.2%} | {cell(r, 'embree')} | "
+            f"{cell(r, 'rasterize_ids')} "
             f"| {cell(r, 'rasterize')} | {cell(r, 'forward_local')} | {cell(r, 'forward_backward_local')} "
             f"| {cell(r, 'forward_momo_prt_vector')} | {cell(r, 'forward_backward_momo_prt_vector')} "
             f"| {cell(r, 'forward_momo_prt_matrix')} | {cell(r, 'forward_backward_momo_prt_matrix')} |")
     goals = results.get("goals", {}).get("ict_256", [])
     if goals:
-        lines += ["", "Goals (ICT, 256 x 256): rasterize within 3x of embree; MoMo-PRT fit iteration < 60 ms", "",
-                  "| threads | cull | raster / embree | within 3x | fwd+bwd ms | clock | < 60 ms |",
+        lines += ["", "Goals (ICT, 256 x 256): rasterize within 3x of embree; MoMo-PRT fit iteration < 60 ms",
+                  "", "| threads | cull | raster / embree | within 3x | fwd+bwd ms | clock | < 60 ms |",
                   "|---|---|---|---|---|---|---|"]
         for g in goals:
-            lines.append(f"| {g['threads']} | {'yes' if g['cull_backfaces'] else 'no'} | {g['raster_ratio']:.2f} | "
-                         f"{'yes' if g['raster_within_3x'] else 'NO'} | {g['fit_iteration_ms']:.1f} | {g['clock']} | "
+            lines.append(f"| {g['threads']} | {'yes' if g['cull_backfaces'] else 'no'} | "
+                         f"{g['raster_ratio']:.2f} | "
+                         f"{'yes' if g['raster_within_3x'] else 'NO'} | {g['fit_iteration_ms']:.1f} | "
+                         f"{g['clock']} | "
                          f"{'yes' if g['fit_under_60ms'] else 'NO'} |")
     return "\n".join(lines) + "\n"

@@ -22,7 +22,8 @@ import torch
 
 from ..checks import ShapeError, check_finite, check_shape, check_tensor
 
-__all__ = ["ROTATION_TOLERANCE", "Camera", "apply_pose", "face_camera", "framing_camera", "look_at", "pose_matrix"]
+__all__ = ["ROTATION_TOLERANCE", "Camera", "apply_pose", "face_camera", "framing_camera", "look_at",
+           "pose_matrix"]
 
 #: Largest ``|R R^T - I|`` entry a camera rotation may have (loose enough for float16 cameras).
 ROTATION_TOLERANCE = 1e-2
@@ -79,7 +80,8 @@ class Camera:
         if int(self.width) <= 0 or int(self.height) <= 0:
             raise ValueError(f"width, height: expected positive image size, got {self.width}x{self.height}")
         if not (math.isfinite(self.near) and self.near >= 0 and (self.orthographic or self.near > 0)):
-            raise ValueError(f"near: expected a finite value > 0 (perspective) or >= 0 (orthographic), got {self.near}")
+            raise ValueError("near: expected a finite value > 0 (perspective) or >= 0 (orthographic), got "
+                             f"{self.near}")
         # NaN or degenerate parameters would render an all-background image without complaint. Every camera
         # of a fit passes here (with_pose), so the value checks are fused into one host sync; the detailed
         # checks below run only to word the error.
@@ -96,8 +98,10 @@ class Camera:
                 check_finite(getattr(self, name), name)
             if not bool((self.focal > 0).all()):
                 raise ValueError("focal: expected positive fx, fy (mirror the image afterwards if needed)")
-            raise ValueError(f"rotation: expected proper rotation matrices (R R^T = I within {ROTATION_TOLERANCE:g}, "
-                             f"det R = +1), got max |R R^T - I| = {float(err):.3g}, min det R = {float(det):.3g}")
+            raise ValueError("rotation: expected proper rotation matrices (R R^T = I within "
+                             f"{ROTATION_TOLERANCE:g}, "
+                             f"det R = +1), got max |R R^T - I| = {float(err):.3g}, min det R = "
+                             f"{float(det):.3g}")
 
     # ------------------------------------------------------------------ construction
     @classmethod
@@ -140,7 +144,8 @@ class Camera:
         cy = height / 2.0 if cy is None else cy
 
         def vec(x, name):
-            t = torch.as_tensor(x, dtype=dtype, device=device) if not isinstance(x, torch.Tensor) else x.to(dtype)
+            t = torch.as_tensor(x, dtype=dtype, device=device) if not isinstance(x,
+                                                                                 torch.Tensor) else x.to(dtype)
             if t.dim() == 0:
                 t = t.reshape(1)
             check_shape(t, (None,), name)
@@ -219,7 +224,8 @@ class Camera:
     def with_resolution(self, width: int, height: int) -> Camera:
         """The same view at another image size (intrinsics scaled)."""
         s = torch.tensor([width / self.width, height / self.height], dtype=self.dtype, device=self.device)
-        return replace(self, focal=self.focal * s, principal=self.principal * s, width=int(width), height=int(height))
+        return replace(self, focal=self.focal * s, principal=self.principal * s, width=int(width),
+                       height=int(height))
 
     def with_pose(self, axis_angle: torch.Tensor, translation: torch.Tensor) -> Camera:
         """Compose a model-to-world pose ``x_w = R_p x_m + t_p`` into the camera, so the returned camera
@@ -374,7 +380,8 @@ def face_camera(
     else:
         f = side * distance / field_of_view_mm
     yaw, pitch = math.radians(yaw_degrees), math.radians(pitch_degrees)
-    d = torch.tensor([math.sin(yaw) * math.cos(pitch), math.sin(pitch), math.cos(yaw) * math.cos(pitch)], dtype=dtype)
+    d = torch.tensor([math.sin(yaw) * math.cos(pitch), math.sin(pitch), math.cos(yaw) * math.cos(pitch)],
+                     dtype=dtype)
     tgt = torch.as_tensor(target, dtype=dtype).reshape(3)
     rot, t = look_at(tgt + distance * d, tgt, (0.0, 1.0, 0.0), dtype=dtype)
     if orthographic:
@@ -384,8 +391,8 @@ def face_camera(
     return cam.to(device=device) if device is not None else cam
 
 
-def framing_camera(vertices: torch.Tensor, width: int, height: int | None = None, *, margin: float | None = None,
-                   **camera_kwargs) -> Camera:
+def framing_camera(vertices: torch.Tensor, width: int, height: int | None = None, *,
+                   margin: float | None = None, **camera_kwargs) -> Camera:
     """:func:`face_camera` aimed at the centre of the bounding box of the ``(..., 3)`` vertices (unless a
     ``target`` is given), in their dtype.
 

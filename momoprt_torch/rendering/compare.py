@@ -54,7 +54,8 @@ def save_comparison_figure(
         d = diff.detach().cpu().numpy()
         if mask is not None:
             d = np.where(mask.cpu().numpy(), d, np.nan)
-        im = ax.imshow(d, cmap="inferno", vmin=0.0, vmax=max(float(np.nanmax(d)) if np.isfinite(d).any() else 0.0, 1e-6))
+        im = ax.imshow(d, cmap="inferno", vmin=0.0,
+                       vmax=max(float(np.nanmax(d)) if np.isfinite(d).any() else 0.0, 1e-6))
         ax.set_title(f"|diff| {diff_label}")
         ax.axis("off")
         fig.colorbar(im, ax=ax, fraction=0.046, pad=0.04)
@@ -128,11 +129,14 @@ def render_shading_comparison(
         centre = (vertices[0].amin(0) + vertices[0].amax(0)) / 2
         r, _ = pose_matrix(aa, tr)
         cam = cam.with_pose(aa, (tr[0] + centre - r[0] @ centre).unsqueeze(0))
-    bg = float(background) if isinstance(background, (int, float)) else torch.as_tensor(background, dtype=dtype)
-    settings = {"per_pixel": per_pixel, "antialias": antialias, "cull_backfaces": cull_backfaces, "background": bg}
+    bg = float(background) if isinstance(background, (int, float)) else torch.as_tensor(background,
+                                                                                        dtype=dtype)
+    settings = {"per_pixel": per_pixel, "antialias": antialias, "cull_backfaces": cull_backfaces,
+                "background": bg}
 
     transfers: dict[str, tuple[Any, dict]] = {}
-    metrics: dict[str, Any] = {"modes": {}, "skipped": {}, "files": [], "width": width, "height": height or width}
+    metrics: dict[str, Any] = {"modes": {}, "skipped": {}, "files": [], "width": width,
+                               "height": height or width}
     for mode in modes:
         if mode == "local":
             transfers[mode] = (None, {})
@@ -148,7 +152,8 @@ def render_shading_comparison(
             with torch.no_grad():
                 t = reg(reg.theta_from_coefficients(shape if shape is not None else torch.zeros(1, 0, dtype=dtype),
                                                     expression))
-            transfers[mode] = (t, {"transfer_vertices": reg.vertex_index, "seconds": time.perf_counter() - t0})
+            transfers[mode] = (t,
+                               {"transfer_vertices": reg.vertex_index, "seconds": time.perf_counter() - t0})
         elif mode == "full_prt":
             fn = bake_fn
             if fn is None:

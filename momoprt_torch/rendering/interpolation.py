@@ -28,17 +28,20 @@ def interpolate_pixels(attributes: torch.Tensor, fragments: Fragments) -> torch.
     elif attributes.dim() == 3:
         if attributes.shape[0] not in (1, bsz):
             raise ShapeError(
-                f"attributes: expected shape (B, V, C) with B = 1 or {bsz}, or (V, C), got {tuple(attributes.shape)}"
+                f"attributes: expected shape (B, V, C) with B = 1 or {bsz}, or (V, C), got "
+                f"{tuple(attributes.shape)}"
             )
         if attributes.shape[0] == 1:
             flat, offs = attributes[0], None
         else:
-            flat, offs = attributes.reshape(-1, attributes.shape[-1]), fragments.pixel_batch * attributes.shape[1]
+            flat, offs = attributes.reshape(-1,
+                                            attributes.shape[-1]), fragments.pixel_batch * attributes.shape[1]
     else:
         raise ShapeError(f"attributes: expected shape (B, V, C) or (V, C), got {tuple(attributes.shape)}")
     pv = fragments.pixel_vertices
     if pv.numel() and int(pv.max()) >= (attributes.shape[-2]):
-        raise ShapeError(f"attributes: expected at least {int(pv.max()) + 1} vertices, got {attributes.shape[-2]}")
+        raise ShapeError(f"attributes: expected at least {int(pv.max()) + 1} vertices, got "
+                         f"{attributes.shape[-2]}")
     bary = fragments.pixel_bary.to(flat.dtype)
     if pv.shape[0] == 0:
         return flat[:0]
@@ -48,7 +51,8 @@ def interpolate_pixels(attributes: torch.Tensor, fragments: Fragments) -> torch.
     return F.embedding_bag(index, flat, per_sample_weights=bary, mode="sum")
 
 
-def scatter_pixels(values: torch.Tensor, fragments: Fragments, background: float | torch.Tensor = 0.0) -> torch.Tensor:
+def scatter_pixels(values: torch.Tensor, fragments: Fragments,
+                   background: float | torch.Tensor = 0.0) -> torch.Tensor:
     """Place per-covered-pixel values ``(P, C)`` into images ``(B, H, W, C)`` over a background
     (a scalar or a ``(C,)`` colour). Differentiable with respect to ``values`` (and ``background``)."""
     bsz, h, w = fragments.triangle_id.shape

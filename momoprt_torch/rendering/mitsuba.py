@@ -18,7 +18,8 @@ Conventions checked numerically by ``tests/test_mitsuba.py``:
 
 * Env map: Mitsuba's lat-long lookup is ``u = atan2(x, -z) / 2 pi``, ``v = acos(y) / pi`` with bilinear
   interpolation between texels whose columns sit at ``u = (j + 0.5) / W`` and whose rows sit at
-  ``v = i / (H - 1)`` (the first and last rows are the poles). Our maps (:func:`momoprt_torch.sh.envmap_directions`)
+  ``v = i / (H - 1)`` (the first and last rows are the poles). Our maps
+  (:func:`momoprt_torch.sh.envmap_directions`)
   have the same columns mirrored (column ``j`` of ours is column ``W - 1 - j`` of Mitsuba's) and
   cell-centred rows, so :func:`mitsuba_envmap` evaluates the SH light at Mitsuba's own texel directions
   (:func:`mitsuba_envmap_directions`) instead of resampling one of our maps.
@@ -104,7 +105,8 @@ _LLVM_DIRS = (
 )
 _MESH_KEY = "face"
 _INSTALL_HINT = (
-    "install the optional extra with `pip install \"momoprt-torch[mitsuba]\"` (or `pip install mitsuba`) and a "
+    "install the optional extra with `pip install \"momoprt-torch[mitsuba]\"` (or `pip install "
+    "mitsuba`) and a "
     f"recent LLVM for its CPU backend (Debian/Ubuntu: `apt install libllvm19`), or point {LLVM_ENV_VAR} at a "
     "libLLVM-17/18/19 shared library"
 )
@@ -155,7 +157,8 @@ def import_mitsuba(variant: str = DEFAULT_VARIANT, threads: int | None = None):
             found = find_libllvm()
             if found is None:
                 raise MitsubaUnavailableError(
-                    f"no libLLVM-{'/'.join(map(str, LLVM_VERSIONS))} found and {LLVM_ENV_VAR} is unset; {_INSTALL_HINT}")
+                    f"no libLLVM-{'/'.join(map(str, LLVM_VERSIONS))} found and {LLVM_ENV_VAR} is unset; "
+                    f"{_INSTALL_HINT}")
             os.environ[LLVM_ENV_VAR] = found
     try:
         mi = importlib.import_module("mitsuba")
@@ -188,15 +191,18 @@ def mitsuba_available(variant: str = DEFAULT_VARIANT) -> tuple[bool, str]:
         dr = _MODULES["dr"]
         scene = mi.load_dict({"type": "scene", "integrator": {"type": "direct"}, "sphere": {"type": "sphere"},
                               "light": {"type": "constant"},
-                              "sensor": {"type": "perspective", "film": {"type": "hdrfilm", "width": 4, "height": 4}}})
+                              "sensor": {"type": "perspective",
+                                         "film": {"type": "hdrfilm", "width": 4, "height": 4}}})
         img = mi.render(scene, spp=1)
         dr.eval(img)
         if not np.isfinite(np.asarray(img)).all():
             return False, "mitsuba rendered non-finite values on a test scene"
     except MitsubaUnavailableError as exc:
         return False, str(exc)
-    except Exception as exc:  # noqa: BLE001 - LLVM present but unusable (e.g. too old): the first kernel fails
-        return False, f"mitsuba failed to render a test scene with {variant!r} ({type(exc).__name__}: {exc}); {_INSTALL_HINT}"
+    # LLVM present but unusable (e.g. too old): the first kernel fails, with any exception
+    except Exception as exc:  # noqa: BLE001
+        return False, (f"mitsuba failed to render a test scene with {variant!r} ({type(exc).__name__}: {exc}); "
+                       f"{_INSTALL_HINT}")
     return True, ""
 
 
@@ -241,9 +247,11 @@ def lobe_light(
     return light.to(dtype)
 
 
-def comparison_light(name: str = "lobe", bands: int = 3, dtype: torch.dtype | None = None, **kwargs) -> torch.Tensor:
+def comparison_light(name: str = "lobe", bands: int = 3, dtype: torch.dtype | None = None,
+                     **kwargs) -> torch.Tensor:
     """A light for the path-tracer comparison by name: ``"lobe"`` (:func:`lobe_light`, non-negative) or any
-    :func:`momoprt_torch.sh.light_preset` name (``ambient`` is non-negative; ``side``/``directional`` are not)."""
+    :func:`momoprt_torch.sh.light_preset` name (``ambient`` is non-negative; ``side``/``directional`` are
+    not)."""
     if name == "lobe":
         return lobe_light(bands=bands, dtype=dtype, **kwargs)
 
@@ -282,7 +290,8 @@ def mitsuba_envmap_directions(height: int, width: int, dtype: torch.dtype = torc
     (Mitsuba's ``envmap`` plugin with an identity ``to_world``).
     """
     if height < 3 or width < 2:
-        raise ValueError(f"envmap_size: Mitsuba needs at least 3 x 2 texels (height x width), got {height} x {width}")
+        raise ValueError("envmap_size: Mitsuba needs at least 3 x 2 texels (height x width), got "
+                         f"{height} x {width}")
     theta = torch.arange(height, dtype=torch.float64) * (math.pi / (height - 1))
     phi = (torch.arange(width, dtype=torch.float64) + 0.5) * (2 * math.pi / width)
     st, ct = torch.sin(theta)[:, None], torch.cos(theta)[:, None]
@@ -329,7 +338,8 @@ def camera_to_sensor(camera: Camera, index: int = 0, *, far: float = 1e7, film: 
     c = camera.principal[index].detach().double().cpu()
     fx, fy = float(f[0]), float(f[1])
     if abs(fx - fy) > 1e-6 * max(fx, fy):
-        raise ValueError(f"camera: Mitsuba's perspective sensor needs square pixels (fx == fy), got fx={fx}, fy={fy}")
+        raise ValueError("camera: Mitsuba's perspective sensor needs square pixels (fx == fy), got "
+                         f"fx={fx}, fy={fy}")
     w, h = int(camera.width), int(camera.height)
     rot = camera.rotation[index].detach().double().cpu()
     centre = camera.center[index].detach().double().cpu()
@@ -345,8 +355,8 @@ def camera_to_sensor(camera: Camera, index: int = 0, *, far: float = 1e7, film: 
         "near_clip": float(camera.near),
         "far_clip": float(far),
         "to_world": mi.ScalarTransform4f(m.tolist()),
-        "film": {"type": "hdrfilm", "width": w, "height": h, "rfilter": {"type": "box"}, "pixel_format": "rgba",
-                 "component_format": "float32", **dict(film or {})},
+        "film": {"type": "hdrfilm", "width": w, "height": h, "rfilter": {"type": "box"},
+                 "pixel_format": "rgba", "component_format": "float32", **dict(film or {})},
         "sampler": {"type": "independent", "sample_count": int(spp)},
     }
 
@@ -355,7 +365,8 @@ def camera_to_sensor(camera: Camera, index: int = 0, *, far: float = 1e7, film: 
 def _mesh(vertices: np.ndarray, faces: np.ndarray, normals: np.ndarray, albedo: np.ndarray):
     mi = _mi()
     props = mi.Properties()
-    props["bsdf"] = mi.load_dict({"type": "diffuse", "reflectance": {"type": "mesh_attribute", "name": "vertex_color"}})
+    props["bsdf"] = mi.load_dict({"type": "diffuse",
+                                  "reflectance": {"type": "mesh_attribute", "name": "vertex_color"}})
     mesh = mi.Mesh(_MESH_KEY, vertices.shape[0], faces.shape[0], props=props, has_vertex_normals=True)
     params = mi.traverse(mesh)
     params["vertex_positions"] = mi.Float(vertices.ravel())
@@ -384,7 +395,8 @@ def mitsuba_scene(
     bsdf_samples: int = 1,
     camera_index: int = 0,
 ) -> dict:
-    """A Mitsuba 3 scene dict of one mesh under an SH light, seen by our camera (load with :func:`load_scene`).
+    """A Mitsuba 3 scene dict of one mesh under an SH light, seen by our camera (load with
+    :func:`load_scene`).
 
     Args:
         vertices: ``(V, 3)`` in the frame of the light (model space, as for PRT).
@@ -392,7 +404,8 @@ def mitsuba_scene(
         albedo: ``(V, 3)`` linear RGB reflectance in ``[0, 1]``.
         camera: a perspective :class:`Camera` with square pixels (``camera_index`` picks one of a batch).
         light: ``(K, 3)`` SH light (radiance ``L(w) = sum_k l_k Y_k(w)``), rasterised to the env map.
-        normals: ``(V, 3)`` unit vertex normals used for shading (default: :func:`momoprt_torch.mesh.vertex_normals`,
+        normals: ``(V, 3)`` unit vertex normals used for shading (default:
+            :func:`momoprt_torch.mesh.vertex_normals`,
             what our renderer uses).
         envmap_size: ``(height, width)`` of the lat-long map.
         negative: what to do where the SH light's radiance is negative: ``"error"`` (raise), ``"clamp"``
@@ -430,7 +443,8 @@ def mitsuba_scene(
     if len(envmap_size) != 2:
         raise ValueError(f"envmap_size: expected (height, width), got {envmap_size!r}")
     if emitter_samples < 0 or bsdf_samples < 0 or emitter_samples + bsdf_samples == 0:
-        raise ValueError(f"emitter_samples, bsdf_samples: expected >= 0 with a positive sum, got {emitter_samples}, {bsdf_samples}")
+        raise ValueError("emitter_samples, bsdf_samples: expected >= 0 with a positive sum, got "
+                         f"{emitter_samples}, {bsdf_samples}")
     mi = _mi()
     env = mitsuba_envmap(light, int(envmap_size[0]), int(envmap_size[1]))
     peak = float(env.abs().max())
@@ -439,8 +453,10 @@ def mitsuba_scene(
         msg = (f"light: the SH radiance is negative on {100 * info['fraction']:.1f} % of the sphere (min "
                f"{info['min']:.3f} of the max, {100 * info['energy']:.1f} % of the energy)")
         if negative == "error":
-            raise ValueError(f"{msg}; a path tracer cannot emit it. Use a non-negative light (comparison_light('lobe'), "
-                             "the ambient preset), negative='clamp' (then shade the SH side with clamped_light) "
+            raise ValueError(f"{msg}; a path tracer cannot emit it. Use a non-negative light "
+                             "(comparison_light('lobe'), "
+                             "the ambient preset), negative='clamp' (then shade the SH side with "
+                             "clamped_light) "
                              "or negative='allow'")
         if negative == "clamp":
             warnings.warn(f"{msg}: clamped to 0 for Mitsuba", stacklevel=2)
@@ -455,7 +471,8 @@ def mitsuba_scene(
         "integrator": {"type": "direct", "hide_emitters": True, "emitter_samples": int(emitter_samples),
                        "bsdf_samples": int(bsdf_samples)},
         _MESH_KEY: mesh,
-        "light": {"type": "envmap", "bitmap": mi.Bitmap(np.ascontiguousarray(env.numpy().astype(np.float32)))},
+        "light": {"type": "envmap",
+                  "bitmap": mi.Bitmap(np.ascontiguousarray(env.numpy().astype(np.float32)))},
         "sensor": camera_to_sensor(camera, camera_index, far=far),
     }
 
@@ -466,12 +483,13 @@ def load_scene(scene: dict | Any):
     if isinstance(scene, dict):
         return mi.load_dict(scene)
     if not isinstance(scene, mi.Scene):
-        raise TypeError(f"scene: expected a dict from mitsuba_scene or a mitsuba Scene, got {type(scene).__name__}")
+        raise TypeError("scene: expected a dict from mitsuba_scene or a mitsuba Scene, got "
+                        f"{type(scene).__name__}")
     return scene
 
 
-def update_mesh(scene, vertices: torch.Tensor, normals: torch.Tensor | None = None, faces: torch.Tensor | None = None,
-                albedo: torch.Tensor | None = None) -> None:
+def update_mesh(scene, vertices: torch.Tensor, normals: torch.Tensor | None = None,
+                faces: torch.Tensor | None = None, albedo: torch.Tensor | None = None) -> None:
     """Move the mesh of a loaded scene to a new shape (one frame of a changing face): new positions and
     normals (computed from ``faces`` when not given), optionally a new albedo; rebuilds the BVH."""
     mi = _mi()
@@ -535,7 +553,8 @@ def mitsuba_primitives(scene) -> torch.Tensor:
     return torch.from_numpy(prim.reshape(h, w))
 
 
-def mitsuba_points_visible(scene, origin: torch.Tensor, points: torch.Tensor, tolerance: float = 1.0) -> torch.Tensor:
+def mitsuba_points_visible(scene, origin: torch.Tensor, points: torch.Tensor,
+                           tolerance: float = 1.0) -> torch.Tensor:
     """``(N,)`` bool: whether each point is seen from ``origin`` (no surface of the scene's mesh lies on the
     segment between them, except within ``tolerance`` of the point itself).
 

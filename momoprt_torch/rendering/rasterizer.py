@@ -181,7 +181,8 @@ def _window_offsets(lsx: int, lsy: int, width: int, dtype, device) -> tuple[torc
     hit = _WINDOWS.get(key)
     if hit is None:
         sx, sy = 1 << lsx, 1 << lsy
-        dy, dx = torch.meshgrid(torch.arange(sy, device=device), torch.arange(sx, device=device), indexing="ij")
+        dy, dx = torch.meshgrid(torch.arange(sy, device=device), torch.arange(sx, device=device),
+                                indexing="ij")
         dx, dy = dx.reshape(-1, 1), dy.reshape(-1, 1)
         rows = torch.cat([torch.ones_like(dx), dx, dy], 1).to(dtype)
         if len(_WINDOWS) > 512:
@@ -207,7 +208,8 @@ def _scatter_window_group(
         # nearer = larger 1/z: negate the (non-negative) float bits so that amin picks it
         hi = torch.where(inside, val[3], 0.0).to(torch.float32).view(torch.int32).neg_()
     else:
-        hi = torch.where(inside, val[3].clamp_min(0.0), float("inf")).to(torch.float32).view(torch.int32) - _INF_BITS
+        hi = torch.where(inside, val[3].clamp_min(0.0),
+                         float("inf")).to(torch.float32).view(torch.int32) - _INF_BITS
     key = torch.add(face, hi.to(torch.int64), alpha=1 << 32)
     zbuf.scatter_reduce_(0, (offsets + base).view(-1), key.view(-1), "amin")
 
@@ -368,14 +370,16 @@ def _rasterize_windows(zbuf, cols, counts, nf, h, w, perspective, cull_backfaces
     if nlarge:
         big = _take(cols, slice(n32 + n64, n32 + n64 + nlarge))
         tile = _tile_size(h, w)
-        entry, tx, ty, tnx, tny = _split_tiles(*(big[k].to(torch.int64) for k in ("x0", "y0", "nx", "ny")), tile)
+        entry, tx, ty, tnx, tny = _split_tiles(*(big[k].to(torch.int64) for k in ("x0", "y0", "nx", "ny")),
+                                               tile)
         big = _take(big, entry)
-        big.update(x0=tx.to(torch.float32), y0=ty.to(torch.float32), nx=tnx.to(torch.float32), ny=tny.to(torch.float32))
+        big.update(x0=tx.to(torch.float32), y0=ty.to(torch.float32), nx=tnx.to(torch.float32),
+                   ny=tny.to(torch.float32))
         parts.append(big)
     if not parts:
         if n64:
-            _window_pass(zbuf, _take(cols, slice(n32, n32 + n64)), counts[_F32_GROUPS:_LARGE], torch.float64, nf,
-                         h, w, perspective, cull_backfaces, chunk_size)
+            _window_pass(zbuf, _take(cols, slice(n32, n32 + n64)), counts[_F32_GROUPS:_LARGE], torch.float64,
+                         nf, h, w, perspective, cull_backfaces, chunk_size)
         return
     rest = _cat([_take(cols, slice(n32, n32 + n64)), *parts])
     g = torch.log2(rest["nx"]).ceil_() * _SHAPES + torch.log2(rest["ny"]).ceil_()
@@ -384,7 +388,8 @@ def _rasterize_windows(zbuf, cols, counts, nf, h, w, perspective, cull_backfaces
                  torch.float64, nf, h, w, perspective, cull_backfaces, chunk_size)
 
 
-def _window_pass(zbuf, cols, counts, dtype, nf, h, w, perspective, cull_backfaces, chunk_size) -> torch.Tensor:
+def _window_pass(zbuf, cols, counts, dtype, nf, h, w, perspective, cull_backfaces,
+                 chunk_size) -> torch.Tensor:
     """Evaluate windows sorted by shape (``counts[g]`` windows of ``2^(g // 6) x 2^(g % 6)`` slots).
 
     Coordinates are taken relative to each window's first pixel centre: multiples of 2^-8, so the
@@ -424,8 +429,10 @@ def _window_pass(zbuf, cols, counts, dtype, nf, h, w, perspective, cull_backface
             depth.append(t * wz[0]) if i == 0 else depth.__setitem__(j, torch.addcmul(depth[j], t, wz[i]))
         # Top-left rule: the edge owns pixel centres on it iff ax > 0 or (ax == 0 and by > 0), i.e.
         # iff ax * scale + by > 0 (|by| < scale * 2^-8); otherwise e must be > 0: subtract half a step.
-        owns = torch.addcmul(by, ax, torch.tensor(owner_scale, dtype=dtype, device=dev)).mul_(256.0).clamp_(0.0, 1.0)
-        rows += [torch.addcmul(c0 - _TIE_BIAS, owns, torch.tensor(_TIE_BIAS, dtype=dtype, device=dev)), ax, by]
+        owns = torch.addcmul(by, ax,
+                             torch.tensor(owner_scale, dtype=dtype, device=dev)).mul_(256.0).clamp_(0.0, 1.0)
+        rows += [torch.addcmul(c0 - _TIE_BIAS, owns, torch.tensor(_TIE_BIAS, dtype=dtype, device=dev)), ax,
+                 by]
     fails = torch.zeros(0, dtype=torch.int64, device=dev)
     if dtype == torch.float32:
         dbound = torch.addcmul(torch.addcmul(depth[0].abs(), depth[1].abs(), sx1), depth[2].abs(), sy1)
@@ -450,12 +457,14 @@ def _window_pass(zbuf, cols, counts, dtype, nf, h, w, perspective, cull_backface
             step = max(1, chunk_size // srows.shape[0])
             for c in range(start, start + cnt, step):
                 e = min(start + cnt, c + step)
-                _scatter_window_group(zbuf, coeffs[:, :, c:e], base[:, c:e], face[:, c:e], srows, offs, perspective)
+                _scatter_window_group(zbuf, coeffs[:, :, c:e], base[:, c:e], face[:, c:e], srows, offs,
+                                      perspective)
         start += cnt
     return fails
 
 
-def _rasterize_clipped(zbuf, v, faces, clip, cam: Camera, focal, principal, cull_backfaces, chunk_size) -> None:
+def _rasterize_clipped(zbuf, v, faces, clip, cam: Camera, focal, principal, cull_backfaces,
+                       chunk_size) -> None:
     """Triangles crossing the near plane (or projecting beyond the exact range): float64 ray tests on
     the pixel box of their part in front of the near plane."""
     nf = clip.shape[1]
@@ -506,7 +515,8 @@ def _rasterize_clipped(zbuf, v, faces, clip, cam: Camera, focal, principal, cull
     entry, tx, ty, tnx, tny = _split_tiles(x0, y0, nx, ny, tile)
     kb = k[entry]
     table = torch.cat(
-        [p[kb].reshape(-1, 9), focal[b[kb]], principal[b[kb]], torch.stack([tx, ty, tnx, tny], 1).to(torch.float64)], 1
+        [p[kb].reshape(-1, 9), focal[b[kb]], principal[b[kb]],
+         torch.stack([tx, ty, tnx, tny], 1).to(torch.float64)], 1
     )
     base = b[kb] * (h * w) + ty * w + tx
     face = f[kb]
@@ -522,8 +532,8 @@ def _clip_kernel(zbuf, table, base, face, tile: int, width: int, perspective: bo
     ``table`` columns: x0 y0 z0 x1 y1 z1 x2 y2 z2 fx fy cx cy u0 v0 nx ny (u0, v0: window origin pixel).
     """
     col = lambda i: table[:, i : i + 1]
-    dyi, dxi = torch.meshgrid(torch.arange(tile, device=table.device), torch.arange(tile, device=table.device),
-                              indexing="ij")
+    dyi, dxi = torch.meshgrid(torch.arange(tile, device=table.device),
+                              torch.arange(tile, device=table.device), indexing="ij")
     dx = dxi.reshape(1, -1).to(torch.float64)
     dy = dyi.reshape(1, -1).to(torch.float64)
     rx = (col(13) + dx + 0.5 - col(11)) / col(9)
@@ -540,7 +550,8 @@ def _clip_kernel(zbuf, table, base, face, tile: int, width: int, perspective: bo
     depth = (e[0] * col(2) + e[1] * col(5) + e[2] * col(8)) / torch.where(s != 0, s, torch.ones_like(s))
     inside &= depth >= near
     if perspective:
-        hi = torch.where(inside, depth.clamp_min(near).reciprocal(), 0.0).to(torch.float32).view(torch.int32).neg_()
+        hi = torch.where(inside, depth.clamp_min(near).reciprocal(),
+                         0.0).to(torch.float32).view(torch.int32).neg_()
     else:
         hi = torch.where(inside, depth, float("inf")).to(torch.float32).view(torch.int32) - _INF_BITS
     key = torch.add(face.unsqueeze(1), hi.to(torch.int64), alpha=1 << 32)
@@ -631,7 +642,8 @@ def vertices_to_camera(vertices: torch.Tensor, faces: torch.Tensor,
     bsz = max(vertices.shape[0], camera.batch_size)
     if vertices.shape[0] not in (1, bsz) or camera.batch_size not in (1, bsz):
         raise ShapeError(
-            f"vertices: expected shape (B, V, 3) with B = 1 or the {camera.batch_size} cameras, got {tuple(vertices.shape)}"
+            f"vertices: expected shape (B, V, 3) with B = 1 or the {camera.batch_size} cameras, got "
+            f"{tuple(vertices.shape)}"
         )
     v_cam = camera.world_to_camera(vertices)
     if v_cam.shape[0] != bsz:

@@ -32,7 +32,8 @@ def _clip_near(p: torch.Tensor, near: float) -> tuple[torch.Tensor, torch.Tensor
     count = inside.sum(-1)
 
     def lerp(a, b):
-        t = ((near - a[..., 2]) / torch.where(b[..., 2] != a[..., 2], b[..., 2] - a[..., 2], torch.ones_like(a[..., 2])))
+        t = ((near - a[..., 2]) / torch.where(b[..., 2] != a[..., 2], b[..., 2] - a[..., 2],
+                                              torch.ones_like(a[..., 2])))
         return a + t.unsqueeze(-1) * (b - a)
 
     # Rotate corners so that the lone vertex (the only one in front, or the only one behind) is corner 0:
@@ -83,7 +84,8 @@ def rasterize_reference(
     h, w = cam.height, cam.width
     nf = faces.shape[0]
     if bsz * h * w * 2 * max(nf, 1) > _MAX_PAIRS:
-        raise ShapeError(f"rasterize_reference: {bsz}x{h}x{w} pixels x {nf} faces is too large for the dense reference")
+        raise ShapeError(f"rasterize_reference: {bsz}x{h}x{w} pixels x {nf} faces is too large for the "
+                         "dense reference")
     near = float(cam.near)
     p = v_cam.detach().to(torch.float64)[:, faces]  # (B, F, 3, 3)
     tris, src, valid = _clip_near(p, near)
@@ -106,7 +108,8 @@ def rasterize_reference(
         valid = valid & (area2 < 0)
     sgn = torch.sign(area2)
 
-    vv, uu = torch.meshgrid(torch.arange(h, dtype=torch.float64), torch.arange(w, dtype=torch.float64), indexing="ij")
+    vv, uu = torch.meshgrid(torch.arange(h, dtype=torch.float64), torch.arange(w, dtype=torch.float64),
+                            indexing="ij")
     px = (uu.reshape(1, -1, 1) + 0.5).to(X.device)
     py = (vv.reshape(1, -1, 1) + 0.5).to(X.device)
     covered = valid.unsqueeze(1).expand(bsz, h * w, -1).clone()

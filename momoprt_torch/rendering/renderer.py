@@ -85,12 +85,14 @@ def shade_fragments(
     light = batch_light(light, bsz)
     nv = normals.shape[1]
     partial = transfer is not None and transfer_vertices is not None
-    if partial and (not per_pixel or transfer_kind(transfer, transfer_vertices.numel(), light.shape[1]) == "vector"):
+    if partial and (not per_pixel or transfer_kind(transfer, transfer_vertices.numel(),
+                                                   light.shape[1]) == "vector"):
         transfer = expand_transfer(transfer, transfer_vertices, normals)
         transfer_vertices = None
     if not per_pixel:
         if transferred is not None:
-            raise ValueError("transferred: per-pixel shading only (pass the transfer itself for per_pixel=False)")
+            raise ValueError("transferred: per-pixel shading only (pass the transfer itself for "
+                             "per_pixel=False)")
         e_v = vertex_irradiance(normals, light, transfer)
         return interpolate_pixels(lambertian(albedo, e_v), fragments), None
     alb = interpolate_pixels(albedo, fragments)
@@ -218,7 +220,8 @@ def render(
             image touches the rows (a matrix :class:`~momoprt_torch.TransferRegression` also forms ``T l``
             directly, the light contracted into its basis once for a given light).
         shadow_per_pixel: per-pixel shading evaluates the shadow term ``A_l Y(n)^T (T - I) l`` per pixel
-            (exact, the paper) or at the vertices, interpolated (cheaper; error: ``scripts/transfer_limit.py``).
+            (exact, the paper) or at the vertices, interpolated (cheaper; error:
+            ``scripts/transfer_limit.py``).
 
     Returns:
         :class:`RenderOutput`.
@@ -255,9 +258,11 @@ def render(
                 "(TransferRegression for momo_prt, a bake for full_prt)"
             )
         index = None if isinstance(transfer, torch.Tensor) else getattr(transfer, "vertex_index", None)
-        if transfer_vertices is None and isinstance(index, torch.Tensor) and index.numel() != vertices.shape[1]:
+        if transfer_vertices is None and isinstance(index,
+                                                    torch.Tensor) and index.numel() != vertices.shape[1]:
             transfer_vertices = index
-        if per_pixel and getattr(transfer, "kind", None) == "matrix" and hasattr(transfer, "transferred_light"):
+        if per_pixel and getattr(transfer, "kind", None) == "matrix" and hasattr(transfer,
+                                                                                 "transferred_light"):
             if theta is None:
                 raise ValueError("theta: a TransferRegression transfer needs its driving coefficients (B, P)")
             tl = transfer.transferred_light(theta, light)
@@ -271,7 +276,8 @@ def render(
             matrix = t.dim() == 4 or (t.dim() == 3 and t.shape[-1] == t.shape[-2] and t.shape[0] == rows)
             tb = t.shape[0] if t.dim() == (4 if matrix else 3) else 1
         if tb not in (1, bsz):
-            raise ShapeError(f"transfer: got a batch of {tb} transfers (e.g. {tb} thetas) for {bsz} mesh(es) and "
+            raise ShapeError(f"transfer: got a batch of {tb} transfers (e.g. {tb} thetas) for {bsz} "
+                             "mesh(es) and "
                              f"camera(s); pass one theta per mesh, or expand the vertices to the batch")
     if normals is None:
         normals = vertex_normals(vertices, faces)
@@ -287,8 +293,8 @@ def render(
             raise ShapeError(f"transfer_vertices: expected mesh vertex ids in [0, {nv}), got range "
                              f"[{int(transfer_vertices.min())}, {int(transfer_vertices.max())}]")
     frags = rasterize(vertices, faces, camera, cull_backfaces=cull_backfaces, chunk_size=chunk_size)
-    radiance, e = shade_fragments(frags, normals, albedo.expand(bsz, -1, -1), light, t, per_pixel, transfer_vertices,
-                                  transferred=tl, shadow_per_pixel=shadow_per_pixel)
+    radiance, e = shade_fragments(frags, normals, albedo.expand(bsz, -1, -1), light, t, per_pixel,
+                                  transfer_vertices, transferred=tl, shadow_per_pixel=shadow_per_pixel)
     image = scatter_pixels(radiance, frags, background)
     if antialias:
         image = antialias_image(image, frags, vertices, faces, camera, neighbours)
@@ -320,7 +326,8 @@ def expand_transfer(t: torch.Tensor, index: torch.Tensor, normals: torch.Tensor)
     if t.dim() == (3 if matrix else 2):
         t = t.unsqueeze(0)
     if t.shape[1] != index.numel():
-        raise ShapeError(f"transfer: expected {index.numel()} rows for transfer_vertices, got {tuple(t.shape)}")
+        raise ShapeError(f"transfer: expected {index.numel()} rows for transfer_vertices, got "
+                         f"{tuple(t.shape)}")
     nv = normals.shape[1]
     if index.numel() and (int(index.min()) < 0 or int(index.max()) >= nv):
         raise ShapeError(f"transfer_vertices: expected mesh vertex ids in [0, {nv}), got range "
@@ -375,7 +382,8 @@ class Renderer(nn.Module):
         faces = torch.as_tensor(faces, dtype=torch.int64)
         check_faces(faces, int(faces.max()) + 1 if faces.numel() else 0)
         self.register_buffer("faces", faces.contiguous())
-        self.register_buffer("neighbours", edge_neighbours(faces) if antialias else torch.zeros(0, 3, dtype=torch.int64))
+        self.register_buffer("neighbours",
+                             edge_neighbours(faces) if antialias else torch.zeros(0, 3, dtype=torch.int64))
         bg = torch.as_tensor(background, dtype=torch.float32).reshape(-1)
         if bg.numel() not in (1, 3):
             raise ShapeError(f"background: expected a scalar or 3 values, got {tuple(bg.shape)}")

@@ -50,7 +50,8 @@ def batch_light(light: torch.Tensor, batch: int) -> torch.Tensor:
         light = light.unsqueeze(0)
     check_tensor(light, (None, None, 3), "light")
     if light.shape[0] not in (1, batch):
-        raise ShapeError(f"light: expected shape (K, 3) or (B, K, 3) with B = 1 or {batch}, got {tuple(light.shape)}")
+        raise ShapeError(f"light: expected shape (K, 3) or (B, K, 3) with B = 1 or {batch}, got "
+                         f"{tuple(light.shape)}")
     return light.expand(batch, -1, -1)
 
 
@@ -105,7 +106,8 @@ def irradiance_from_transferred(normals: torch.Tensor, tl: torch.Tensor) -> torc
     # a batched (1, K) @ (K, 3) per point: about 2x faster than broadcasting (..., K, 3) and summing
     lead = torch.broadcast_shapes(y.shape[:-1], tl.shape[:-2])
     k = y.shape[-1]
-    out = torch.bmm(y.expand(*lead, k).reshape(-1, 1, k), tl.expand(*lead, *tl.shape[-2:]).reshape(-1, k, tl.shape[-1]))
+    out = torch.bmm(y.expand(*lead, k).reshape(-1, 1, k),
+                    tl.expand(*lead, *tl.shape[-2:]).reshape(-1, k, tl.shape[-1]))
     return out.view(*lead, tl.shape[-1])
 
 
