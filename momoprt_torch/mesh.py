@@ -88,7 +88,8 @@ def vertex_normals(vertices: torch.Tensor, faces: torch.Tensor) -> torch.Tensor:
     b = flat.shape[0] // v if v else 0
     offsets = (torch.arange(b, device=faces.device) * v).view(b, 1, 1)
     idx = (faces.unsqueeze(0) + offsets).reshape(-1, 3)  # (B*F, 3) flat vertex indices
-    a, bb, c = flat.index_select(0, idx[:, 0]), flat.index_select(0, idx[:, 1]), flat.index_select(0, idx[:, 2])
+    a, bb, c = (flat.index_select(0, idx[:, 0]), flat.index_select(0, idx[:, 1]),
+                flat.index_select(0, idx[:, 2]))
     fn = torch.cross(bb - a, c - a, dim=-1)  # (B*F, 3), length = 2 x area
     acc = torch.zeros(b * v, 3, dtype=vertices.dtype, device=vertices.device)
     for corner in range(3):

@@ -74,7 +74,8 @@ def _clock(name: str) -> Callable[[], float]:
 
 
 def time_once(fn: Callable[[], object], clock: str = "wall") -> tuple[float, object]:
-    """Time a single call (for work too slow to repeat, such as a full PRT bake); returns (seconds, result)."""
+    """Time a single call (for work too slow to repeat, such as a full PRT bake); returns (seconds,
+    result)."""
     now = _clock(clock)
     t = now()
     out = fn()

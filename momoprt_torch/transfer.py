@@ -111,13 +111,17 @@ def _parse_one(item: Any, limits: dict[str, int | None] | None = None) -> list[t
         if limit is None:
             raise ValueError(f"coefficients: {part}:all needs the model's num_{part}")
         return [(part, i) for i in range(limit)]
-    lo, dash, hi = str(idx).partition("-") if isinstance(idx, str) and not idx.startswith("-") else (idx, "", "")
+    lo, dash, hi = (
+        str(idx).partition("-") if isinstance(idx, str) and not idx.startswith("-") else (idx, "", "")
+    )
     try:
         first, last = int(lo), int(hi) if dash else int(lo)
     except (TypeError, ValueError):
         raise ValueError(f"coefficient {item!r}: expected an integer index or range, got {idx!r}") from None
     if first < 0 or last < first:
-        raise ValueError(f"coefficient {item!r}: expected a non-negative index (or range lo-hi with lo <= hi)")
+        raise ValueError(
+            f"coefficient {item!r}: expected a non-negative index (or range lo-hi with lo <= hi)"
+        )
     return [(part, i) for i in range(first, last + 1)]
 
 
@@ -542,7 +546,8 @@ class TransferRegression(nn.Module):
             p = mixing.shape[0]  # the basis holds one row per code, not per coefficient
         given = basis if basis is not None else weight if weight is not None else offset
         if dtype is None:
-            dtype = given.dtype if given is not None and given.is_floating_point() else torch.get_default_dtype()
+            dtype = (given.dtype if given is not None and given.is_floating_point()
+                     else torch.get_default_dtype())
         if device is None:
             device = given.device if given is not None else torch.device("cpu")
         if basis is not None:
@@ -822,7 +827,9 @@ class TransferRegression(nn.Module):
         s = torch.ones(self.num_params, dtype=torch.float64) if scale is None else torch.as_tensor(
             scale, dtype=torch.float64).reshape(-1)
         if s.shape != (self.num_params,) or not bool((s > 0).all()) or not bool(torch.isfinite(s).all()):
-            raise ValueError(f"scale: expected {self.num_params} positive finite values, got {tuple(s.shape)}")
+            raise ValueError(
+                f"scale: expected {self.num_params} positive finite values, got {tuple(s.shape)}"
+            )
         if rank >= self.num_params:
             u, mix = w, torch.eye(self.num_params, dtype=torch.float64)
         else:
@@ -915,7 +922,8 @@ class TransferRegression(nn.Module):
         out = self.subset(keep)
         out.metadata = {**self.metadata, "pruned": {"tolerance": float(tolerance), "kept": int(keep.sum()),
                                                     "of": self.num_vertices,
-                                                    "by": "bound" if theta is None else f"{theta.shape[0]} samples"}}
+                                                    "by": "bound" if theta is None
+                                                    else f"{theta.shape[0]} samples"}}
         return out
 
     def _theta_in(self, theta: torch.Tensor) -> torch.Tensor:
@@ -1029,7 +1037,8 @@ class TransferRegression(nn.Module):
             ModelMismatchError: ``model`` is not the model the checkpoint was trained for.
 
         Example:
-            >>> reg = TransferRegression.load("outputs/train/.../transfer.safetensors", model=model)  # doctest: +SKIP
+            >>> path = "outputs/train/.../transfer.safetensors"
+            >>> reg = TransferRegression.load(path, model=model)  # doctest: +SKIP
         """
         from safetensors import SafetensorError
         from safetensors.torch import load_file

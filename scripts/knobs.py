@@ -32,7 +32,8 @@ def main(cfg: DictConfig) -> None:
         **OmegaConf.to_container(cfg.knobs, resolve=True),
     )
     # metrics.json like every script (scripts/collect.py reads it): one entry per knob setting
-    metrics = {"knobs": {f"{r['knob']}={r['value']}": {k: v for k, v in r.items() if k not in ("knob", "value")}
+    metrics = {"knobs": {f"{r['knob']}={r['value']}": {k: v for k, v in r.items()
+                                                       if k not in ("knob", "value")}
                          for r in rows}}
     (Path(cfg.paths.output_dir) / "metrics.json").write_text(json.dumps(metrics, indent=1,
                                                                         default=str) + "\n")

@@ -22,8 +22,10 @@ log = logging.getLogger("pareto")
 def main(cfg: DictConfig) -> float:
     model = hydra.utils.instantiate(cfg.model)
     with torch_threads(cfg.threads):
-        sections = {k: OmegaConf.to_container(cfg[k], resolve=True)
-                    for k in ("baseline", "training", "ground_truth", "evaluation", "camera", "knobs", "timing")}
+        sections = {
+            k: OmegaConf.to_container(cfg[k], resolve=True)
+            for k in ("baseline", "training", "ground_truth", "evaluation", "camera", "knobs", "timing")
+        }
         metrics = run_pareto(model, cfg.paths.output_dir, cfg.paths.cache_dir,
                              regions=name_list(cfg.regions, "regions"),
                              recommend_options=OmegaConf.to_container(cfg.recommend, resolve=True),

@@ -86,7 +86,8 @@ def surface() -> dict:
         if inspect.isclass(obj):
             methods = {k: _signature(v) for k, v in sorted(vars(obj).items())
                        if not k.startswith("_") and callable(v)}
-            properties = sorted(k for k, v in vars(obj).items() if not k.startswith("_") and isinstance(v, property))
+            properties = sorted(k for k, v in vars(obj).items() if not k.startswith("_")
+                                and isinstance(v, property))
             entries[dotted] = {"init": _signature(obj), "methods": methods, "properties": properties}
         else:
             entries[dotted] = _signature(obj)

@@ -101,11 +101,13 @@ def test_flatten_metrics_nested_lists_and_types():
                             "long": list(range(20)) + [float("nan")], "objs": [{"k": 1}, {"k": 2}],
                             "longtext": ["s"] * 30, "path": Path("/x")}, max_list=16)
     assert flat["a.b"] == 1.5 and flat["a.c.0"] == 1 and flat["a.c.1"] == 2
-    assert flat["t"] == "x" and flat["f"] is False and flat["n"] is None and flat["e"] == "[]" and flat["d"] == "{}"
+    assert (flat["t"] == "x" and flat["f"] is False and flat["n"] is None and flat["e"] == "[]"
+            and flat["d"] == "{}")
     # NaN left out of the statistics
     assert flat["long.len"] == 21 and flat["long.mean"] == pytest.approx(9.5)
     assert (flat["long.min"], flat["long.max"]) == (0.0, 19.0)
-    assert flat["objs.0.k"] == 1 and flat["objs.1.k"] == 2 and flat["longtext.len"] == 30 and flat["path"] == "/x"
+    assert (flat["objs.0.k"] == 1 and flat["objs.1.k"] == 2 and flat["longtext.len"] == 30
+            and flat["path"] == "/x")
     assert flatten_metrics(3.0) == {"value": 3.0} and flatten_metrics([1, 2]) == {"value.0": 1, "value.1": 2}
     assert math.isnan(flatten_metrics([float("nan")] * 20)["value.mean"])
 
@@ -171,7 +173,9 @@ def test_write_collection_tables_and_plots(sweep, tmp_path):
     assert "| status | job | dataset.n | seed | error_within_2sigma.momo_prt/side |" in md
     assert "| ok | 0 | 8 | 0 | 0.03 | 0.05 | matrix |" in md and "| missing | 3 | 16 | 1 |" in md
     missing = md.split("## Missing or failed runs")[1]
-    assert "2026-01-01_10-00-00/2 [failed] dataset.n=16 seed=0: RuntimeError: embree ran out of rays" in missing
+    assert (
+        "2026-01-01_10-00-00/2 [failed] dataset.n=16 seed=0: RuntimeError: embree ran out of rays" in missing
+    )
     assert "[missing]" in missing and "[corrupt]" in missing and "[running]" in missing
     names = sorted(p.name for p in out["plots"])
     # "n/a" in one run does not break the plot; "kind" is text: no plot
@@ -267,9 +271,12 @@ def test_collect_script_reports_partial_sweep_and_exits_zero(sweep, tmp_path):
     assert summary["runs"] == 7 and summary["status.ok"] == 3 and summary["status.missing"] == 1
     assert summary["sweeps"][0]["expected"] == 6 and summary["x"] == "dataset.n"
     assert len(summary["not_ok"]) == 4
-    assert (run / "runs.csv").is_file() and (run / "error_within_2sigma.momo_prt_side_vs_dataset.n.png").is_file()
+    assert (run / "runs.csv").is_file() and (
+        run / "error_within_2sigma.momo_prt_side_vs_dataset.n.png"
+    ).is_file()
     logged = (run / "collect.log").read_text()
-    assert "WARNING" in logged and "4 of 7 runs are not ok" in logged and "[missing] dataset.n=16 seed=1" in logged
+    assert ("WARNING" in logged and "4 of 7 runs are not ok" in logged
+            and "[missing] dataset.n=16 seed=1" in logged)
     # collecting the tree that holds the collector's own run dir skips that dir
     proc = subprocess.run([sys.executable, str(ROOT / "scripts" / "collect.py"), f"root={tmp_path}",
                            f"hydra.run.dir={tmp_path / 'again'}"], cwd=tmp_path, env=env, capture_output=True,

@@ -71,7 +71,12 @@ def test_train_dataset_and_bake_options_replace_the_defaults():
     cfg = _compose("train")
     assert (cfg.dataset.n, cfg.bake.num_rays, cfg.dataset.faces_fraction) == (1280, 64, 1.0)
     cfg = _compose("train", ["experiment=fig3_ict"])  # the paper's setting keeps its own set and drivers
-    assert (cfg.dataset.n, cfg.dataset.k, cfg.dataset.faces_fraction, cfg.bake.num_rays) == (600, 3, 0.0, 1024)
+    assert (cfg.dataset.n, cfg.dataset.k, cfg.dataset.faces_fraction, cfg.bake.num_rays) == (
+        600,
+        3,
+        0.0,
+        1024,
+    )
     assert cfg.regression.params == "shape:0-2,expression:0-2" and cfg.evaluation.settings[0] == "paper"
 
 
@@ -92,7 +97,10 @@ def test_a_single_region_name_is_one_region():
 
     cfg = _compose("train", ["regions=face"])
     assert name_list(cfg.regions, "regions") == ["face"]
-    assert name_list(_compose("train", ["regions=[face,head_and_neck]"]).regions, "r") == ["face", "head_and_neck"]
+    assert name_list(_compose("train", ["regions=[face,head_and_neck]"]).regions, "r") == [
+        "face",
+        "head_and_neck",
+    ]
     assert name_list(_compose("train", ["regions=null"]).regions, "regions") is None
     with pytest.raises(ValueError, match="regions: expected one or more names"):
         name_list(_compose("train", ["regions=[]"]).regions, "regions")

@@ -121,7 +121,9 @@ def test_driver_study_end_to_end(ict, tmp_path):
     assert len(list((tmp_path / "cache" / "drivers").glob("ranking-*.json"))) == 1
     md = (tmp_path / "run" / "drivers.md").read_text()
     assert "| greedy 2 | 2 |" in md and "Ranking as `regression.params`" in md
-    assert json.loads((tmp_path / "run" / "metrics.json").read_text())["ranking_params"] == m["ranking_params"]
+    assert (
+        json.loads((tmp_path / "run" / "metrics.json").read_text())["ranking_params"] == m["ranking_params"]
+    )
     assert (tmp_path / "run" / "drivers.png").stat().st_size > 1000
     with pytest.raises(ValueError, match="goals"):
         run_driver_study(ict, tmp_path / "x", tmp_path / "cache", bake={}, dataset={},

@@ -118,7 +118,9 @@ def test_training_sets_of_faces(ict):
     # only sets that use faces record the sampler (older sets keep their cache keys)
     plain = training_set_settings(ict, n=8, k=1)["samples"]
     faces = training_set_settings(ict, n=8, k=0, faces_fraction=1.0)["samples"]
-    assert "faces_fraction" not in plain and faces["faces_version"] >= 1 and faces["faces_sigma"] == [0.0, 2.0]
+    assert (
+        "faces_fraction" not in plain and faces["faces_version"] >= 1 and faces["faces_sigma"] == [0.0, 2.0]
+    )
     with pytest.raises(ValueError, match="faces_fraction"):
         training_coefficients(ict, n=4, faces_fraction=2.0)
     with pytest.raises(ValueError, match="faces_sigma"):

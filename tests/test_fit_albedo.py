@@ -1,4 +1,5 @@
-"""De-lit albedo (momoprt_torch.fitting.albedo) and the local / MoMo-PRT / full-PRT study on synthetic targets."""
+"""De-lit albedo (momoprt_torch.fitting.albedo) and the local / MoMo-PRT / full-PRT study on synthetic
+targets."""
 
 import pytest
 import torch

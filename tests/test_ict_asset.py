@@ -1,4 +1,5 @@
-"""The ICT-FaceKit model shipped with the package: contents, speed, fidelity to the source, rebuild, damage."""
+"""The ICT-FaceKit model shipped with the package: contents, speed, fidelity to the source, rebuild,
+damage."""
 
 from __future__ import annotations
 

@@ -32,7 +32,8 @@ needs_mitsuba = pytest.mark.skipif(not AVAILABLE, reason=f"mitsuba unavailable: 
 
 
 def test_mitsuba_is_installed_where_required():
-    """CI sets MOMOPRT_REQUIRE_MITSUBA=1 (.ci/run installs the extra and LLVM): there the cross-checks must run."""
+    """CI sets MOMOPRT_REQUIRE_MITSUBA=1 (.ci/run installs the extra and LLVM): there the cross-checks must
+    run."""
     if os.environ.get("MOMOPRT_REQUIRE_MITSUBA") == "1":
         assert AVAILABLE, f"mitsuba unavailable: {REASON}"
 
@@ -191,8 +192,9 @@ def test_camera_matches_rasterizer(mi):
     assert torch.allclose(d, our_d[0], atol=1e-5)
     # Mitsuba starts rays on the near plane: on our ray, in front of the camera centre
     rel = o - our_o[0]
-    assert torch.linalg.cross(rel,
-                              our_d[0]).norm(dim=-1).max() < 1e-3 and bool(((rel * our_d[0]).sum(-1) > 0).all())
+    assert torch.linalg.cross(rel, our_d[0]).norm(dim=-1).max() < 1e-3 and bool(
+        ((rel * our_d[0]).sum(-1) > 0).all()
+    )
 
 
 @needs_mitsuba

@@ -150,7 +150,8 @@ def test_recommend_says_so_when_nothing_qualifies():
 
 def test_recommend_restricted_to_an_output_resolution():
     rows = [dict(r,
-                 resolution=int(r["setting"].split()[0]) if r["knob"] == "resolution" else 256) for r in _table()]
+                 resolution=int(r["setting"].split()[0]) if r["knob"] == "resolution" else 256)
+                 for r in _table()]
     rec = recommend(rows, ground_truth_budget_s=1.0, resolution=256)
     assert rec["ground_truth"]["name"] == "baseline (B)"   # 512 px no longer qualifies; float64 is a tie
     assert rec["ground_truth"]["rule"].endswith("at 256 px")
@@ -163,7 +164,8 @@ def test_recommend_per_knob():
     assert per["resolution"] == {"interactive": "baseline", "fitting": "baseline", "ground_truth": "512 px"}
     # full PRT rows are not compared with the MoMo-PRT baseline; 4096 rays are over the frame budget
     full = per["bake rays (full PRT)"]
-    assert full["interactive"].startswith("none (fastest: 4096") and full["fitting"] == full["ground_truth"] == "4096"
+    assert (full["interactive"].startswith("none (fastest: 4096")
+            and full["fitting"] == full["ground_truth"] == "4096")
     strict = recommend_per_knob(_table(), error_tolerance=0.3)
     assert strict["resolution"]["fitting"] == "none (most accurate: 512 px, 0.5 %)"
 
@@ -204,7 +206,8 @@ def test_run_pareto_tiny_sanity(tmp_path):
     assert {k for k, _ in rows} == {"baseline", "bake rays (full PRT)", "precision", "reference"}
     for r in m["rows"]:
         assert r["frame_ms"] > 0 and math.isfinite(r["frame_ms"]) and math.isfinite(r["fit_ms"]), r
-        assert 0 <= r["error"] < 50 and math.isfinite(r["error_side"]) and math.isfinite(r["error_ambient"]), r
+        assert (0 <= r["error"] < 50 and math.isfinite(r["error_side"])
+                and math.isfinite(r["error_ambient"])), r
         assert math.isfinite(r["error_filtered"]) and math.isfinite(r["filtered_side"]), r
         assert isinstance(r["pareto"], bool)
     # Same kind and bands as the ground truth: the full-PRT error is Monte Carlo noise, 64 rays << 4 rays
@@ -224,7 +227,8 @@ def test_run_pareto_tiny_sanity(tmp_path):
     assert len((run / "pareto.csv").read_text().strip().splitlines()) == len(m["rows"]) + 1
     flat = json.loads((run / "metrics.json").read_text())
     assert all(not isinstance(v, (dict, list)) for v in flat.values())
-    assert flat["settings_measured"] == len(m["rows"]) and flat["baseline/error"] == pytest.approx(base["error"])
+    assert (flat["settings_measured"] == len(m["rows"])
+            and flat["baseline/error"] == pytest.approx(base["error"]))
     assert flat["pick_interactive"] != ""
 
 
@@ -280,7 +284,8 @@ def test_presets_compose(preset, model):
     cfg = _compose([f"experiment={preset}"])
     assert cfg.model.name_or_path == model and cfg.threads == 1
     assert cfg.baseline.kind == "matrix" and cfg.baseline.bands == 3 and cfg.baseline.resolution == 256
-    assert list(cfg.regions) == ["face"] and cfg.ground_truth.num_rays == 4096 and 5 in cfg.knobs.full_prt_bands
+    assert (list(cfg.regions) == ["face"] and cfg.ground_truth.num_rays == 4096
+            and 5 in cfg.knobs.full_prt_bands)
     tiny = _compose([f"experiment={preset}", *TINY[2:]])
     assert tiny.baseline.n == 8 and list(tiny.knobs.resolutions) == [12, 24]
 

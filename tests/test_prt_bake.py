@@ -49,13 +49,15 @@ def _plane_analytic(alpha, bands):
     vector = ((w * (d @ n))[:, None] * y).sum(0)
     d_occ, w_occ = _lune(-alpha, 0.0)  # above the tangent plane but below the plane z = 0
     y_occ = sh_basis(d_occ, bands)
-    matrix = torch.eye(bands * bands,
-                       dtype=torch.float64) - (w_occ[:, None, None] * y_occ[:, :, None] * y_occ[:, None, :]).sum(0)
+    matrix = torch.eye(bands * bands, dtype=torch.float64) - (
+        w_occ[:, None, None] * y_occ[:, :, None] * y_occ[:, None, :]
+    ).sum(0)
     return vector, matrix, (1 + math.cos(alpha)) / 2
 
 
 def _open_box(a=1.0, depth=1.0, probes=((0.0, 0.0),), h=0.01):
-    """A square box without lid (floor z = 0, walls up to z = depth) and isolated probe vertices on the floor."""
+    """A square box without lid (floor z = 0, walls up to z = depth) and isolated probe vertices on the
+    floor."""
     c = [[-a, -a, 0], [a, -a, 0], [a, a, 0], [-a, a, 0], [-a, -a, depth], [a, -a, depth], [a, a, depth],
          [-a, a, depth]]
     faces = [[0, 2, 1], [0, 3, 2], [0, 1, 5], [0, 5, 4], [1, 2, 6], [1, 6, 5], [2, 3, 7], [2, 7, 6],

@@ -125,7 +125,8 @@ def test_shard_contract_and_reader(model, tmp_path):
     nv = int(mask.sum())
     assert ts.num_vertices == nv < model.num_vertices and ts.kind == "matrix" and ts.coeff_dim == 81
     manifest = json.loads((tmp_path / "set" / "manifest.json").read_text())
-    assert manifest["settings"] == ts.settings and [s["file"] for s in manifest["shards"]] == [p.name for p in ts.shard_paths]
+    assert (manifest["settings"] == ts.settings
+            and [s["file"] for s in manifest["shards"]] == [p.name for p in ts.shard_paths])
     assert ts.settings["model"]["hash"] == model.model_hash()
     assert ts.settings["bake"]["num_rays"] == 32 and ts.settings["samples"]["seed"] == 0
     shards = ts.iter_shards()
@@ -154,7 +155,9 @@ def test_shard_contract_and_reader(model, tmp_path):
     v = model_vertices(model, s1["shape"][2], s1["expression"][2])
     single = bake_transfer(v, model.faces, kind="matrix", num_rays=32,
                            vertex_mask=mask, seed=sample_seed(0, 5), progress=False)
-    assert torch.equal(s1["transfer"][2], single.transfer.reshape(nv, 81)) and torch.equal(s1["ao"][2], single.ao)
+    assert torch.equal(s1["transfer"][2], single.transfer.reshape(nv, 81)) and torch.equal(
+        s1["ao"][2], single.ao
+    )
     all_ = ts.load_all()
     assert all_["transfer"].shape == (7, nv, 81)
     assert ts.verify()["complete"]

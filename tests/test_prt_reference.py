@@ -28,7 +28,8 @@ def _assert_statistically_equal(fast, ref):
     """Every entry within 5 standard errors (plus the lattice error where the reference has no noise,
     e.g. a fully blocked direction set), and z-scores of the noisy entries distributed like N(0, 1)."""
     diff = (fast.double() - ref["transfer"]).abs()
-    assert bool((diff <= 5 * ref["transfer_stderr"] + 3e-3).all()), float((diff - 5 * ref["transfer_stderr"]).max())
+    assert bool((diff <= 5 * ref["transfer_stderr"]
+                 + 3e-3).all()), float((diff - 5 * ref["transfer_stderr"]).max())
     noisy = ref["transfer_stderr"] > 1e-3
     assert int(noisy.sum()) > 10
     z = _z_scores(fast, ref)[noisy]

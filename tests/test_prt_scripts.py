@@ -85,5 +85,10 @@ def test_slurm_launcher_config_composes_with_overridable_keys():
                                          "hydra.launcher.mem_gb=8"], return_hydra_config=True)
     launcher = cfg.hydra.launcher
     assert launcher._target_.endswith("SlurmLauncher")
-    assert (launcher.partition, launcher.timeout_min, launcher.cpus_per_task, launcher.mem_gb) == ("cpu", 30, 4, 8)
+    assert (launcher.partition, launcher.timeout_min, launcher.cpus_per_task, launcher.mem_gb) == (
+        "cpu",
+        30,
+        4,
+        8,
+    )
     assert cfg.bake.num_rays == 1024 and cfg.dataset.n == 600 and cfg.worker.count == 1

@@ -1,4 +1,5 @@
-"""The Table 2 reconstruction experiment (momoprt_torch.experiments.reconstruction, scripts/reconstruction.py)."""
+"""The Table 2 reconstruction experiment (momoprt_torch.experiments.reconstruction,
+scripts/reconstruction.py)."""
 
 from __future__ import annotations
 

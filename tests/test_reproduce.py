@@ -57,7 +57,8 @@ def test_a_failing_experiment_is_reported_and_fails_the_run(tmp_path):
     assert summary["failed"] == ["broken"] and summary["records"]["cost"]["status"] == "ok"
     assert "exit status" in summary["records"]["broken"]["error"]
     text = Path(summary["results"]).read_text()
-    assert "## A broken one" in text and "**Not available**: failed" in text and "| kind | V | P | B |" in text
+    assert ("## A broken one" in text and "**Not available**: failed" in text
+            and "| kind | V | P | B |" in text)
 
 
 def test_readme_block_is_rewritten_between_the_markers(tmp_path):
@@ -67,7 +68,8 @@ def test_readme_block_is_rewritten_between_the_markers(tmp_path):
     table = summary_markdown([exp], {"train": {"flat": {"a.b": 0.123456}}})
     assert update_readme(readme, table)
     text = readme.read_text()
-    assert "old numbers" not in text and "| side error | 0.1235 | [Main job](docs/results.md#main-job) |" in text
+    assert ("old numbers" not in text
+            and "| side error | 0.1235 | [Main job](docs/results.md#main-job) |" in text)
     assert text.startswith("intro\n") and text.endswith(f"{README_END}\nafter\n")
     plain = tmp_path / "plain.md"
     plain.write_text("no markers\n")

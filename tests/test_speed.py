@@ -204,7 +204,8 @@ def test_run_table1_tiny(tiny, tmp_path):
     for k in ("vector", "matrix"):
         assert m[f"ratio/momo_prt_{k}_vs_local"] > 0 and m[f"ratio_cpu/momo_prt_{k}_vs_local"] > 0
         assert m[f"speedup_transfer/momo_prt_{k}"] > 0
-        assert 0 <= m[f"image_rmse/momo_prt_{k}_vs_full_prt"] < 1 and m[f"image_rmse/local_vs_full_prt_{k}"] > 0
+        assert (0 <= m[f"image_rmse/momo_prt_{k}_vs_full_prt"] < 1
+                and m[f"image_rmse/local_vs_full_prt_{k}"] > 0)
         assert isinstance(m[f"goal/momo_prt_{k}_1000x_full_prt"], bool)
     assert m["full_prt/num_rays"] in (8, 16) and m["mesh/shadowed_vertices"] == index.numel()
     assert m["time_ms_cpu/full_prt"] > 0 and all(m[f"speedup_cpu/{n}"] > 0 for n in names[:3])

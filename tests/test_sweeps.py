@@ -222,7 +222,8 @@ def test_train_multirun_partial_sweep_is_collected(tmp_path):
     assert out["x"] == "dataset.n" and [p.name for p in out["plots"]] == [
         "error_within_2sigma.momo_prt_side_vs_dataset.n.png"]
     md = out["markdown"].read_text()
-    assert md.count("| ok |") == 1 and "sweep/1 [failed] dataset.n=0: ValueError: n: expected an int >= 1, got 0" in md
+    assert (md.count("| ok |") == 1
+            and "sweep/1 [failed] dataset.n=0: ValueError: n: expected an int >= 1, got 0" in md)
 
 
 def test_train_multirun_joblib_runs_the_presets_own_job_list(tmp_path):

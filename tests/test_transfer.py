@@ -318,8 +318,9 @@ def test_order_rule_follows_the_memory_traffic():
     for b in (1, 2, 8):
         for p in (6, 60):
             costs = {o: shading_cost(o, b, p, 100, 3, "matrix", True) for o in ("theta_first", "light_first")}
-            assert choose_shading_order(b, p, 100, 3, "matrix", True) == min(costs,
-                                                                             key=lambda o: (costs[o], o != "theta_first"))
+            assert choose_shading_order(b, p, 100, 3, "matrix", True) == min(
+                costs, key=lambda o: (costs[o], o != "theta_first")
+            )
 
 
 @pytest.mark.parametrize("kind", ["vector", "matrix"])

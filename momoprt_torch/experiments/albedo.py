@@ -105,7 +105,9 @@ def albedo_scores(recovered: torch.Tensor, truth: torch.Tensor, ao: torch.Tensor
     ratio = a.mean(1) / t.mean(1)
     ratio = ratio / ratio.mean()
     oc = o - o.mean()
-    corr = float((oc * (ratio - ratio.mean())).sum() / (oc.norm() * (ratio - ratio.mean()).norm()).clamp_min(1e-12))
+    corr = float(
+        (oc * (ratio - ratio.mean())).sum() / (oc.norm() * (ratio - ratio.mean()).norm()).clamp_min(1e-12)
+    )
     slope = float((oc * (ratio - ratio.mean())).sum() / oc.square().sum().clamp_min(1e-12))
     return {"albedo_rms": float((a - t).square().mean().sqrt()),
             "albedo_rms_scaled": float((a * scale - t).square().mean().sqrt()),
@@ -253,8 +255,10 @@ def run_albedo_study(
         for s in shadings:
             sel = [r for r in rows if r["mode"] == mode and r["shading"] == s]
             if sel:
-                summary[f"{mode}/{s}"] = {k: sum(r[k] for r in sel) / len(sel)
-                                          for k in ("albedo_rms", "albedo_rms_scaled", "shadow_corr", "shadow_slope")}
+                summary[f"{mode}/{s}"] = {
+                    k: sum(r[k] for r in sel) / len(sel)
+                    for k in ("albedo_rms", "albedo_rms_scaled", "shadow_corr", "shadow_slope")
+                }
     metrics = {"summary": summary, "rows": rows, "seconds": time.perf_counter() - t0,
                "model": model.summary()}
     (out / "metrics.json").write_text(json.dumps(metrics, indent=1, default=float))

@@ -275,7 +275,10 @@ def _image_errors(model, regression, shapes, lights, references, albedo, idx, si
             verts = model(shapes.shape[i : i + 1], shapes.expression[i : i + 1]).cpu().float()
             theta = regression.theta_from_coefficients(shapes.shape[i : i + 1], shapes.expression[i : i + 1])
             momo_t = regression(theta).float()
-            region = render(verts, faces, inside[None], ambient_light(regression.bands), cam).image[0, ..., 0] > 0.999
+            region = (
+                render(verts, faces, inside[None], ambient_light(regression.bands), cam).image[0, ..., 0]
+                > 0.999
+            )
             if not bool(region.any()):
                 continue
             for lname, light in lights.items():

@@ -162,7 +162,8 @@ class CollectedRuns:
         return list(seen)
 
     def rows(self, metrics: Sequence[str] | None = None) -> list[dict[str, Any]]:
-        """One dict per run: status, reason, sweep, job, name, experiment, dir, overrides, parameters, metrics."""
+        """One dict per run: status, reason, sweep, job, name, experiment, dir, overrides, parameters,
+        metrics."""
         params = self.parameters
         keys = self.metric_keys if metrics is None else list(metrics)
         out = []
@@ -370,7 +371,8 @@ def read_run(path: str | Path, *, sweep: Path | None = None, metrics_files: Sequ
     if name is None:
         logs = sorted(path.glob("*.log"))
         name = logs[0].stem if logs else None
-    log_file = path / f"{name}.log" if name and (path / f"{name}.log").is_file() else next(iter(sorted(path.glob("*.log"))), None)
+    log_file = (path / f"{name}.log" if name and (path / f"{name}.log").is_file()
+                else next(iter(sorted(path.glob("*.log"))), None))
     run = Run(status="running", dir=path, sweep=sweep, num=num, name=name, experiment=experiment,
               overrides=overrides, log=log_file)
 
@@ -529,8 +531,8 @@ def collect_runs(root: str | Path | Sequence[str | Path], *, metrics_files: Sequ
     if job_name is not None:
         runs = [r for r in runs if r.name == job_name]
         sweeps = {k: s for k, s in sweeps.items() if s.name in (None, job_name)}
-    runs.sort(key=lambda r: ("" if r.sweep is None else str(r.sweep), r.num if r.num is not None else math.inf,
-                             "" if r.dir is None else str(r.dir)))
+    runs.sort(key=lambda r: ("" if r.sweep is None else str(r.sweep), r.num if r.num is not None
+                             else math.inf, "" if r.dir is None else str(r.dir)))
     return CollectedRuns(runs=runs, sweeps=list(sweeps.values()), problems=problems)
 
 
@@ -675,7 +677,8 @@ def write_collection(collected: CollectedRuns, output_dir: str | Path, x: str | 
 
     params = collected.parameters
     if x is None and params:  # swept parameters (over every run, ok or not): the first numeric one
-        values = {k: {r.params.get(k) for r in collected.runs if r.params.get(k) not in (None, "")} for k in params}
+        values = {k: {r.params.get(k) for r in collected.runs if r.params.get(k) not in (None, "")}
+                  for k in params}
         x = next((k for k in params if values[k] and all(_as_float(v) is not None for v in values[k])),
                  params[0])
     plots = []

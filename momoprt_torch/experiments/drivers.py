@@ -77,7 +77,8 @@ __all__ = [
 
 
 def component_names(model: MorphableModel) -> list[str]:
-    """``shape:i`` for every identity component, then ``expression:j`` (with its name where the model has one)."""
+    """``shape:i`` for every identity component, then ``expression:j`` (with its name where the model has
+    one)."""
     return [f"shape:{i}" for i in range(model.num_shape)] + [
         f"expression:{j} ({n})" if not n.startswith("expression") else f"expression:{j}"
         for j, n in enumerate(model.expression_names)]
@@ -132,7 +133,8 @@ def light_projection(model: MorphableModel, vertex_index: torch.Tensor, lights: 
 
 
 def _projected_statistics(ts, projection: torch.Tensor, coefficients, train_ids, val_ids, progress: bool):
-    """One pass: normal equations of the projected radiance on every coefficient, training and held-out shards."""
+    """One pass: normal equations of the projected radiance on every coefficient, training and held-out
+    shards."""
     proj = projection.float()
     stats = {"train": None, "validation": None}
     for i in tqdm(range(ts.num_shards), desc="drivers: projected statistics", disable=not progress,
@@ -223,7 +225,8 @@ def _solve_subset(train, validation, indices, ridge_grid) -> tuple[torch.Tensor,
 
 
 def _errors(model, shapes, lights, refs, image_size: int, within: float, reg) -> dict[str, float]:
-    """Mean errors within ``within`` sigma (% of white) of ``reg`` and the local model on the validation faces."""
+    """Mean errors within ``within`` sigma (% of white) of ``reg`` and the local model on the validation
+    faces."""
     res = evaluate_approximation(model, reg, shapes, lights, refs, image_size=image_size)
     return {k: 100 * v for k, v in mean_within(summarise_by_distance(res), within).items()}
 
@@ -242,13 +245,16 @@ def _costs(reg: TransferRegression, repeats: int) -> dict[str, float]:
     theta = torch.zeros(1, reg.num_params)
     with torch.no_grad():
         t = time_round_robin({"transfer": lambda: reg(theta),
-                              "irradiance": lambda: reg.irradiance(theta, light, normals if reg.kind == "matrix" else None)},
+                              "irradiance": lambda: reg.irradiance(theta, light, normals
+                                                                   if reg.kind == "matrix" else None)},
                              repeats=repeats, clock="cpu")
     return {"basis_mb": reg.basis.numel() * reg.basis.element_size() / 2**20,
             "transfer_ms": 1e3 * t["transfer"].median, "irradiance_ms": 1e3 * t["irradiance"].median}
 
 
-def _subsets(order: list[int], table: Sequence[int], compare: dict[str, Any], model) -> dict[str, list[tuple[str, int]]]:
+def _subsets(
+    order: list[int], table: Sequence[int], compare: dict[str, Any], model
+) -> dict[str, list[tuple[str, int]]]:
     """Driver sets to fit for real: greedy prefixes of the table's sizes, then the comparison sets."""
     names = [("shape", i) for i in range(model.num_shape)] + [("expression",
                                                                j) for j in range(model.num_expression)]
@@ -493,21 +499,25 @@ def drivers_report(m: dict) -> str:
     if m.get("training"):
         lines += ["", f"## Training set knobs (the recommended {m['recommended']['P']} drivers)", "",
                   f"| training set | shapes | rays | bake CPU s / shape | offline CPU s | {head} | ridge |",
-                  "| --- | --- | --- | --- | --- | " + " | ".join("---" for _ in range(2 * len(lights))) + " | --- |"]
+                  "| --- | --- | --- | --- | --- | " + " | ".join("---" for _ in range(2 * len(lights)))
+                  + " | --- |"]
         for r in m["training"]:
             vals = [r.get(f"momo_prt_image/{n}", float("nan")) for n in lights] + [
                 r.get(f"momo_prt/{n}", float("nan")) for n in lights]
             lines.append(f"| {r['set']} | {r['n']} | {r['num_rays']} | {r['bake_cpu_s_per_shape']:.3f} | "
                          f"{r['n'] * r['bake_cpu_s_per_shape']:.0f} | " + " | ".join(f"{v:.3f}" for v in vals)
                          + f" | {r['ridge']:g} |")
-        lines += ["",
-                  f"Recommended `regression.params` ({m['recommended']['P']}): `{m['recommended']['params']}`"]
+        lines += [
+            "",
+            f"Recommended `regression.params` ({m['recommended']['P']}): `{m['recommended']['params']}`",
+        ]
     lines += ["",
               "## Greedy ranking (proxy: held-out shards, pixel-weighted per-vertex radiance, % of white)",
               "", "| P | added | " + " | ".join(f"proxy {n}" for n in lights) + " |",
               "| --- | --- | " + " | ".join("---" for _ in lights) + " |"]
     for r in m["proxy_curve"]:
-        lines.append(f"| {r['P']} | {r['added']} | " + " | ".join(f"{r[f'proxy_{n}']:.3f}" for n in lights) + " |")
+        lines.append(f"| {r['P']} | {r['added']} | " + " | ".join(f"{r[f'proxy_{n}']:.3f}" for n in lights)
+                     + " |")
     lines += ["", "All components: " + ", ".join(f"{k} {v:.3f}" for k, v in m["proxy_all"].items()) + ".", "",
               "Ranking as `regression.params`: `" + ",".join(m["ranking_params"]) + "`", ""]
     return "\n".join(lines)

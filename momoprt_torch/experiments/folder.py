@@ -139,7 +139,8 @@ def prepare_items(paths: Sequence[Path], names: Sequence[str], target: Mapping[s
             continue
         try:
             given = tcfg.get("landmarks")
-            lm_file = None if given == "detect" else given if given and len(paths) == 1 else _landmark_file(path)
+            lm_file = (None if given == "detect" else given if given and len(paths) == 1
+                       else _landmark_file(path))
             photo = load_photo(path, lm_file, tcfg.get("linear"))
             if photo["landmarks"] is None and tcfg.get("face") == "all":
                 pts, vis, boxes = detect_landmarks(photo["image"], face="all", detector=opts["detector"],
@@ -353,7 +354,8 @@ def run_folder(
         row: dict[str, Any] = {"name": it["name"], "path": it["path"], "status": "ok", "error": "",
                                "face": it["face"], "detected": it["detected"], "crop": it["crop"],
                                "seconds": it["prepare_s"]}
-        errors = [f"{s}: {type(r).__name__}: {r}" for s in shadings if isinstance(r := results[s][k], Exception)]
+        errors = [f"{s}: {type(r).__name__}: {r}" for s in shadings
+                  if isinstance(r := results[s][k], Exception)]
         if errors:
             rows.append({**row, "status": "failed", "error": "; ".join(errors)})
             continue

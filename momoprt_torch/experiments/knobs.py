@@ -53,7 +53,8 @@ def cached_reference_transfers(
                       "shape": shapes.shape.tolist(), "expression": shapes.expression.tolist(),
                       "vertices": vertex_index.tolist()}, sort_keys=True, default=str)
     digest = hashlib.sha256(key.encode()).hexdigest()[:16]
-    path = None if cache_dir is None else Path(cache_dir) / "references" / f"{model.name}-{kind}-{digest}.safetensors"
+    path = (None if cache_dir is None
+            else Path(cache_dir) / "references" / f"{model.name}-{kind}-{digest}.safetensors")
     if path is not None and path.exists():
         data = load_file(str(path))
         n = shapes.distance.numel()
@@ -177,8 +178,10 @@ def knob_sweep(
 
     def errors(module, kind) -> dict[str, float]:
         res = evaluate_approximation(model, module, shapes, lights, refs_by_kind[kind])
-        return {f"error_{light}": 100 * float(err.mean()) for (m, light), err in res.errors.items() if m == "momo_prt"} | {
-            f"local_{light}": 100 * float(err.mean()) for (m, light), err in res.errors.items() if m == "local"}
+        return {f"error_{light}": 100 * float(err.mean()) for (m, light), err in res.errors.items()
+                if m == "momo_prt"} | {
+            f"local_{light}": 100 * float(err.mean()) for (m, light), err in res.errors.items()
+            if m == "local"}
 
     def transfer_time(module) -> float:
         theta = torch.zeros(1, module.num_params, dtype=module.dtype)
@@ -255,10 +258,12 @@ def write_table(rows: list[dict], output_dir: Path) -> None:
     lines = [("| knob | value | time | time of | MoMo-PRT error, side (%) | MoMo-PRT error, ambient (%) |"
              " local, side (%) | local, ambient (%) |"), "| --- | --- | --- | --- | --- | --- | --- | --- |"]
     for r in rows:
-        lines.append(f"| {r['knob']} | {r['value']} | {_fmt_time(r['time_s'])} | {r['time_of']} | "
-                     f"{r.get('error_side', float('nan')):.3f} | "
-                     f"{r.get('error_ambient', float('nan')):.3f} | "
-                     f"{r.get('local_side', float('nan')):.3f} | {r.get('local_ambient', float('nan')):.3f} |")
+        lines.append(
+            f"| {r['knob']} | {r['value']} | {_fmt_time(r['time_s'])} | {r['time_of']} | "
+            f"{r.get('error_side', float('nan')):.3f} | "
+            f"{r.get('error_ambient', float('nan')):.3f} | "
+            f"{r.get('local_side', float('nan')):.3f} | {r.get('local_ambient', float('nan')):.3f} |"
+        )
     (output_dir / "knobs.md").write_text("\n".join(lines) + "\n")
 
 

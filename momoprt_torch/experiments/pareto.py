@@ -192,7 +192,8 @@ def _fit_time(row: Mapping) -> float:
 
 def _rules(frame_budget_ms: float, error_tolerance: float, ground_truth_budget_s: float,
            error_tie: float = 0.02) -> dict[str, str]:
-    tie = f" (errors within {100 * error_tie:g} % of the lowest count as equal: the faster wins)" if error_tie else ""
+    tie = (f" (errors within {100 * error_tie:g} % of the lowest count as equal: the faster wins)"
+           if error_tie else "")
     return {
         "interactive": f"lowest error among settings with a frame time <= {frame_budget_ms:g} ms{tie}",
         "fitting": ("lowest time per fitting iteration (forward + backward; the frame time where not "
@@ -540,7 +541,8 @@ def run_pareto(
              model.name, vertex_index.numel(), num_shapes, gt["kind"], gt_bands, gt["num_rays"], gt_res)
 
     # models, cameras and lights per dtype (the float64 variant runs everything in float64)
-    models = {torch.float32: model if model.dtype == torch.float32 else copy.deepcopy(model).to(torch.float32)}
+    models = {torch.float32: model if model.dtype == torch.float32
+              else copy.deepcopy(model).to(torch.float32)}
     dtypes_used = {base_dtype, torch.float64, *[_dtype(d) for d in kn["dtypes"]]}
     for dt in dtypes_used:
         if dt not in models:
@@ -886,7 +888,8 @@ def run_pareto(
             "frame_q1_ms": 1e3 * frame_stats[src].q1 + bake_ms,
             "frame_q3_ms": 1e3 * frame_stats[src].q3 + bake_ms,
             "time_note": ("same per-frame work as the baseline (the knob changes the offline cost only)"
-                          if v.timed_as else "bake of the shape + render" if v.pipeline == FULL else "measured"),
+                          if v.timed_as else "bake of the shape + render" if v.pipeline == FULL
+                          else "measured"),
             "training_shapes": v.offline.get("training_shapes", ""),
             "offline_bake_s_per_shape": v.offline.get("bake_s_per_shape", float("nan")),
             "offline_fit_s": v.offline.get("fit_s", float("nan")),
@@ -907,7 +910,8 @@ def run_pareto(
     for r, f, ff in zip(rows, front, fit_front):
         r["pareto"] = bool(f)
         r["pareto_fit"] = bool(ff)
-    rules = {k: float(rec[k]) for k in ("frame_budget_ms", "error_tolerance", "ground_truth_budget_s", "error_tie")}
+    rules = {k: float(rec[k])
+             for k in ("frame_budget_ms", "error_tolerance", "ground_truth_budget_s", "error_tie")}
     pick_res = base_res if rec["resolution"] == "baseline" else None if rec["resolution"] is None \
         else int(rec["resolution"])
     picks = recommend(rows, **rules, resolution=pick_res)
@@ -1132,7 +1136,8 @@ def plot_pareto(rows: list[dict], path: str | Path, *, frame_budget_ms: float | 
                        zorder=3)
             for r in sel:
                 text = ("baseline" if knob == BASELINE else
-                        "local" if r.get("pipeline") == LOCAL else "full PRT, GT settings" if knob == REFERENCE
+                        "local" if r.get("pipeline") == LOCAL else "full PRT, GT settings"
+                        if knob == REFERENCE
                         else str(r["setting"]).split(" (")[0][:28])
                 ax.annotate(text, (r[tkey], max(r["error"], 1e-6)), fontsize=6.5, xytext=(3, 3),
                             textcoords="offset points")

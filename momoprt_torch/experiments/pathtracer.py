@@ -52,8 +52,14 @@ __all__ = ["face_coefficients", "interpolate_loglog", "plot_time_vs_error", "run
 
 
 # --------------------------------------------------------------------------------------------- helpers
-def face_coefficients(model, seed: int = 0, sigma: float = 1.0, num_shape: int | None = None,
-                      num_expression: int | None = None, color_sigma: float | None = None) -> dict[str, torch.Tensor]:
+def face_coefficients(
+    model,
+    seed: int = 0,
+    sigma: float = 1.0,
+    num_shape: int | None = None,
+    num_expression: int | None = None,
+    color_sigma: float | None = None,
+) -> dict[str, torch.Tensor]:
     """One random face ``{"shape", "expression", "color"}`` ``(1, K')`` from ``model.sample`` with ``sigma``
     (0: the mean face), only the first ``num_shape`` / ``num_expression`` components non-zero (None: all);
     the colour with ``color_sigma`` (default ``sigma``)."""
@@ -440,7 +446,13 @@ def run_mitsuba_comparison(
         px_range = ao_range[tri.clamp_min(0)]
         img = full_images[best_full]
         # how concentrated the difference is: share of the squared error in the worst 1 % of the pixels
-        sq = (full_images[best_full].double() - gt.double())[region_px].square().mean(-1).sort(descending=True).values
+        sq = (
+            (full_images[best_full].double() - gt.double())[region_px]
+            .square()
+            .mean(-1)
+            .sort(descending=True)
+            .values
+        )
         top = max(1, sq.numel() // 100)
         interp_top = {"top1pct_share": float(sq[:top].sum() / sq.sum().clamp_min(1e-30)),
                       "without_top1pct": math.sqrt(max(float(sq[top:].mean()) - noise * noise, 0.0))}
@@ -608,8 +620,10 @@ def _markdown(d: dict) -> str:
          f"**{eq['speedup']:.0f}x** the time of MoMo-PRT."),
     ]
     if m.get("momo_prt_vs_full_prt") is not None:
-        lines.append(f"MoMo-PRT against full PRT itself ({m['full_prt_reference']}): "
-                     f"{100 * m['momo_prt_vs_full_prt']:.3f} % (local: {100 * m['local_vs_full_prt']:.3f} %).")
+        lines.append(
+            f"MoMo-PRT against full PRT itself ({m['full_prt_reference']}): "
+            f"{100 * m['momo_prt_vs_full_prt']:.3f} % (local: {100 * m['local_vs_full_prt']:.3f} %)."
+        )
     for kind, e in d["equal_error_full_prt"].items():
         if e["how"] == "below_first":
             rays = f"<= {e['rays']:.0f} rays (the fewest measured already does better)"

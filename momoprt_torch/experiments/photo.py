@@ -104,7 +104,9 @@ def astronaut_target() -> dict:
     return {"image": srgb_to_linear(img[..., :3]), "landmarks": lm, "visible": vis, "name": "astronaut"}
 
 
-def crop_box(landmarks: torch.Tensor, size: tuple[int, int], margin: float = 0.6) -> tuple[int, int, int, int]:
+def crop_box(
+    landmarks: torch.Tensor, size: tuple[int, int], margin: float = 0.6
+) -> tuple[int, int, int, int]:
     """A square ``(x0, y0, x1, y1)`` pixel box around the finite landmarks, enlarged by ``margin`` x
     their extent on every side and clipped to the ``(H, W)`` image."""
     ok = torch.isfinite(landmarks).all(-1)
@@ -451,7 +453,8 @@ def write_layers(out_dir: str | Path, result, model, target: torch.Tensor, *, tr
     if ao_opts.get("delight", True):
         regions = ao_opts.get("regions") or image_regions
         r = delit_albedo(target.to(verts.dtype), verts[0], model.faces, result.camera, light, t,
-                         vertex_weight=None if not regions else model.region_mask(list(regions)).to(verts.dtype),
+                         vertex_weight=None if not regions
+                         else model.region_mask(list(regions)).to(verts.dtype),
                          smoothness=float(ao_opts.get("smoothness", 0.3)),
                          prior_weight=float(ao_opts.get("prior_weight", 0.01)),
                          mirror=mirror_vertices(model.mean) if ao_opts.get("mirror", True) else None,
@@ -634,7 +637,8 @@ def layers_figure(run_dir: str | Path, shadings: Sequence[str], path: str | Path
             axes[i][j].set_title(label + (f" (x{exposure:.2f})" if name in exposed else ""), fontsize=8)
         # where this model's de-lit albedo differs from the local model's: shadows the local one kept
         ratio_ax = axes[i][len(cols) + 1]
-        mine, local = run / sh_name / "albedo_delit_mean_shape.exr", run / "local" / "albedo_delit_mean_shape.exr"
+        mine, local = (run / sh_name / "albedo_delit_mean_shape.exr",
+                       run / "local" / "albedo_delit_mean_shape.exr")
         if sh_name != "local" and mine.is_file() and local.is_file():
             a, b = read_image(mine)[..., :3].mean(-1), read_image(local)[..., :3].mean(-1)
             r = torch.where(b > 1e-4, a / b.clamp_min(1e-4), torch.ones_like(a))
@@ -802,8 +806,15 @@ def run_fit(
         delit[shading] = info["delit_albedo"]
         log.info("%s: %s", shading,
                  {k: round(v, 5) for k, v in fits[shading].items() if isinstance(v, float)})
-    comp = comparison_figure(image, results, model, out / "comparison.png", lms, delit=delit,
-                             title=f"{tgt['name']} ({model.name}): target, fits, and albedo on the mean shape")
+    comp = comparison_figure(
+        image,
+        results,
+        model,
+        out / "comparison.png",
+        lms,
+        delit=delit,
+        title=f"{tgt['name']} ({model.name}): target, fits, and albedo on the mean shape",
+    )
     if dict(layers or {}).get("enabled", True):
         lay_fig = layers_figure(out, shadings, out / "layers.png",
                                 title=f"{tgt['name']} ({model.name}): layers of each fit"

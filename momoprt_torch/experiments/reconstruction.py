@@ -433,9 +433,9 @@ def run_reconstruction(
     return metrics
 
 
-# =============================================================================================================
+# ============================================================================================================
 # The independent benchmark: path-traced (Mitsuba 3) targets, estimated pose, noisy landmarks (issue #11).
-# =============================================================================================================
+# ============================================================================================================
 TARGET_FILES = ("image.exr", "landmarks.json", "truth.json", "face_mask.png")
 SPLITS = ("validation", "test")
 FIT_METHODS = ("local", "momo_prt", "full_prt")
@@ -704,7 +704,9 @@ def sample_albedo(model, gen: torch.Generator, settings: TargetSettings,
     return albedo.clamp(0.01, 0.95).to(model.dtype), info
 
 
-def sample_light(gen: torch.Generator, settings: TargetSettings, dtype=torch.float32) -> tuple[torch.Tensor, dict]:
+def sample_light(
+    gen: torch.Generator, settings: TargetSettings, dtype=torch.float32
+) -> tuple[torch.Tensor, dict]:
     """A positive SH light: ambient plus the lobe ``((1 + d.w) / 2)^p`` (exactly ``p + 1`` bands) from the
     side
     or from above, hardness ``p`` log-uniform in ``settings.hardness``, slightly tinted."""
@@ -731,7 +733,8 @@ def sample_light(gen: torch.Generator, settings: TargetSettings, dtype=torch.flo
 
 
 def sample_pose(gen: torch.Generator, settings: TargetSettings) -> dict:
-    """Yaw (about model ``y``) and pitch (about model ``x``) uniform in ``+-`` the ranges, a small translation."""
+    """Yaw (about model ``y``) and pitch (about model ``x``) uniform in ``+-`` the ranges, a small
+    translation."""
     from kornia.geometry.conversions import rotation_matrix_to_axis_angle
 
     yaw, pitch = _uniform(gen, -settings.yaw_degrees, settings.yaw_degrees), _uniform(
@@ -860,7 +863,9 @@ def load_target(folder: str | Path, model=None, width: int | None = None) -> dic
                           f"{tuple(image.shape)}")
     mask = read_image(folder / "face_mask.png", linear=False)
     if tuple(mask.shape[:2]) != (size, size):
-        raise TargetError(f"{folder / 'face_mask.png'}: expected {size} x {size}, got {tuple(mask.shape[:2])}")
+        raise TargetError(
+            f"{folder / 'face_mask.png'}: expected {size} x {size}, got {tuple(mask.shape[:2])}"
+        )
     mask = mask[..., 0] > 0.5
     if not bool(mask.any()):
         raise TargetError(f"{folder / 'face_mask.png'}: no face pixel")
@@ -893,7 +898,8 @@ def downsample_target(target: Mapping[str, Any], width: int) -> dict:
 
 
 def target_folder(cache_dir: str | Path, model, settings: TargetSettings, seed: int) -> Path:
-    """Where the target of ``seed`` is cached: ``cache_dir/reconstruction_targets/<model+settings key>/seed_<seed>``."""
+    """Where the target of ``seed`` is cached: ``cache_dir/reconstruction_targets/<model+settings
+    key>/seed_<seed>``."""
     return Path(cache_dir) / "reconstruction_targets" / settings.key(model) / f"seed_{int(seed):06d}"
 
 
@@ -921,7 +927,8 @@ def make_targets(model, settings: TargetSettings, seeds: Sequence[int], cache_di
 
 # --------------------------------------------------------------------------------------------- metrics
 def kabsch(source: torch.Tensor, target: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
-    """Rotation ``R (3, 3)`` and translation ``t (3,)`` minimising ``sum_i |R s_i + t - t_i|^2`` (no scale)."""
+    """Rotation ``R (3, 3)`` and translation ``t (3,)`` minimising ``sum_i |R s_i + t - t_i|^2`` (no
+    scale)."""
     check_tensor(source, ("N", 3), "source")
     check_tensor(target, ("N", 3), "target", {"N": source.shape[0]})
     s, t = source.double(), target.double()
@@ -935,7 +942,8 @@ def kabsch(source: torch.Tensor, target: torch.Tensor) -> tuple[torch.Tensor, to
 
 def aligned_vertex_errors(vertices: torch.Tensor, reference: torch.Tensor,
                           mask: torch.Tensor) -> torch.Tensor:
-    """Per-vertex distances ``(M,)`` (mm) of the masked vertices after rigid (Kabsch) alignment to the reference."""
+    """Per-vertex distances ``(M,)`` (mm) of the masked vertices after rigid (Kabsch) alignment to the
+    reference."""
     v, r = vertices.detach().double()[mask], reference.detach().double()[mask]
     rot, t = kabsch(v, r)
     return (v @ rot.T + t - r).norm(dim=-1)
@@ -991,7 +999,8 @@ def split_schedule(schedule, loss=None):
 
     schedule = Schedule.coerce(schedule)
     default_image = float((loss.weights if loss is not None else {}).get("image", 1.0))
-    first = next((i for i, s in enumerate(schedule.stages) if float(s.weights.get("image", default_image)) != 0),
+    first = next((i for i, s in enumerate(schedule.stages)
+                  if float(s.weights.get("image", default_image)) != 0),
                  len(schedule.stages))
     if first == len(schedule.stages):
         raise ValueError("schedule: no stage has an image term; the benchmark needs a photometric stage")
@@ -1006,7 +1015,8 @@ def result_init(result) -> dict:
 
 
 def fit_landmarks_only(model, camera, target: Mapping[str, Any], schedule, loss=None, fitter=None):
-    """The landmark stages alone (pose from the landmarks by POSIT first): the start of every photometric fit."""
+    """The landmark stages alone (pose from the landmarks by POSIT first): the start of every photometric
+    fit."""
     lms, vis = target["landmarks"].to(model.dtype), target["visible"]
     opts = {k: v for k, v in dict(fitter or {}).items() if k not in ("full_prt",)}
     return fit(None, model, camera, lms, vis, shading="local", schedule=schedule, loss=loss,
@@ -1180,7 +1190,8 @@ def paired_test(rows: Sequence[Mapping], metric: str, base: str, other: str) -> 
 
 def summarise_benchmark(rows: Sequence[Mapping], methods: Sequence[str], alpha: float = 0.05,
                         hardness_bins: Sequence[float] = (2, 5, 12, 1000)) -> dict:
-    """Means / medians per method and metric, paired Wilcoxon tests, goals and shape error by light hardness."""
+    """Means / medians per method and metric, paired Wilcoxon tests, goals and shape error by light
+    hardness."""
     import statistics
 
     names = [*BASELINES, *methods]
@@ -1243,7 +1254,8 @@ def summarise_benchmark(rows: Sequence[Mapping], methods: Sequence[str], alpha: 
 
 
 def benchmark_table(summary: Mapping[str, Any], methods: Sequence[str]) -> str:
-    """Markdown: one row per method (means; shape also relative to the mean-shape baseline), then the tests."""
+    """Markdown: one row per method (means; shape also relative to the mean-shape baseline), then the
+    tests."""
     means = summary["means"]
     base = means["mean_shape"]["shape"]
     lines = [("| method | n | shape RMS [mm] | / mean shape | image RMS | light error | wall s / fit | "
@@ -1279,7 +1291,8 @@ def benchmark_table(summary: Mapping[str, Any], methods: Sequence[str]) -> str:
     at = summary.get("transfer_at_truth") or {}
     if at:
         lines += ["",
-                  "At the true shape, pose and light, against full PRT (image RMS on face pixels): " + ", ".join(
+                  "At the true shape, pose and light, against full PRT (image RMS on face pixels): "
+                  + ", ".join(
             f"{k} {v:.4f}" for k, v in at.items()) + " (what the shading model itself misses)."]
     hc = summary.get("hardness_correlation") or {}
     if hc:
@@ -1356,7 +1369,8 @@ def plot_error_maps(model, errors: Mapping[str, torch.Tensor], face_mask_v: torc
 
 # --------------------------------------------------------------------------------------------- the run
 def transfer_fingerprint(transfer) -> str:
-    """A content hash of a MoMo-PRT regression (its coefficients, kind and basis), not of where it came from."""
+    """A content hash of a MoMo-PRT regression (its coefficients, kind and basis), not of where it came
+    from."""
     import hashlib
 
     h = hashlib.sha256(json.dumps([getattr(transfer, "coefficient_names", None),
@@ -1482,7 +1496,8 @@ def run_benchmark(
         # in the split, any shard
         position = int(tgt["truth"]["seed"]) - int(bench.splits[bench.split]["seed"])
         methods = [m for m in bench.methods
-                   if m != "full_prt" or bench.full_prt_targets is None or position < int(bench.full_prt_targets)]
+                   if m != "full_prt" or bench.full_prt_targets is None
+                   or position < int(bench.full_prt_targets)]
         rows.append(fit_target(fit_model, camera, tgt, output_dir / "fits" / tgt["name"], methods=methods,
                                transfer=transfer, schedule=schedule, loss=loss, fitter=fitter,
                                face_mask_v=face_v, settings_hashes=shash, save_images=bench.save_images,

@@ -197,7 +197,9 @@ def _section(exp: Experiment, run: dict, record: dict, run_dir: Path, figure_pre
         # the report's own title is replaced by the section heading; its images point at docs/figures
         text = re.sub(r"\A#[^\n]*\n", "", text).strip()
         text = re.sub(r"^(#+)", r"#\1", text, flags=re.MULTILINE)
-        text = _IMAGE.sub(lambda m: f"![{m.group(1)}]({figure_prefix}{exp.name}_{Path(m.group(2)).name})", text)
+        text = _IMAGE.sub(
+            lambda m: f"![{m.group(1)}]({figure_prefix}{exp.name}_{Path(m.group(2)).name})", text
+        )
         lines += [text, ""]
     for fig in exp.figures:
         if fig not in (report.read_text() if report.is_file() else ""):

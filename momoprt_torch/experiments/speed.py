@@ -414,7 +414,9 @@ def train_small_regression(
     return reg, info
 
 
-def _regressions(model, kinds, checkpoint, train, cache_dir, vertex_index, bands, progress) -> tuple[dict, dict]:
+def _regressions(
+    model, kinds, checkpoint, train, cache_dir, vertex_index, bands, progress
+) -> tuple[dict, dict]:
     regs, info = {}, {}
     if checkpoint:
         path = Path(str(checkpoint))
@@ -800,7 +802,8 @@ def table1_markdown(metrics: Mapping[str, Any]) -> str:
             f"- {_LABELS[name]}: {metrics[f'speedup/{name}']:.1f}x faster than full PRT "
             f"(goal {GOAL_SPEEDUP:g}x: "
             f"{'met' if metrics[f'goal/{name}_{GOAL_SPEEDUP:g}x_full_prt'] else 'MISSED'}); "
-            + (f"on CPU time {metrics[f'speedup_cpu/{name}']:.1f}x; " if f"speedup_cpu/{name}" in metrics else "")
+            + (f"on CPU time {metrics[f'speedup_cpu/{name}']:.1f}x; " if f"speedup_cpu/{name}" in metrics
+               else "")
             + f"transfer stage alone {metrics[f'speedup_transfer/{name}']:.0f}x; "
             f"{metrics[f'ratio/{name}_vs_local']:.2f}x the time of local (wall"
             + (f"; CPU clock {cpu:.2f}x" if cpu is not None else "")
@@ -870,7 +873,9 @@ def plot_table1(metrics: Mapping[str, Any], path: str | Path) -> Path:
     ax.invert_yaxis()
     ax.set_xlim(min(times) / 2, max(times) * 30)
     ax.set_xlabel("ms per sample (median, log scale); (speed-up vs full PRT)")
-    ax.set_title(f"{metrics['mesh/name']}: {metrics['mesh/vertices']:,} vertices, {metrics['image/width']} px")
+    ax.set_title(
+        f"{metrics['mesh/name']}: {metrics['mesh/vertices']:,} vertices, {metrics['image/width']} px"
+    )
     left = [0.0] * len(names)
     colors = plt.get_cmap("tab10")
     for j, s in enumerate(STAGES):

@@ -108,7 +108,8 @@ def _split(name: str) -> tuple[str, str]:
 
 
 def _named(mods: dict[str, TransferRegression], modes: Sequence[str]) -> dict[str, TransferRegression]:
-    return {name if mode == "pixel" else f"{name} | {mode} shadow": m for mode in modes for name, m in mods.items()}
+    return {name if mode == "pixel" else f"{name} | {mode} shadow": m for mode in modes
+            for name, m in mods.items()}
 
 
 def _reference(model, reg, coeffs, rays: int):

@@ -274,7 +274,8 @@ class Schedule:
 
     @classmethod
     def default(cls) -> Schedule:
-        """Landmarks and pose (150 iterations), then all photometric terms (300); = ``configs/fit/default``."""
+        """Landmarks and pose (150 iterations), then all photometric terms (300); =
+        ``configs/fit/default``."""
         return cls(stages=[
             Stage("landmarks", 150, ("rotation", "translation", "shape", "expression"),
                   {"image": 0.0, "landmarks": 1.0, "shape": 0.5, "expression": 0.5, "color": 0.0}),
@@ -696,7 +697,9 @@ class Fitter(nn.Module):
         self.translation = nn.Parameter(torch.zeros(b, 3, dtype=dt, device=dev))
         self.log_focal = nn.Parameter(torch.zeros(b, 1, dtype=dt, device=dev))
 
-        self.light = nn.Parameter(ambient_light(self.bands, 0.5, dtype=dt, device=dev).expand(b, k, 3).clone())
+        self.light = nn.Parameter(
+            ambient_light(self.bands, 0.5, dtype=dt, device=dev).expand(b, k, 3).clone()
+        )
         self._light_initialised = False
 
         if shading == "momo_prt" and transfer is None:
@@ -988,7 +991,8 @@ class Fitter(nn.Module):
 
     # ------------------------------------------------------------------ objective
     def project_landmarks(self, vertices: torch.Tensor, camera: Camera) -> tuple[torch.Tensor, torch.Tensor]:
-        """``(B, 68, 2)`` projected landmarks and ``(B, 68)`` validity (on the model, in front of the camera)."""
+        """``(B, 68, 2)`` projected landmarks and ``(B, 68)`` validity (on the model, in front of the
+        camera)."""
         pts = vertices[:, self.landmark_index]
         pc = camera.world_to_camera(pts)
         z = pc[..., 2:3]
@@ -1224,7 +1228,8 @@ class Fitter(nn.Module):
                     callback(iteration, step)
                 iteration += 1
                 if progress:
-                    bar.set_postfix({k: f"{float(v):.4g}" for k, v in step.terms.items() if k in ("total", "image", "landmarks")})
+                    bar.set_postfix({k: f"{float(v):.4g}" for k, v in step.terms.items()
+                                     if k in ("total", "image", "landmarks")})
                 info["iterations"] = it + 1
                 n = len(totals)
                 w = schedule.window
@@ -1239,7 +1244,12 @@ class Fitter(nn.Module):
             stages_out.append(info)
 
         t_final = time.perf_counter()
-        if self.shading == "full_prt" and self._fixed_transfer is None and target is not None and iteration > 0:
+        if (
+            self.shading == "full_prt"
+            and self._fixed_transfer is None
+            and target is not None
+            and iteration > 0
+        ):
             self.rebake()  # the final render with the bake of the final shape
         with torch.no_grad():
             final = self(target, landmarks, landmarks_visible, weights=last_weights or None,

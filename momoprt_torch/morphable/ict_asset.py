@@ -63,7 +63,8 @@ ICT_ASSET = Path(__file__).resolve().parent.parent / "data" / "ict_facekit" / "i
 ASSET_FORMAT = 1
 GRID_MM = 1.0 / 256.0
 CM_TO_MM = 10.0
-REBUILD_COMMAND = "python -m momoprt_torch.morphable.ict_asset --source <ict-facekit-full or FaceXModel folder>"
+REBUILD_COMMAND = ("python -m momoprt_torch.morphable.ict_asset --source <ict-facekit-full or "
+                   "FaceXModel folder>")
 _NEUTRAL = "generic_neutral_mesh.obj"
 _IDENTITY_FILE = re.compile(r"^identity(\d+)\.obj$")
 _ZIP_DATE = (1980, 1, 1, 0, 0, 0)

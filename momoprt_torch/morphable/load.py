@@ -20,7 +20,9 @@ MODEL_FORMATS = ("synthetic", "ict", "bfm2017", "bfm2009")
 def _detect(path: Path) -> str:
     if path.is_dir():
         for folder in (path, path / "FaceXModel"):
-            if (folder / "generic_neutral_mesh.obj").exists() or (folder / "ict_facekit_vertices.npz").exists():
+            if (folder / "generic_neutral_mesh.obj").exists() or (
+                folder / "ict_facekit_vertices.npz"
+            ).exists():
                 return "ict"
         raise FileNotFoundError(
             f"{path}: expected an ICT-FaceKit folder (with FaceXModel/generic_neutral_mesh.obj) "

@@ -341,7 +341,8 @@ class MorphableModel(nn.Module):
                           stacklevel=2)
         meta = dict(self.metadata)
         src = self.metadata.get("source_vertices")
-        meta["source_vertices"] = (torch.as_tensor(src)[kept.cpu()] if src is not None else kept.cpu()).tolist()
+        meta["source_vertices"] = (torch.as_tensor(src)[kept.cpu()] if src is not None
+                                   else kept.cpu()).tolist()
         return MorphableModel(
             mean=self.mean[kept],
             shape_basis=self.shape_basis[kept],

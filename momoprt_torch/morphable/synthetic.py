@@ -248,7 +248,8 @@ def _albedo_samples(mean: torch.Tensor, n: int, gen: torch.Generator) -> torch.T
     out = out + (0.8 + 0.2 * r(n, 1, 1)) * eyes[None, :, None] * white
     out = out + (0.3 * r(n, 1, 1)).clamp_min(0) * stubble[None, :, None] * dark
     u, v = X / 70.0, Y / 100.0
-    waves = torch.stack([torch.cos(math.pi * (i * u + j * v) / 2 + 0.7 * j) for i in range(3) for j in range(3)], -1)
+    waves = torch.stack([torch.cos(math.pi * (i * u + j * v) / 2 + 0.7 * j) for i in range(3)
+                         for j in range(3)], -1)
     out = out + 0.02 * torch.einsum("vf,nfc->nvc", waves, r(n, waves.shape[-1], 3))
     return out.clamp(0.02, 0.95)
 

@@ -81,8 +81,11 @@ def bake_from_config(cfg) -> dict:
     model, mask = _model_and_mask(cfg)
     kw = _bake_kwargs(cfg)
     settings = training_set_settings(model, vertex_mask=mask, **kw)
-    out = resolve_path(cfg.out_dir) if cfg.get("out_dir") else training_set_dir(resolve_path(cfg.paths.cache_dir),
-                                                                                model, settings)
+    out = (
+        resolve_path(cfg.out_dir)
+        if cfg.get("out_dir")
+        else training_set_dir(resolve_path(cfg.paths.cache_dir), model, settings)
+    )
     events = {"baked": [], "skipped": []}
 
     def on_event(event: str, **info) -> None:

@@ -144,7 +144,9 @@ def reference_bake(
             f = (4.0 * math.pi) * (vis * cos.clamp_min(0))[:, None] * y
         elif kind == "matrix":
             vis_m = torch.where(cos <= 0, torch.ones_like(vis), vis)
-            f = (4.0 * math.pi) * (vis_m[:, None, None] * y[:, :, None] * y[:, None, :]).reshape(num_rays, k * k)
+            f = (4.0 * math.pi) * (vis_m[:, None, None] * y[:, :, None] * y[:, None, :]).reshape(
+                num_rays, k * k
+            )
         else:
             raise ValueError(f"kind: expected 'vector' or 'matrix', got {kind!r}")
         a = 4.0 * vis * cos.clamp_min(0)

@@ -29,7 +29,9 @@ def _flat_targets(targets: torch.Tensor, module: TransferRegression) -> torch.Te
 
 
 @torch.no_grad()
-def evaluate_regression(module: TransferRegression, batches: Batches, batch_size: int = 256) -> dict[str, float]:
+def evaluate_regression(
+    module: TransferRegression, batches: Batches, batch_size: int = 256
+) -> dict[str, float]:
     """Stream ``(theta (N, P), targets (N, V, D) or (N, V*D))`` batches through ``module``.
 
     Returns:
@@ -179,7 +181,9 @@ def fit_adam(
     return report
 
 
-def _evaluate_standardised(module: TransferRegression, batches: Batches, mu, sd, y_mu, y_sd) -> dict[str, float]:
+def _evaluate_standardised(
+    module: TransferRegression, batches: Batches, mu, sd, y_mu, y_sd
+) -> dict[str, float]:
     """Raw-unit validation metrics mid-training (the module holds standardised weights then)."""
     sse, ss, n = 0.0, 0.0, 0
     with torch.no_grad():

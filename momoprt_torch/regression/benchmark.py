@@ -45,7 +45,8 @@ LARGE_MB = 32.0
 def _medians(fns: dict[str, Callable[[], object]], repeats: int, warmup: int,
              min_time: float = 0.0) -> dict[str, float]:
     """Median seconds per call, round robin (:func:`momoprt_torch.timing.time_round_robin`)."""
-    return {k: v.median for k, v in time_round_robin(fns, repeats=repeats, warmup=warmup, min_time=min_time).items()}
+    return {k: v.median
+            for k, v in time_round_robin(fns, repeats=repeats, warmup=warmup, min_time=min_time).items()}
 
 
 def bytes_moved(v: int, p: int, b: int, d: int, itemsize: int = 4) -> int:
@@ -346,7 +347,8 @@ def run_benchmark(output_dir, threads: int | None = None, **kwargs) -> dict:
     if result["rows"]:
         files.append(str(plot_benchmark(result, out / "benchmark_regression.png")))
     summ = result["summary"]
-    flat = {f"ratio/{k}": summ[k] for k in ("forward", "forward_vdp", "forward_addmm", "matmul_p", "auto", "auto_grad")}
+    flat = {f"ratio/{k}": summ[k]
+            for k in ("forward", "forward_vdp", "forward_addmm", "matmul_p", "auto", "auto_grad")}
     flat["goal/forward_within_1.3x_fraction"] = summ["forward_within_goal"]
     for g in summ["goal_by_group"]:
         flat[f"ratio_median/forward_{g['kind']}_B{g['B']}"] = g["median_ratio"]

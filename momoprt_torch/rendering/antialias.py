@@ -97,8 +97,9 @@ def antialias(
         # Vertices behind the camera would project through infinity: keep them at the near plane.
         z = v_cam[..., 2:3]
         safe = torch.where(z > cam.near, z, torch.full_like(z, cam.near))
-        screen = v_cam[...,
-                       :2] / safe * cam.focal.to(v_cam.dtype).unsqueeze(1) + cam.principal.to(v_cam.dtype).unsqueeze(1)
+        screen = v_cam[..., :2] / safe * cam.focal.to(v_cam.dtype).unsqueeze(1) + cam.principal.to(
+            v_cam.dtype
+        ).unsqueeze(1)
     facing = _screen_facing(screen.detach(), faces)  # (B, F)
     ids = fragments.triangle_id
     depth = fragments.depth.detach()
@@ -160,7 +161,9 @@ def antialias(
                 silhouette = (nb < 0) | (facing[bi, nb.clamp_min(0)] != facing[bi, tri_c])
                 # each edge is handled by the pair direction it is more perpendicular to
                 steep = e[:, 1].abs() >= e[:, 0].abs() if axis == 2 else e[:, 0].abs() > e[:, 1].abs()
-                crossing = (f_occ.detach() * f_oth.detach() < 0) & silhouette & steep & valid_tri & same_side & ~done
+                crossing = (
+                    (f_occ.detach() * f_oth.detach() < 0) & silhouette & steep & valid_tri & same_side & ~done
+                )
                 if not bool(crossing.any()):
                     continue
                 denom = torch.where(crossing, f_occ - f_oth, torch.ones_like(f_occ))

@@ -60,8 +60,9 @@ def _load(name: str, ict_path: str | None):
 def _transfer(model, kind: str, params: int, checkpoint: str | None):
     if checkpoint:
         return TransferRegression.load(checkpoint, model=model)
-    coeffs = [("shape", i) for i in range(min(3, model.num_shape))] + [("expression",
-                                                                        i) for i in range(min(3, model.num_expression))]
+    coeffs = [("shape", i) for i in range(min(3, model.num_shape))] + [
+        ("expression", i) for i in range(min(3, model.num_expression))
+    ]
     coeffs = coeffs[:params]
     reg = TransferRegression(model.num_vertices, bands=3, kind=kind, coefficients=coeffs)
     with torch.no_grad():
@@ -152,7 +153,11 @@ def run_benchmark(
                         ids = rasterize_triangle_ids(vc, faces, cam, cull_backfaces=cull)[0].numpy()
                         row["agreement_with_embree"] = float((ids == hits).mean())
                         row["rasterize_ids"] = median_ms(
-                            lambda vc=vc, f=faces, c=cam, k=cull: rasterize_triangle_ids(vc, f, c, cull_backfaces=k), repeats)
+                            lambda vc=vc, f=faces, c=cam, k=cull: rasterize_triangle_ids(
+                                vc, f, c, cull_backfaces=k
+                            ),
+                            repeats,
+                        )
                         row["rasterize"] = median_ms(
                             lambda v=v, f=faces, c=cam, k=cull: rasterize(v, f, c, cull_backfaces=k), repeats)
                         for kind, reg in regs.items():

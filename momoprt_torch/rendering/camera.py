@@ -144,8 +144,11 @@ class Camera:
         cy = height / 2.0 if cy is None else cy
 
         def vec(x, name):
-            t = torch.as_tensor(x, dtype=dtype, device=device) if not isinstance(x,
-                                                                                 torch.Tensor) else x.to(dtype)
+            t = (
+                torch.as_tensor(x, dtype=dtype, device=device)
+                if not isinstance(x, torch.Tensor)
+                else x.to(dtype)
+            )
             if t.dim() == 0:
                 t = t.reshape(1)
             check_shape(t, (None,), name)
@@ -320,7 +323,9 @@ def apply_pose(vertices: torch.Tensor, axis_angle: torch.Tensor, translation: to
     return vertices @ rot.transpose(-1, -2).to(vertices.dtype) + tr.to(vertices.dtype).unsqueeze(-2)
 
 
-def look_at(eye, target=(0.0, 0.0, 0.0), up=(0.0, 1.0, 0.0), dtype=None, device=None) -> tuple[torch.Tensor, torch.Tensor]:
+def look_at(
+    eye, target=(0.0, 0.0, 0.0), up=(0.0, 1.0, 0.0), dtype=None, device=None
+) -> tuple[torch.Tensor, torch.Tensor]:
     """World-to-camera ``(R, t)`` of an OpenCV camera at ``eye`` looking at ``target``.
 
     The camera's ``z`` points at the target and its image ``y`` (down) is opposite to ``up``.
@@ -405,7 +410,8 @@ def framing_camera(vertices: torch.Tensor, width: int, height: int | None = None
         >>> cam.project_points(torch.tensor([[[0.0, 10.0, 10.0]]])).tolist()
         [[[32.0, 32.0]]]
     """
-    kw = {k: val for k, val in camera_kwargs.items() if not (k in ("field_of_view_mm", "fov_degrees") and val is None)}
+    kw = {k: val for k, val in camera_kwargs.items()
+          if not (k in ("field_of_view_mm", "fov_degrees") and val is None)}
     fit_view = margin is not None and "field_of_view_mm" not in kw and "fov_degrees" not in kw
     if kw.get("target") is None or fit_view:
         v = vertices.detach().reshape(-1, 3)

@@ -150,8 +150,11 @@ def render_shading_comparison(
             t0 = time.perf_counter()
             reg = TransferRegression.load(momo_prt_checkpoint, model=model)
             with torch.no_grad():
-                t = reg(reg.theta_from_coefficients(shape if shape is not None else torch.zeros(1, 0, dtype=dtype),
-                                                    expression))
+                t = reg(
+                    reg.theta_from_coefficients(
+                        shape if shape is not None else torch.zeros(1, 0, dtype=dtype), expression
+                    )
+                )
             transfers[mode] = (t,
                                {"transfer_vertices": reg.vertex_index, "seconds": time.perf_counter() - t0})
         elif mode == "full_prt":

@@ -201,7 +201,8 @@ def mitsuba_available(variant: str = DEFAULT_VARIANT) -> tuple[bool, str]:
         return False, str(exc)
     # LLVM present but unusable (e.g. too old): the first kernel fails, with any exception
     except Exception as exc:  # noqa: BLE001
-        return False, (f"mitsuba failed to render a test scene with {variant!r} ({type(exc).__name__}: {exc}); "
+        return False, (f"mitsuba failed to render a test scene with {variant!r} "
+                       f"({type(exc).__name__}: {exc}); "
                        f"{_INSTALL_HINT}")
     return True, ""
 
@@ -478,7 +479,8 @@ def mitsuba_scene(
 
 
 def load_scene(scene: dict | Any):
-    """``mi.load_dict(scene)`` for a dict from :func:`mitsuba_scene`; a loaded ``mi.Scene`` is returned as is."""
+    """``mi.load_dict(scene)`` for a dict from :func:`mitsuba_scene`; a loaded ``mi.Scene`` is returned as
+    is."""
     mi = _mi()
     if isinstance(scene, dict):
         return mi.load_dict(scene)

@@ -102,7 +102,9 @@ def rasterize_reference(
         s = float(2**SUBPIXEL_BITS)
         scr = torch.round(scr * s) / s
     X, Y = scr[..., 0], scr[..., 1]  # (B, T, 3)
-    area2 = (X[..., 1] - X[..., 0]) * (Y[..., 2] - Y[..., 0]) - (Y[..., 1] - Y[..., 0]) * (X[..., 2] - X[..., 0])
+    area2 = (X[..., 1] - X[..., 0]) * (Y[..., 2] - Y[..., 0]) - (Y[..., 1] - Y[..., 0]) * (
+        X[..., 2] - X[..., 0]
+    )
     valid = valid & (area2 != 0)
     if cull_backfaces:
         valid = valid & (area2 < 0)

@@ -159,7 +159,8 @@ def _pixel_shadow_residual(fragments: Fragments, normals: torch.Tensor, light: t
 
 
 def _lobe_times_light(lobe: torch.Tensor, light: torch.Tensor, pixel_batch: torch.Tensor) -> torch.Tensor:
-    """``sum_k lobe_pk l_k`` ``(P, 3)`` with one light ``(1, K, 3)`` or one per batch element ``(B, K, 3)``."""
+    """``sum_k lobe_pk l_k`` ``(P, 3)`` with one light ``(1, K, 3)`` or one per batch element ``(B, K,
+    3)``."""
     if light.shape[0] == 1:
         return lobe @ light[0]
     return torch.bmm(lobe.unsqueeze(1), light.index_select(0, pixel_batch)).squeeze(1)
@@ -231,7 +232,8 @@ def render(
         >>> from momoprt_torch.rendering import face_camera, render
         >>> from momoprt_torch.sh import ambient_light
         >>> v = torch.tensor([[-50.0, -50, 0], [50, -50, 0], [0, 50, 0]])
-        >>> out = render(v, torch.tensor([[0, 1, 2]]), torch.full((3, 3), 0.5), ambient_light(), face_camera(32))
+        >>> out = render(v, torch.tensor([[0, 1, 2]]), torch.full((3, 3), 0.5), ambient_light(),
+        ...              face_camera(32))
         >>> out.image.shape, round(float(out.image[0, 16, 16, 0]), 3)
         (torch.Size([1, 32, 32, 3]), 0.5)
     """
@@ -289,7 +291,8 @@ def render(
     if transfer_vertices is not None:
         transfer_vertices = transfer_vertices.to(device=vertices.device, dtype=torch.int64)
         nv = vertices.shape[1]
-        if transfer_vertices.numel() and (int(transfer_vertices.min()) < 0 or int(transfer_vertices.max()) >= nv):
+        if transfer_vertices.numel() and (int(transfer_vertices.min()) < 0
+                                          or int(transfer_vertices.max()) >= nv):
             raise ShapeError(f"transfer_vertices: expected mesh vertex ids in [0, {nv}), got range "
                              f"[{int(transfer_vertices.min())}, {int(transfer_vertices.max())}]")
     frags = rasterize(vertices, faces, camera, cull_backfaces=cull_backfaces, chunk_size=chunk_size)
