@@ -31,6 +31,9 @@ TINY_TRAIN = ["model=synthetic", "model.resolution=24", "dataset.k=1", "dataset.
               "bake.num_rays=16",
               "evaluation.per_distance=1", "evaluation.distances=[1,2]", "evaluation.num_rays=16",
               "evaluation.image_size=0", "progress=false", "regression.progress=false"]
+# The default drivers (regression.params) rank ICT components the synthetic head does not have (it has 8
+# expression components); the sweeps that keep the default drive the synthetic head with the paper's set.
+SYNTHETIC_DRIVERS = "regression.params='shape:0-2,expression:0-2'"
 TINY_FIT = ["model=synthetic", "model.resolution=24", "fit=fast", "width=32", "target.num_rays=32",
             "fitter.full_prt.num_rays=16", "progress=false"]
 TINY_TRAINING_IN_PROCESS = ["momo_prt.train.bake.num_rays=8", "momo_prt.train.dataset.n=4",
@@ -203,7 +206,7 @@ def test_train_multirun_partial_sweep_is_collected(tmp_path):
     and a failed row whose reason is the job's exception, logged by the job_status callback."""
     sweep = tmp_path / "sweep"
     proc = _multirun("train", "experiment=sweep_training_size", "dataset.n=6,0", *TINY_TRAIN,
-                     "hydra/launcher=basic",
+                     SYNTHETIC_DRIVERS, "hydra/launcher=basic",
                      f"hydra.sweep.dir={sweep}", f"paths.cache_dir={tmp_path / 'cache'}", cwd=tmp_path,
                      ok=False)
     # dataset.n=0 fails before baking; Hydra re-raises the failure
@@ -232,7 +235,8 @@ def test_train_multirun_joblib_runs_the_presets_own_job_list(tmp_path):
     of the same preset."""
     tiny = [*TINY_TRAIN, "dataset.n=8", f"paths.cache_dir={tmp_path / 'cache'}"]
     single = _compose("train",
-                      ["experiment=sweep_coefficients", *tiny, f"paths.output_dir={tmp_path / 'single'}"],
+                      ["experiment=sweep_coefficients", *tiny, SYNTHETIC_DRIVERS,
+                       f"paths.output_dir={tmp_path / 'single'}"],
                       hydra=False)
     _script("train").main(single)  # bakes the shared set (the preset's documented first step)
     sweep = tmp_path / "sweep"
