@@ -120,9 +120,8 @@ def prepare_items(paths: Sequence[Path], names: Sequence[str], target: Mapping[s
 
     Returns:
         ``(items, rows)``: items ready to fit (``name``, ``path``, ``face``, and
-        :func:`~.photo.prepare_photo`'s
-        keys), and summary rows of the images that failed (``status="failed"``, ``error``) or were
-        finished before (``status="skipped"``, the old row).
+        :func:`~.photo.prepare_photo`'s keys), and summary rows of the images that failed
+        (``status="failed"``, ``error``) or were finished before (``status="skipped"``, the old row).
     """
     tcfg = dict(target or {})
     items: list[dict] = []

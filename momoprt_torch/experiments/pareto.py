@@ -468,22 +468,18 @@ def run_pareto(
             lights, or a light name: the error the front and the rules use).
         camera: ``distance`` (mm) and ``margin`` (field of view / the region's extent) of the frontal camera.
         knobs: the values tried per knob (see :data:`DEFAULTS`; an empty list skips a knob):
-            ``full_prt_rays``,
-            ``full_prt_bands`` and ``full_prt_kinds`` (full PRT bakes with ``full_prt_knob_rays`` rays),
-            ``training_rays``, ``bands``, ``kinds``, ``coefficients`` (counts ``P``: the first ``ceil(P/2)``
-            shape
-            and ``P//2`` expression components; ``"all"``; or explicit specs), ``training_sizes``,
-            ``per_pixel``, ``resolutions``, ``dtypes``, ``references`` (``local``,
+            ``full_prt_rays``, ``full_prt_bands`` and ``full_prt_kinds`` (full PRT bakes with
+            ``full_prt_knob_rays`` rays), ``training_rays``, ``bands``, ``kinds``, ``coefficients`` (counts
+            ``P``: the first ``ceil(P/2)`` shape and ``P//2`` expression components; ``"all"``; or explicit
+            specs), ``training_sizes``, ``per_pixel``, ``resolutions``, ``dtypes``, ``references`` (``local``,
             ``full_prt_ground_truth_settings``).
         timing: ``repeats``, ``warmup``, ``min_time``, ``clock`` (``cpu``: process CPU time, robust on a
-            shared
-            machine; ``wall``), ``rebake_every`` (full PRT fitting), ``fit_iterations`` (time them),
+            shared machine; ``wall``), ``rebake_every`` (full PRT fitting), ``fit_iterations`` (time them),
             ``bake_repeats`` (median of this many bakes of the mean shape per training setting, after a
             warm-up).
         recommend_options: ``frame_budget_ms``, ``error_tolerance`` (%), ``ground_truth_budget_s``,
-            ``error_tie``
-            and ``resolution`` (the output size the overall picks must have: ``"baseline"``, a number, or
-            ``None`` for any; see :func:`recommend`).
+            ``error_tie`` and ``resolution`` (the output size the overall picks must have: ``"baseline"``, a
+            number, or ``None`` for any; see :func:`recommend`).
         workers: ray-casting processes for the training sets and ground truth (timed bakes use one).
         progress: progress bars.
 

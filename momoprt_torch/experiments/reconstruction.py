@@ -463,8 +463,7 @@ class TargetSettings:
         max_noise: the rendering noise (per-channel RMS on face pixels, white = 1) every target must stay
             below.
         max_spp: while the noise is not below ``max_noise``, the samples are doubled up to this many
-            (``None``:
-            ``spp`` only; a target still too noisy is an error).
+            (``None``: ``spp`` only; a target still too noisy is an error).
         identity_sigma: standard deviation of every identity (shape) coefficient.
         blendshapes: ``(min, max)`` number of active blendshapes, weights uniform in ``[0, blendshape_max]``.
         blendshape_max: the largest blendshape weight.
@@ -681,8 +680,7 @@ def smooth_field(points: torch.Tensor, gen: torch.Generator, wavelengths: tuple[
 def sample_albedo(model, gen: torch.Generator, settings: TargetSettings,
                   face_regions=("face",)) -> tuple[torch.Tensor, dict]:
     """Per-vertex linear albedo ``(V, 3)`` of a target: the model's skin albedo scaled per channel, constant
-    or
-    (with probability ``smooth_albedo_probability``) modulated by a smooth random field (std = the drawn
+    or (with probability ``smooth_albedo_probability``) modulated by a smooth random field (std = the drawn
     amplitude over the face, mostly luminance); eyes, teeth and mouth get fixed part colours."""
     base = model.albedo_mean.detach().double().mean(0)
     tint = torch.tensor([_uniform(gen, 0.94, 1.06) for _ in range(3)], dtype=torch.float64)

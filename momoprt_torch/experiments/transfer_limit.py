@@ -3,9 +3,9 @@
 An all-component regression (``P`` = every identity and expression mode) streams ``(P + 1) V D`` numbers per
 evaluation. Two knobs make it cheap (:meth:`~momoprt_torch.TransferRegression.compress`: ``R`` shared transfer
 modes instead of ``P`` weights; :meth:`~momoprt_torch.TransferRegression.prune`: drop rows that stay
-unshadowed
-over the coefficient range, which the local model then shades), and the renderer pays for ``T l`` only on the
-remaining rows. For every setting this study measures, side by side and round robin (CPU time, one thread):
+unshadowed over the coefficient range, which the local model then shades), and the renderer pays for ``T l``
+only on the remaining rows. For every setting this study measures, side by side and round robin (CPU time, one
+thread):
 
 * ``regression``: one evaluation ``T(theta)`` of the module (``B = 1``);
 * ``frame``: a 256 px per-pixel frame with that transfer, and its ratio to the local model's frame;
@@ -124,9 +124,8 @@ def _reference(model, reg, coeffs, rays: int):
 def _errors(model, mods: dict[str, TransferRegression], faces, lights: dict, camera, rays: int,
             modes: Sequence[str] = ("pixel",)) -> dict[str, dict[str, float]]:
     """RMS image differences (face pixels, linear, relative to white), averaged over the faces: of every
-    module
-    to the uncompressed regression (``<light>``: what compression and pruning cost) and of every module and
-    the
+    module to the uncompressed regression (``<light>``: what compression and pruning cost) and of every module
+    and the
     local model to full PRT (``<light>_truth``)."""
     named = _named(mods, modes)
     names = [*named, "local"]

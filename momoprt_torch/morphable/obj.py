@@ -7,9 +7,8 @@ located in contiguous runs with two C-level regex searches per run and converted
 
 Positions (``v``), texture coordinates (``vt``) and polygon corners (``f``: the vertex index and, when
 given, the texture index after the first ``/``) are read; normals, groups and materials are ignored. Negative
-(relative) face indices are
-resolved against the total vertex count, which is exact for the usual layout where every ``v`` line
-precedes the ``f`` lines.
+(relative) face indices are resolved against the total vertex count, which is exact for the usual layout where
+every ``v`` line precedes the ``f`` lines.
 
 An optional on-disk cache (``cache_dir``) stores parsed arrays as ``.npz`` keyed by the file's resolved
 path, size and modification time, so a changed file is re-parsed.

@@ -183,8 +183,7 @@ def training_coefficients(
         uniform_fraction: probability that a random sample is uniform in the cube instead of Gaussian.
         active_expressions: a random sample moves only this many expression components, chosen at random
             among the first ``random_expression`` (``None``: all of them). Blendshape faces use a few at a
-            time
-            (a smile, an open jaw); all 57 of ICT's at once is no face at all.
+            time (a smile, an open jaw); all 57 of ICT's at once is no face at all.
         faces_fraction: probability that a random sample is instead a face as it occurs
             (:func:`momoprt_torch.morphable.faces_as_they_occur`: every component varies, 1-4 active
             blendshapes), at a distance drawn uniformly from ``faces_sigma``.
@@ -786,8 +785,7 @@ def bake_training_set(
             :func:`training_coefficients`).
         shard_size: samples per shard.
         vertex_mask: bake only these vertices (bool ``(V,)`` or indices; e.g.
-            ``model.region_mask(["face"])``);
-            all triangles occlude.
+            ``model.region_mask(["face"])``); all triangles occlude.
         workers: processes per job for the ray casting.
         worker_index, worker_count: this job's share of the shards.
         progress: tqdm progress bars.
