@@ -71,6 +71,9 @@ def test_mean_within_two_sigma():
 # and BLAS, and fails if the regression stops capturing the shadows (local shading has no shadows at all).
 RATIO_MEASURED = {"side": 0.265, "ambient": 0.227}
 RATIO_MARGIN = 1.5
+# Regression error falls with training size: per-vertex error from 6 training shapes / from 24, measured
+# 1.44 (both lights); the bound asks for a clear drop with margin.
+SIZE_RATIO_BOUND = 1.2
 
 
 def test_momo_prt_beats_local_shading_on_faces_as_they_occur(ict, tmp_path):
@@ -89,7 +92,15 @@ def test_momo_prt_beats_local_shading_on_faces_as_they_occur(ict, tmp_path):
         refs, _ = reference_transfers(ict, shapes, 3, "matrix", reg.vertex_index, {"num_rays": 128}, progress=False)
         lights = {n: light_preset(n, bands=3, dtype=torch.float64) for n in ("side", "ambient")}
         res = evaluate_approximation(ict, reg, shapes, lights, refs, image_size=64)
+        # the same regression from fewer training shapes (same sampler, 6 instead of 24) is further off
+        small_ts = bake_training_set(ict, tmp_path / "small", kind="matrix", num_rays=32, n=6, k=0, shard_size=6,
+                                     faces_fraction=1.0, faces_sigma=(0.0, 1.5), vertex_mask=mask, progress=False)
+        small, _ = fit_from_training_set(small_ts, params="shape:0-1,expression:26", model=ict, progress=False)
+        res_small = evaluate_approximation(ict, small, shapes, lights, refs)
     for light in ("side", "ambient"):
         momo = float(res.errors[("momo_prt_image", light)].mean())
         local = float(res.errors[("local_image", light)].mean())
         assert momo / local < RATIO_MARGIN * RATIO_MEASURED[light], (light, momo, local)
+        many = float(res.errors[("momo_prt", light)].mean())
+        few = float(res_small.errors[("momo_prt", light)].mean())
+        assert few > SIZE_RATIO_BOUND * many, (light, few, many)

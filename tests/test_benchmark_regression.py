@@ -3,6 +3,7 @@ summary fits, plot and files. The script end to end is tested in test_transfer.p
 
 import json
 import math
+import statistics
 
 import pytest
 import torch
@@ -62,15 +63,22 @@ def test_run_benchmark_tiny_writes_files(tmp_path):
                         repeats=2, warmup=1, min_time=0.0, progress=False)
     assert len(res["rows"]) == 4
     for r in res["rows"]:
-        assert r["ratio"]["matmul"] == 1.0 and r["ratio"]["matmul_p"] > 0
-        assert r["forward_gb_s"] > 0 and r["matmul_gb_s"] > 0 and math.isfinite(r["forward_gb_s"])
+        # forward and matmul stream the same bytes, so their time ratio is the inverse of their bandwidths
+        assert r["ratio"]["forward"] == pytest.approx(r["matmul_gb_s"] / r["forward_gb_s"], rel=1e-6)
+        # bandwidths in a plausible range for one CPU core (unit errors are off by 1e3 or more): measured
+        # 0.3-27 GB/s at these sizes
+        assert 0.01 < r["forward_gb_s"] < 500 and 0.01 < r["matmul_gb_s"] < 500
         assert r["bytes"] == bytes_moved(r["V"], r["P"], r["B"], r["D"])
         assert r["weight_mb"] == pytest.approx((r["P"] + 1) * r["V"] * r["D"] * 4 / 2**20, abs=0.01)
     for name in ("benchmark_regression.json", "benchmark_regression.md", "benchmark_regression.png", "metrics.json"):
         assert (tmp_path / name).stat().st_size > 0
     metrics = json.loads((tmp_path / "metrics.json").read_text())
-    assert 0 <= metrics["goal/forward_within_1.3x_fraction"] <= 1
-    assert metrics["ratio_median/forward_matrix_B1"] > 0 and "loglog_slope/forward_vector_B1" in metrics
+    rows = res["rows"]
+    within = sum(r["ratio"]["forward"] <= 1.3 for r in rows) / len(rows)
+    assert metrics["goal/forward_within_1.3x_fraction"] == pytest.approx(within)
+    matrix = sorted(r["ratio"]["forward"] for r in rows if r["kind"] == "matrix" and r["B"] == 1)
+    assert metrics["ratio_median/forward_matrix_B1"] == pytest.approx(statistics.median(matrix))
+    assert "loglog_slope/forward_vector_B1" in metrics
     md = benchmark_table(res)
     assert "forward GB/s" in md and "within 1.3x" in md and "## Growth" in md
     assert plot_benchmark(res, tmp_path / "again.png").exists()

@@ -17,7 +17,13 @@ def test_outward_unit_normals_and_known_value():
     torch.testing.assert_close(n.norm(dim=-1), torch.ones(4, dtype=torch.float64))
     c = v.mean(0)
     assert ((n * (v - c)).sum(-1) > 0).all()
-    # the vertex at (1,1,1)-facing corner: normal of face (1,2,3) plus two axis faces, area weighted
+    # known values, worked by hand: the origin sums the three axis faces (-x, -y, -z, area 1/2 each) to
+    # -(1, 1, 1)/sqrt(3); vertex (1, 0, 0) sums -z/2 - y/2 and the slanted face's (1, 1, 1)/2 (area
+    # sqrt(3)/2 times its unit normal) to (1/2, 0, 0), i.e. +x, which only area weighting gives (angle or
+    # uniform weighting would tilt it toward the slanted face)
+    s = 3 ** -0.5
+    expected = torch.tensor([[-s, -s, -s], [1, 0, 0], [0, 1, 0], [0, 0, 1]], dtype=torch.float64)
+    torch.testing.assert_close(n, expected)
     torch.testing.assert_close(triangle_areas(v, f)[3], torch.tensor(3 ** 0.5 / 2, dtype=torch.float64))
 
 

@@ -186,28 +186,63 @@ def test_antialias_blends_only_silhouettes_and_gives_outline_gradients():
     shift[:, 0] = 1.0
     aa.sum().backward()
     assert float((vv.grad * shift).sum()) != 0.0
-    # finite differences of the coverage agree in sign with the analytic gradient of a translation
-    def coverage(dx):
-        vs = v + torch.tensor([dx, 0.0, 0.0], dtype=D)
-        frs = rasterize(vs, f, cam)
-        return antialias(interpolate(torch.ones(v.shape[0], 3, dtype=D), frs), frs, vs, f, cam).sum()
-    assert torch.isfinite(coverage(0.01))
+    # the analytic gradient of the covered area under a scaling agrees in sign with central differences,
+    # but recovers only part of it on this smooth head: silhouette pixels whose covering triangle does not
+    # own the silhouette edge (thin, grazing triangles) get no gradient, as in nvdiffrast (measured 0.22 of
+    # the finite difference at 40 px, 0.46 at 160 px; 0.96 on a large-faceted octahedron, tested below)
+    g, fd = _scaling_gradient_and_difference(v, f, cam)
+    assert 0.1 < g / fd < 0.6, (g, fd)
     nb = edge_neighbours(f)
     assert (nb >= 0).all()  # closed mesh
 
 
+def _coverage(vs, f, cam):
+    frs = rasterize(vs, f, cam)
+    return antialias(interpolate(torch.ones(vs.shape[0], 3, dtype=D), frs), frs, vs, f, cam).sum()
+
+
+def _scaling_gradient_and_difference(v, f, cam, h=0.05):
+    """d(antialiased coverage)/d(scale about the centroid): analytic, and by central differences."""
+    c = v.mean(0)
+    vv = v.detach().clone().requires_grad_(True)
+    _coverage(vv, f, cam).backward()
+    g = float((vv.grad * (v - c)).sum())
+    fd = float(_coverage(c + (1 + h) * (v - c), f, cam) - _coverage(c + (1 - h) * (v - c), f, cam)) / (2 * h)
+    return g, fd
+
+
+def test_antialias_gradient_equals_finite_differences_on_large_facets():
+    # a closed octahedron, rotated off the pixel grid: every silhouette pixel's triangle owns its edge, so
+    # the analytic area gradient matches central differences (measured ratio 0.96; the area itself grows as
+    # scale^2, so the difference is 2 x the area, 1200 px here)
+    r, a = 50.0, 0.3
+    v = torch.tensor([[r, 0, 0], [-r, 0, 0], [0, r, 0], [0, -r, 0], [0, 0, r], [0, 0, -r]], dtype=D)
+    rot = torch.tensor([[math.cos(a), -math.sin(a), 0], [math.sin(a), math.cos(a), 0], [0, 0, 1]], dtype=D)
+    v = v @ rot.T
+    f = torch.tensor([[0, 2, 4], [2, 1, 4], [1, 3, 4], [3, 0, 4], [2, 0, 5], [1, 2, 5], [3, 1, 5], [0, 3, 5]])
+    cam = face_camera(40, distance=400.0, field_of_view_mm=200.0, dtype=D)
+    g, fd = _scaling_gradient_and_difference(v, f, cam)
+    assert fd == pytest.approx(2 * float(_coverage(v, f, cam)), rel=0.03)
+    assert g == pytest.approx(fd, rel=0.1)
+
+
 def test_per_pixel_matrix_shading_differs_from_gouraud_but_converges():
-    v, f = head(3)
-    n = vertex_normals(v, f).unsqueeze(0)
-    albedo = torch.full((v.shape[0], 3), 0.5, dtype=D)
-    light = side_light(dtype=D)
-    cam = face_camera(48, distance=400.0, field_of_view_mm=200.0, dtype=D)
-    t = unshadowed_transfer(n, 3, "matrix")
-    pp = render(v, f, albedo, light, cam, shading="full_prt", transfer=t)
-    pv = render(v, f, albedo, light, cam, shading="full_prt", transfer=t, per_pixel=False)
-    diff = (pp.image - pv.image).abs().max()
-    assert 0 < diff < 0.05
-    assert math.isfinite(float(pp.image.sum()))
+    # per-pixel and per-vertex (Gouraud) shading differ on a coarse mesh and converge as it is refined:
+    # RMS over the face pixels measured 0.0077, 0.0041, 0.0015 for 162, 642, 2562 vertices
+    rms = []
+    for level in (2, 3, 4):
+        v, f = head(level)
+        n = vertex_normals(v, f).unsqueeze(0)
+        albedo = torch.full((v.shape[0], 3), 0.5, dtype=D)
+        cam = face_camera(48, distance=400.0, field_of_view_mm=200.0, dtype=D)
+        t = unshadowed_transfer(n, 3, "matrix")
+        pp = render(v, f, albedo, side_light(dtype=D), cam, shading="full_prt", transfer=t)
+        pv = render(v, f, albedo, side_light(dtype=D), cam, shading="full_prt", transfer=t, per_pixel=False)
+        d = (pp.image - pv.image)[0][pp.mask[0]]
+        assert torch.isfinite(d).all()
+        rms.append(float(d.pow(2).mean().sqrt()))
+    assert rms[0] > 1.5 * rms[1] > 1.5 * 1.5 * rms[2] > 0, rms
+    assert rms[0] < 0.02  # a small difference even on 162 vertices
 
 
 def test_hdr_environment_map_read_with_openimageio_lights_a_render(tmp_path):

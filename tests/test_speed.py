@@ -187,23 +187,34 @@ def test_run_table1_tiny(tiny, tmp_path):
     reg = _random_regression(tiny, "vector", index)
     reg.model_hash = tiny.model_hash()
     ckpt = reg.save(tmp_path / "vector.safetensors")
+    # 96 px: big enough that per-call bookkeeping outside the five stages is negligible (at 32 px it was up
+    # to 26 % of a ~1 ms local sample), so the stage sums can be held to the total
     m = run_table1(tiny, tmp_path / "run", cache_dir=tmp_path / "cache", regions=["face"],
-                   **{**_TINY, "momo_prt": {**_TINY["momo_prt"], "checkpoint": str(ckpt)}})
+                   **{**_TINY, "width": 96, "momo_prt": {**_TINY["momo_prt"], "checkpoint": str(ckpt)}})
     names = ["local", "momo_prt_vector", "momo_prt_matrix", "full_prt", "full_prt_32rays"]
     for n in names:
         assert m[f"time_ms/{n}"] > 0 and math.isfinite(m[f"time_ms/{n}"])
         assert m[f"speedup/{n}"] > 0 and math.isfinite(m[f"speedup_32rays/{n}"])
         stages = m["methods"][n]["stages_ms"]
         assert set(stages) == set(STAGES) and all(x >= 0 for x in stages.values())
-        # the stages add up to about the whole sample (loose: ms-scale timings of a tiny model on a shared
-        # machine; this catches unit or bookkeeping errors, which are off by 1000x or by a whole stage)
-        assert 0.1 < sum(stages.values()) / m[f"time_ms/{n}"] < 10
-    assert m["speedup/full_prt"] == 1.0 and m["speedup_32rays/full_prt_32rays"] == 1.0
+        # Table 1's stages add up to the whole sample: measured 0.97-1.02 of the median total at 96 px
+        # (medians of the stages need not add exactly); 20 % is the issue's bound
+        assert 0.8 < sum(stages.values()) / m[f"time_ms/{n}"] < 1.2, (n, stages, m[f"time_ms/{n}"])
+    # speedups are ratios of the medians (not t/t of one timing): recompute them from the stored medians
+    for n in names:
+        assert m[f"speedup/{n}"] == pytest.approx(m["time_ms/full_prt"] / m[f"time_ms/{n}"], rel=1e-9)
     assert m["methods"]["local"]["stages_ms"]["transfer"] < m["methods"]["full_prt"]["stages_ms"]["transfer"]
     for k in ("vector", "matrix"):
-        assert m[f"ratio/momo_prt_{k}_vs_local"] > 0 and m[f"ratio_cpu/momo_prt_{k}_vs_local"] > 0
-        assert m[f"speedup_transfer/momo_prt_{k}"] > 0
-        assert 0 <= m[f"image_rmse/momo_prt_{k}_vs_full_prt"] < 1 and m[f"image_rmse/local_vs_full_prt_{k}"] > 0
+        name = f"momo_prt_{k}"
+        # the regression is cheaper than tracing rays even at 8-16 rays on this tiny head (measured 5-30x;
+        # timings of ms-scale stages on a shared 2-core machine are noisy, hence the margin)
+        assert m[f"speedup_transfer/{name}"] > 2
+        assert 1e-4 < m[f"image_rmse/local_vs_full_prt_{k}"] < 0.05
+    # the trained matrix regression is closer to full PRT than the local model (measured 0.0058 vs 0.0078 of
+    # white, deterministic); the vector checkpoint of this test holds random weights, so it is far off (0.31)
+    assert m["image_rmse/momo_prt_matrix_vs_full_prt"] < 0.9 * m["image_rmse/local_vs_full_prt_matrix"]
+    assert m["image_rmse/momo_prt_vector_vs_full_prt"] > 0.1
+    for k in ("vector", "matrix"):
         assert isinstance(m[f"goal/momo_prt_{k}_1000x_full_prt"], bool)
     assert m["full_prt/num_rays"] in (8, 16) and m["mesh/shadowed_vertices"] == index.numel()
     assert m["time_ms_cpu/full_prt"] > 0 and all(m[f"speedup_cpu/{n}"] > 0 for n in names[:3])

@@ -167,7 +167,13 @@ def test_presets_run_in_process_with_tiny_overrides(tmp_path):
                              f"paths.cache_dir={tmp_path / 'cache'}"], hydra=False)
     assert cfg.bake.kind == "matrix" and cfg.evaluation.num_rays == 16  # preset, then the tiny overrides
     err = _script("train").main(cfg)
-    assert 0 < err < 1 and (tmp_path / "fig3" / "metrics.json").is_file()
+    fig3 = json.loads((tmp_path / "fig3" / "metrics.json").read_text())["error_within_2sigma"]
+    # the job returns its headline number; 6 training shapes of the synthetic head (which barely
+    # self-shadows) already help under ambient light (measured MoMo-PRT / local 0.78) and stay about
+    # level under the side light (1.04); deterministic (seeded bakes)
+    assert err == pytest.approx(fig3["momo_prt/side"])
+    assert fig3["momo_prt/ambient"] < 0.9 * fig3["local/ambient"], fig3
+    assert fig3["momo_prt/side"] < 1.2 * fig3["local/side"], fig3
     cfg = _compose("reconstruction", ["experiment=same_renderer_synthetic", "model=synthetic", "model.resolution=24",
                                       *TINY_RECONSTRUCTION, f"paths.output_dir={tmp_path / 't2'}",
                                       f"paths.cache_dir={tmp_path / 'cache'}"], hydra=False)
@@ -185,7 +191,9 @@ def test_ict_presets_run_with_tiny_overrides(name, tmp_path):
     if name == "fig3_ict":
         cfg = _compose("train", [f"experiment={name}", *TINY_TRAIN[2:], "dataset.n=8", "compare_adam=false",
                                  "workers=1", *common], hydra=False)
-        assert 0 < _script("train").main(cfg) < 1
+        err = _script("train").main(cfg)
+        fig3 = json.loads((tmp_path / "run" / "metrics.json").read_text())["error_within_2sigma"]
+        assert err == pytest.approx(fig3["momo_prt/side"]) and err < fig3["local/side"], fig3
     else:
         cfg = _compose("reconstruction", [f"experiment={name}", *TINY_RECONSTRUCTION, *common], hydra=False)
         assert _script("reconstruction").run(cfg)["means"]

@@ -23,7 +23,17 @@ def test_train_script_writes_checkpoint_metrics_report_and_plot(tmp_path):
     metrics = json.loads((run / "metrics.json").read_text())
     assert set(metrics["error_within_2sigma"]) >= {"momo_prt/side", "local/side", "momo_prt/ambient", "local/ambient",
                                                     "momo_prt_adam/side", "momo_prt_image/side", "local_image/side"}
-    assert all(0 <= v < 1 for v in metrics["error_within_2sigma"].values())
+    # MoMo-PRT is far closer to full PRT than the unshadowed local model, even from 12 shapes at 32 rays:
+    # measured MoMo-PRT / local 0.13-0.28 on faces as they occur and 0.20-0.44 in the paper's setting
+    # (per-vertex and image errors, both lights; seeded, so deterministic); Adam within 1.12x of ridge
+    for setting, bound in (("faces", 0.4), ("paper", 0.6)):
+        err = metrics["evaluations"][setting]["error_within_2sigma"]
+        for key in ("", "_image"):
+            for light in ("side", "ambient"):
+                ratio = err[f"momo_prt{key}/{light}"] / err[f"local{key}/{light}"]
+                assert ratio < bound, (setting, key, light, ratio)
+    err = metrics["error_within_2sigma"]
+    assert all(err[f"momo_prt_adam/{light}"] < 1.5 * err[f"momo_prt/{light}"] for light in ("side", "ambient"))
     # two held-out settings, each with its own table: faces as they occur (the main one) and the paper's
     assert metrics["main_setting"] == "faces" and set(metrics["evaluations"]) == {"faces", "paper"}
     assert metrics["evaluations"]["faces"]["error_within_2sigma"] == metrics["error_within_2sigma"]
