@@ -230,9 +230,11 @@ def render_shading_comparison(
         if a in images and b in images:
             d = difference_norm(srgb[a], srgb[b])
             m = mask if mask is not None else torch.ones_like(d, dtype=torch.bool)
-            rms = float(((srgb[a] - srgb[b])[m] ** 2).mean().sqrt()) if bool(m.any()) else 0.0
+            # RMS on the linear images, like every other error of the package; the difference norms are
+            # of the displayed (sRGB) images, as the paper's Fig. 2 (d) shows them
+            rms = masked_rms(images[a], images[b], m) if bool(m.any()) else 0.0
             metrics[f"{a}_vs_{b}"] = {
-                "rms_relative": rms,  # RGB RMS over the face, relative to white = 1
+                "rms_relative": rms,  # RGB RMS over the face, linear, relative to white = 1
                 "mean_norm": float(d[m].mean()) if bool(m.any()) else 0.0,
                 "max_norm": float(d.max()),
             }
