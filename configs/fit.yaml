@@ -50,8 +50,8 @@ target:
   num_rays: 1024
   noise: 0.0           # Gaussian pixel noise (linear)
   use_landmarks: true  # give the fit the projected model landmarks
-  mask: null           # image-loss pixels: landmarks (a face mask from the target's landmarks) | null (the
-                       # fit's own face region)
+  mask: landmarks      # image-loss pixels: landmarks (a face mask from the target's landmarks; chosen on the
+                       # reconstruction benchmark's validation split) | null (the fit's own face region)
   mask_forehead: 0.0   # mask=landmarks: how far above the brows (x face height)
   pose:
     axis_angle: [0.0, 0.0, 0.0]
@@ -95,7 +95,7 @@ fitter:
   num_color: null
   optimise_focal: false
   per_pixel: true
-  antialias: false
+  antialias: true            # silhouette gradients (chosen with target.mask=landmarks on the benchmark's validation split)
   cull_backfaces: true
   background: 0.0
   image_regions: [face]      # model regions whose pixels enter the image loss and the light solve
