@@ -86,3 +86,84 @@ experiments:
             study.prune_samples=4, study.repeats=2]
     report: transfer_limit.md
     figures: [transfer_limit.png]
+  train_benchmark:
+    title: "The reconstruction benchmark's checkpoint: every component drives the regression"
+    script: train
+    about: >-
+      The MoMo-PRT regression of the reconstruction benchmark: all 100 identity modes and 57 blendshapes drive
+      it, trained on 384 shapes of the whole head (face region baked, 512-ray matrix transfer) in which every
+      component varies.
+    overrides: [model=ict_head, dataset=quick, bake=quick, dataset.n=384, dataset.shard_size=16,
+                dataset.random_shape=100, dataset.random_expression=100, regression.params=all, compare_adam=false,
+                evaluation.image_size=0, "evaluation.distances=[1.0,2.0]", evaluation.per_distance=2,
+                evaluation.num_rays=1024, "evaluation.lights=[side]", evaluation.other_sigma=1.0,
+                regression.progress=false, workers=2]
+    quick: [dataset.n=8, dataset.k=1, dataset.shard_size=4, bake.num_rays=16, evaluation.per_distance=1,
+            "evaluation.distances=[1]", evaluation.num_rays=32, progress=false, workers=1, "+model.identities=3",
+            "+model.expressions=3"]
+    report: report.md
+    figures: [error_vs_distance.png]
+  reconstruction_validation:
+    title: "Reconstruction on independent targets: validation split (settings chosen here)"
+    script: reconstruction
+    about: >-
+      Mitsuba path-traced ICT-FaceKit targets (every identity mode N(0,1), 1-4 blendshapes, whole head, random
+      albedo and light, yaw +-20 / pitch +-10 degrees), fitted from the image, 68 noisy landmarks and the
+      intrinsics with estimated pose: landmarks only, then local, MoMo-PRT and full PRT (re-baked) from that fit.
+      Seeds 1000-1009.
+    overrides: [experiment=benchmark_ict, "momo_prt.checkpoint={runs}/train_benchmark/momoprt.safetensors",
+                progress=false]
+    quick: [experiment=benchmark_tiny, momo_prt.checkpoint=null]
+    report: benchmark.md
+    figures: [shape_scatter.png, error_maps.png]
+    summary:
+      "reconstruction (validation): MoMo-PRT shape RMS, mm": means.momo_prt.shape
+      "reconstruction (validation): local shape RMS, mm": means.local.shape
+  reconstruction_test:
+    title: "Reconstruction on independent targets: test split (final numbers)"
+    script: reconstruction
+    about: >-
+      The same protocol and settings on the test split (seeds 2000-2029), used for nothing but these numbers;
+      full PRT on the first 10 targets.
+    overrides: [experiment=benchmark_ict, benchmark.split=test,
+                "momo_prt.checkpoint={runs}/train_benchmark/momoprt.safetensors", progress=false]
+    quick: [experiment=benchmark_tiny, benchmark.split=test, momo_prt.checkpoint=null]
+    report: benchmark.md
+    figures: [shape_scatter.png, error_maps.png]
+    summary:
+      "reconstruction (test): MoMo-PRT shape RMS, mm": means.momo_prt.shape
+      "reconstruction (test): local shape RMS, mm": means.local.shape
+      "reconstruction (test): mean-shape baseline, mm": means.mean_shape.shape
+      "reconstruction (test): MoMo-PRT vs local shape, one-sided Wilcoxon p": tests.momo_prt_vs_local:shape.p_less
+  same_renderer_ict:
+    title: "Same-renderer Table 2 (favourable protocol, for reference only)"
+    script: reconstruction
+    about: >-
+      The paper's Table 2 as first reproduced here: targets from our own full-PRT renderer, true pose held
+      fixed, exact landmarks. Not an independent test; kept as a labelled row.
+    overrides: [experiment=same_renderer_ict, progress=false]
+    quick: [model=synthetic, model.resolution=24, same_renderer.num_faces=1, same_renderer.width=24, fit=fast,
+            same_renderer.target_bake.num_rays=8, same_renderer.save_images=false,
+            momo_prt.train.bake.num_rays=8, momo_prt.train.dataset.n=4, momo_prt.train.dataset.k=1,
+            momo_prt.train.dataset.shard_size=2, "momo_prt.train.evaluation.distances=[1]",
+            momo_prt.train.evaluation.per_distance=1, momo_prt.train.evaluation.num_rays=8,
+            momo_prt.train.params=all]
+    report: table2.md
+    figures: [paired_errors.png]
+  benchmark_render:
+    title: "Rasterizer against embree's primary rays"
+    script: benchmark_render
+    quick: ["meshes=[synthetic]", "resolutions=[32]", "threads=[1]", repeats=1, "cull_backfaces=[true]",
+            "transfer.kinds=[vector]"]
+    report: benchmark_render.md
+  astronaut:
+    title: "A photograph: the astronaut fitted from detected landmarks"
+    script: fit
+    about: >-
+      skimage's astronaut portrait, 68 landmarks detected by dlib ([photo] extra), fitted with the local model
+      and MoMo-PRT (the main job's checkpoint); layers and the de-lit albedo of each fit.
+    overrides: [experiment=astronaut, target.landmarks=null, "momo_prt.checkpoint={runs}/train/momoprt.safetensors",
+                progress=false]
+    quick: [width=32, fit=fast, layers.ao_rays=8, layers.texture_size=32, "shadings=[local]"]
+    report: null
+    figures: [comparison.png, layers.png]

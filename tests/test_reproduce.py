@@ -8,6 +8,7 @@ import subprocess
 import sys
 from pathlib import Path
 
+import pytest
 from omegaconf import OmegaConf
 
 from momoprt_torch.experiments.reproduce import (
@@ -23,19 +24,31 @@ ROOT = Path(__file__).resolve().parents[1]
 CONFIG = OmegaConf.load(ROOT / "configs" / "reproduce.yaml")
 
 
-def test_quick_reproduction_runs_every_experiment_and_resumes(tmp_path):
+# The default suite runs these (about 1.5 min); every experiment runs in `--slow` and in .ci/run, which
+# calls `python scripts/reproduce.py --quick` itself (about 5 min on 2 cores).
+SUBSET = ["train", "fig3_ict", "table1_ict", "table1_synthetic", "regression_cost", "transfer_limit"]
+
+
+@pytest.mark.parametrize("names", [pytest.param(SUBSET, id="subset"),
+                                   pytest.param(None, id="all", marks=pytest.mark.slow)])
+def test_quick_reproduction_runs_every_experiment_and_resumes(tmp_path, names):
     run = tmp_path / "quick"
-    cmd = [sys.executable, str(ROOT / "scripts" / "reproduce.py"), "--quick", "progress=false", f"hydra.run.dir={run}"]
-    out = subprocess.run(cmd, cwd=tmp_path, capture_output=True, text=True, timeout=1200)
+    only = [] if names is None else [f"only=[{','.join(names)}]"]
+    cmd = [sys.executable, str(ROOT / "scripts" / "reproduce.py"), "--quick", "progress=false", *only,
+           f"hydra.run.dir={run}"]
+    out = subprocess.run(cmd, cwd=tmp_path, capture_output=True, text=True, timeout=1800)
     assert out.returncode == 0, out.stderr[-3000:]
     summary = json.loads((run / "metrics.json").read_text())
-    names = list(CONFIG.experiments)
+    names = list(CONFIG.experiments) if names is None else names
     assert [summary["records"][n]["status"] for n in names] == ["ok"] * len(names)
     results = (run / "docs" / "results.md").read_text()
-    for name, spec in CONFIG.experiments.items():
+    for name in names:
+        spec = CONFIG.experiments[name]
         assert f"## {spec.title}" in results, name
-        assert (run / name / spec.report).is_file(), name
-    assert "Not available" not in results and "quick: tiny settings" in results
+        assert spec.report is None or (run / name / spec.report).is_file(), name
+        section = results.split(f"## {spec.title}", 1)[1].split("\n## ", 1)[0]
+        assert "Not available" not in section, name
+    assert "quick: tiny settings" in results
     figures = sorted(p.name for p in (run / "docs" / "figures").iterdir())
     assert "train_error_vs_distance.png" in figures and "table1_ict_table1.png" in figures
     for link in [line for line in results.splitlines() if line.startswith("![")]:
@@ -43,7 +56,7 @@ def test_quick_reproduction_runs_every_experiment_and_resumes(tmp_path):
     again = subprocess.run(cmd, cwd=tmp_path, capture_output=True, text=True, timeout=600)
     assert again.returncode == 0, again.stderr[-3000:]
     resumed = json.loads((run / "metrics.json").read_text())
-    assert {r["status"] for r in resumed["records"].values()} == {"skipped"}
+    assert {resumed["records"][n]["status"] for n in names} == {"skipped"}
 
 
 def test_a_failing_experiment_is_reported_and_fails_the_run(tmp_path):

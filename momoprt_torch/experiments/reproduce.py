@@ -55,7 +55,8 @@ class Experiment:
         script: ``scripts/<script>.py``.
         overrides: the command line of the published run.
         quick: extra overrides for ``quick=true`` (tiny sizes), appended after ``overrides``.
-        report: the markdown file the experiment writes into its run dir (included in the section).
+        report: the markdown file the experiment writes into its run dir (included in the section), or
+            ``None`` (figures only).
         figures: files of the run dir copied to ``docs/figures/<name>_<file>``.
         summary: README rows: ``{label: dotted metrics key}`` (see :func:`~.collect.flatten_metrics`).
         about: a sentence on what the experiment measures and how (shown above the report).
@@ -66,15 +67,30 @@ class Experiment:
     script: str
     overrides: Sequence[str] = ()
     quick: Sequence[str] = ()
-    report: str = "report.md"
+    report: str | None = "report.md"
     figures: Sequence[str] = ()
     summary: Mapping[str, str] = field(default_factory=dict)
     about: str = ""
 
 
+def _override_key(override: str) -> str:
+    return override.split("=", 1)[0].lstrip("+~")
+
+
 def experiment_command(exp: Experiment, quick: bool = False) -> list[str]:
-    """The command line (without the run dir) of an experiment."""
-    return ["python", f"scripts/{exp.script}.py", *exp.overrides, *(exp.quick if quick else ())]
+    """The command line (without the run dir) of an experiment. In quick mode, an override whose key the
+    quick overrides also set is replaced by them (Hydra refuses a group chosen twice, e.g. ``experiment=``).
+
+    Example:
+        >>> exp = Experiment("r", "R", "reconstruction", overrides=["experiment=benchmark_ict", "a=1"],
+        ...                  quick=["experiment=benchmark_tiny"])
+        >>> experiment_command(exp, quick=True)[2:]
+        ['a=1', 'experiment=benchmark_tiny']
+    """
+    quick_over = list(exp.quick) if quick else []
+    replaced = {_override_key(o) for o in quick_over}
+    kept = [o for o in exp.overrides if _override_key(o) not in replaced]
+    return ["python", f"scripts/{exp.script}.py", *kept, *quick_over]
 
 
 def _metrics_file(run_dir: Path, script: str) -> Path | None:
@@ -177,8 +193,8 @@ def _section(exp: Experiment, run: dict, record: dict, run_dir: Path, figure_pre
     machine = run["metrics"].get("machine") if isinstance(run["metrics"], Mapping) else None
     if isinstance(machine, Mapping):
         lines += ["Run on: " + ", ".join(f"{k} {_format(v)}" for k, v in machine.items()), ""]
-    report = run_dir / exp.report
-    if report.is_file():
+    report = run_dir / exp.report if exp.report else None
+    if report is not None and report.is_file():
         text = report.read_text()
         # the report's own title is replaced by the section heading; its images point at docs/figures
         text = re.sub(r"\A#[^\n]*\n", "", text).strip()
@@ -186,7 +202,7 @@ def _section(exp: Experiment, run: dict, record: dict, run_dir: Path, figure_pre
         text = _IMAGE.sub(lambda m: f"![{m.group(1)}]({figure_prefix}{exp.name}_{Path(m.group(2)).name})", text)
         lines += [text, ""]
     for fig in exp.figures:
-        if fig not in (report.read_text() if report.is_file() else ""):
+        if fig not in (report.read_text() if report is not None and report.is_file() else ""):
             lines += [f"![{exp.title}]({figure_prefix}{exp.name}_{Path(fig).name})", ""]
     return lines
 
@@ -244,8 +260,9 @@ def update_readme(readme: Path, table: str) -> bool:
 
 def _copy_figures(exp: Experiment, run_dir: Path, figures_dir: Path) -> list[str]:
     copied = []
-    report = run_dir / exp.report
-    linked = [Path(m.group(2)).name for m in _IMAGE.finditer(report.read_text())] if report.is_file() else []
+    report = run_dir / exp.report if exp.report else None
+    linked = ([Path(m.group(2)).name for m in _IMAGE.finditer(report.read_text())]
+              if report is not None and report.is_file() else [])
     for name in dict.fromkeys([*exp.figures, *linked]):
         src = run_dir / name
         if src.is_file():
