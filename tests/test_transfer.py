@@ -584,25 +584,19 @@ def test_loading_against_another_model_is_refused(tmp_path):
         TransferRegression.load(tmp_path / "other.safetensors")
 
 
-# ---------------------------------------------------------------------------------------------- README example
-README_EXAMPLE = Path("/work/helpers/readme_regression.md")
+# ---------------------------------------------------------------------------------------------- guide example
+GUIDE = Path(__file__).resolve().parents[1] / "docs" / "guide.md"
 
 
 def _example_code():
-    """The README's example (the repository README once merged, else the helper draft)."""
-    for path in (Path(__file__).resolve().parents[1] / "README.md", README_EXAMPLE):
-        if path.exists():
-            text = path.read_text()
-            m = re.search(r"<!-- example: transfer-regression -->\s*```python\n(.*?)```", text, re.DOTALL)
-            if m:
-                return m.group(1)
-    return None
+    """The user guide's regression example (marked ``<!-- example: transfer-regression -->``)."""
+    m = re.search(r"<!-- example: transfer-regression -->\s*```python\n(.*?)```", GUIDE.read_text(), re.DOTALL)
+    return m.group(1) if m else None
 
 
 def test_readme_example_runs(tmp_path, monkeypatch):
     code = _example_code()
-    if code is None:
-        pytest.skip("README example (marker '<!-- example: transfer-regression -->') not found")
+    assert code is not None, "docs/guide.md: example marker '<!-- example: transfer-regression -->' not found"
     from momoprt_torch import load_model
 
     model = load_model("synthetic")
@@ -625,7 +619,7 @@ def test_readme_example_runs(tmp_path, monkeypatch):
     monkeypatch.setattr(morphable, "load_model",
                         lambda *a, **k: model if (a, k) == (("synthetic",), {}) else real_load(*a, **k))
     scope = {}
-    exec(compile(code, "README example", "exec"), scope)  # noqa: S102 (running the documented example is the test)
+    exec(compile(code, "docs/guide.md example", "exec"), scope)  # noqa: S102 (running the documented example is the test)
     assert scope["loss"].item() < 1e-3 * scope["first_loss"]
     torch.testing.assert_close(scope["shape"][0, :3].detach(), scope["true_shape"][0, :3], atol=0.05, rtol=0)
 
