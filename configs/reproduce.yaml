@@ -167,3 +167,13 @@ experiments:
     quick: [width=32, fit=fast, layers.ao_rays=8, layers.texture_size=32, "shadings=[local]"]
     report: null
     figures: [comparison.png, layers.png]
+  benchmark_fit:
+    title: "The real fitting step and the whole fit"
+    script: benchmark_fit
+    overrides: ["momo_prt.checkpoint={runs}/train/momoprt.safetensors", progress=false]
+    quick: [width=32, iterations=2, warmup=1, whole_fit=false, momo_prt.checkpoint=null, momo_prt.num_rays=8,
+            "momo_prt.params=shape:0-1", model=synthetic, model.resolution=24]
+    report: fit_speed.md
+    summary:
+      "fitting iteration, MoMo-PRT, 256 px (ms)": iteration_ms/momo_prt
+      "whole default fit, MoMo-PRT, 256 px (s)": fit_seconds/momo_prt

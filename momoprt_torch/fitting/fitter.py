@@ -73,6 +73,7 @@ from typing import Any
 
 import torch
 from torch import nn
+from torch.autograd.profiler import record_function
 
 from ..checks import ShapeError, check_keys, check_number, check_shape, check_tensor
 from ..mesh import safe_normalize, vertex_normals
@@ -111,6 +112,11 @@ __all__ = [
 ]
 
 log = logging.getLogger(__name__)
+
+#: Labels of the stages of one fitting iteration (``torch.profiler`` ranges; no cost when no profiler runs),
+#: in order: what :func:`momoprt_torch.experiments.fit_speed.benchmark_fit_step` reports.
+STEP_STAGES = {name: f"fit/{name}" for name in (
+    "model", "normals", "transfer", "rasterize", "light", "shading", "antialias", "loss", "backward", "optimizer")}
 
 PARAMETER_GROUPS = ("shape", "expression", "color", "rotation", "translation", "focal", "light")
 LIGHT_MODES = ("closed_form", "optimise")
@@ -1010,12 +1016,13 @@ class Fitter(nn.Module):
         """
         wts = dict(self.loss.weights)
         wts.update(weights or {})
-        cam = self.camera()
-        verts = self.vertices()
-        bsz = self.batch_size
-        if verts.shape[0] != bsz:
-            verts = verts.expand(bsz, -1, -1)
-        uv, lm_valid = self.project_landmarks(verts, cam)
+        with record_function(STEP_STAGES["model"]):
+            cam = self.camera()
+            verts = self.vertices()
+            bsz = self.batch_size
+            if verts.shape[0] != bsz:
+                verts = verts.expand(bsz, -1, -1)
+            uv, lm_valid = self.project_landmarks(verts, cam)
         vis = lm_valid
         if landmarks is not None:
             lmt = landmarks if landmarks.dim() == 3 else landmarks.unsqueeze(0)
@@ -1033,38 +1040,47 @@ class Fitter(nn.Module):
         image_on = wts.get("image", 0.0) != 0.0 and target is not None
         do_render = image_on if render_image is None else (render_image or image_on)
         image = mask = pixel_weight_img = light = None
-        albedo = self.albedo()
+        with record_function(STEP_STAGES["model"]):
+            albedo = self.albedo()
         if do_render:
             faces = self.model.faces
-            normals = vertex_normals(verts, faces)
-            transfer = self.transfer(normals)
-            frags = rasterize(verts, faces, cam, cull_backfaces=self.cull_backfaces)
-            # Barycentrics can be a hair outside [0, 1] at edges: clamp the soft region weight.
-            pw = interpolate_pixels(self.region_weight, frags)[:, 0].clamp(0.0, 1.0)
-            if pixel_mask is not None:
-                pm = (pixel_mask if pixel_mask.dim() == 3 else pixel_mask.unsqueeze(0)).to(verts.dtype)
-                check_tensor(pm, (None, cam.height, cam.width), "pixel_mask")
-                pm = pm.expand(bsz, -1, -1)
-                pw = pw * pm.reshape(-1).index_select(0, frags.pixel_index)
-            if self.light_mode == "closed_form" and target is not None:
-                light = self.closed_form_light(frags, normals, albedo, transfer, target, pw)
-            else:
-                light = self.light
-            radiance, _ = shade_fragments(frags, normals, albedo.expand(bsz, -1, -1), light, transfer, self.per_pixel)
-            image = scatter_pixels(radiance, frags, self.background)
+            with record_function(STEP_STAGES["normals"]):
+                normals = vertex_normals(verts, faces)
+            with record_function(STEP_STAGES["transfer"]):
+                transfer = self.transfer(normals)
+            with record_function(STEP_STAGES["rasterize"]):
+                frags = rasterize(verts, faces, cam, cull_backfaces=self.cull_backfaces)
+                # Barycentrics can be a hair outside [0, 1] at edges: clamp the soft region weight.
+                pw = interpolate_pixels(self.region_weight, frags)[:, 0].clamp(0.0, 1.0)
+                if pixel_mask is not None:
+                    pm = (pixel_mask if pixel_mask.dim() == 3 else pixel_mask.unsqueeze(0)).to(verts.dtype)
+                    check_tensor(pm, (None, cam.height, cam.width), "pixel_mask")
+                    pm = pm.expand(bsz, -1, -1)
+                    pw = pw * pm.reshape(-1).index_select(0, frags.pixel_index)
+            with record_function(STEP_STAGES["light"]):
+                if self.light_mode == "closed_form" and target is not None:
+                    light = self.closed_form_light(frags, normals, albedo, transfer, target, pw)
+                else:
+                    light = self.light
+            with record_function(STEP_STAGES["shading"]):
+                radiance, _ = shade_fragments(frags, normals, albedo.expand(bsz, -1, -1), light, transfer,
+                                              self.per_pixel)
+                image = scatter_pixels(radiance, frags, self.background)
             if self.antialias:
-                image = antialias(image, frags, verts, faces, cam, self.neighbours)
+                with record_function(STEP_STAGES["antialias"]):
+                    image = antialias(image, frags, verts, faces, cam, self.neighbours)
             mask = frags.mask
             pixel_weight_img = pm if pixel_mask is not None else scatter_pixels(pw.unsqueeze(-1), frags, 0.0)[..., 0]
         elif self.light_mode == "optimise":
             light = self.light
         coeffs = {"shape": self.shape, "expression": self.expression_values(), "color": self.color}
         loss_light = light if self.light_mode == "optimise" else None
-        total, terms = self.loss(
-            rendered=image if image_on else None, target=target if image_on else None, mask=pixel_weight_img,
-            landmarks_projected=uv if lmt is not None else None, landmarks_target=lmt, landmarks_visible=vis,
-            image_size=(cam.height, cam.width), coefficients=coeffs, light=loss_light, weights=weights,
-        )
+        with record_function(STEP_STAGES["loss"]):
+            total, terms = self.loss(
+                rendered=image if image_on else None, target=target if image_on else None, mask=pixel_weight_img,
+                landmarks_projected=uv if lmt is not None else None, landmarks_target=lmt, landmarks_visible=vis,
+                image_size=(cam.height, cam.width), coefficients=coeffs, light=loss_light, weights=weights,
+            )
         return FitStep(total, terms, image, mask, pixel_weight_img, light, uv, lm_valid)
 
     # ------------------------------------------------------------------ optimisation
@@ -1178,7 +1194,8 @@ class Fitter(nn.Module):
                     nonlocal warned_grad
                     opt.zero_grad(set_to_none=True)
                     step = self(target, landmarks, landmarks_visible, weights=stage.weights, pixel_mask=pixel_mask)
-                    step.total.backward()
+                    with record_function(STEP_STAGES["backward"]):
+                        step.total.backward()
                     for _, p in params:
                         if p.grad is not None and not bool(torch.isfinite(p.grad).all()):
                             if not warned_grad:
@@ -1190,11 +1207,13 @@ class Fitter(nn.Module):
 
                 if schedule.optimizer == "adam":
                     closure()
-                    opt.step()
-                    sched.step()
+                    with record_function(STEP_STAGES["optimizer"]):
+                        opt.step()
+                        sched.step()
                 else:
                     opt.step(closure)
-                self.project()
+                with record_function(STEP_STAGES["optimizer"]):
+                    self.project()
                 step = last[-1]
                 seconds = time.perf_counter() - t_it
                 record(step, si, seconds)
