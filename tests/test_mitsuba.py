@@ -275,6 +275,15 @@ def test_occluded_scene_mitsuba_equals_full_prt_not_local(mi):
     assert int(shadowed.sum()) > 20  # a real shadow, which full PRT reproduces on average
     bias = float((prt - gt)[shadowed].mean())
     assert abs(bias) < 0.1 * float((local - gt)[shadowed].mean()), bias
+    # and the bake converges toward the path tracer with its ray count
+    errors = {}
+    for rays in (8, 64):
+        few = bake_transfer(v, f, n, kind="vector", num_rays=rays, progress=False)
+        img = render(v, f, albedo, light, cam, shading="full_prt", transfer=few.transfer, normals=n).image[0]
+        errors[rays] = masked_rms(img, gt, mask)
+    # measured 0.029 (8 rays), 0.0154 (64), 0.0150 (1024) against a path-tracer noise of 0.015: the error
+    # falls to the reference's own noise (seeded bakes and renders, so deterministic)
+    assert errors[8] > 1.5 * e_prt and errors[64] < 0.75 * errors[8], (errors, e_prt)
 
 
 @needs_mitsuba
