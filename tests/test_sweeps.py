@@ -172,11 +172,25 @@ def test_presets_run_in_process_with_tiny_overrides(tmp_path):
                              f"paths.cache_dir={tmp_path / 'cache'}"], hydra=False)
     assert cfg.bake.kind == "matrix" and cfg.evaluation.num_rays == 16  # preset, then the tiny overrides
     err = _script("train").main(cfg)
-    assert 0 < err < 1 and (tmp_path / "fig3" / "metrics.json").is_file()
-    cfg = _compose("reconstruction",
-                   ["experiment=same_renderer_synthetic", "model=synthetic", "model.resolution=24",
-                                      *TINY_RECONSTRUCTION, f"paths.output_dir={tmp_path / 't2'}",
-                                      f"paths.cache_dir={tmp_path / 'cache'}"], hydra=False)
+    fig3 = json.loads((tmp_path / "fig3" / "metrics.json").read_text())["error_within_2sigma"]
+    # the job returns its headline number; 6 training shapes of the synthetic head (which barely
+    # self-shadows) already help under ambient light (measured MoMo-PRT / local 0.78) and stay about
+    # level under the side light (1.04); deterministic (seeded bakes)
+    assert err == pytest.approx(fig3["momo_prt/side"])
+    assert fig3["momo_prt/ambient"] < 0.9 * fig3["local/ambient"], fig3
+    assert fig3["momo_prt/side"] < 1.2 * fig3["local/side"], fig3
+    cfg = _compose(
+        "reconstruction",
+        [
+            "experiment=same_renderer_synthetic",
+            "model=synthetic",
+            "model.resolution=24",
+            *TINY_RECONSTRUCTION,
+            f"paths.output_dir={tmp_path / 't2'}",
+            f"paths.cache_dir={tmp_path / 'cache'}",
+        ],
+        hydra=False,
+    )
     out = _script("reconstruction").run(cfg)
     assert set(out) == {"means", "goals", "tests"}
     metrics = json.loads((tmp_path / "t2" / "metrics.json").read_text())
@@ -190,9 +204,21 @@ def test_presets_run_in_process_with_tiny_overrides(tmp_path):
 def test_ict_presets_run_with_tiny_overrides(name, tmp_path):
     common = [f"paths.output_dir={tmp_path / 'run'}", f"paths.cache_dir={tmp_path / 'cache'}"]
     if name == "fig3_ict":
-        cfg = _compose("train", [f"experiment={name}", *TINY_TRAIN[2:], "dataset.n=8", "compare_adam=false",
-                                 "workers=1", *common], hydra=False)
-        assert 0 < _script("train").main(cfg) < 1
+        cfg = _compose(
+            "train",
+            [
+                f"experiment={name}",
+                *TINY_TRAIN[2:],
+                "dataset.n=8",
+                "compare_adam=false",
+                "workers=1",
+                *common,
+            ],
+            hydra=False,
+        )
+        err = _script("train").main(cfg)
+        fig3 = json.loads((tmp_path / "run" / "metrics.json").read_text())["error_within_2sigma"]
+        assert err == pytest.approx(fig3["momo_prt/side"]) and err < fig3["local/side"], fig3
     else:
         cfg = _compose("reconstruction", [f"experiment={name}", *TINY_RECONSTRUCTION, *common], hydra=False)
         assert _script("reconstruction").run(cfg)["means"]
@@ -205,10 +231,18 @@ def test_train_multirun_partial_sweep_is_collected(tmp_path):
     launcher runs them in the one process, cheaper than spawning workers); one fails. Collected as an ok row
     and a failed row whose reason is the job's exception, logged by the job_status callback."""
     sweep = tmp_path / "sweep"
-    proc = _multirun("train", "experiment=sweep_training_size", "dataset.n=6,0", *TINY_TRAIN,
-                     SYNTHETIC_DRIVERS, "hydra/launcher=basic",
-                     f"hydra.sweep.dir={sweep}", f"paths.cache_dir={tmp_path / 'cache'}", cwd=tmp_path,
-                     ok=False)
+    proc = _multirun(
+        "train",
+        "experiment=sweep_training_size",
+        "dataset.n=6,0",
+        *TINY_TRAIN,
+        SYNTHETIC_DRIVERS,
+        "hydra/launcher=basic",
+        f"hydra.sweep.dir={sweep}",
+        f"paths.cache_dir={tmp_path / 'cache'}",
+        cwd=tmp_path,
+        ok=False,
+    )
     # dataset.n=0 fails before baking; Hydra re-raises the failure
     assert proc.returncode != 0 and "n: expected an int >= 1, got 0" in proc.stderr
     assert sorted(p.name for p in tmp_path.iterdir()) == ["cache", "sweep"]  # nothing else written
@@ -223,10 +257,13 @@ def test_train_multirun_partial_sweep_is_collected(tmp_path):
     assert json.loads((sweep / "0" / "job_status.json").read_text())["status"] == "completed"
     out = write_collection(c, tmp_path / "report", y=["error_within_2sigma.momo_prt/side"])
     assert out["x"] == "dataset.n" and [p.name for p in out["plots"]] == [
-        "error_within_2sigma.momo_prt_side_vs_dataset.n.png"]
+        "error_within_2sigma.momo_prt_side_vs_dataset.n.png"
+    ]
     md = out["markdown"].read_text()
-    assert (md.count("| ok |") == 1
-            and "sweep/1 [failed] dataset.n=0: ValueError: n: expected an int >= 1, got 0" in md)
+    assert (
+        md.count("| ok |") == 1
+        and "sweep/1 [failed] dataset.n=0: ValueError: n: expected an int >= 1, got 0" in md
+    )
 
 
 def test_train_multirun_joblib_runs_the_presets_own_job_list(tmp_path):
@@ -234,14 +271,26 @@ def test_train_multirun_joblib_runs_the_presets_own_job_list(tmp_path):
     (1+1, 3+3, 6+6 driving coefficients), all from the one training set baked beforehand by a single run
     of the same preset."""
     tiny = [*TINY_TRAIN, "dataset.n=8", f"paths.cache_dir={tmp_path / 'cache'}"]
-    single = _compose("train",
-                      ["experiment=sweep_coefficients", *tiny, SYNTHETIC_DRIVERS,
-                       f"paths.output_dir={tmp_path / 'single'}"],
-                      hydra=False)
+    single = _compose(
+        "train",
+        [
+            "experiment=sweep_coefficients",
+            *tiny,
+            SYNTHETIC_DRIVERS,
+            f"paths.output_dir={tmp_path / 'single'}",
+        ],
+        hydra=False,
+    )
     _script("train").main(single)  # bakes the shared set (the preset's documented first step)
     sweep = tmp_path / "sweep"
-    _multirun("train", "experiment=sweep_coefficients", *tiny, "hydra.launcher.n_jobs=2",
-              f"hydra.sweep.dir={sweep}", cwd=tmp_path)
+    _multirun(
+        "train",
+        "experiment=sweep_coefficients",
+        *tiny,
+        "hydra.launcher.n_jobs=2",
+        f"hydra.sweep.dir={sweep}",
+        cwd=tmp_path,
+    )
     c = collect_runs(sweep)
     assert [r.status for r in c.runs] == ["ok"] * 3 and c.sweeps[0].expected_count == 3
     assert [sum(k.startswith("coefficients.") for k in r.metrics) for r in c.runs] == [2, 6, 12]
@@ -254,15 +303,25 @@ def test_fit_multirun_joblib_is_collected(tmp_path):
     the launching process: parallel worker processes (tested above with train.py) would each spend more
     time importing torch and the renderer than fitting these tiny targets."""
     sweep = tmp_path / "sweep"
-    _multirun("fit", "experiment=sweep_fit_shading", "shadings=[local]", "target.seed=1,2", *TINY_FIT,
-              "hydra.launcher.n_jobs=1", f"hydra.sweep.dir={sweep}", f"paths.cache_dir={tmp_path / 'cache'}",
-              cwd=tmp_path)
+    _multirun(
+        "fit",
+        "experiment=sweep_fit_shading",
+        "shadings=[local]",
+        "target.seed=1,2",
+        *TINY_FIT,
+        "hydra.launcher.n_jobs=1",
+        f"hydra.sweep.dir={sweep}",
+        f"paths.cache_dir={tmp_path / 'cache'}",
+        cwd=tmp_path,
+    )
     c = collect_runs(sweep)
     assert [r.status for r in c.runs] == ["ok", "ok"] and c.parameters == ["target.seed"]
     a, b = c.runs
     assert (a.params["target.seed"], b.params["target.seed"]) == ("1", "2")
-    assert a.metrics["fits.local.shape_rms_mm"] > 0 and a.metrics["fits.local.shape_rms_mm"] != \
-        b.metrics["fits.local.shape_rms_mm"]
+    assert (
+        a.metrics["fits.local.shape_rms_mm"] > 0
+        and a.metrics["fits.local.shape_rms_mm"] != b.metrics["fits.local.shape_rms_mm"]
+    )
     out = write_collection(c, tmp_path / "report", y=["fits.*.shape_rms_mm"])
     assert out["metrics"] == ["fits.local.shape_rms_mm"] and len(out["plots"]) == 1
 
@@ -271,9 +330,16 @@ def test_fit_multirun_joblib_is_collected(tmp_path):
 def test_train_job_through_submitit_local(tmp_path):
     """The submitit code path (as on Slurm) with its local executor: one job, collected as ok."""
     sweep = tmp_path / "sweep"
-    _multirun("train", "experiment=sweep_training_size", "dataset.n=6", *TINY_TRAIN,
-              "hydra/launcher=submitit_local",
-              f"hydra.sweep.dir={sweep}", f"paths.cache_dir={tmp_path / 'cache'}", cwd=tmp_path)
+    _multirun(
+        "train",
+        "experiment=sweep_training_size",
+        "dataset.n=6",
+        *TINY_TRAIN,
+        "hydra/launcher=submitit_local",
+        f"hydra.sweep.dir={sweep}",
+        f"paths.cache_dir={tmp_path / 'cache'}",
+        cwd=tmp_path,
+    )
     c = collect_runs(sweep)
     assert [r.status for r in c.runs] == ["ok"] and c.sweeps[0].expected_count == 1
     assert (sweep / ".submitit").is_dir() and c.runs[0].metrics["training_set.samples"] == 6

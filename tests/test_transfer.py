@@ -592,25 +592,20 @@ def test_loading_against_another_model_is_refused(tmp_path):
         TransferRegression.load(tmp_path / "other.safetensors")
 
 
-# --------------------------------------------------------------------------------------------- README example
-README_EXAMPLE = Path("/work/helpers/readme_regression.md")
+# ---------------------------------------------------------------------------------------------- guide example
+GUIDE = Path(__file__).resolve().parents[1] / "docs" / "guide.md"
 
 
 def _example_code():
-    """The README's example (the repository README once merged, else the helper draft)."""
-    for path in (Path(__file__).resolve().parents[1] / "README.md", README_EXAMPLE):
-        if path.exists():
-            text = path.read_text()
-            m = re.search(r"<!-- example: transfer-regression -->\s*```python\n(.*?)```", text, re.DOTALL)
-            if m:
-                return m.group(1)
-    return None
+    """The user guide's regression example (marked ``<!-- example: transfer-regression -->``)."""
+    pattern = r"<!-- example: transfer-regression -->\s*```python\n(.*?)```"
+    m = re.search(pattern, GUIDE.read_text(), re.DOTALL)
+    return m.group(1) if m else None
 
 
 def test_readme_example_runs(tmp_path, monkeypatch):
     code = _example_code()
-    if code is None:
-        pytest.skip("README example (marker '<!-- example: transfer-regression -->') not found")
+    assert code is not None, "docs/guide.md: example marker '<!-- example: transfer-regression -->' not found"
     from momoprt_torch import load_model
 
     model = load_model("synthetic")
@@ -620,8 +615,12 @@ def test_readme_example_runs(tmp_path, monkeypatch):
     for i in range(4):
         c = model.sample(_gen(i), batch=10)
         normals = model.vertex_normals(model(c["shape"], c["expression"]))
-        batches.append((theta_from_coefficients(c["shape"], c["expression"], coeffs),
-                        local_transfer(normals, 3).reshape(10, -1)))
+        batches.append(
+            (
+                theta_from_coefficients(c["shape"], c["expression"], coeffs),
+                local_transfer(normals, 3).reshape(10, -1),
+            )
+        )
     fit = fit_ridge(batches, ridge=1e-6)
     fit.to_module(3, "vector", coeffs, model_hash=model.model_hash()).save(tmp_path / "momoprt.safetensors")
     monkeypatch.chdir(tmp_path)
@@ -630,11 +629,13 @@ def test_readme_example_runs(tmp_path, monkeypatch):
     from momoprt_torch import morphable
 
     real_load = morphable.load_model
-    monkeypatch.setattr(morphable, "load_model",
-                        lambda *a, **k: model if (a, k) == (("synthetic",), {}) else real_load(*a, **k))
+    monkeypatch.setattr(
+        morphable,
+        "load_model",
+        lambda *a, **k: model if (a, k) == (("synthetic",), {}) else real_load(*a, **k),
+    )
     scope = {}
-    # running the documented example is the test
-    exec(compile(code, "README example", "exec"), scope)  # noqa: S102
+    exec(compile(code, "docs/guide.md example", "exec"), scope)  # noqa: S102 (running the documented example is the test)
     assert scope["loss"].item() < 1e-3 * scope["first_loss"]
     torch.testing.assert_close(scope["shape"][0, :3].detach(), scope["true_shape"][0, :3], atol=0.05, rtol=0)
 
@@ -648,8 +649,9 @@ def test_regression_configs_instantiate_and_fit(tmp_path, name):
     from hydra.utils import instantiate
     from omegaconf import OmegaConf
 
-    truth = _random_regression(5, "vector", bands=2, coefficients=["shape:0", "expression:1"], seed=13,
-                               dtype=torch.float32)
+    truth = _random_regression(
+        5, "vector", bands=2, coefficients=["shape:0", "expression:1"], seed=13, dtype=torch.float32
+    )
     ts = _write_training_set(tmp_path / "set", truth, num_samples=30, shard_size=10)
     from hydra import compose, initialize_config_dir
     from hydra.core.global_hydra import GlobalHydra
@@ -674,13 +676,25 @@ def test_benchmark_script_writes_json_and_table(tmp_path):
     import sys
 
     out = tmp_path / "run"
-    cmd = [sys.executable, str(REPO / "scripts" / "benchmark_regression.py"), "vertices=[300]", "params=[6]",
-           "batch=[1,2]", "repeats=2", "warmup=1", "min_time=0", "threads=1", f"hydra.run.dir={out}"]
+    cmd = [
+        sys.executable,
+        str(REPO / "scripts" / "benchmark_regression.py"),
+        "vertices=[300]",
+        "params=[6]",
+        "batch=[1,2]",
+        "repeats=2",
+        "warmup=1",
+        "min_time=0",
+        "threads=1",
+        f"hydra.run.dir={out}",
+    ]
     res = subprocess.run(cmd, check=False, cwd=REPO, capture_output=True, text=True, timeout=300)
     assert res.returncode == 0, res.stderr[-2000:]
     result = json.loads((out / "benchmark_regression.json").read_text())
     assert len(result["rows"]) == 4 and {r["kind"] for r in result["rows"]} == {"vector", "matrix"}
-    assert all(r["seconds"]["matmul"] > 0 and r["auto_order"] in ("theta_first",
-                                                                  "light_first") for r in result["rows"])
+    assert all(
+        r["seconds"]["matmul"] > 0 and r["auto_order"] in ("theta_first", "light_first")
+        for r in result["rows"]
+    )
     table = (out / "benchmark_regression.md").read_text()
     assert table.startswith("| kind | V | P | B |") and table.count("\n| vector") == 2

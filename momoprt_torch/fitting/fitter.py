@@ -73,6 +73,7 @@ from typing import Any
 
 import torch
 from torch import nn
+from torch.autograd.profiler import record_function
 
 from ..checks import ShapeError, check_keys, check_number, check_shape, check_tensor
 from ..mesh import safe_normalize, vertex_normals
@@ -114,6 +115,12 @@ __all__ = [
 
 log = logging.getLogger(__name__)
 
+#: Labels of the stages of one fitting iteration (``torch.profiler`` ranges; no cost when no profiler runs),
+#: in order: what :func:`momoprt_torch.experiments.fit_speed.benchmark_fit_step` reports.
+STEP_STAGES = {name: f"fit/{name}" for name in (
+    "model", "normals", "transfer", "rasterize", "light", "shading", "antialias", "loss", "backward",
+    "optimizer")}
+
 PARAMETER_GROUPS = ("shape", "expression", "color", "rotation", "translation", "focal", "light")
 LIGHT_MODES = ("closed_form", "optimise")
 OPTIMIZERS = ("adam", "lbfgs")
@@ -132,10 +139,22 @@ DEFAULT_LR: dict[str, float] = {
     "light": 0.05,
 }
 
-_DEFAULT_FULL_PRT = {"kind": "matrix", "num_rays": 256, "rebake_every": 10, "workers": 1,
-                     "regions": ["face"], "seed": 0, "offset_scale": 1e-4}
-_DEFAULT_ILLUMINATION = {"prior_weight": 1e-4, "prior_std": None, "saturation": 0.99,
-                         "differentiable": True, "max_pixels": 8192}
+_DEFAULT_FULL_PRT = {
+    "kind": "matrix",
+    "num_rays": 256,
+    "rebake_every": 10,
+    "workers": 1,
+    "regions": ["face"],
+    "seed": 0,
+    "offset_scale": 1e-4,
+}
+_DEFAULT_ILLUMINATION = {
+    "prior_weight": 1e-4,
+    "prior_std": None,
+    "saturation": 0.99,
+    "differentiable": True,
+    "max_pixels": 8192,
+}
 
 
 def _illumination_options(options: Mapping[str, Any] | None, num_unknowns: int) -> dict[str, Any]:
@@ -151,8 +170,9 @@ def _illumination_options(options: Mapping[str, Any] | None, num_unknowns: int) 
     if not isinstance(opts["differentiable"], bool):
         raise TypeError(f"illumination.differentiable: expected a bool, got {opts['differentiable']!r}")
     # the light has num_unknowns coefficients per channel: fewer pixels leave the solve to the prior alone
-    opts["max_pixels"] = check_number(opts["max_pixels"], "illumination.max_pixels", minimum=num_unknowns,
-                                      integer=True, allow_none=True)
+    opts["max_pixels"] = check_number(
+        opts["max_pixels"], "illumination.max_pixels", minimum=num_unknowns, integer=True, allow_none=True
+    )
     return opts
 
 
@@ -164,14 +184,16 @@ def _full_prt_options(options: Mapping[str, Any] | None) -> dict[str, Any]:
     if opts["kind"] not in KINDS:
         raise ValueError(f"full_prt.kind: expected one of {KINDS}, got {opts['kind']!r}")
     opts["num_rays"] = check_number(opts["num_rays"], "full_prt.num_rays", minimum=1, integer=True)
-    opts["rebake_every"] = check_number(opts["rebake_every"], "full_prt.rebake_every", minimum=1,
-                                        integer=True)
+    opts["rebake_every"] = check_number(
+        opts["rebake_every"], "full_prt.rebake_every", minimum=1, integer=True
+    )
     opts["workers"] = check_number(opts["workers"], "full_prt.workers", integer=True)
     opts["seed"] = check_number(opts["seed"], "full_prt.seed", minimum=0, integer=True)
     opts["offset_scale"] = check_number(opts["offset_scale"], "full_prt.offset_scale", minimum=0)
     if opts["regions"] is not None and not list(opts["regions"]):
-        raise ValueError("full_prt.regions: expected region names, or None to bake every vertex; got an "
-                         "empty list")
+        raise ValueError(
+            "full_prt.regions: expected region names, or None to bake every vertex; got an empty list"
+        )
     return opts
 
 
@@ -201,19 +223,26 @@ class Stage:
         self.optimise = tuple(self.optimise)
         unknown = set(self.optimise) - set(PARAMETER_GROUPS)
         if unknown:
-            raise ValueError(f"stage {self.name!r}: unknown parameter groups {sorted(unknown)}; "
-                             f"expected names from {PARAMETER_GROUPS}")
+            raise ValueError(
+                f"stage {self.name!r}: unknown parameter groups {sorted(unknown)}; "
+                f"expected names from {PARAMETER_GROUPS}"
+            )
         bad = set(self.weights) - set(DEFAULT_LOSS_WEIGHTS)
         if bad:
-            raise ValueError(f"stage {self.name!r}: unknown loss terms {sorted(bad)}; expected names from "
-                             f"{sorted(DEFAULT_LOSS_WEIGHTS)}")
-        self.weights = {k: check_number(v,
-                                        f"stage {self.name!r}: weights.{k}") for k, v in self.weights.items()}
-        self.iterations = check_number(self.iterations, f"stage {self.name!r}: iterations", minimum=0,
-                                       integer=True)
+            raise ValueError(
+                f"stage {self.name!r}: unknown loss terms {sorted(bad)}; expected names from "
+                f"{sorted(DEFAULT_LOSS_WEIGHTS)}"
+            )
+        self.weights = {
+            k: check_number(v, f"stage {self.name!r}: weights.{k}") for k, v in self.weights.items()
+        }
+        self.iterations = check_number(
+            self.iterations, f"stage {self.name!r}: iterations", minimum=0, integer=True
+        )
         self.lr_scale = check_number(self.lr_scale, f"stage {self.name!r}: lr_scale", minimum=0, strict=True)
-        self.tolerance = check_number(self.tolerance, f"stage {self.name!r}: tolerance", minimum=0,
-                                      allow_none=True)
+        self.tolerance = check_number(
+            self.tolerance, f"stage {self.name!r}: tolerance", minimum=0, allow_none=True
+        )
 
 
 @dataclass
@@ -240,8 +269,14 @@ class Schedule:
     tolerance: float = 1e-4
     window: int = 30
     min_iterations: int = 100
-    lbfgs: dict[str, Any] = field(default_factory=lambda: {"max_iter": 4, "history_size": 10,
-                                                           "line_search_fn": "strong_wolfe", "lr": 1.0})
+    lbfgs: dict[str, Any] = field(
+        default_factory=lambda: {
+            "max_iter": 4,
+            "history_size": 10,
+            "line_search_fn": "strong_wolfe",
+            "lr": 1.0,
+        }
+    )
 
     def __post_init__(self) -> None:
         if self.optimizer not in OPTIMIZERS:
@@ -276,24 +311,47 @@ class Schedule:
     def default(cls) -> Schedule:
         """Landmarks and pose (150 iterations), then all photometric terms (300); =
         ``configs/fit/default``."""
-        return cls(stages=[
-            Stage("landmarks", 150, ("rotation", "translation", "shape", "expression"),
-                  {"image": 0.0, "landmarks": 1.0, "shape": 0.5, "expression": 0.5, "color": 0.0}),
-            Stage("photometric", 300, ("rotation", "translation", "shape", "expression", "color", "light"),
-                  {"image": 1.0, "landmarks": 1e-4, "shape": 5e-5, "expression": 5e-5, "color": 5e-5},
-                  lr_scale=0.5),
-        ])
+        return cls(
+            stages=[
+                Stage(
+                    "landmarks",
+                    150,
+                    ("rotation", "translation", "shape", "expression"),
+                    {"image": 0.0, "landmarks": 1.0, "shape": 0.5, "expression": 0.5, "color": 0.0},
+                ),
+                Stage(
+                    "photometric",
+                    300,
+                    ("rotation", "translation", "shape", "expression", "color", "light"),
+                    {"image": 1.0, "landmarks": 1e-4, "shape": 5e-5, "expression": 5e-5, "color": 5e-5},
+                    lr_scale=0.5,
+                ),
+            ]
+        )
 
     @classmethod
     def fast(cls) -> Schedule:
         """A short schedule for previews and tests; = ``configs/fit/fast``."""
-        return cls(stages=[
-            Stage("landmarks", 20, ("rotation", "translation", "shape", "expression"),
-                  {"image": 0.0, "landmarks": 1.0, "shape": 0.5, "expression": 0.5, "color": 0.0}),
-            Stage("photometric", 30, ("rotation", "translation", "shape", "expression", "color", "light"),
-                  {"image": 1.0, "landmarks": 1e-4, "shape": 5e-5, "expression": 5e-5, "color": 5e-5},
-                  lr_scale=0.5),
-        ], lr_decay=0.3, window=10, min_iterations=10)
+        return cls(
+            stages=[
+                Stage(
+                    "landmarks",
+                    20,
+                    ("rotation", "translation", "shape", "expression"),
+                    {"image": 0.0, "landmarks": 1.0, "shape": 0.5, "expression": 0.5, "color": 0.0},
+                ),
+                Stage(
+                    "photometric",
+                    30,
+                    ("rotation", "translation", "shape", "expression", "color", "light"),
+                    {"image": 1.0, "landmarks": 1e-4, "shape": 5e-5, "expression": 5e-5, "color": 5e-5},
+                    lr_scale=0.5,
+                ),
+            ],
+            lr_decay=0.3,
+            window=10,
+            min_iterations=10,
+        )
 
     @classmethod
     def coerce(cls, schedule: Schedule | str | Mapping | None, optimizer: str | None = None) -> Schedule:
@@ -303,14 +361,16 @@ class Schedule:
         elif isinstance(schedule, str):
             presets = {"default": cls.default, "fast": cls.fast}
             if schedule not in presets:
-                raise ValueError(f"schedule: expected one of {sorted(presets)}, a Schedule or a dict, got "
-                                 f"{schedule!r}")
+                raise ValueError(
+                    f"schedule: expected one of {sorted(presets)}, a Schedule or a dict, got {schedule!r}"
+                )
             schedule = presets[schedule]()
         elif isinstance(schedule, Mapping):
             schedule = cls.from_dict(schedule)
         elif not isinstance(schedule, Schedule):
-            raise TypeError("schedule: expected a Schedule, a preset name or a dict, got "
-                            f"{type(schedule).__name__}")
+            raise TypeError(
+                f"schedule: expected a Schedule, a preset name or a dict, got {type(schedule).__name__}"
+            )
         if optimizer is not None and optimizer != schedule.optimizer:
             schedule = replace(schedule, optimizer=optimizer)
         return schedule
@@ -407,9 +467,15 @@ class FitResult:
     def check(self, require_face: bool = True) -> FitResult:
         """Raise :class:`FitError` if a parameter is not finite or (``require_face``) an image of the batch
         has no face pixel (``image_weight > 0.5``); returns ``self``."""
-        params = {"shape": self.shape, "expression": self.expression, "color": self.color,
-                  "axis_angle": self.axis_angle, "translation": self.translation, "light": self.light,
-                  "focal": self.focal}
+        params = {
+            "shape": self.shape,
+            "expression": self.expression,
+            "color": self.color,
+            "axis_angle": self.axis_angle,
+            "translation": self.translation,
+            "light": self.light,
+            "focal": self.focal,
+        }
         bad = [k for k, v in params.items() if not bool(torch.isfinite(v).all())]
         if bad:
             raise FitError(f"fit ({self.shading}): the fit ended with non-finite parameters {bad}")
@@ -421,11 +487,13 @@ class FitResult:
                     f"fit ({self.shading}): no face pixel left in the fitted image of batch "
                     f"element(s) {empty} "
                     f"(translation {self.translation[empty[0]].tolist()} mm): the face left the view; check "
-                    "the landmarks, the initial pose and the camera")
+                    "the landmarks, the initial pose and the camera"
+                )
         return self
 
     def to_dict(self) -> dict[str, Any]:
         """JSON-serialisable parameters, settings and timings (no images or meshes)."""
+
         def lst(x):
             return x.detach().cpu().double().tolist()
 
@@ -433,14 +501,22 @@ class FitResult:
             "shading": self.shading,
             "light_mode": self.light_mode,
             "optimizer": self.optimizer,
-            "coefficients": {"shape": lst(self.shape), "expression": lst(self.expression),
-                             "color": lst(self.color)},
+            "coefficients": {
+                "shape": lst(self.shape),
+                "expression": lst(self.expression),
+                "color": lst(self.color),
+            },
             "pose": {"axis_angle": lst(self.axis_angle), "translation": lst(self.translation)},
             "light": lst(self.light),
-            "camera": {"focal": lst(self.camera.focal), "principal": lst(self.camera.principal),
-                       "rotation": lst(self.camera.rotation), "translation": lst(self.camera.translation),
-                       "width": self.camera.width, "height": self.camera.height,
-                       "orthographic": self.camera.orthographic},
+            "camera": {
+                "focal": lst(self.camera.focal),
+                "principal": lst(self.camera.principal),
+                "rotation": lst(self.camera.rotation),
+                "translation": lst(self.camera.translation),
+                "width": self.camera.width,
+                "height": self.camera.height,
+                "orthographic": self.camera.orthographic,
+            },
             "final_loss": self.final_loss,
             "stages": self.stages,
             "timings": self.timings,
@@ -448,15 +524,28 @@ class FitResult:
 
 
 # --------------------------------------------------------------------------------------------- helpers
-def default_camera(model, width: int, height: int | None = None, distance: float = 600.0,
-                   field_of_view_mm: float | None = None, fov_degrees: float | None = None) -> Camera:
+def default_camera(
+    model,
+    width: int,
+    height: int | None = None,
+    distance: float = 600.0,
+    field_of_view_mm: float | None = None,
+    fov_degrees: float | None = None,
+) -> Camera:
     """A frontal :func:`~momoprt_torch.rendering.face_camera` aimed at the centre of the model's mean shape.
 
     ``field_of_view_mm`` defaults to 1.1 x the larger of the mean shape's width and height, so the whole
     model fits the image.
     """
-    return framing_camera(model.mean, width, height, margin=1.1, distance=distance,
-                          field_of_view_mm=field_of_view_mm, fov_degrees=fov_degrees)
+    return framing_camera(
+        model.mean,
+        width,
+        height,
+        margin=1.1,
+        distance=distance,
+        field_of_view_mm=field_of_view_mm,
+        fov_degrees=fov_degrees,
+    )
 
 
 def pose_from_landmarks(
@@ -503,9 +592,11 @@ def pose_from_landmarks(
         ok = ok & valid.to(ok.device).bool()
     if int(ok.sum()) < 4:  # e.g. a model with few landmarks: fit(init_pose="auto") warns and goes on
         h, w = camera.image_size
-        raise ValueError("pose_from_landmarks: need at least 4 valid landmarks (finite, on the "
-                         "model, visible, "
-                         f"inside the {w}x{h} image), got {int(ok.sum())}")
+        raise ValueError(
+            "pose_from_landmarks: need at least 4 valid landmarks (finite, on the "
+            "model, visible, "
+            f"inside the {w}x{h} image), got {int(ok.sum())}"
+        )
     check_landmarks(x2, camera.image_size, ok, "image_points")  # collapsed points: LandmarkError
     x3, x2 = x3[ok], x2[ok]
     f = camera.focal[0].detach().to(dt)
@@ -536,10 +627,15 @@ def pose_from_landmarks(
     else:
         depth = 1.0 / max(scale, 1e-12)
         centre = torch.stack([um[0] * depth, um[1] * depth, torch.tensor(depth, dtype=dt)])
-    if not (math.isfinite(depth) and depth > (0.0 if camera.orthographic else camera.near)
-            and bool(torch.isfinite(r_cam).all())):
-        raise LandmarkError(f"pose_from_landmarks: the landmarks give no pose in front of the camera (depth "
-                            f"{depth:.4g}, near {camera.near:g}); check the landmarks against the image")
+    if not (
+        math.isfinite(depth)
+        and depth > (0.0 if camera.orthographic else camera.near)
+        and bool(torch.isfinite(r_cam).all())
+    ):
+        raise LandmarkError(
+            f"pose_from_landmarks: the landmarks give no pose in front of the camera (depth "
+            f"{depth:.4g}, near {camera.near:g}); check the landmarks against the image"
+        )
     t_cam = centre - r_cam @ x3m
     r_p = rc.T @ r_cam
     t_p = rc.T @ (t_cam - tc)
@@ -646,8 +742,10 @@ class Fitter(nn.Module):
         if model.dtype not in (torch.float32, torch.float64):
             # Adam's epsilon (1e-8) and the squared moments underflow in half precision: the first step is
             # NaN.
-            raise TypeError(f"model: fitting needs a float32 or float64 model, got {model.dtype}; "
-                            "convert it with model.float()")
+            raise TypeError(
+                f"model: fitting needs a float32 or float64 model, got {model.dtype}; "
+                "convert it with model.float()"
+            )
         b = check_number(batch_size, "batch_size", minimum=1, integer=True)
         if camera.batch_size not in (1, b):
             raise ShapeError(f"camera: expected 1 or {b} cameras, got {camera.batch_size}")
@@ -663,14 +761,16 @@ class Fitter(nn.Module):
         self.cull_backfaces = bool(cull_backfaces)
         self.optimise_focal = bool(optimise_focal)
         self.expression_mode = expression_mode
-        self.coefficient_bound = check_number(coefficient_bound, "coefficient_bound", minimum=0, strict=True,
-                                              allow_none=True)
+        self.coefficient_bound = check_number(
+            coefficient_bound, "coefficient_bound", minimum=0, strict=True, allow_none=True
+        )
         self.loss = loss if loss is not None else FitLoss(bands=self.bands)
         self.illumination = _illumination_options(illumination, num_coeffs(self.bands))
         self.full_prt = _full_prt_options(full_prt)
         if image_regions is not None and not list(image_regions):
-            raise ValueError("image_regions: expected region names, or None for every covered pixel; got an "
-                             "empty list")
+            raise ValueError(
+                "image_regions: expected region names, or None for every covered pixel; got an empty list"
+            )
         self.image_regions = list(image_regions) if image_regions is not None else None
         if self.full_prt["regions"] is not None and shading == "full_prt":
             # unknown names fail here, not at the first bake
@@ -703,11 +803,14 @@ class Fitter(nn.Module):
         self._light_initialised = False
 
         if shading == "momo_prt" and transfer is None:
-            raise ValueError("shading='momo_prt' needs transfer: a TransferRegression (or a fixed "
-                             "transfer tensor)")
+            raise ValueError(
+                "shading='momo_prt' needs transfer: a TransferRegression (or a fixed transfer tensor)"
+            )
         if shading == "full_prt" and transfer is not None and not isinstance(transfer, torch.Tensor):
-            raise TypeError("shading='full_prt': transfer must be None (bake the current shape) or a fixed "
-                            f"(B, V, K[, K]) tensor, got {type(transfer).__name__}")
+            raise TypeError(
+                "shading='full_prt': transfer must be None (bake the current shape) or a fixed "
+                f"(B, V, K[, K]) tensor, got {type(transfer).__name__}"
+            )
         self._fixed_transfer = None
         if shading != "local" and isinstance(transfer, torch.Tensor):
             t = transfer.to(device=dev, dtype=dt)
@@ -715,18 +818,23 @@ class Fitter(nn.Module):
             self._fixed_transfer = t
         elif shading == "momo_prt":
             if not callable(transfer):
-                raise TypeError("transfer: expected a TransferRegression or a tensor, got "
-                                f"{type(transfer).__name__}")
+                raise TypeError(
+                    f"transfer: expected a TransferRegression or a tensor, got {type(transfer).__name__}"
+                )
             if hasattr(transfer, "check_model"):
                 transfer.check_model(model)
             if getattr(transfer, "bands", self.bands) != self.bands:
-                raise ValueError(f"transfer: has {transfer.bands} SH bands, the fitter uses "
-                                 f"bands={self.bands}")
+                raise ValueError(
+                    f"transfer: has {transfer.bands} SH bands, the fitter uses bands={self.bands}"
+                )
             if getattr(transfer, "kind", "matrix") == "vector":
-                warnings.warn("MoMo-PRT with vector transfer: the shading depends on the shape only "
-                              "through the "
-                              "driving coefficients (the cosine is folded into t); matrix transfer uses the "
-                              "normals of the current shape", stacklevel=2)
+                warnings.warn(
+                    "MoMo-PRT with vector transfer: the shading depends on the shape only "
+                    "through the "
+                    "driving coefficients (the cosine is folded into t); matrix transfer uses the "
+                    "normals of the current shape",
+                    stacklevel=2,
+                )
             self.regression = transfer
         self._bake_cache: tuple[torch.Tensor, torch.Tensor] | None = None
         self.bake_seconds = 0.0
@@ -746,15 +854,25 @@ class Fitter(nn.Module):
         if bg.numel() not in (1, 3):
             raise ShapeError(f"background: expected a scalar or 3 values, got {tuple(bg.shape)}")
         self.register_buffer("background", bg.expand(3).clone().to(dev))
-        self.register_buffer("neighbours", edge_neighbours(model.faces) if self.antialias
-                             else torch.zeros(0, 3, dtype=torch.int64, device=dev))
+        self.register_buffer(
+            "neighbours",
+            edge_neighbours(model.faces)
+            if self.antialias
+            else torch.zeros(0, 3, dtype=torch.int64, device=dev),
+        )
 
     # ------------------------------------------------------------------ parameters -> model quantities
     def parameter_groups(self) -> dict[str, nn.Parameter]:
         """Every parameter group by name (see :data:`PARAMETER_GROUPS`)."""
-        return {"shape": self.shape, "expression": self.expression, "color": self.color,
-                "rotation": self.rotation, "translation": self.translation, "focal": self.log_focal,
-                "light": self.light}
+        return {
+            "shape": self.shape,
+            "expression": self.expression,
+            "color": self.color,
+            "rotation": self.rotation,
+            "translation": self.translation,
+            "focal": self.log_focal,
+            "light": self.light,
+        }
 
     def expression_values(self) -> torch.Tensor:
         """``(B, Ke')`` expression coefficients (blendshape weights kept in range)."""
@@ -775,9 +893,11 @@ class Fitter(nn.Module):
             x = x.detach()
             return torch.cat([x, x.new_zeros(x.shape[0], n - x.shape[1])], 1)
 
-        return {"shape": pad(self.shape, m.num_shape),
-                "expression": pad(self.expression_values(), m.num_expression),
-                "color": pad(self.color, m.num_color)}
+        return {
+            "shape": pad(self.shape, m.num_shape),
+            "expression": pad(self.expression_values(), m.num_expression),
+            "color": pad(self.color, m.num_color),
+        }
 
     def vertices(self) -> torch.Tensor:
         """``(B, V, 3)`` model-space vertices (mm)."""
@@ -796,10 +916,19 @@ class Fitter(nn.Module):
 
     # ------------------------------------------------------------------ initialisation
     @torch.no_grad()
-    def initialise(self, shape=None, expression=None, color=None, axis_angle=None, translation=None,
-                   light=None, focal_scale=None) -> Fitter:
+    def initialise(
+        self,
+        shape=None,
+        expression=None,
+        color=None,
+        axis_angle=None,
+        translation=None,
+        light=None,
+        focal_scale=None,
+    ) -> Fitter:
         """Set starting values (``(B, K')`` or ``(K',)`` coefficients, longer ones truncated to the fitted
         components; ``(B, 3)`` / ``(3,)`` pose; ``(K, 3)`` / ``(B, K, 3)`` light). Returns ``self``."""
+
         def put(param, value, name):
             v = torch.as_tensor(value, dtype=param.dtype, device=param.device)
             if v.dim() == param.dim() - 1:
@@ -812,8 +941,10 @@ class Fitter(nn.Module):
             try:
                 param.copy_(v.expand_as(param))
             except RuntimeError as e:
-                raise ShapeError(f"{name}: expected shape {tuple(param.shape)} (or without the batch), "
-                                 f"got {tuple(torch.as_tensor(value).shape)}") from e
+                raise ShapeError(
+                    f"{name}: expected shape {tuple(param.shape)} (or without the batch), "
+                    f"got {tuple(torch.as_tensor(value).shape)}"
+                ) from e
 
         if shape is not None:
             put(self.shape, shape, "shape")
@@ -836,14 +967,17 @@ class Fitter(nn.Module):
             put(self.light, light, "light")
             self._light_initialised = True
         if focal_scale is not None:
-            put(self.log_focal,
+            put(
+                self.log_focal,
                 torch.log(torch.as_tensor(focal_scale, dtype=self.log_focal.dtype)).reshape(-1, 1),
-                "focal_scale")
+                "focal_scale",
+            )
         return self
 
     @torch.no_grad()
-    def initialise_pose_from_landmarks(self, landmarks: torch.Tensor,
-                                       visible: torch.Tensor | None = None) -> Fitter:
+    def initialise_pose_from_landmarks(
+        self, landmarks: torch.Tensor, visible: torch.Tensor | None = None
+    ) -> Fitter:
         """Closed-form pose (:func:`pose_from_landmarks`) of the current shape from ``(B, 68, 2)`` targets."""
         lm = landmarks if landmarks.dim() == 3 else landmarks.unsqueeze(0)
         check_tensor(lm, (None, 68, 2), "landmarks", finite=False)
@@ -888,10 +1022,19 @@ class Fitter(nn.Module):
         opts = self.full_prt
         rows = []
         for b in range(verts.shape[0]):
-            res = bake_transfer(verts[b].cpu(), self.model.faces.cpu(), bands=self.bands, kind=opts["kind"],
-                                num_rays=int(opts["num_rays"]), vertex_mask=index, seed=int(opts["seed"]),
-                                workers=int(opts["workers"]), progress=False, return_ao=False,
-                                offset_scale=float(opts["offset_scale"]))
+            res = bake_transfer(
+                verts[b].cpu(),
+                self.model.faces.cpu(),
+                bands=self.bands,
+                kind=opts["kind"],
+                num_rays=int(opts["num_rays"]),
+                vertex_mask=index,
+                seed=int(opts["seed"]),
+                workers=int(opts["workers"]),
+                progress=False,
+                return_ao=False,
+                offset_scale=float(opts["offset_scale"]),
+            )
             rows.append(res.transfer)
         t = torch.stack(rows).to(device=verts.device, dtype=verts.dtype)
         self._bake_cache = (t, index.to(verts.device))
@@ -952,11 +1095,15 @@ class Fitter(nn.Module):
                 idx = idx[torch.linspace(0, idx.numel() - 1, int(max_px), device=idx.device).round().long()]
             keep.append(idx)
         sel_all = torch.cat(keep)
-        sub = replace(fragments, pixel_index=fragments.pixel_index[sel_all],
-                      pixel_bary=fragments.pixel_bary[sel_all],
-                      pixel_faces=fragments.pixel_faces[sel_all], pixel_batch=pb[sel_all],
-                      pixel_vertices=fragments.pixel_vertices[sel_all],
-                      pixel_depth=fragments.pixel_depth[sel_all])
+        sub = replace(
+            fragments,
+            pixel_index=fragments.pixel_index[sel_all],
+            pixel_bary=fragments.pixel_bary[sel_all],
+            pixel_faces=fragments.pixel_faces[sel_all],
+            pixel_batch=pb[sel_all],
+            pixel_vertices=fragments.pixel_vertices[sel_all],
+            pixel_depth=fragments.pixel_depth[sel_all],
+        )
         obs, w = obs_all[sel_all], w_all[sel_all]
         alb = interpolate_pixels(albedo, sub)
         normals_px = None
@@ -983,10 +1130,20 @@ class Fitter(nn.Module):
             sl = slice(start, start + n)
             start += n
             prior = self.light[b].detach() if self._light_initialised else None
-            lights.append(estimate_illumination(
-                obs[sl], alb[sl], None if rows is None else rows[sl], kind,
-                None if normals_px is None else normals_px[sl], weights=w[sl], prior=prior,
-                prior_weight=float(opts["prior_weight"]), prior_std=opts.get("prior_std"), bands=self.bands))
+            lights.append(
+                estimate_illumination(
+                    obs[sl],
+                    alb[sl],
+                    None if rows is None else rows[sl],
+                    kind,
+                    None if normals_px is None else normals_px[sl],
+                    weights=w[sl],
+                    prior=prior,
+                    prior_weight=float(opts["prior_weight"]),
+                    prior_std=opts.get("prior_std"),
+                    bands=self.bands,
+                )
+            )
         return torch.stack(lights)
 
     # ------------------------------------------------------------------ objective
@@ -1029,12 +1186,13 @@ class Fitter(nn.Module):
         """
         wts = dict(self.loss.weights)
         wts.update(weights or {})
-        cam = self.camera()
-        verts = self.vertices()
-        bsz = self.batch_size
-        if verts.shape[0] != bsz:
-            verts = verts.expand(bsz, -1, -1)
-        uv, lm_valid = self.project_landmarks(verts, cam)
+        with record_function(STEP_STAGES["model"]):
+            cam = self.camera()
+            verts = self.vertices()
+            bsz = self.batch_size
+            if verts.shape[0] != bsz:
+                verts = verts.expand(bsz, -1, -1)
+            uv, lm_valid = self.project_landmarks(verts, cam)
         vis = lm_valid
         if landmarks is not None:
             lmt = landmarks if landmarks.dim() == 3 else landmarks.unsqueeze(0)
@@ -1052,40 +1210,57 @@ class Fitter(nn.Module):
         image_on = wts.get("image", 0.0) != 0.0 and target is not None
         do_render = image_on if render_image is None else (render_image or image_on)
         image = mask = pixel_weight_img = light = None
-        albedo = self.albedo()
+        with record_function(STEP_STAGES["model"]):
+            albedo = self.albedo()
         if do_render:
             faces = self.model.faces
-            normals = vertex_normals(verts, faces)
-            transfer = self.transfer(normals)
-            frags = rasterize(verts, faces, cam, cull_backfaces=self.cull_backfaces)
-            # Barycentrics can be a hair outside [0, 1] at edges: clamp the soft region weight.
-            pw = interpolate_pixels(self.region_weight, frags)[:, 0].clamp(0.0, 1.0)
-            if pixel_mask is not None:
-                pm = (pixel_mask if pixel_mask.dim() == 3 else pixel_mask.unsqueeze(0)).to(verts.dtype)
-                check_tensor(pm, (None, cam.height, cam.width), "pixel_mask")
-                pm = pm.expand(bsz, -1, -1)
-                pw = pw * pm.reshape(-1).index_select(0, frags.pixel_index)
-            if self.light_mode == "closed_form" and target is not None:
-                light = self.closed_form_light(frags, normals, albedo, transfer, target, pw)
-            else:
-                light = self.light
-            radiance, _ = shade_fragments(frags, normals, albedo.expand(bsz, -1, -1), light, transfer,
-                                          self.per_pixel)
-            image = scatter_pixels(radiance, frags, self.background)
+            with record_function(STEP_STAGES["normals"]):
+                normals = vertex_normals(verts, faces)
+            with record_function(STEP_STAGES["transfer"]):
+                transfer = self.transfer(normals)
+            with record_function(STEP_STAGES["rasterize"]):
+                frags = rasterize(verts, faces, cam, cull_backfaces=self.cull_backfaces)
+                # Barycentrics can be a hair outside [0, 1] at edges: clamp the soft region weight.
+                pw = interpolate_pixels(self.region_weight, frags)[:, 0].clamp(0.0, 1.0)
+                if pixel_mask is not None:
+                    pm = (pixel_mask if pixel_mask.dim() == 3 else pixel_mask.unsqueeze(0)).to(verts.dtype)
+                    check_tensor(pm, (None, cam.height, cam.width), "pixel_mask")
+                    pm = pm.expand(bsz, -1, -1)
+                    pw = pw * pm.reshape(-1).index_select(0, frags.pixel_index)
+            with record_function(STEP_STAGES["light"]):
+                if self.light_mode == "closed_form" and target is not None:
+                    light = self.closed_form_light(frags, normals, albedo, transfer, target, pw)
+                else:
+                    light = self.light
+            with record_function(STEP_STAGES["shading"]):
+                radiance, _ = shade_fragments(
+                    frags, normals, albedo.expand(bsz, -1, -1), light, transfer, self.per_pixel
+                )
+                image = scatter_pixels(radiance, frags, self.background)
             if self.antialias:
-                image = antialias(image, frags, verts, faces, cam, self.neighbours)
+                with record_function(STEP_STAGES["antialias"]):
+                    image = antialias(image, frags, verts, faces, cam, self.neighbours)
             mask = frags.mask
-            pixel_weight_img = pm if pixel_mask is not None else scatter_pixels(pw.unsqueeze(-1), frags,
-                                                                                0.0)[..., 0]
+            pixel_weight_img = (
+                pm if pixel_mask is not None else scatter_pixels(pw.unsqueeze(-1), frags, 0.0)[..., 0]
+            )
         elif self.light_mode == "optimise":
             light = self.light
         coeffs = {"shape": self.shape, "expression": self.expression_values(), "color": self.color}
         loss_light = light if self.light_mode == "optimise" else None
-        total, terms = self.loss(
-            rendered=image if image_on else None, target=target if image_on else None, mask=pixel_weight_img,
-            landmarks_projected=uv if lmt is not None else None, landmarks_target=lmt, landmarks_visible=vis,
-            image_size=(cam.height, cam.width), coefficients=coeffs, light=loss_light, weights=weights,
-        )
+        with record_function(STEP_STAGES["loss"]):
+            total, terms = self.loss(
+                rendered=image if image_on else None,
+                target=target if image_on else None,
+                mask=pixel_weight_img,
+                landmarks_projected=uv if lmt is not None else None,
+                landmarks_target=lmt,
+                landmarks_visible=vis,
+                image_size=(cam.height, cam.width),
+                coefficients=coeffs,
+                light=loss_light,
+                weights=weights,
+            )
         return FitStep(total, terms, image, mask, pixel_weight_img, light, uv, lm_valid)
 
     # ------------------------------------------------------------------ optimisation
@@ -1123,9 +1298,11 @@ class Fitter(nn.Module):
         if target is not None:
             target = target.to(device=self.shape.device, dtype=self.shape.dtype)
             if target.shape[1:3] != (self.base_camera.height, self.base_camera.width):
-                raise ShapeError("target: expected "
-                                 f"{self.base_camera.height}x{self.base_camera.width} images "
-                                 f"(the camera's size), got {tuple(target.shape)}")
+                raise ShapeError(
+                    "target: expected "
+                    f"{self.base_camera.height}x{self.base_camera.width} images "
+                    f"(the camera's size), got {tuple(target.shape)}"
+                )
             if target.shape[0] not in (1, self.batch_size):
                 raise ShapeError(f"target: expected batch 1 or {self.batch_size}, got {tuple(target.shape)}")
             if not bool(torch.isfinite(target).all()):
@@ -1162,11 +1339,21 @@ class Fitter(nn.Module):
             image_on = weights.get("image", 0.0) != 0.0 and target is not None
             landmarks_on = weights.get("landmarks", 0.0) != 0.0 and landmarks is not None
             params = self._stage_params(stage)
-            info = {"name": stage.name, "iterations": 0, "stopped_early": False, "seconds": 0.0,
-                    "skipped": None}
+            info = {
+                "name": stage.name,
+                "iterations": 0,
+                "stopped_early": False,
+                "seconds": 0.0,
+                "skipped": None,
+            }
             if stage.iterations == 0 or not params or not (image_on or landmarks_on):
-                info["skipped"] = ("no iterations" if stage.iterations == 0 else "no parameters to optimise"
-                                   if not params else "no data term (no target / landmarks for its weights)")
+                info["skipped"] = (
+                    "no iterations"
+                    if stage.iterations == 0
+                    else "no parameters to optimise"
+                    if not params
+                    else "no data term (no target / landmarks for its weights)"
+                )
                 log.info("fit: skipping stage %r: %s", stage.name, info["skipped"])
                 stages_out.append(info)
                 continue
@@ -1179,8 +1366,9 @@ class Fitter(nn.Module):
                         self.light.copy_(est)
                 self._light_initialised = True
             if schedule.optimizer == "adam":
-                opt = torch.optim.Adam([{"params": [p], "lr": schedule.lr[g] * stage.lr_scale, "name": g}
-                                        for g, p in params])
+                opt = torch.optim.Adam(
+                    [{"params": [p], "lr": schedule.lr[g] * stage.lr_scale, "name": g} for g, p in params]
+                )
                 gamma = schedule.lr_decay ** (1.0 / max(stage.iterations - 1, 1))
                 sched = torch.optim.lr_scheduler.ExponentialLR(opt, gamma)
             else:
@@ -1192,17 +1380,23 @@ class Fitter(nn.Module):
             bar = tqdm(range(stage.iterations), desc=f"fit {stage.name}", disable=not progress, leave=False)
             for it in bar:
                 t_it = time.perf_counter()
-                if self.shading == "full_prt" and self._fixed_transfer is None and image_on and (
-                        self._bake_cache is None or iteration % rebake_every == 0):
+                if (
+                    self.shading == "full_prt"
+                    and self._fixed_transfer is None
+                    and image_on
+                    and (self._bake_cache is None or iteration % rebake_every == 0)
+                ):
                     self.rebake()
                 last: list[FitStep] = []
 
                 def closure(opt=opt, stage=stage, params=params, last=last):
                     nonlocal warned_grad
                     opt.zero_grad(set_to_none=True)
-                    step = self(target, landmarks, landmarks_visible, weights=stage.weights,
-                                pixel_mask=pixel_mask)
-                    step.total.backward()
+                    step = self(
+                        target, landmarks, landmarks_visible, weights=stage.weights, pixel_mask=pixel_mask
+                    )
+                    with record_function(STEP_STAGES["backward"]):
+                        step.total.backward()
                     for _, p in params:
                         if p.grad is not None and not bool(torch.isfinite(p.grad).all()):
                             if not warned_grad:
@@ -1214,11 +1408,13 @@ class Fitter(nn.Module):
 
                 if schedule.optimizer == "adam":
                     closure()
-                    opt.step()
-                    sched.step()
+                    with record_function(STEP_STAGES["optimizer"]):
+                        opt.step()
+                        sched.step()
                 else:
                     opt.step(closure)
-                self.project()
+                with record_function(STEP_STAGES["optimizer"]):
+                    self.project()
                 step = last[-1]
                 seconds = time.perf_counter() - t_it
                 record(step, si, seconds)
@@ -1228,14 +1424,19 @@ class Fitter(nn.Module):
                     callback(iteration, step)
                 iteration += 1
                 if progress:
-                    bar.set_postfix({k: f"{float(v):.4g}" for k, v in step.terms.items()
-                                     if k in ("total", "image", "landmarks")})
+                    bar.set_postfix(
+                        {
+                            k: f"{float(v):.4g}"
+                            for k, v in step.terms.items()
+                            if k in ("total", "image", "landmarks")
+                        }
+                    )
                 info["iterations"] = it + 1
                 n = len(totals)
                 w = schedule.window
                 if n >= max(schedule.min_iterations, 2 * w) and math.isfinite(total):
                     before = min(totals[: n - w])
-                    recent = min(totals[n - w:])
+                    recent = min(totals[n - w :])
                     if (before - recent) <= tol * max(abs(before), 1e-12):
                         info["stopped_early"] = True
                         break
@@ -1252,8 +1453,14 @@ class Fitter(nn.Module):
         ):
             self.rebake()  # the final render with the bake of the final shape
         with torch.no_grad():
-            final = self(target, landmarks, landmarks_visible, weights=last_weights or None,
-                         render_image=True, pixel_mask=pixel_mask)
+            final = self(
+                target,
+                landmarks,
+                landmarks_visible,
+                weights=last_weights or None,
+                render_image=True,
+                pixel_mask=pixel_mask,
+            )
         final_s = time.perf_counter() - t_final
         total_s = time.perf_counter() - t_start
         secs = history["seconds"]
@@ -1287,25 +1494,45 @@ class Fitter(nn.Module):
         verts = self.vertices().detach()
         light = final.light.detach() if final.light is not None else self.light.detach()
         return FitResult(
-            shape=coeffs["shape"], expression=coeffs["expression"], color=coeffs["color"],
-            axis_angle=self.rotation.detach().clone(), translation=self.translation.detach().clone(),
-            light=light.clone(), focal=cam.focal.clone(), camera=cam,
-            vertices=verts, albedo=self.albedo().detach(),
-            image=final.image.detach(), mask=final.mask, image_weight=final.image_weight.detach(),
-            landmarks=final.landmarks.detach(), history=history, stages=stages, timings=timings,
-            shading=self.shading, light_mode=self.light_mode, optimizer=optimizer,
+            shape=coeffs["shape"],
+            expression=coeffs["expression"],
+            color=coeffs["color"],
+            axis_angle=self.rotation.detach().clone(),
+            translation=self.translation.detach().clone(),
+            light=light.clone(),
+            focal=cam.focal.clone(),
+            camera=cam,
+            vertices=verts,
+            albedo=self.albedo().detach(),
+            image=final.image.detach(),
+            mask=final.mask,
+            image_weight=final.image_weight.detach(),
+            landmarks=final.landmarks.detach(),
+            history=history,
+            stages=stages,
+            timings=timings,
+            shading=self.shading,
+            light_mode=self.light_mode,
+            optimizer=optimizer,
         )
 
     def extra_repr(self) -> str:
-        return (f"batch_size={self.batch_size}, shading={self.shading!r}, light_mode={self.light_mode!r}, "
-                f"shape={self.shape.shape[1]}, expression={self.expression.shape[1]}, "
-                f"color={self.color.shape[1]}, "
-                f"per_pixel={self.per_pixel}, optimise_focal={self.optimise_focal}")
+        return (
+            f"batch_size={self.batch_size}, shading={self.shading!r}, light_mode={self.light_mode!r}, "
+            f"shape={self.shape.shape[1]}, expression={self.expression.shape[1]}, "
+            f"color={self.color.shape[1]}, "
+            f"per_pixel={self.per_pixel}, optimise_focal={self.optimise_focal}"
+        )
 
 
 def _camera_row(camera: Camera, i: int) -> Camera:
-    return replace(camera, focal=camera.focal[i:i + 1], principal=camera.principal[i:i + 1],
-                   rotation=camera.rotation[i:i + 1], translation=camera.translation[i:i + 1])
+    return replace(
+        camera,
+        focal=camera.focal[i : i + 1],
+        principal=camera.principal[i : i + 1],
+        rotation=camera.rotation[i : i + 1],
+        translation=camera.translation[i : i + 1],
+    )
 
 
 # --------------------------------------------------------------------------------------------- the function
@@ -1379,8 +1606,16 @@ def fit(
         bsz = max(bsz, lm.shape[0])
         check_landmarks(lm, camera.image_size, landmarks_visible)  # before any work, and before the pose
     bsz = max(bsz, camera.batch_size)
-    fitter = Fitter(model, camera, batch_size=bsz, shading=shading, transfer=transfer, loss=loss,
-                    light_mode=light_mode, **options)
+    fitter = Fitter(
+        model,
+        camera,
+        batch_size=bsz,
+        shading=shading,
+        transfer=transfer,
+        loss=loss,
+        light_mode=light_mode,
+        **options,
+    )
     init = dict(init or {})
     if init:
         fitter.initialise(**init)
@@ -1395,9 +1630,18 @@ def fit(
         except LandmarkError:
             raise  # bad target landmarks: fitting them would push the face out of view
         except ValueError as e:  # too few landmarks on the model: keep the camera's default pose
-            warnings.warn(f"fit: no pose from the landmarks ({e}); starting from the initial pose",
-                          stacklevel=2)
+            warnings.warn(
+                f"fit: no pose from the landmarks ({e}); starting from the initial pose", stacklevel=2
+            )
     elif init_pose == "landmarks":
         raise ValueError("init_pose='landmarks' needs landmarks")
-    return fitter.fit(target, landmarks, landmarks_visible, schedule=schedule, optimizer=optimizer,
-                      progress=progress, callback=callback, pixel_mask=pixel_mask)
+    return fitter.fit(
+        target,
+        landmarks,
+        landmarks_visible,
+        schedule=schedule,
+        optimizer=optimizer,
+        progress=progress,
+        callback=callback,
+        pixel_mask=pixel_mask,
+    )
