@@ -37,8 +37,11 @@ experiments:
     report: report.md
     figures: [error_vs_distance.png]
     summary:
-      "main job: MoMo-PRT image error within 2 sigma, side light (% of white)": error_within_2sigma.momo_prt_image/side
-      "main job: local model, side light": error_within_2sigma.local_image/side
+      "main job (faces as they occur): MoMo-PRT image error within 2 sigma, side light (fraction of white)": error_within_2sigma.momo_prt_image/side
+      "main job (faces as they occur): local model, side light": error_within_2sigma.local_image/side
+      "main job (faces as they occur): MoMo-PRT, ambient light": error_within_2sigma.momo_prt_image/ambient
+      "main job (faces as they occur): local model, ambient light": error_within_2sigma.local_image/ambient
+      "main job: wall seconds (bake included)": timings.total_s
   fig3_ict:
     title: "Fig. 3 in the paper's setting (ICT-FaceKit)"
     script: train
@@ -49,7 +52,7 @@ experiments:
     report: report.md
     figures: [error_vs_distance.png]
     summary:
-      "Fig. 3 (paper's setting): MoMo-PRT image error within 2 sigma, side": error_within_2sigma.momo_prt_image/side
+      "Fig. 3 (paper's setting): MoMo-PRT image error within 2 sigma, side (fraction of white)": error_within_2sigma.momo_prt_image/side
       "Fig. 3 (paper's setting): MoMo-PRT, ambient": error_within_2sigma.momo_prt_image/ambient
   table1_ict:
     title: "Table 1: time to draw and render a sample (ICT-FaceKit)"
@@ -177,3 +180,15 @@ experiments:
     summary:
       "fitting iteration, MoMo-PRT, 256 px (ms)": iteration_ms/momo_prt
       "whole default fit, MoMo-PRT, 256 px (s)": fit_seconds/momo_prt
+  albedo_study:
+    title: "De-lit albedo on targets with a known albedo"
+    script: albedo
+    about: >-
+      ICT-FaceKit targets with a known smoothly varying albedo, fully baked (the AO is the shadow reference),
+      de-lit with the local model, MoMo-PRT (the main job's checkpoint) and full PRT, with the true geometry
+      and light (oracle) and from a fit: the albedo error and how much of the shadow is left in it.
+    overrides: ["momo_prt.checkpoint={runs}/train/momoprt.safetensors", progress=false]
+    quick: [model=synthetic, model.resolution=16, num_targets=1, width=32, target_rays=16, "modes=[oracle]",
+            "shadings=[local,full_prt]", momo_prt.checkpoint=null]
+    report: albedo_study.md
+    figures: [albedo_study.png]
