@@ -129,7 +129,12 @@ def run_experiment(exp: Experiment, run_dir: Path, quick: bool = False, timeout_
     Returns ``{"name", "status" (ok | skipped | failed), "seconds", "command", "error"}``.
     """
     cmd = [c.replace("{runs}", str(run_dir.parent)) for c in experiment_command(exp, quick)]
-    record = {"name": exp.name, "command": " ".join(shlex.quote(c) for c in cmd), "run_dir": str(run_dir)}
+    try:  # the documents show the command with the runs folder relative to the repository
+        runs = str(run_dir.parent.resolve().relative_to(REPO))
+    except ValueError:
+        runs = str(run_dir.parent)
+    shown = [c.replace("{runs}", runs) for c in experiment_command(exp, quick)]
+    record = {"name": exp.name, "command": " ".join(shlex.quote(c) for c in shown), "run_dir": str(run_dir)}
     if _finished(run_dir, exp.script):
         return {**record, "status": "skipped", "seconds": 0.0, "error": ""}
     run_dir.mkdir(parents=True, exist_ok=True)
