@@ -147,7 +147,7 @@ def benchmark_fit_step(
             options["pixel_mask"] = landmark_face_mask(tgt["landmarks"], None, int(width), int(width))
         n = int(warmup) + int(iterations)
         rows: dict[str, dict] = {}
-        for shading in shadings:  # one warm-up fit first, so that neither mode pays the first-call costs
+        for shading in shadings:  # a short warm-up fit first, so that neither mode pays the first-call costs
 
             def run(shading=shading, n=n):
                 return fit(
@@ -162,7 +162,7 @@ def benchmark_fit_step(
                     **options,
                 )
 
-            run()
+            run(n=max(int(warmup), 1))  # the timed runs' own warm-up iterations follow; no need for n here
             c0 = time.process_time()
             res = run()
             cpu = (time.process_time() - c0) / n
