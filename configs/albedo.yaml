@@ -36,7 +36,7 @@ albedo:                # delit_albedo options
   mirror: true
   mirror_weight: 1.0
 momo_prt:
-  checkpoint: null     # null = train one in-process (momoprt_torch.experiments.reconstruction.ensure_transfer)
+  checkpoint: null     # null = train one in-process (momoprt_torch.experiments.training.ensure_transfer)
   train:
     params: all
     regions: [face]

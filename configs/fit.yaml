@@ -79,7 +79,7 @@ albedo:                # de-lit albedo from the photo (momoprt_torch.fitting.alb
   mirror_weight: 1.0
 momo_prt:
   checkpoint: null     # TransferRegression .safetensors; null = train one in-process (training set cached)
-  train:               # in-process training (momoprt_torch.experiments.reconstruction.ensure_transfer)
+  train:               # in-process training (momoprt_torch.experiments.training.ensure_transfer)
     params: all        # driving coefficients: all shape + expression components, or a list [shape:0, ...]
     regions: [face]
     workers: 1

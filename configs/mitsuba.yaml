@@ -40,7 +40,7 @@ camera:               # momoprt_torch.rendering.face_camera options (target: the
 regions: [face]       # baked / regressed vertices; the error is over their pixels
 momo_prt:
   checkpoint: null    # TransferRegression .safetensors; null = train a small one in-process (cached bakes)
-  # momoprt_torch.experiments.reconstruction.ensure_transfer options: 128 training shapes varying every
+  # momoprt_torch.experiments.training.ensure_transfer options: 128 training shapes varying every
   # coefficient, 512-ray matrix bakes (cached under paths.cache_dir); all coefficients drive the regression,
   # as the synthetic head's shadows depend on more than the paper's first 3 shape + 3 expression ones.
   train:

@@ -100,7 +100,7 @@ fitter:
     regions: [face]
 momo_prt:
   checkpoint: null   # TransferRegression .safetensors; null = train one in-process (training set cached)
-  train:             # in-process training (momoprt_torch.experiments.reconstruction.ensure_transfer)
+  train:             # in-process training (momoprt_torch.experiments.training.ensure_transfer)
     params: all
     regions: [face]
     workers: 1

@@ -122,6 +122,22 @@ experiments:
     summary:
       "reconstruction (validation): MoMo-PRT shape RMS, mm": means.momo_prt.shape
       "reconstruction (validation): local shape RMS, mm": means.local.shape
+  reconstruction_ablation:
+    title: "Reconstruction, validation split, before the chosen settings"
+    script: reconstruction
+    about: >-
+      The validation run again, one change back: no silhouette antialiasing and the image loss on the fit's own
+      face region instead of a mask from the target's landmarks (the settings before the validation study),
+      local and MoMo-PRT only. Compared with the validation run above it shows what the chosen settings gave.
+    overrides: [experiment=benchmark_ict, fitter.antialias=false, benchmark.loss_pixels=model,
+                "benchmark.methods=[local,momo_prt]",
+                "momo_prt.checkpoint={runs}/train_benchmark/momoprt.safetensors", progress=false]
+    quick: [experiment=benchmark_tiny, momo_prt.checkpoint=null]
+    report: benchmark.md
+    figures: [shape_scatter.png]
+    summary:
+      "reconstruction (validation, before the chosen settings): MoMo-PRT shape RMS, mm": means.momo_prt.shape
+      "reconstruction (validation, before the chosen settings): local shape RMS, mm": means.local.shape
   reconstruction_test:
     title: "Reconstruction on independent targets: test split (final numbers)"
     script: reconstruction
@@ -138,6 +154,8 @@ experiments:
       "reconstruction (test): local shape RMS, mm": means.local.shape
       "reconstruction (test): mean-shape baseline, mm": means.mean_shape.shape
       "reconstruction (test): MoMo-PRT vs local shape, one-sided Wilcoxon p": tests.momo_prt_vs_local:shape.p_less
+      "reconstruction (test): MoMo-PRT vs local shape, relative change of the means (goal -0.15)": tests.momo_prt_vs_local:shape.relative_change_of_means
+      "reconstruction (test): MoMo-PRT shape / mean-shape baseline (goal 0.55)": goals.momo_prt_shape_relative_to_mean_shape
   same_renderer_ict:
     title: "Same-renderer Table 2 (favourable protocol, for reference only)"
     script: reconstruction

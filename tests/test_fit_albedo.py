@@ -6,8 +6,8 @@ import torch
 
 from momoprt_torch import load_model
 from momoprt_torch.experiments.albedo import albedo_scores, albedo_target, run_albedo_study, smooth_albedo
+from momoprt_torch.fitting import default_camera
 from momoprt_torch.fitting.albedo import delit_albedo, mesh_laplacian, mirror_vertices
-from momoprt_torch.fitting.fitter import default_camera
 from momoprt_torch.rendering import render
 
 pytestmark = pytest.mark.usefixtures("one_thread")

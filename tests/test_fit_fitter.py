@@ -10,8 +10,16 @@ import torch
 
 from momoprt_torch import load_model
 from momoprt_torch.checks import ShapeError
-from momoprt_torch.fitting import FitLoss, FitResult, Fitter, Schedule, Stage, fit, pose_from_landmarks
-from momoprt_torch.fitting.fitter import default_camera
+from momoprt_torch.fitting import (
+    FitLoss,
+    FitResult,
+    Fitter,
+    Schedule,
+    Stage,
+    default_camera,
+    fit,
+    pose_from_landmarks,
+)
 from momoprt_torch.prt import bake_training_set, bake_transfer
 from momoprt_torch.regression import fit_from_training_set
 from momoprt_torch.rendering import render

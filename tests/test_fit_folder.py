@@ -15,9 +15,8 @@ import torch
 
 from momoprt_torch.experiments.folder import item_names, list_images, run_folder, split_result
 from momoprt_torch.experiments.photo import ASTRONAUT_LANDMARKS, astronaut_target
-from momoprt_torch.fitting import fit, read_landmarks, write_landmarks
+from momoprt_torch.fitting import default_camera, fit, read_landmarks, write_landmarks
 from momoprt_torch.fitting.detect import photo_extra_available
-from momoprt_torch.fitting.fitter import default_camera
 from momoprt_torch.io import write_image
 
 ROOT = Path(__file__).resolve().parents[1]

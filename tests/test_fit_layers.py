@@ -7,8 +7,8 @@ import pytest
 import torch
 
 from momoprt_torch import load_model
+from momoprt_torch.fitting import default_camera
 from momoprt_torch.fitting.export import albedo_texture, pack_udim, uv_vertex_map, write_obj, write_ply
-from momoprt_torch.fitting.fitter import default_camera
 from momoprt_torch.fitting.layers import fit_transfer, light_envmap, light_sphere, shading_layers, vertex_ao
 from momoprt_torch.prt import bake_transfer
 from momoprt_torch.rendering import render

@@ -20,8 +20,7 @@ from momoprt_torch.experiments.photo import (
     resize_target,
     synthetic_target,
 )
-from momoprt_torch.fitting import read_landmarks, write_landmarks
-from momoprt_torch.fitting.fitter import default_camera
+from momoprt_torch.fitting import default_camera, read_landmarks, write_landmarks
 from momoprt_torch.io import read_image, write_image
 
 ROOT = Path(__file__).resolve().parents[1]

@@ -9,7 +9,8 @@ import pytest
 
 from momoprt_torch import load_model
 from momoprt_torch.experiments.fit_speed import benchmark_fit_step, stand_in_regression, step_schedule
-from momoprt_torch.fitting.fitter import STEP_STAGES, Schedule
+from momoprt_torch.fitting import Schedule
+from momoprt_torch.fitting.fitter import STEP_STAGES
 
 
 @pytest.fixture(scope="module")

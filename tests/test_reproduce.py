@@ -71,6 +71,10 @@ def test_a_failing_experiment_is_reported_and_fails_the_run(tmp_path):
     text = Path(summary["results"]).read_text()
     assert ("## A broken one" in text and "**Not available**: failed" in text
             and "| kind | V | P | B |" in text)
+    # the finished run says which code made it: the commit in its section and in its own folder
+    made = json.loads((tmp_path / "cost" / "reproduce.json").read_text())
+    assert made["command"].startswith("python scripts/benchmark_regression.py") and made["seconds"] > 0
+    assert f"Made: commit {made['commit'][:12]}" in text and f"started {made['started']}" in text
 
 
 def test_readme_block_is_rewritten_between_the_markers(tmp_path):

@@ -30,11 +30,11 @@ from momoprt_torch.fitting import (
     LandmarkError,
     Schedule,
     Stage,
+    default_camera,
     fit,
     pose_from_landmarks,
     write_landmarks,
 )
-from momoprt_torch.fitting.fitter import default_camera
 from momoprt_torch.io import write_image
 from momoprt_torch.mesh import vertex_normals
 from momoprt_torch.prt import TrainingSetError, bake_training_set, bake_transfer

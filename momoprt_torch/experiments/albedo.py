@@ -37,16 +37,15 @@ import torch
 from tqdm.auto import tqdm
 
 from ..checks import check_tensor
-from ..fitting import fit
+from ..fitting import default_camera, fit
 from ..fitting.albedo import delit_albedo, mirror_vertices
-from ..fitting.fitter import default_camera
 from ..fitting.layers import fit_transfer
 from ..plotting import save_figure
 from ..prt import bake_transfer
 from ..rendering import render
 from ..sh import light_preset
 from .photo import SHADING_SHORT, albedo_view, srgb_array
-from .reconstruction import ensure_transfer
+from .training import ensure_transfer
 
 __all__ = ["MODES", "albedo_scores", "albedo_target", "run_albedo_study", "smooth_albedo", "study_table"]
 

@@ -45,7 +45,7 @@ from tqdm.auto import tqdm
 
 from ..morphable import MorphableModel
 from ..plotting import save_figure
-from ..prt import bake_training_set, bake_transfer, training_set_dir
+from ..prt import bake_training_set, bake_transfer, cached_training_set, training_set_dir
 from ..radiance import cosine_lobe
 from ..regression import NormalEquations, fit_ridge, split_holdout
 from ..regression.ridge import ridge_path
@@ -61,7 +61,6 @@ from ..transfer import (
 )
 from .approximation import evaluate_approximation, evaluation_shapes, mean_within, summarise_by_distance
 from .knobs import cached_reference_transfers, training_batches
-from .training import vertex_selection
 
 log = logging.getLogger(__name__)
 
@@ -410,13 +409,11 @@ def run_driver_study(
     output_dir = Path(output_dir)
     output_dir.mkdir(parents=True, exist_ok=True)
     t_start = time.perf_counter()
-    vertex_index = vertex_selection(model, regions)
+    ts = cached_training_set(model, cache_dir, regions=regions, workers=workers, progress=progress, **bake,
+                             **dataset)
+    vertex_index = ts.vertex_index
     mask = torch.zeros(model.num_vertices, dtype=torch.bool)
     mask[vertex_index] = True
-    set_options = dict(**bake, **dataset, vertex_mask=mask)
-    ts = bake_training_set(model, training_set_dir(cache_dir, model, set_options), workers=workers,
-                           progress=progress, **set_options)
-    vertex_index = ts.vertex_index
     train_ids, val_ids, _ = split_holdout(ts.num_shards, float(sel.get("holdout_fraction", 0.2)))
     if not val_ids:
         raise ValueError("selection: the training set needs at least two shards (one is held out)")

@@ -28,8 +28,8 @@ from typing import Any
 
 import torch
 
-from ..fitting import fit
-from ..fitting.fitter import STEP_STAGES, Schedule
+from ..fitting import Schedule, fit
+from ..fitting.fitter import STEP_STAGES
 from ..fitting.landmarks import landmark_face_mask
 from ..morphable import faces_as_they_occur
 from ..prt import bake_transfer

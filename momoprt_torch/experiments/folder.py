@@ -48,7 +48,7 @@ from .photo import (
     prepare_photo,
     write_fit_outputs,
 )
-from .reconstruction import ensure_transfer
+from .training import ensure_transfer
 
 __all__ = [
     "IMAGE_EXTENSIONS",

@@ -30,7 +30,6 @@ from ..sh import light_preset
 from ..timing import time_call
 from ..transfer import parse_coefficients, theta_from_coefficients
 from .approximation import EvaluationShapes, evaluate_approximation, evaluation_shapes, reference_transfers
-from .training import vertex_selection
 
 log = logging.getLogger(__name__)
 
@@ -151,7 +150,7 @@ def knob_sweep(
     eval_coeffs = parse_coefficients(evaluation.get("coefficients"), model.num_shape, model.num_expression) \
         if evaluation.get("coefficients") is not None else max(coeffs.values(), key=len)
     base_coeffs = parse_coefficients(None)
-    vertex_index = vertex_selection(model, regions)
+    vertex_index = model.region_indices(regions).cpu()
     mask = torch.zeros(model.num_vertices, dtype=torch.bool)
     mask[vertex_index] = True
     bands = int(bake.get("bands", 3))

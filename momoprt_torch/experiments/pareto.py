@@ -67,7 +67,6 @@ from ..timing import time_once, time_round_robin
 from ..transfer import parse_coefficients
 from .approximation import evaluation_shapes
 from .knobs import cached_reference_transfers, training_batches
-from .training import vertex_selection
 
 log = logging.getLogger(__name__)
 
@@ -521,7 +520,7 @@ def run_pareto(
         raise ValueError(f"evaluation.error: expected 'mean', 'max' or one of {list(ev['lights'])}, got "
                          f"{ev['error']!r}")
 
-    vertex_index = vertex_selection(model, regions)
+    vertex_index = model.region_indices(regions).cpu()
     mask = torch.zeros(model.num_vertices, dtype=torch.bool)
     mask[vertex_index] = True
     faces = model.faces.cpu()

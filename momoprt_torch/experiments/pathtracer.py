@@ -43,8 +43,7 @@ from ..rendering import render
 from ..rendering.camera import framing_camera
 from ..rendering.compare import difference_norm, save_comparison_figure
 from ..timing import machine_info, time_once, time_round_robin
-from .reconstruction import ensure_transfer
-from .training import vertex_selection
+from .training import ensure_transfer
 
 log = logging.getLogger(__name__)
 
@@ -208,7 +207,7 @@ def run_mitsuba_comparison(
         camera: :func:`~momoprt_torch.rendering.face_camera` options (target: the face's bounding-box centre).
         regions: baked / regressed vertices; the error is measured over the pixels of their triangles.
         checkpoint: a MoMo-PRT checkpoint; None trains a small one in-process (cached training set) with
-            ``train`` (options of :func:`momoprt_torch.experiments.reconstruction.ensure_transfer`).
+            ``train`` (options of :func:`momoprt_torch.experiments.training.ensure_transfer`).
         cache_dir: training-set cache.
         full_prt: ``kinds`` (``[vector, matrix]``), ``ray_counts``, ``workers``, ``seed``.
         mitsuba: ``spp`` (list), ``reference_spp``, ``threads``, ``variant``, ``envmap_size``,
@@ -261,7 +260,7 @@ def run_mitsuba_comparison(
     light_sh = mb.clamped_light(light) if negative == "clamp" and neg["fraction"] > 0 else light
     light_ours = light_sh.to(dtype)
 
-    vertex_index = vertex_selection(model, None if regions is None else list(regions))
+    vertex_index = model.region_indices(None if regions is None else list(regions)).cpu()
     vmask = torch.zeros(model.num_vertices, dtype=torch.bool)
     vmask[vertex_index] = True
     inside = vmask[faces].all(1)  # triangles of the region

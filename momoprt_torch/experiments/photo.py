@@ -27,10 +27,9 @@ from typing import Any
 import torch
 
 from ..checks import check_number, check_tensor
-from ..fitting import check_landmarks, detect_landmarks, fit, read_landmarks
+from ..fitting import check_landmarks, default_camera, detect_landmarks, fit, read_landmarks
 from ..fitting.albedo import delit_albedo, mirror_vertices
 from ..fitting.export import albedo_texture, write_obj, write_ply
-from ..fitting.fitter import default_camera
 from ..fitting.landmarks import landmark_face_mask
 from ..fitting.layers import fit_transfer, light_envmap, light_sphere, shading_layers, vertex_ao
 from ..io import linear_to_srgb, read_image, srgb_to_linear, write_image
@@ -41,7 +40,8 @@ from ..prt import bake_transfer
 from ..rendering import face_camera, interpolate, render
 from ..rendering.shading import SHADING_MODES
 from ..sh import ambient_light, light_preset
-from .reconstruction import albedo_error, ensure_transfer, shape_error, sphere_light_error
+from .reconstruction import albedo_error, shape_error, sphere_light_error
+from .training import ensure_transfer
 
 __all__ = [
     "ASTRONAUT_LANDMARKS",
@@ -704,7 +704,7 @@ def run_fit(
             face region).
         shadings: fits to run (``local``, ``momo_prt``, ``full_prt``).
         momo_prt: ``checkpoint`` (or ``train`` options, see
-            :func:`~momoprt_torch.experiments.reconstruction.ensure_transfer`).
+            :func:`~momoprt_torch.experiments.training.ensure_transfer`).
         schedule, loss: fitting schedule and :class:`~momoprt_torch.fitting.FitLoss`.
         width: fitting resolution (photographs are resized; synthetic targets are rendered at it).
         camera: ``distance``, ``fov_degrees`` / ``field_of_view_mm`` of the (initial) camera.

@@ -36,22 +36,19 @@ from typing import Any
 import torch
 
 from ..checks import check_tensor
-from ..fitting import Schedule, fit
-from ..fitting.fitter import default_camera
+from ..fitting import Schedule, default_camera, fit
 from ..fitting.landmarks import landmark_face_mask, read_landmarks, write_landmarks_json
 from ..io import read_image, write_image
 from ..metrics import masked_rms
 from ..morphable.albedo import with_smooth_albedo
 from ..plotting import save_figure
 from ..prt import bake_transfer
-from ..regression import fit_from_training_set
 from ..rendering import face_camera, interpolate, render
 from ..rendering import mitsuba as mb
 from ..rendering.mitsuba import lobe_light, mitsuba_available
 from ..sh import ambient_light, irradiance, light_preset
 from ..timing import machine_info
-from ..transfer import TransferRegression
-from .training import run_training
+from .training import ensure_transfer
 
 __all__ = [
     "METRICS",
@@ -211,53 +208,6 @@ def paired_plot(rows: list[dict], path: str | Path, tests: dict[str, dict] | Non
 
 
 # --------------------------------------------------------------------------------------------- MoMo-PRT
-def ensure_transfer(
-    model,
-    checkpoint: str | Path | None,
-    output_dir: str | Path,
-    cache_dir: str | Path,
-    train: Mapping[str, Any] | None = None,
-    progress: bool = True,
-):
-    """A :class:`~momoprt_torch.TransferRegression` for ``model``: loaded from ``checkpoint``, or trained
-    in-process (cached training set) into ``output_dir / "momo_prt_training"``.
-
-    Args:
-        train: ``bake`` (bake_transfer options), ``dataset`` (training shapes), ``params`` (driving
-            coefficients: a list like ``["shape:0", ...]`` or ``"all"`` for every shape and expression
-            component), ``regions``, ``evaluation`` (of :func:`run_training`), ``workers``.
-
-    Returns:
-        ``(regression, info)`` with ``info`` the checkpoint path and, when trained, its report.
-    """
-    if checkpoint:
-        path = Path(str(checkpoint))
-        if not path.exists():
-            raise FileNotFoundError(f"momo_prt checkpoint {path} does not exist (train one with python "
-                                    "scripts/train.py)")
-        return TransferRegression.load(path, model=model), {"checkpoint": str(path), "trained": False}
-    from functools import partial
-
-    train = dict(train or {})
-    params = train.get("params")
-    if params == "all":
-        params = {"shape": "all", "expression": "all"}
-    out = Path(output_dir) / "momo_prt_training"
-    log.info("no MoMo-PRT checkpoint given: training one in-process into %s (training set cached in %s)", out,
-             cache_dir)
-    t0 = time.perf_counter()
-    metrics = run_training(
-        model, out, cache_dir,
-        fit=partial(fit_from_training_set, params=params, progress=progress),
-        bake=dict(train.get("bake") or {}), dataset=dict(train.get("dataset") or {}),
-        regions=list(train.get("regions") or ["face"]), evaluation=dict(train.get("evaluation") or {}),
-        compare_adam=False, workers=int(train.get("workers", 1)), progress=progress,
-    )
-    reg = TransferRegression.load(metrics["checkpoint"], model=model)
-    return reg, {"checkpoint": metrics["checkpoint"], "trained": True, "seconds": time.perf_counter() - t0,
-                 "error_within_2sigma": metrics.get("error_within_2sigma")}
-
-
 # --------------------------------------------------------------------------------------------- experiment
 def _face_rows(i: int, truth: dict, fits: dict, face_mask_v: torch.Tensor, target_mask: torch.Tensor,
                target: torch.Tensor) -> dict:

@@ -43,10 +43,12 @@ __all__ = [
     "Experiment",
     "environment",
     "experiment_command",
+    "provenance",
     "read_run",
     "results_markdown",
     "run_experiment",
     "run_reproduction",
+    "shown_command",
     "summary_markdown",
     "update_readme",
 ]
@@ -54,6 +56,8 @@ __all__ = [
 README_BEGIN = "<!-- results:begin -->"
 README_END = "<!-- results:end -->"
 REPO = Path(__file__).resolve().parents[2]
+#: written into a run folder when the run finished: command, commit, date, seconds, load
+PROVENANCE_FILE = "reproduce.json"
 
 
 @dataclass
@@ -122,23 +126,42 @@ def _finished(run_dir: Path, script: str) -> bool:
         return False
 
 
+def shown_command(exp: Experiment, run_root: Path, quick: bool = False) -> str:
+    """The command as the documents show it: ``{runs}`` replaced by the runs folder, relative to the
+    repository when it lies inside it.
+
+    Example:
+        >>> exp = Experiment("t", "T", "transfer_limit", overrides=["momo_prt.checkpoint={runs}/train/m"])
+        >>> shown_command(exp, REPO / "outputs" / "reproduce" / "full")
+        'python scripts/transfer_limit.py momo_prt.checkpoint=outputs/reproduce/full/train/m'
+    """
+    try:
+        runs = str(Path(run_root).resolve().relative_to(REPO))
+    except ValueError:
+        runs = str(run_root)
+    return " ".join(shlex.quote(c.replace("{runs}", runs)) for c in experiment_command(exp, quick))
+
+
 def run_experiment(exp: Experiment, run_dir: Path, quick: bool = False, timeout_s: float | None = None,
                    env: Mapping[str, str] | None = None) -> dict:
     """Run one experiment as a subprocess into ``run_dir`` (skipped when it already finished there).
 
-    Returns ``{"name", "status" (ok | skipped | failed), "seconds", "command", "error"}``.
+    A finished run gets ``reproduce.json`` beside its metrics: command, commit, start date, minutes and the
+    load average before and after, so that its section says which code made it and when.
+
+    Returns ``{"name", "status" (ok | skipped | failed), "seconds", "command", "error"}`` (a skipped run
+    also carries its earlier ``provenance``).
     """
     cmd = [c.replace("{runs}", str(run_dir.parent)) for c in experiment_command(exp, quick)]
-    try:  # the documents show the command with the runs folder relative to the repository
-        runs = str(run_dir.parent.resolve().relative_to(REPO))
-    except ValueError:
-        runs = str(run_dir.parent)
-    shown = [c.replace("{runs}", runs) for c in experiment_command(exp, quick)]
-    record = {"name": exp.name, "command": " ".join(shlex.quote(c) for c in shown), "run_dir": str(run_dir)}
+    record = {"name": exp.name, "command": shown_command(exp, run_dir.parent, quick), "run_dir": str(run_dir)}
     if _finished(run_dir, exp.script):
-        return {**record, "status": "skipped", "seconds": 0.0, "error": ""}
+        prov = provenance(run_dir)
+        return {**record, "status": "skipped", "seconds": prov.get("seconds", 0.0), "error": "",
+                "provenance": prov}
     run_dir.mkdir(parents=True, exist_ok=True)
     full = [sys.executable, str(REPO / "scripts" / f"{exp.script}.py"), *cmd[2:], f"hydra.run.dir={run_dir}"]
+    started = {"commit": environment_commit(), "started": time.strftime("%Y-%m-%d %H:%M:%S %Z"),
+               "loadavg_start": os.getloadavg()[0]}
     t0 = time.perf_counter()
     with open(run_dir / "reproduce.log", "w") as logfile:
         try:
@@ -154,7 +177,24 @@ def run_experiment(exp: Experiment, run_dir: Path, quick: bool = False, timeout_
     ok = code == 0 and _metrics_file(run_dir, exp.script) is not None
     if code == 0 and not ok:
         error = "finished without writing its metrics"
-    return {**record, "status": "ok" if ok else "failed", "seconds": seconds, "error": error}
+    if ok:
+        prov = {"command": record["command"], **started, "seconds": seconds,
+                "loadavg_end": os.getloadavg()[0]}
+        (run_dir / PROVENANCE_FILE).write_text(json.dumps(prov, indent=1))
+    return {**record, "status": "ok" if ok else "failed", "seconds": seconds, "error": error,
+            "provenance": provenance(run_dir) if ok else {}}
+
+
+def provenance(run_dir: Path) -> dict:
+    """Where a finished run came from: its ``reproduce.json`` (command, commit, date, seconds, load), or
+    for a run made before that file existed, the end date and seconds of its ``job_status.json``."""
+    for name, keys in ((PROVENANCE_FILE, None), (STATUS_FILE, ("ended", "seconds"))):
+        try:
+            data = json.loads((run_dir / name).read_text())
+        except (OSError, ValueError):
+            continue
+        return data if keys is None else {k: data[k] for k in keys if k in data}
+    return {}
 
 
 def read_run(run_dir: Path, script: str) -> dict:
@@ -177,10 +217,14 @@ def environment() -> dict:
             versions[pkg] = md.version(pkg)
         except md.PackageNotFoundError:
             versions[pkg] = "absent"
-    commit = _git("rev-parse", "HEAD")
-    dirty = bool(_git("status", "--porcelain", "--untracked-files=no"))
-    return {"machine": machine_info(), "versions": versions, "commit": commit + ("+dirty" if dirty else ""),
+    return {"machine": machine_info(), "versions": versions, "commit": environment_commit(),
             "date": time.strftime("%Y-%m-%d %H:%M:%S %Z")}
+
+
+def environment_commit() -> str:
+    """``git rev-parse HEAD`` of the repository, with ``+dirty`` when tracked files have changed."""
+    dirty = bool(_git("status", "--porcelain", "--untracked-files=no"))
+    return _git("rev-parse", "HEAD") + ("+dirty" if dirty else "")
 
 
 def _git(*args: str) -> str:
@@ -199,11 +243,29 @@ def _format(value: Any) -> str:
     return str(value)
 
 
+def _made(prov: Mapping[str, Any]) -> str:
+    """One line on where a run came from (see :func:`provenance`)."""
+    parts = []
+    if prov.get("commit"):
+        commit = prov["commit"]
+        parts.append(f"commit {commit[:12]}" + ("+dirty" if commit.endswith("+dirty") else ""))
+    if prov.get("started") or prov.get("ended"):
+        parts.append(f"started {prov['started']}" if prov.get("started") else f"ended {prov['ended']}")
+    if isinstance(prov.get("seconds"), (int, float)):
+        parts.append(f"{prov['seconds'] / 60:.1f} min")
+    if "loadavg_end" in prov:
+        parts.append(f"load average {prov['loadavg_start']:.2f} at the start, "
+                     f"{prov['loadavg_end']:.2f} at the end")
+    return "Made: " + ", ".join(parts) + "."
+
+
 _IMAGE = re.compile(r"!\[([^\]]*)\]\(([^)\s]+)\)")
 
 
 def _section(exp: Experiment, run: dict, record: dict, run_dir: Path, figure_prefix: str) -> list[str]:
     lines = [f"## {exp.title}", "", f"Command: `{record['command']}`", ""]
+    if run and record.get("provenance"):
+        lines += [_made(record["provenance"]), ""]
     if exp.about:
         lines += [exp.about, ""]
     if not run:
@@ -240,6 +302,13 @@ def summary_markdown(experiments: Sequence[Experiment], runs: Mapping[str, dict]
     return "\n".join(rows)
 
 
+def _relative(path: Path) -> str:
+    try:
+        return str(Path(path).resolve().relative_to(REPO))
+    except ValueError:
+        return str(path)
+
+
 def _anchor(title: str) -> str:
     return re.sub(r"[^a-z0-9 -]", "", title.lower()).replace(" ", "-")
 
@@ -256,17 +325,20 @@ def results_markdown(experiments: Sequence[Experiment], runs: Mapping[str, dict]
         (f"- machine: {m.get('cpu_count')} CPUs ({m.get('processor')}), {m.get('platform')}; torch threads "
         f"{m.get('torch_threads')}; load average at the start {_format(m.get('loadavg_1m'))} (1 min)"),
         "- versions: " + ", ".join(f"{k} {v}" for k, v in env["versions"].items()),
-        f"- runs: `{run_root}`", "",
+        (f"- runs: `{_relative(run_root)}`; each section says which commit made its run, when, and how long "
+        "it took"),
+        "",
         "| experiment | status | minutes |", "|---|---|---|",
     ]
     for exp in experiments:
         rec = records.get(exp.name, {})
-        head.append(f"| [{exp.title}](#{_anchor(exp.title)}) | {rec.get('status', 'not run')} | "
+        status = {"skipped": "ok (earlier run)"}.get(rec.get("status"), rec.get("status", "not run"))
+        head.append(f"| [{exp.title}](#{_anchor(exp.title)}) | {status} | "
                     f"{rec.get('seconds', 0.0) / 60:.1f} |")
     body: list[str] = [""]
     for exp in experiments:
-        body += _section(exp, runs.get(exp.name, {}), records.get(exp.name, {"command": " ".join(
-            experiment_command(exp, quick))}), run_root / exp.name, figure_prefix)
+        body += _section(exp, runs.get(exp.name, {}), records.get(exp.name, {"command": shown_command(
+            exp, run_root, quick)}), run_root / exp.name, figure_prefix)
     return "\n".join(head + body) + "\n"
 
 
@@ -333,9 +405,10 @@ def run_reproduction(experiments: Sequence[Experiment], run_root: str | Path, *,
     for exp in experiments:
         if exp.name not in records:
             done = _finished(run_root / exp.name, exp.script)
+            prov = provenance(run_root / exp.name) if done else {}
             records[exp.name] = {"name": exp.name, "status": "ok (earlier run)" if done else "not run",
-                                 "seconds": 0.0, "error": "",
-                                 "command": " ".join(shlex.quote(c) for c in experiment_command(exp, quick))}
+                                 "seconds": prov.get("seconds", 0.0), "error": "", "provenance": prov,
+                                 "command": shown_command(exp, run_root, quick)}
     runs = {e.name: read_run(run_root / e.name, e.script) for e in experiments}
     figures = [f for e in experiments for f in _copy_figures(e, run_root / e.name, docs / "figures")]
     docs.mkdir(parents=True, exist_ok=True)

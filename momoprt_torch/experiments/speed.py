@@ -59,7 +59,6 @@ from ..rendering.renderer import RenderOutput, expand_transfer, shade_fragments
 from ..sh import light_preset
 from ..timing import TimingStats, machine_info, process_cpu_seconds, time_round_robin
 from ..transfer import TransferRegression
-from .training import vertex_selection
 
 log = logging.getLogger(__name__)
 
@@ -531,7 +530,7 @@ def run_table1(
         raise ValueError(f"repeats: expected >= 1, got {repeats} (local/MoMo) and {fp['repeats']} (full PRT)")
     machine_start = machine_info()
     dtype = model.dtype
-    vertex_index = vertex_selection(model, regions).cpu()
+    vertex_index = model.region_indices(regions).cpu()
     lt = (light_preset(light, bands, dtype=dtype) if isinstance(light,
                                                                 str) else torch.as_tensor(light)).to(dtype)
     bg = float(background) if isinstance(background, (int, float)) else torch.as_tensor(list(background),

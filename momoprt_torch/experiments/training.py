@@ -15,7 +15,8 @@ import json
 import logging
 import resource
 import time
-from collections.abc import Callable, Sequence
+from collections.abc import Callable, Mapping, Sequence
+from functools import partial
 from pathlib import Path
 from typing import Any
 
@@ -23,10 +24,11 @@ import torch
 
 from ..checks import check_keys, check_number
 from ..morphable import MorphableModel
-from ..prt import bake_training_set, training_set_dir
+from ..prt import cached_training_set
 from ..regression import fit_from_training_set
 from ..sh import light_preset
 from ..timing import machine_info
+from ..transfer import TransferRegression
 from .approximation import (
     EVALUATION_SETTINGS,
     check_distances,
@@ -40,8 +42,8 @@ from .approximation import (
 
 log = logging.getLogger(__name__)
 
-__all__ = ["EVALUATION_KEYS", "SETTING_TITLES", "check_evaluation", "evaluate_setting", "run_training",
-           "vertex_selection"]
+__all__ = ["EVALUATION_KEYS", "SETTING_TITLES", "check_evaluation", "ensure_transfer", "evaluate_setting",
+           "run_training"]
 
 #: The options of ``run_training(evaluation=...)``, and the default held-out distances.
 EVALUATION_KEYS = ("settings", "distances", "per_distance", "within", "seed", "num_rays", "lights",
@@ -55,11 +57,6 @@ SETTING_TITLES = {
 }
 _XLABELS = {"faces": "distance from the mean (sigma of every component)",
             "paper": "distance from the mean (per-coefficient RMS of the driving coefficients, sigma)"}
-
-
-def vertex_selection(model: MorphableModel, regions: Sequence[str] | None) -> torch.Tensor:
-    """Indices of the vertices that are baked and regressed (all geometry still occludes)."""
-    return model.region_indices(regions).cpu()
 
 
 def check_evaluation(evaluation: dict, bands: int) -> dict:
@@ -196,18 +193,14 @@ def run_training(
     evaluation = check_evaluation(dict(evaluation or {}), bands)
     settings = evaluation["settings"]
     timings: dict[str, float] = {}
-    vertex_index = vertex_selection(model, regions)
-    mask = torch.zeros(model.num_vertices, dtype=torch.bool)
-    mask[vertex_index] = True
+    num_baked = model.region_indices(regions).numel()
     log.info("model %s: %d vertices, baking %d of them (regions %s)", model.name, model.num_vertices,
-             vertex_index.numel(), list(regions) if regions else "all")
-
-    set_options = dict(**bake, **dataset, vertex_mask=mask)
-    set_dir = training_set_dir(cache_dir, model, set_options)
+             num_baked, list(regions) if regions else "all")
     t0 = time.perf_counter()
-    ts = bake_training_set(model, set_dir, workers=workers, progress=progress, **set_options)
+    ts = cached_training_set(model, cache_dir, regions=regions, workers=workers, progress=progress, **bake,
+                             **dataset)
     timings["bake_training_set_s"] = time.perf_counter() - t0
-    log.info("training set: %d samples in %s (%.1f s)", ts.num_samples, set_dir,
+    log.info("training set: %d samples in %s (%.1f s)", ts.num_samples, ts.path,
              timings["bake_training_set_s"])
 
     t0 = time.perf_counter()
@@ -239,14 +232,14 @@ def run_training(
     main = evaluations[settings[0]]
     metrics = {
         "model": model.summary(),
-        "baked_vertices": int(vertex_index.numel()),
+        "baked_vertices": int(num_baked),
         "bands": bands,
         "kind": kind,
         "coefficients": [f"{p}:{i}" for p, i in reg.coefficients],
         "num_params": reg.num_params,
         "basis_bytes": int(reg.basis.numel() * reg.basis.element_size()),
         "checkpoint_bytes": int(Path(ckpt).stat().st_size),
-        "training_set": {"dir": str(set_dir), "samples": ts.num_samples, "bake": bake, "dataset": dataset},
+        "training_set": {"dir": str(ts.path), "samples": ts.num_samples, "bake": bake, "dataset": dataset},
         "reference_bake": main["reference_bake"],
         "fit": reports,
         "main_setting": settings[0],
@@ -315,3 +308,48 @@ def training_report(m: dict) -> str:
     lines += [f"- {k}: {v:.4g}" for k, v in m["seconds_per_shape"].items()]
     lines += ["", "## Timings (s)", ""] + [f"- {k}: {v:.1f}" for k, v in m["timings"].items()]
     return "\n".join(lines) + "\n"
+
+
+def ensure_transfer(
+    model,
+    checkpoint: str | Path | None,
+    output_dir: str | Path,
+    cache_dir: str | Path,
+    train: Mapping[str, Any] | None = None,
+    progress: bool = True,
+):
+    """A :class:`~momoprt_torch.TransferRegression` for ``model``: loaded from ``checkpoint``, or trained
+    in-process (cached training set) into ``output_dir / "momo_prt_training"``.
+
+    Args:
+        train: ``bake`` (bake_transfer options), ``dataset`` (training shapes), ``params`` (driving
+            coefficients: a list like ``["shape:0", ...]`` or ``"all"`` for every shape and expression
+            component), ``regions``, ``evaluation`` (of :func:`run_training`), ``workers``.
+
+    Returns:
+        ``(regression, info)`` with ``info`` the checkpoint path and, when trained, its report.
+    """
+    if checkpoint:
+        path = Path(str(checkpoint))
+        if not path.exists():
+            raise FileNotFoundError(f"momo_prt checkpoint {path} does not exist (train one with python "
+                                    "scripts/train.py)")
+        return TransferRegression.load(path, model=model), {"checkpoint": str(path), "trained": False}
+    train = dict(train or {})
+    params = train.get("params")
+    if params == "all":
+        params = {"shape": "all", "expression": "all"}
+    out = Path(output_dir) / "momo_prt_training"
+    log.info("no MoMo-PRT checkpoint given: training one in-process into %s (training set cached in %s)", out,
+             cache_dir)
+    t0 = time.perf_counter()
+    metrics = run_training(
+        model, out, cache_dir,
+        fit=partial(fit_from_training_set, params=params, progress=progress),
+        bake=dict(train.get("bake") or {}), dataset=dict(train.get("dataset") or {}),
+        regions=list(train.get("regions") or ["face"]), evaluation=dict(train.get("evaluation") or {}),
+        compare_adam=False, workers=int(train.get("workers", 1)), progress=progress,
+    )
+    reg = TransferRegression.load(metrics["checkpoint"], model=model)
+    return reg, {"checkpoint": metrics["checkpoint"], "trained": True, "seconds": time.perf_counter() - t0,
+                 "error_within_2sigma": metrics.get("error_within_2sigma")}

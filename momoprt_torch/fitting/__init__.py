@@ -8,27 +8,20 @@ Building blocks:
 * :mod:`.landmarks`: 68-point iBUG landmarks from JSON / ``.pts`` files, index groups, pixel conventions.
 * :mod:`.detect`: :func:`detect_landmarks`, 68 iBUG landmarks from a photograph (dlib; the ``photo`` extra).
 
-* :mod:`.fitter`: the analysis-by-synthesis fitter: :func:`fit`, :class:`Fitter`, :class:`FitResult`,
-  :class:`Schedule` / :class:`Stage`.
+* :mod:`.schedule`: :class:`Schedule` / :class:`Stage`, the staged optimisation plan.
+* :mod:`.pose`: :func:`default_camera`, :func:`pose_from_landmarks` (POSIT), the fit's set-up.
+* :mod:`.result`: :class:`FitResult`, :class:`FitStep`, :class:`FitError`, what a fit returns.
+* :mod:`.fitter`: the analysis-by-synthesis fitter: :func:`fit`, :class:`Fitter` (the state and objective;
+  :meth:`Fitter.fit` runs the schedule stage by stage).
 
-The fitter itself, :func:`fit`, lives in ``fitter.py``. The subpackage is called ``fitting`` so that the
+The subpackage is called ``fitting`` so that the
 top-level ``momoprt_torch.fit`` is the function, not a module.
 """
 
 from __future__ import annotations
 
 from .detect import NoFaceError, PhotoExtraMissing, detect_landmarks
-from .fitter import (
-    FitError,
-    FitResult,
-    FitStep,
-    Fitter,
-    Schedule,
-    Stage,
-    default_camera,
-    fit,
-    pose_from_landmarks,
-)
+from .fitter import Fitter, fit
 from .illumination import (
     DEFAULT_PRIOR_STD,
     ILLUMINATION_KINDS,
@@ -58,6 +51,9 @@ from .losses import (
     light_prior_loss,
     masked_mean,
 )
+from .pose import default_camera, pose_from_landmarks
+from .result import FitError, FitResult, FitStep
+from .schedule import Schedule, Stage
 
 __all__ = [
     "DEFAULT_PRIOR_STD",

@@ -49,7 +49,7 @@ Example:
     >>> from momoprt_torch import load_model
     >>> from momoprt_torch.fitting import fit
     >>> from momoprt_torch.rendering import render
-    >>> from momoprt_torch.fitting.fitter import default_camera
+    >>> from momoprt_torch.fitting import default_camera
     >>> from momoprt_torch.sh import side_light
     >>> model = load_model("synthetic", resolution=24)
     >>> cam = default_camera(model, 32)
@@ -63,6 +63,7 @@ Example:
 
 from __future__ import annotations
 
+import functools
 import logging
 import math
 import time
@@ -74,6 +75,7 @@ from typing import Any
 import torch
 from torch import nn
 from torch.autograd.profiler import record_function
+from tqdm.auto import tqdm
 
 from ..checks import ShapeError, check_keys, check_number, check_shape, check_tensor
 from ..mesh import safe_normalize, vertex_normals
@@ -83,7 +85,6 @@ from ..rendering import (
     Camera,
     antialias,
     edge_neighbours,
-    framing_camera,
     interpolate_pixels,
     rasterize,
     scatter_pixels,
@@ -93,25 +94,13 @@ from ..rendering.renderer import expand_transfer
 from ..rendering.shading import SHADING_MODES, transfer_kind, unshadowed_transfer
 from ..sh import ambient_light, num_coeffs
 from .illumination import estimate_illumination, saturation_weights
-from .landmarks import LandmarkError, check_landmarks, landmarks_in_image
-from .losses import DEFAULT_LOSS_WEIGHTS, FitLoss
+from .landmarks import LandmarkError, check_landmarks
+from .losses import FitLoss
+from .pose import default_camera, pose_from_landmarks
+from .result import FitResult, FitStep, record_step
+from .schedule import Schedule, Stage
 
-__all__ = [
-    "DEFAULT_LR",
-    "EXPRESSION_MODES",
-    "LIGHT_MODES",
-    "OPTIMIZERS",
-    "PARAMETER_GROUPS",
-    "FitError",
-    "FitResult",
-    "FitStep",
-    "Fitter",
-    "Schedule",
-    "Stage",
-    "default_camera",
-    "fit",
-    "pose_from_landmarks",
-]
+__all__ = ["EXPRESSION_MODES", "LIGHT_MODES", "STEP_STAGES", "Fitter", "fit"]
 
 log = logging.getLogger(__name__)
 
@@ -121,23 +110,9 @@ STEP_STAGES = {name: f"fit/{name}" for name in (
     "model", "normals", "transfer", "rasterize", "light", "shading", "antialias", "loss", "backward",
     "optimizer")}
 
-PARAMETER_GROUPS = ("shape", "expression", "color", "rotation", "translation", "focal", "light")
 LIGHT_MODES = ("closed_form", "optimise")
-OPTIMIZERS = ("adam", "lbfgs")
 EXPRESSION_MODES = ("project", "sigmoid")
 
-#: Adam step sizes per parameter group, in the group's units: coefficients in standard deviations (or
-#: blendshape weights), rotation in radians, translation in millimetres, focal as log-scale, light in
-#: SH coefficients.
-DEFAULT_LR: dict[str, float] = {
-    "shape": 0.05,
-    "expression": 0.03,
-    "color": 0.05,
-    "rotation": 0.01,
-    "translation": 1.0,
-    "focal": 0.01,
-    "light": 0.05,
-}
 
 _DEFAULT_FULL_PRT = {
     "kind": "matrix",
@@ -197,452 +172,6 @@ def _full_prt_options(options: Mapping[str, Any] | None) -> dict[str, Any]:
     return opts
 
 
-# --------------------------------------------------------------------------------------------- schedule
-@dataclass
-class Stage:
-    """One stage of a fitting schedule.
-
-    Attributes:
-        name: shown in the progress bar and in :attr:`FitResult.stages`.
-        iterations: maximum optimiser steps.
-        optimise: parameter groups optimised (names from :data:`PARAMETER_GROUPS`; ``light`` only acts
-            with ``light_mode="optimise"``, ``focal`` only with ``optimise_focal=True``).
-        weights: :class:`FitLoss` weight overrides for this stage (e.g. ``{"image": 0}``).
-        lr_scale: multiplies every step size of the schedule.
-        tolerance: early stopping threshold (``None``: the schedule's).
-    """
-
-    name: str = "stage"
-    iterations: int = 100
-    optimise: tuple[str, ...] = ("rotation", "translation")
-    weights: dict[str, float] = field(default_factory=dict)
-    lr_scale: float = 1.0
-    tolerance: float | None = None
-
-    def __post_init__(self) -> None:
-        self.optimise = tuple(self.optimise)
-        unknown = set(self.optimise) - set(PARAMETER_GROUPS)
-        if unknown:
-            raise ValueError(
-                f"stage {self.name!r}: unknown parameter groups {sorted(unknown)}; "
-                f"expected names from {PARAMETER_GROUPS}"
-            )
-        bad = set(self.weights) - set(DEFAULT_LOSS_WEIGHTS)
-        if bad:
-            raise ValueError(
-                f"stage {self.name!r}: unknown loss terms {sorted(bad)}; expected names from "
-                f"{sorted(DEFAULT_LOSS_WEIGHTS)}"
-            )
-        self.weights = {
-            k: check_number(v, f"stage {self.name!r}: weights.{k}") for k, v in self.weights.items()
-        }
-        self.iterations = check_number(
-            self.iterations, f"stage {self.name!r}: iterations", minimum=0, integer=True
-        )
-        self.lr_scale = check_number(self.lr_scale, f"stage {self.name!r}: lr_scale", minimum=0, strict=True)
-        self.tolerance = check_number(
-            self.tolerance, f"stage {self.name!r}: tolerance", minimum=0, allow_none=True
-        )
-
-
-@dataclass
-class Schedule:
-    """A staged fitting schedule (``configs/fit/*.yaml``).
-
-    Attributes:
-        stages: the :class:`Stage` s, run in order.
-        optimizer: ``"adam"`` or ``"lbfgs"``.
-        lr: Adam step size per parameter group (missing groups use :data:`DEFAULT_LR`).
-        lr_decay: step size at the end of a stage relative to its start (exponential decay; 1 = constant).
-        tolerance: early stopping: a stage ends when the best loss of the last ``window`` iterations
-            improves on the best before them by less than this fraction.
-        window: iterations of the early-stopping window.
-        min_iterations: never stop a stage before this many iterations.
-        lbfgs: keyword arguments of :class:`torch.optim.LBFGS` (``max_iter`` function evaluations per
-            step, ``history_size``, ``line_search_fn``, ``lr``).
-    """
-
-    stages: list[Stage]
-    optimizer: str = "adam"
-    lr: dict[str, float] = field(default_factory=lambda: dict(DEFAULT_LR))
-    lr_decay: float = 0.1
-    tolerance: float = 1e-4
-    window: int = 30
-    min_iterations: int = 100
-    lbfgs: dict[str, Any] = field(
-        default_factory=lambda: {
-            "max_iter": 4,
-            "history_size": 10,
-            "line_search_fn": "strong_wolfe",
-            "lr": 1.0,
-        }
-    )
-
-    def __post_init__(self) -> None:
-        if self.optimizer not in OPTIMIZERS:
-            raise ValueError(f"optimizer: expected one of {OPTIMIZERS}, got {self.optimizer!r}")
-        self.stages = [s if isinstance(s, Stage) else Stage(**dict(s)) for s in self.stages]
-        lr = dict(DEFAULT_LR)
-        unknown = set(self.lr) - set(lr)
-        if unknown:
-            raise ValueError(f"lr: unknown parameter groups {sorted(unknown)}; expected {PARAMETER_GROUPS}")
-        lr.update({k: check_number(v, f"lr.{k}", minimum=0, strict=True) for k, v in self.lr.items()})
-        self.lr = lr
-        self.lr_decay = check_number(self.lr_decay, "lr_decay", minimum=0, strict=True, maximum=1)
-        self.tolerance = check_number(self.tolerance, "tolerance", minimum=0)
-        self.window = check_number(self.window, "window", minimum=1, integer=True)
-        self.min_iterations = check_number(self.min_iterations, "min_iterations", minimum=0, integer=True)
-        if self.lbfgs is not None and "lr" in self.lbfgs:
-            check_number(self.lbfgs["lr"], "lbfgs.lr", minimum=0, strict=True)
-
-    @classmethod
-    def from_dict(cls, config: Mapping[str, Any]) -> Schedule:
-        """From a plain dict (a resolved ``configs/fit`` group)."""
-        cfg = dict(config)
-        cfg.pop("_target_", None)
-        cfg["stages"] = [Stage(**dict(s)) for s in cfg.get("stages", [])]
-        if "lbfgs" in cfg and cfg["lbfgs"] is not None:
-            base = cls(stages=[]).lbfgs
-            base.update(dict(cfg["lbfgs"]))
-            cfg["lbfgs"] = base
-        return cls(**cfg)
-
-    @classmethod
-    def default(cls) -> Schedule:
-        """Landmarks and pose (150 iterations), then all photometric terms (300); =
-        ``configs/fit/default``."""
-        return cls(
-            stages=[
-                Stage(
-                    "landmarks",
-                    150,
-                    ("rotation", "translation", "shape", "expression"),
-                    {"image": 0.0, "landmarks": 1.0, "shape": 0.5, "expression": 0.5, "color": 0.0},
-                ),
-                Stage(
-                    "photometric",
-                    300,
-                    ("rotation", "translation", "shape", "expression", "color", "light"),
-                    {"image": 1.0, "landmarks": 1e-4, "shape": 5e-5, "expression": 5e-5, "color": 5e-5},
-                    lr_scale=0.5,
-                ),
-            ]
-        )
-
-    @classmethod
-    def fast(cls) -> Schedule:
-        """A short schedule for previews and tests; = ``configs/fit/fast``."""
-        return cls(
-            stages=[
-                Stage(
-                    "landmarks",
-                    20,
-                    ("rotation", "translation", "shape", "expression"),
-                    {"image": 0.0, "landmarks": 1.0, "shape": 0.5, "expression": 0.5, "color": 0.0},
-                ),
-                Stage(
-                    "photometric",
-                    30,
-                    ("rotation", "translation", "shape", "expression", "color", "light"),
-                    {"image": 1.0, "landmarks": 1e-4, "shape": 5e-5, "expression": 5e-5, "color": 5e-5},
-                    lr_scale=0.5,
-                ),
-            ],
-            lr_decay=0.3,
-            window=10,
-            min_iterations=10,
-        )
-
-    @classmethod
-    def coerce(cls, schedule: Schedule | str | Mapping | None, optimizer: str | None = None) -> Schedule:
-        """A schedule from itself, a preset name (``"default"``, ``"fast"``), a dict, or ``None``."""
-        if schedule is None:
-            schedule = cls.default()
-        elif isinstance(schedule, str):
-            presets = {"default": cls.default, "fast": cls.fast}
-            if schedule not in presets:
-                raise ValueError(
-                    f"schedule: expected one of {sorted(presets)}, a Schedule or a dict, got {schedule!r}"
-                )
-            schedule = presets[schedule]()
-        elif isinstance(schedule, Mapping):
-            schedule = cls.from_dict(schedule)
-        elif not isinstance(schedule, Schedule):
-            raise TypeError(
-                f"schedule: expected a Schedule, a preset name or a dict, got {type(schedule).__name__}"
-            )
-        if optimizer is not None and optimizer != schedule.optimizer:
-            schedule = replace(schedule, optimizer=optimizer)
-        return schedule
-
-
-# --------------------------------------------------------------------------------------------- results
-class FitError(RuntimeError):
-    """A fit ended in a state that must not be written as a result: non-finite parameters, or no face
-    pixel left in the image (the face left the view)."""
-
-
-@dataclass
-class FitStep:
-    """One evaluation of the fitting objective (:meth:`Fitter.forward`).
-
-    Attributes:
-        total: scalar loss (with graph).
-        terms: detached, unweighted terms of :class:`FitLoss` (plus ``"total"``).
-        image: ``(B, H, W, 3)`` rendering or ``None`` when the image term was off.
-        mask: ``(B, H, W)`` bool coverage or ``None``.
-        image_weight: ``(B, H, W)`` weight of each pixel in the image loss (coverage x face region).
-        light: ``(B, K, 3)`` light used.
-        landmarks: ``(B, 68, 2)`` projected model landmarks (pixels).
-        landmarks_valid: ``(B, 68)`` bool, landmarks that exist on the model and lie in front of the camera.
-    """
-
-    total: torch.Tensor
-    terms: dict[str, torch.Tensor]
-    image: torch.Tensor | None
-    mask: torch.Tensor | None
-    image_weight: torch.Tensor | None
-    light: torch.Tensor | None
-    landmarks: torch.Tensor
-    landmarks_valid: torch.Tensor
-
-
-@dataclass
-class FitResult:
-    """What :func:`fit` returns (tensors detached, on the fitter's device).
-
-    Attributes:
-        shape, expression, color: ``(B, Ks)``, ``(B, Ke)``, ``(B, Kc)`` model coefficients (full model
-            length; components that were not fitted are zero).
-        axis_angle, translation: ``(B, 3)`` model-to-world pose (radians, mm) composed into the camera.
-        light: ``(B, K, 3)`` SH light in model space.
-        focal: ``(B, 2)`` focal lengths (pixels) of the final camera.
-        camera: the final camera, mapping model space straight to the camera (pose included).
-        vertices: ``(B, V, 3)`` fitted shape in model space (mm); albedo ``(B, V, 3)`` linear RGB.
-        image: ``(B, H, W, 3)`` final rendering (linear); mask ``(B, H, W)`` bool coverage;
-        image_weight: ``(B, H, W)`` pixel weights of the image loss (coverage x face region).
-        landmarks: ``(B, 68, 2)`` projected model landmarks (pixels).
-        history: per-iteration values: every loss term that was evaluated (NaN where a stage did not
-            evaluate it), ``"total"``, ``"stage"`` (stage index) and ``"seconds"`` (wall time).
-        stages: per stage: name, iterations run, whether it stopped early, seconds.
-        timings: ``total_s`` (wall), ``cpu_total_s`` (process CPU time, robust to other jobs),
-            ``iterations``, ``mean_iteration_s``, ``median_iteration_s``, ``bake_s`` (full-PRT bakes),
-            ``bakes``, ``setup_s``, ``final_render_s``.
-        shading, light_mode, optimizer: the settings used.
-    """
-
-    shape: torch.Tensor
-    expression: torch.Tensor
-    color: torch.Tensor
-    axis_angle: torch.Tensor
-    translation: torch.Tensor
-    light: torch.Tensor
-    focal: torch.Tensor
-    camera: Camera
-    vertices: torch.Tensor
-    albedo: torch.Tensor
-    image: torch.Tensor
-    mask: torch.Tensor
-    image_weight: torch.Tensor
-    landmarks: torch.Tensor
-    history: dict[str, list[float]]
-    stages: list[dict]
-    timings: dict[str, float]
-    shading: str = "local"
-    light_mode: str = "closed_form"
-    optimizer: str = "adam"
-
-    @property
-    def final_loss(self) -> dict[str, float]:
-        """The last recorded value of every term."""
-        out = {}
-        for k, v in self.history.items():
-            if k in ("stage", "seconds"):
-                continue
-            vals = [x for x in v if math.isfinite(x)]
-            if vals:
-                out[k] = vals[-1]
-        return out
-
-    def check(self, require_face: bool = True) -> FitResult:
-        """Raise :class:`FitError` if a parameter is not finite or (``require_face``) an image of the batch
-        has no face pixel (``image_weight > 0.5``); returns ``self``."""
-        params = {
-            "shape": self.shape,
-            "expression": self.expression,
-            "color": self.color,
-            "axis_angle": self.axis_angle,
-            "translation": self.translation,
-            "light": self.light,
-            "focal": self.focal,
-        }
-        bad = [k for k, v in params.items() if not bool(torch.isfinite(v).all())]
-        if bad:
-            raise FitError(f"fit ({self.shading}): the fit ended with non-finite parameters {bad}")
-        if require_face:
-            pixels = (self.image_weight > 0.5).flatten(1).sum(1)
-            empty = torch.nonzero(pixels == 0).flatten().tolist()
-            if empty:
-                raise FitError(
-                    f"fit ({self.shading}): no face pixel left in the fitted image of batch "
-                    f"element(s) {empty} "
-                    f"(translation {self.translation[empty[0]].tolist()} mm): the face left the view; check "
-                    "the landmarks, the initial pose and the camera"
-                )
-        return self
-
-    def to_dict(self) -> dict[str, Any]:
-        """JSON-serialisable parameters, settings and timings (no images or meshes)."""
-
-        def lst(x):
-            return x.detach().cpu().double().tolist()
-
-        return {
-            "shading": self.shading,
-            "light_mode": self.light_mode,
-            "optimizer": self.optimizer,
-            "coefficients": {
-                "shape": lst(self.shape),
-                "expression": lst(self.expression),
-                "color": lst(self.color),
-            },
-            "pose": {"axis_angle": lst(self.axis_angle), "translation": lst(self.translation)},
-            "light": lst(self.light),
-            "camera": {
-                "focal": lst(self.camera.focal),
-                "principal": lst(self.camera.principal),
-                "rotation": lst(self.camera.rotation),
-                "translation": lst(self.camera.translation),
-                "width": self.camera.width,
-                "height": self.camera.height,
-                "orthographic": self.camera.orthographic,
-            },
-            "final_loss": self.final_loss,
-            "stages": self.stages,
-            "timings": self.timings,
-        }
-
-
-# --------------------------------------------------------------------------------------------- helpers
-def default_camera(
-    model,
-    width: int,
-    height: int | None = None,
-    distance: float = 600.0,
-    field_of_view_mm: float | None = None,
-    fov_degrees: float | None = None,
-) -> Camera:
-    """A frontal :func:`~momoprt_torch.rendering.face_camera` aimed at the centre of the model's mean shape.
-
-    ``field_of_view_mm`` defaults to 1.1 x the larger of the mean shape's width and height, so the whole
-    model fits the image.
-    """
-    return framing_camera(
-        model.mean,
-        width,
-        height,
-        margin=1.1,
-        distance=distance,
-        field_of_view_mm=field_of_view_mm,
-        fov_degrees=fov_degrees,
-    )
-
-
-def pose_from_landmarks(
-    model_points: torch.Tensor,
-    image_points: torch.Tensor,
-    camera: Camera,
-    valid: torch.Tensor | None = None,
-) -> tuple[torch.Tensor, torch.Tensor]:
-    """Head pose from 2D-3D landmark pairs (POSIT), expressed relative to ``camera``.
-
-    Fits ``u (1 + eps) ~ s [r1; r2] X + u_0`` in normalised image coordinates by least squares, projects
-    the 2 x 3 matrix to scaled orthonormal rows (SVD), completes the rotation with ``r3 = r1 x r2``, puts
-    the landmark centroid at depth ``1 / s``, and iterates with the perspective correction ``eps`` of
-    every point (DeMenthon & Davis' POSIT). The pose is returned as the model-to-world pose of
-    :meth:`Camera.with_pose`. A good start for the landmark stage.
-
-    Args:
-        model_points: ``(N, 3)`` model-space landmark positions (mm).
-        image_points: ``(N, 2)`` pixel positions (package convention).
-        camera: one camera (``B = 1``).
-        valid: ``(N,)`` bool rows to use (default: rows without NaN); needs at least 4.
-
-    Returns:
-        ``axis_angle (3,)``, ``translation (3,)``.
-
-    Raises:
-        ValueError: fewer than 4 rows are usable (e.g. the model has too few landmarks, or the points lie
-            outside the image).
-        LandmarkError: the usable image points are collapsed (:func:`check_landmarks`), or the solve does
-            not put the face at a finite depth in front of the camera.
-    """
-    from kornia.geometry.conversions import rotation_matrix_to_axis_angle
-
-    check_tensor(model_points, ("N", 3), "model_points", finite=False)
-    check_tensor(image_points, ("N", 2), "image_points", {"N": model_points.shape[0]}, finite=False)
-    if camera.batch_size != 1:
-        raise ShapeError(f"camera: expected a single camera, got a batch of {camera.batch_size}")
-    dt = torch.float64
-    x3 = model_points.detach().to(dt)
-    x2 = image_points.detach().to(dt)
-    # Points outside the image are ignored, as the landmark loss ignores them.
-    ok = torch.isfinite(x3).all(-1) & landmarks_in_image(x2, camera.image_size)
-    if valid is not None:
-        ok = ok & valid.to(ok.device).bool()
-    if int(ok.sum()) < 4:  # e.g. a model with few landmarks: fit(init_pose="auto") warns and goes on
-        h, w = camera.image_size
-        raise ValueError(
-            "pose_from_landmarks: need at least 4 valid landmarks (finite, on the "
-            "model, visible, "
-            f"inside the {w}x{h} image), got {int(ok.sum())}"
-        )
-    check_landmarks(x2, camera.image_size, ok, "image_points")  # collapsed points: LandmarkError
-    x3, x2 = x3[ok], x2[ok]
-    f = camera.focal[0].detach().to(dt)
-    c = camera.principal[0].detach().to(dt)
-    u = (x2 - c) / f
-    x3m = x3.mean(0)
-    a = x3 - x3m
-    eps = torch.zeros(a.shape[0], dtype=dt)
-    rc = camera.rotation[0].detach().to(dt)
-    tc = camera.translation[0].detach().to(dt)
-    # POSIT (DeMenthon & Davis): weak perspective on image points corrected by (1 + eps_i), where
-    # eps_i = r3 . (X_i - X_mean) / z0 is each point's relative depth offset; a few rounds converge to
-    # the perspective pose. u_i (1 + eps_i) = u_0 + (1 / z0) [r1; r2] (X_i - X_mean) exactly.
-    for _ in range(1 if camera.orthographic else 30):
-        uc = u * (1 + eps).unsqueeze(-1)
-        um = uc.mean(0)
-        m = torch.linalg.lstsq(a, uc - um).solution.T  # (2, 3)
-        uu, s, vh = torch.linalg.svd(m, full_matrices=False)
-        rows = uu @ vh
-        r3 = torch.linalg.cross(rows[0], rows[1])
-        scale = float(s.mean())
-        eps = (a @ r3) * scale
-    r_cam = torch.stack([rows[0], rows[1], r3])
-    if camera.orthographic:
-        # Orthographic: the scale is fixed by the focal length; keep the centroid's current depth.
-        depth = float((rc @ x3m + tc)[2])
-        centre = torch.stack([um[0], um[1], torch.tensor(depth, dtype=dt)])
-    else:
-        depth = 1.0 / max(scale, 1e-12)
-        centre = torch.stack([um[0] * depth, um[1] * depth, torch.tensor(depth, dtype=dt)])
-    if not (
-        math.isfinite(depth)
-        and depth > (0.0 if camera.orthographic else camera.near)
-        and bool(torch.isfinite(r_cam).all())
-    ):
-        raise LandmarkError(
-            f"pose_from_landmarks: the landmarks give no pose in front of the camera (depth "
-            f"{depth:.4g}, near {camera.near:g}); check the landmarks against the image"
-        )
-    t_cam = centre - r_cam @ x3m
-    r_p = rc.T @ r_cam
-    t_p = rc.T @ (t_cam - tc)
-    aa = rotation_matrix_to_axis_angle(r_p.unsqueeze(0))[0]
-    out_dt = model_points.dtype
-    return aa.to(out_dt), t_p.to(out_dt)
-
 
 def _as_batch_image(target: torch.Tensor | None, name: str = "target") -> torch.Tensor | None:
     if target is None:
@@ -656,6 +185,59 @@ def _as_batch_image(target: torch.Tensor | None, name: str = "target") -> torch.
 def _logit(x: torch.Tensor, eps: float = 1e-4) -> torch.Tensor:
     x = x.clamp(eps, 1 - eps)
     return torch.log(x) - torch.log1p(-x)
+
+
+@dataclass
+class _FitData:
+    """What a fit matches: ``(B, H, W, 3)`` target, ``(B, 68, 2)`` landmarks and their visibility, and the
+    ``(B, H, W)`` pixel mask of the image loss (each may be ``None``)."""
+
+    target: torch.Tensor | None
+    landmarks: torch.Tensor | None
+    landmarks_visible: torch.Tensor | None
+    pixel_mask: torch.Tensor | None
+
+
+@dataclass
+class _Run:
+    """The running state of one :meth:`Fitter.fit` across its stages."""
+
+    history: dict[str, list[float]] = field(default_factory=lambda: {"stage": [], "seconds": []})
+    iteration: int = 0
+    last_weights: dict[str, float] = field(default_factory=dict)
+    warned_gradient: bool = False
+
+
+def _skip_reason(stage: Stage, params: list, has_data_term: bool) -> str | None:
+    """Why a stage is skipped, or ``None`` when it runs."""
+    if stage.iterations == 0:
+        return "no iterations"
+    if not params:
+        return "no parameters to optimise"
+    if not has_data_term:
+        return "no data term (no target / landmarks for its weights)"
+    return None
+
+
+def _optimizer(schedule: Schedule, stage: Stage, params: list[tuple[str, nn.Parameter]]):
+    """The stage's optimiser and, for Adam, its exponential step-size decay (``None`` for L-BFGS)."""
+    if schedule.optimizer == "lbfgs":
+        return torch.optim.LBFGS([p for _, p in params], **dict(schedule.lbfgs)), None
+    opt = torch.optim.Adam(
+        [{"params": [p], "lr": schedule.lr[g] * stage.lr_scale, "name": g} for g, p in params]
+    )
+    gamma = schedule.lr_decay ** (1.0 / max(stage.iterations - 1, 1))
+    return opt, torch.optim.lr_scheduler.ExponentialLR(opt, gamma)
+
+
+def _stalled(totals: Sequence[float], schedule: Schedule, tolerance: float) -> bool:
+    """Early stopping: the best loss of the last ``window`` iterations improves on the best before them by
+    at most ``tolerance`` (relative), after ``min_iterations`` (and two windows)."""
+    n, w = len(totals), schedule.window
+    if n < max(schedule.min_iterations, 2 * w) or not math.isfinite(totals[-1]):
+        return False
+    before, recent = min(totals[: n - w]), min(totals[n - w:])
+    return (before - recent) <= tolerance * max(abs(before), 1e-12)
 
 
 # --------------------------------------------------------------------------------------------- the module
@@ -1289,186 +871,26 @@ class Fitter(nn.Module):
         pixel_mask: torch.Tensor | None = None,
     ) -> FitResult:
         """Run the schedule; returns a :class:`FitResult` (see :func:`fit` for the arguments)."""
-        from tqdm.auto import tqdm
-
         t_start = time.perf_counter()
         cpu_start = time.process_time()
         schedule = Schedule.coerce(schedule, optimizer)
-        target = _as_batch_image(target)
-        if target is not None:
-            target = target.to(device=self.shape.device, dtype=self.shape.dtype)
-            if target.shape[1:3] != (self.base_camera.height, self.base_camera.width):
-                raise ShapeError(
-                    "target: expected "
-                    f"{self.base_camera.height}x{self.base_camera.width} images "
-                    f"(the camera's size), got {tuple(target.shape)}"
-                )
-            if target.shape[0] not in (1, self.batch_size):
-                raise ShapeError(f"target: expected batch 1 or {self.batch_size}, got {tuple(target.shape)}")
-            if not bool(torch.isfinite(target).all()):
-                raise ValueError("target: expected finite pixel values (replace NaN/inf before fitting)")
-        if landmarks is not None:
-            landmarks = landmarks.to(device=self.shape.device, dtype=self.shape.dtype)
-            check_landmarks(landmarks, self.base_camera.image_size, landmarks_visible)
-        if pixel_mask is not None:
-            pixel_mask = pixel_mask if pixel_mask.dim() == 3 else pixel_mask.unsqueeze(0)
-            pixel_mask = pixel_mask.to(device=self.shape.device, dtype=self.shape.dtype)
-            check_tensor(pixel_mask, (None, self.base_camera.height, self.base_camera.width), "pixel_mask")
-            if not bool((pixel_mask > 0).any()):
-                raise ValueError("pixel_mask: selects no pixel")
-        history: dict[str, list[float]] = {"stage": [], "seconds": []}
-        stages_out: list[dict] = []
-        iteration = 0
-        rebake_every = max(1, int(self.full_prt.get("rebake_every", 10)))
-        warned_grad = False
+        data = self._fit_data(target, landmarks, landmarks_visible, pixel_mask)
+        run = _Run()
         setup_s = time.perf_counter() - t_start
-        last_weights: dict[str, float] = {}
-
-        def record(step: FitStep, si: int, seconds: float) -> None:
-            n = len(history["stage"])
-            for key, val in step.terms.items():
-                history.setdefault(key, [math.nan] * n).append(float(val))
-            for key, vals in history.items():
-                if key not in step.terms and key not in ("stage", "seconds"):
-                    vals.append(math.nan)
-            history["stage"].append(si)
-            history["seconds"].append(seconds)
-
-        for si, stage in enumerate(schedule.stages):
-            weights = {**self.loss.weights, **stage.weights}
-            image_on = weights.get("image", 0.0) != 0.0 and target is not None
-            landmarks_on = weights.get("landmarks", 0.0) != 0.0 and landmarks is not None
-            params = self._stage_params(stage)
-            info = {
-                "name": stage.name,
-                "iterations": 0,
-                "stopped_early": False,
-                "seconds": 0.0,
-                "skipped": None,
-            }
-            if stage.iterations == 0 or not params or not (image_on or landmarks_on):
-                info["skipped"] = (
-                    "no iterations"
-                    if stage.iterations == 0
-                    else "no parameters to optimise"
-                    if not params
-                    else "no data term (no target / landmarks for its weights)"
-                )
-                log.info("fit: skipping stage %r: %s", stage.name, info["skipped"])
-                stages_out.append(info)
-                continue
-            last_weights = stage.weights
-            t_stage = time.perf_counter()
-            if self.light_mode == "optimise" and image_on and not self._light_initialised:
-                with torch.no_grad():
-                    est = self._initial_light(target)
-                    if est is not None:
-                        self.light.copy_(est)
-                self._light_initialised = True
-            if schedule.optimizer == "adam":
-                opt = torch.optim.Adam(
-                    [{"params": [p], "lr": schedule.lr[g] * stage.lr_scale, "name": g} for g, p in params]
-                )
-                gamma = schedule.lr_decay ** (1.0 / max(stage.iterations - 1, 1))
-                sched = torch.optim.lr_scheduler.ExponentialLR(opt, gamma)
-            else:
-                lb = dict(schedule.lbfgs)
-                opt = torch.optim.LBFGS([p for _, p in params], **lb)
-                sched = None
-            tol = schedule.tolerance if stage.tolerance is None else stage.tolerance
-            totals: list[float] = []
-            bar = tqdm(range(stage.iterations), desc=f"fit {stage.name}", disable=not progress, leave=False)
-            for it in bar:
-                t_it = time.perf_counter()
-                if (
-                    self.shading == "full_prt"
-                    and self._fixed_transfer is None
-                    and image_on
-                    and (self._bake_cache is None or iteration % rebake_every == 0)
-                ):
-                    self.rebake()
-                last: list[FitStep] = []
-
-                def closure(opt=opt, stage=stage, params=params, last=last):
-                    nonlocal warned_grad
-                    opt.zero_grad(set_to_none=True)
-                    step = self(
-                        target, landmarks, landmarks_visible, weights=stage.weights, pixel_mask=pixel_mask
-                    )
-                    with record_function(STEP_STAGES["backward"]):
-                        step.total.backward()
-                    for _, p in params:
-                        if p.grad is not None and not bool(torch.isfinite(p.grad).all()):
-                            if not warned_grad:
-                                log.warning("fit: non-finite gradient in stage %r (zeroed)", stage.name)
-                                warned_grad = True
-                            p.grad = torch.nan_to_num(p.grad, nan=0.0, posinf=0.0, neginf=0.0)
-                    last.append(step)
-                    return step.total
-
-                if schedule.optimizer == "adam":
-                    closure()
-                    with record_function(STEP_STAGES["optimizer"]):
-                        opt.step()
-                        sched.step()
-                else:
-                    opt.step(closure)
-                with record_function(STEP_STAGES["optimizer"]):
-                    self.project()
-                step = last[-1]
-                seconds = time.perf_counter() - t_it
-                record(step, si, seconds)
-                total = float(step.terms["total"])
-                totals.append(total)
-                if callback is not None:
-                    callback(iteration, step)
-                iteration += 1
-                if progress:
-                    bar.set_postfix(
-                        {
-                            k: f"{float(v):.4g}"
-                            for k, v in step.terms.items()
-                            if k in ("total", "image", "landmarks")
-                        }
-                    )
-                info["iterations"] = it + 1
-                n = len(totals)
-                w = schedule.window
-                if n >= max(schedule.min_iterations, 2 * w) and math.isfinite(total):
-                    before = min(totals[: n - w])
-                    recent = min(totals[n - w :])
-                    if (before - recent) <= tol * max(abs(before), 1e-12):
-                        info["stopped_early"] = True
-                        break
-            bar.close()
-            info["seconds"] = time.perf_counter() - t_stage
-            stages_out.append(info)
-
+        stages = [self._run_stage(i, stage, schedule, data, run, progress, callback)
+                  for i, stage in enumerate(schedule.stages)]
         t_final = time.perf_counter()
-        if (
-            self.shading == "full_prt"
-            and self._fixed_transfer is None
-            and target is not None
-            and iteration > 0
-        ):
+        if self._bakes_current_shape(data) and run.iteration > 0:
             self.rebake()  # the final render with the bake of the final shape
         with torch.no_grad():
-            final = self(
-                target,
-                landmarks,
-                landmarks_visible,
-                weights=last_weights or None,
-                render_image=True,
-                pixel_mask=pixel_mask,
-            )
-        final_s = time.perf_counter() - t_final
-        total_s = time.perf_counter() - t_start
-        secs = history["seconds"]
+            final = self(data.target, data.landmarks, data.landmarks_visible,
+                         weights=run.last_weights or None, render_image=True, pixel_mask=data.pixel_mask)
+        secs = run.history["seconds"]
         timings = {
-            "total_s": total_s,
+            "total_s": time.perf_counter() - t_start,
             "cpu_total_s": time.process_time() - cpu_start,
             "setup_s": setup_s,
-            "final_render_s": final_s,
+            "final_render_s": time.perf_counter() - t_final,
             "iterations": len(secs),
             "mean_iteration_s": float(sum(secs) / len(secs)) if secs else 0.0,
             "median_iteration_s": float(sorted(secs)[len(secs) // 2]) if secs else 0.0,
@@ -1476,7 +898,118 @@ class Fitter(nn.Module):
             "bakes": self.num_bakes,
         }
         # non-finite parameters are never a result; an empty face is checked by callers that need one
-        return self._result(final, history, stages_out, timings, schedule.optimizer).check(require_face=False)
+        return self._result(final, run.history, stages, timings, schedule.optimizer).check(require_face=False)
+
+    def _fit_data(self, target, landmarks, landmarks_visible, pixel_mask) -> _FitData:
+        """The fit's targets, checked against the camera and batch and moved to the model's device."""
+        dev, dt = self.shape.device, self.shape.dtype
+        h, w = self.base_camera.height, self.base_camera.width
+        target = _as_batch_image(target)
+        if target is not None:
+            target = target.to(device=dev, dtype=dt)
+            if target.shape[1:3] != (h, w):
+                raise ShapeError(
+                    f"target: expected {h}x{w} images (the camera's size), got {tuple(target.shape)}"
+                )
+            if target.shape[0] not in (1, self.batch_size):
+                raise ShapeError(f"target: expected batch 1 or {self.batch_size}, got {tuple(target.shape)}")
+            if not bool(torch.isfinite(target).all()):
+                raise ValueError("target: expected finite pixel values (replace NaN/inf before fitting)")
+        if landmarks is not None:
+            landmarks = landmarks.to(device=dev, dtype=dt)
+            check_landmarks(landmarks, self.base_camera.image_size, landmarks_visible)
+        if pixel_mask is not None:
+            pixel_mask = pixel_mask if pixel_mask.dim() == 3 else pixel_mask.unsqueeze(0)
+            pixel_mask = pixel_mask.to(device=dev, dtype=dt)
+            check_tensor(pixel_mask, (None, h, w), "pixel_mask")
+            if not bool((pixel_mask > 0).any()):
+                raise ValueError("pixel_mask: selects no pixel")
+        return _FitData(target, landmarks, landmarks_visible, pixel_mask)
+
+    def _bakes_current_shape(self, data: _FitData) -> bool:
+        return self.shading == "full_prt" and self._fixed_transfer is None and data.target is not None
+
+    def _run_stage(self, index: int, stage: Stage, schedule: Schedule, data: _FitData, run: _Run,
+                   progress: bool, callback) -> dict:
+        """Optimise one stage until its iterations run out or its loss stalls; returns its record for
+        :attr:`FitResult.stages`."""
+        weights = {**self.loss.weights, **stage.weights}
+        image_on = weights.get("image", 0.0) != 0.0 and data.target is not None
+        landmarks_on = weights.get("landmarks", 0.0) != 0.0 and data.landmarks is not None
+        params = self._stage_params(stage)
+        info = {"name": stage.name, "iterations": 0, "stopped_early": False, "seconds": 0.0, "skipped": None}
+        info["skipped"] = _skip_reason(stage, params, image_on or landmarks_on)
+        if info["skipped"]:
+            log.info("fit: skipping stage %r: %s", stage.name, info["skipped"])
+            return info
+        run.last_weights = stage.weights
+        t_stage = time.perf_counter()
+        if self.light_mode == "optimise" and image_on and not self._light_initialised:
+            with torch.no_grad():
+                est = self._initial_light(data.target)
+                if est is not None:
+                    self.light.copy_(est)
+            self._light_initialised = True
+        opt, decay = _optimizer(schedule, stage, params)
+        tolerance = schedule.tolerance if stage.tolerance is None else stage.tolerance
+        rebake_every = self.full_prt["rebake_every"]
+        totals: list[float] = []
+        bar = tqdm(range(stage.iterations), desc=f"fit {stage.name}", disable=not progress, leave=False)
+        for it in bar:
+            t_it = time.perf_counter()
+            if image_on and self._bakes_current_shape(data) and (
+                self._bake_cache is None or run.iteration % rebake_every == 0
+            ):
+                self.rebake()
+            step = self._iterate(opt, decay, stage, params, data, run)
+            record_step(run.history, step.terms, index, time.perf_counter() - t_it)
+            totals.append(float(step.terms["total"]))
+            if callback is not None:
+                callback(run.iteration, step)
+            run.iteration += 1
+            if progress:
+                bar.set_postfix({k: f"{float(v):.4g}" for k, v in step.terms.items()
+                                 if k in ("total", "image", "landmarks")})
+            info["iterations"] = it + 1
+            if _stalled(totals, schedule, tolerance):
+                info["stopped_early"] = True
+                break
+        bar.close()
+        info["seconds"] = time.perf_counter() - t_stage
+        return info
+
+    def _iterate(self, opt, decay, stage: Stage, params, data: _FitData, run: _Run) -> FitStep:
+        """One optimiser iteration (an L-BFGS one may evaluate the objective several times); returns the
+        last evaluation."""
+        last: list[FitStep] = []
+        closure = functools.partial(self._evaluate, opt, stage, params, data, run, last)
+        if decay is not None:  # Adam
+            closure()
+            with record_function(STEP_STAGES["optimizer"]):
+                opt.step()
+                decay.step()
+        else:
+            opt.step(closure)
+        with record_function(STEP_STAGES["optimizer"]):
+            self.project()
+        return last[-1]
+
+    def _evaluate(self, opt, stage: Stage, params, data: _FitData, run: _Run, last: list) -> torch.Tensor:
+        """The optimiser's closure: loss and gradients at the current parameters (non-finite gradients
+        zeroed, with one warning per fit)."""
+        opt.zero_grad(set_to_none=True)
+        step = self(data.target, data.landmarks, data.landmarks_visible, weights=stage.weights,
+                    pixel_mask=data.pixel_mask)
+        with record_function(STEP_STAGES["backward"]):
+            step.total.backward()
+        for _, p in params:
+            if p.grad is not None and not bool(torch.isfinite(p.grad).all()):
+                if not run.warned_gradient:
+                    log.warning("fit: non-finite gradient in stage %r (zeroed)", stage.name)
+                    run.warned_gradient = True
+                p.grad = torch.nan_to_num(p.grad, nan=0.0, posinf=0.0, neginf=0.0)
+        last.append(step)
+        return step.total
 
     @torch.no_grad()
     def _initial_light(self, target: torch.Tensor) -> torch.Tensor | None:

@@ -20,6 +20,7 @@ _EXPORTS = {
     "TrainingSet": "momoprt_torch.prt.dataset",
     "TrainingSetError": "momoprt_torch.prt.dataset",
     "bake_training_set": "momoprt_torch.prt.dataset",
+    "cached_training_set": "momoprt_torch.prt.dataset",
     "training_set_dir": "momoprt_torch.prt.dataset",
     "training_set_settings": "momoprt_torch.prt.dataset",
     "training_coefficients": "momoprt_torch.prt.dataset",

@@ -78,6 +78,7 @@ __all__ = [
     "TrainingSet",
     "TrainingSetError",
     "bake_training_set",
+    "cached_training_set",
     "model_vertices",
     "settings_hash",
     "shard_name",
@@ -885,3 +886,45 @@ def bake_training_set(
             if pool is not None:
                 pool.close()
     return TrainingSet(out)
+
+
+def cached_training_set(
+    model,
+    cache_dir: str | os.PathLike,
+    *,
+    regions: str | Sequence[str] | None = None,
+    workers: int = 1,
+    progress: bool = True,
+    **options,
+) -> TrainingSet:
+    """The training set of ``model``'s ``regions`` with these bake and sample ``options``, baked into (or
+    resumed, or reused from) its folder under ``cache_dir`` (:func:`training_set_dir`): what
+    ``scripts/train.py`` and every in-process training share, so equal settings bake once.
+
+    Args:
+        model: the :class:`~momoprt_torch.MorphableModel`.
+        cache_dir: the cache root (``cfg.paths.cache_dir``).
+        regions: baked (and later regressed) vertices, e.g. ``["face"]``; ``None``: every vertex. All
+            triangles occlude either way.
+        workers, progress: as in :func:`bake_training_set`.
+        **options: the other keyword arguments of :func:`bake_training_set` (``bands``, ``kind``,
+            ``num_rays``, ``n``, ``k``, ``seed``, ``shard_size``, sample options).
+
+    Example:
+        >>> import tempfile
+        >>> from momoprt_torch import load_model
+        >>> model = load_model("synthetic", resolution=12)
+        >>> opts = dict(regions=["face"], n=2, k=1, num_rays=8, progress=False)
+        >>> with tempfile.TemporaryDirectory() as cache:
+        ...     ts = cached_training_set(model, cache, **opts)
+        ...     again = cached_training_set(model, cache, **opts)  # found in the cache, not baked again
+        ...     ts.num_samples, ts.num_vertices == model.region_indices("face").numel(), again.path == ts.path
+        (2, True, True)
+    """
+    if "vertex_mask" in options:
+        raise TypeError("cached_training_set: give regions=..., not vertex_mask")
+    mask = torch.zeros(model.num_vertices, dtype=torch.bool)
+    mask[model.region_indices(regions).cpu()] = True
+    options = {**options, "vertex_mask": mask}
+    return bake_training_set(model, training_set_dir(cache_dir, model, options), workers=workers,
+                             progress=progress, **options)
