@@ -70,6 +70,7 @@ knobs:
   kinds: [vector, matrix]
   coefficients: [2, 6, 12, all]   # P: the first ceil(P/2) shape + P//2 expression components; all: every one
   training_sizes: [16, 32, 64, 128]
+  ridges: [0.0, 1.0e-2, 100.0]          # fixed ridge weights (the baseline picks one from training.ridge_grid)
   per_pixel: [false, true]
   resolutions: [128, 256, 512]
   dtypes: [float32, float64]

@@ -191,8 +191,8 @@ def _tiny_run(tmp_path, **overrides):
         "knobs": {"full_prt_rays": [4, 64], "full_prt_bands": [], "full_prt_kinds": [], "training_rays": [],
                   "bands": [],
                "kinds": [], "coefficients": [],
-               "training_sizes": [], "per_pixel": [], "resolutions": [], "dtypes": ["float32", "float64"],
-               "references": ["local"]},
+               "training_sizes": [], "ridges": [], "per_pixel": [], "resolutions": [],
+               "dtypes": ["float32", "float64"], "references": ["local"]},
         "timing": {"repeats": 3, "warmup": 1},
         "workers": 1, "progress": False,
     }
@@ -232,6 +232,19 @@ def test_run_pareto_tiny_sanity(tmp_path):
     assert flat["pick_interactive"] != ""
 
 
+def test_ridge_knob_shows_an_unregularised_fit_overfitting(tmp_path):
+    # 8 noisy training shapes for 6 driving coefficients: without a ridge the fit chases the noise. Measured:
+    # 6.9 % against 2.9 % for the held-out choice of the baseline (2.4x); the bound leaves a margin to 1.5x.
+    knobs = {"full_prt_rays": [], "full_prt_bands": [], "full_prt_kinds": [], "training_rays": [],
+             "bands": [], "kinds": [], "coefficients": [], "training_sizes": [], "ridges": [0.0],
+             "per_pixel": [], "resolutions": [], "dtypes": [], "references": []}
+    rows = {r["knob"]: r for r in _tiny_run(tmp_path, knobs=knobs)["rows"]}
+    assert rows["ridge weight"]["setting"] == "0" and rows["ridge weight"]["ridge"] == 0.0
+    assert rows["ridge weight"]["error"] > 1.5 * rows["baseline"]["error"]
+    # the same per-frame work: timed as the baseline
+    assert rows["ridge weight"]["frame_ms"] == rows["baseline"]["frame_ms"]
+
+
 def test_run_pareto_rejects_bad_settings(tmp_path):
     with pytest.raises(ValueError, match="multiple of every tested resolution"):
         _tiny_run(tmp_path, ground_truth={"resolution": 30})
@@ -247,7 +260,7 @@ TINY = ["model=synthetic", "model.resolution=20", "baseline.n=8", "baseline.num_
         "evaluation.distances=[1.0]", "evaluation.per_distance=1", "knobs.full_prt_rays=[8]",
         "knobs.full_prt_knob_rays=8",
         "knobs.training_rays=[8]", "knobs.bands=[2,3]", "knobs.training_sizes=[6,8]",
-        "knobs.coefficients=[2,6]",
+        "knobs.coefficients=[2,6]", "knobs.ridges=[1.0]",
         "knobs.resolutions=[12,24]", "timing.repeats=2", "timing.warmup=1", "workers=1", "progress=false"]
 
 
@@ -260,7 +273,7 @@ def test_script_runs_with_tiny_overrides(tmp_path):
     with open(run / "pareto.csv") as f:
         rows = list(csv.DictReader(f))
     assert {r["knob"] for r in rows} == {"baseline", "training shapes", "bake rays (training)",
-                                         "driving coefficients",
+                                         "driving coefficients", "ridge weight",
                                         "transfer kind", "SH bands", "shading", "resolution", "precision",
                                         "reference", "bake rays (full PRT)", "SH bands (full PRT)",
                                         "transfer kind (full PRT)"}

@@ -21,6 +21,8 @@ Held-out shapes come in two settings (:func:`evaluation_shapes`), each with its 
 
 from __future__ import annotations
 
+import hashlib
+import json
 import logging
 import math
 import time
@@ -29,6 +31,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 
 import torch
+from safetensors.torch import load_file, save_file
 from tqdm.auto import tqdm
 
 from ..checks import check_number
@@ -45,6 +48,7 @@ log = logging.getLogger(__name__)
 __all__ = [
     "EVALUATION_SETTINGS",
     "EvaluationShapes",
+    "cached_reference_transfers",
     "check_distances",
     "evaluate_approximation",
     "evaluation_shapes",
@@ -345,3 +349,35 @@ def plot_error_vs_distance(result: ApproximationResult, path: str | Path, title:
     ax.grid(alpha=0.3)
     ax.legend(fontsize=8)
     return save_figure(fig, path, dpi=120)
+
+
+def cached_reference_transfers(
+    model: MorphableModel,
+    shapes: EvaluationShapes,
+    bands: int,
+    kind: str,
+    vertex_index: torch.Tensor,
+    bake_options: dict,
+    cache_dir: str | Path | None,
+    progress: bool = True,
+) -> tuple[list[torch.Tensor], float]:
+    """:func:`reference_transfers`, cached on disk under ``cache_dir/references`` (keyed by the model, the
+    shapes and the bake settings), since reference bakes are the slowest part of every evaluation."""
+    key = json.dumps({"model": model.model_hash(), "bands": bands, "kind": kind, "bake": bake_options,
+                      "shape": shapes.shape.tolist(), "expression": shapes.expression.tolist(),
+                      "vertices": vertex_index.tolist()}, sort_keys=True, default=str)
+    digest = hashlib.sha256(key.encode()).hexdigest()[:16]
+    path = (None if cache_dir is None
+            else Path(cache_dir) / "references" / f"{model.name}-{kind}-{digest}.safetensors")
+    if path is not None and path.exists():
+        data = load_file(str(path))
+        n = shapes.distance.numel()
+        return [data[f"t{i}"].double() for i in range(n)], float(data["seconds"])
+    refs, seconds = reference_transfers(model, shapes, bands, kind, vertex_index, bake_options, progress)
+    if path is not None:
+        path.parent.mkdir(parents=True, exist_ok=True)
+        tmp = path.with_suffix(".tmp")
+        save_file({**{f"t{i}": r.float().contiguous() for i, r in enumerate(refs)},
+                   "seconds": torch.tensor(seconds)}, str(tmp))
+        tmp.replace(path)
+    return refs, seconds

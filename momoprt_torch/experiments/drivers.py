@@ -47,7 +47,7 @@ from ..morphable import MorphableModel
 from ..plotting import save_figure
 from ..prt import bake_training_set, bake_transfer, cached_training_set, training_set_dir
 from ..radiance import cosine_lobe
-from ..regression import NormalEquations, fit_ridge, split_holdout
+from ..regression import NormalEquations, fit_ridge, split_holdout, training_batches
 from ..regression.ridge import ridge_path
 from ..rendering import face_camera, rasterize
 from ..sh import light_preset
@@ -59,8 +59,13 @@ from ..transfer import (
     parse_coefficients,
     theta_from_coefficients,
 )
-from .approximation import evaluate_approximation, evaluation_shapes, mean_within, summarise_by_distance
-from .knobs import cached_reference_transfers, training_batches
+from .approximation import (
+    cached_reference_transfers,
+    evaluate_approximation,
+    evaluation_shapes,
+    mean_within,
+    summarise_by_distance,
+)
 
 log = logging.getLogger(__name__)
 

@@ -20,7 +20,7 @@ training set) and is measured on the same axes:
   fitter's default), so a tenth of its bake is added;
 * **offline cost** where a knob's cost is paid before any frame (training bakes and the ridge fit):
   seconds per training shape (a bake of the mean shape with the same settings), times the number of
-  training shapes, plus the fit;
+  training shapes, plus the fit (the training-shape, bake-ray and ridge-weight knobs);
 * **image error**: RMS over the baked region's pixels and RGB of the linear radiance difference to the
   ground truth, relative to white (the README's metric), mean over the held-out shapes. The ground-truth
   bakes are rendered at every tested resolution, so an image is compared with the ground truth at the
@@ -59,14 +59,13 @@ from ..io import linear_to_srgb
 from ..metrics import masked_rms
 from ..morphable import MorphableModel
 from ..prt import bake_training_set, bake_transfer, training_set_dir
-from ..regression import fit_ridge
+from ..regression import fit_ridge, training_batches
 from ..rendering import render
 from ..rendering.camera import framing_camera
 from ..sh import light_preset
 from ..timing import time_once, time_round_robin
 from ..transfer import parse_coefficients
-from .approximation import evaluation_shapes
-from .knobs import cached_reference_transfers, training_batches
+from .approximation import cached_reference_transfers, evaluation_shapes
 
 log = logging.getLogger(__name__)
 
@@ -101,7 +100,8 @@ DEFAULTS: dict[str, dict[str, Any]] = {
               "full_prt_knob_rays": 1024, "training_rays": [64, 256, 512], "bands": [2, 3, 4],
               "kinds": ["vector", "matrix"],
               "coefficients": [2, 6, 12, "all"],
-              "training_sizes": [16, 32, 64, 128], "per_pixel": [False, True], "resolutions": [128, 256, 512],
+              "training_sizes": [16, 32, 64, 128], "ridges": [0.0, 1e-2, 100.0], "per_pixel": [False, True],
+              "resolutions": [128, 256, 512],
               "dtypes": ["float32", "float64"], "references": ["local", "full_prt_ground_truth_settings"]},
     "timing": {"repeats": 15, "warmup": 2, "min_time": 0.0, "clock": "cpu", "rebake_every": 10,
                "fit_iterations": True, "bake_repeats": 3},
@@ -450,7 +450,7 @@ def run_pareto(
         output_dir: ``pareto.csv``, ``pareto.md``, ``pareto.png``, ``recommendations.md`` and
             ``metrics.json`` go here.
         cache_dir: training sets (keyed by model hash and every bake setting, shared with
-            ``scripts/train.py`` / ``scripts/knobs.py``) and ground-truth bakes are cached here.
+            ``scripts/train.py``) and ground-truth bakes are cached here.
         regions: baked and regressed vertices (all geometry occludes); errors count their pixels only.
         baseline: the setting every knob varies from: ``kind``, ``bands``, ``coefficients`` (driving
             coefficients, ``None`` = the paper's 3 + 3), ``per_pixel``, ``resolution``, ``dtype``,
@@ -470,7 +470,8 @@ def run_pareto(
             ``full_prt_rays``, ``full_prt_bands`` and ``full_prt_kinds`` (full PRT bakes with
             ``full_prt_knob_rays`` rays), ``training_rays``, ``bands``, ``kinds``, ``coefficients`` (counts
             ``P``: the first ``ceil(P/2)`` shape and ``P//2`` expression components; ``"all"``; or explicit
-            specs), ``training_sizes``, ``per_pixel``, ``resolutions``, ``dtypes``, ``references`` (``local``,
+            specs), ``training_sizes``, ``ridges`` (fixed ridge weights instead of the held-out choice from
+            ``training.ridge_grid``), ``per_pixel``, ``resolutions``, ``dtypes``, ``references`` (``local``,
             ``full_prt_ground_truth_settings``).
         timing: ``repeats``, ``warmup``, ``min_time``, ``clock`` (``cpu``: process CPU time, robust on a
             shared machine; ``wall``), ``rebake_every`` (full PRT fitting), ``fit_iterations`` (time them),
@@ -638,11 +639,13 @@ def run_pareto(
             per_shape_bake[key] = stats["bake"].median
         return per_shape_bake[key]
 
-    def fit(kind: str, bands: int, rays: int, coefficients, n: int, source_bands: int | None = None):
+    def fit(kind: str, bands: int, rays: int, coefficients, n: int, source_bands: int | None = None,
+            ridge: float | None = None):
         source_bands = source_bands or bands
         ts = training_set(kind, source_bands, rays)
         nv = int(ts.num_vertices)
-        n_val = max(1, int(round(float(train_cfg["holdout_fraction"]) * n))) if len(ridge_grid) > 1 else 0
+        grid = ridge_grid if ridge is None else [float(ridge)]  # a fixed ridge: no held-out selection
+        n_val = max(1, int(round(float(train_cfg["holdout_fraction"]) * n))) if len(grid) > 1 else 0
 
         def batches(rng):
             return _truncated(training_batches(ts, coefficients, rng), nv, kind, source_bands, bands)
@@ -650,7 +653,7 @@ def run_pareto(
         with warnings.catch_warnings():
             warnings.simplefilter("ignore")  # rank messages of tiny prefixes are expected and logged below
             secs, result = time_once(lambda: fit_ridge(
-                batches(range(n - n_val)), ridge=ridge_grid if n_val else ridge_grid[:1],
+                batches(range(n - n_val)), ridge=grid if n_val else grid[:1],
                 validation=batches(range(n - n_val, n)) if n_val else None), clock)
         for msg in result.report.get("warnings", []):
             log.info("fit %s %d bands n=%d P=%d: %s", kind, bands, n, len(coefficients), msg)
@@ -663,10 +666,10 @@ def run_pareto(
 
     def momo(knob, setting, *, kind=base_kind, bands=base_bands, rays=base_rays, coefficients=base_coeffs,
              n=base_n, per_pixel=bool(base["per_pixel"]), resolution=base_res, dtype=base_dtype,
-             module=None, offline=None, timed_as=None) -> _Variant:
+             module=None, offline=None, timed_as=None, ridge=None) -> _Variant:
         if module is None:
             source = base_bands if (kind == base_kind and rays == base_rays and bands < base_bands) else None
-            module, offline = fit(kind, bands, rays, coefficients, n, source)
+            module, offline = fit(kind, bands, rays, coefficients, n, source, ridge)
         if dtype != module.dtype:
             module = copy.deepcopy(module).to(dtype)
         return _Variant(knob, setting, MOMO, kind, bands, per_pixel, resolution, dtype, module=module,
@@ -691,6 +694,9 @@ def run_pareto(
                           "shapes); skipped", stacklevel=2)
             continue
         variants.append(momo("training shapes", str(n), n=n, timed_as=base_name))
+        fit_bar.update()
+    for r in kn.get("ridges") or []:
+        variants.append(momo("ridge weight", f"{float(r):g}", ridge=float(r), timed_as=base_name))
         fit_bar.update()
     for rays in kn["training_rays"]:
         if int(rays) != base_rays:

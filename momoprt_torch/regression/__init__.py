@@ -5,7 +5,7 @@ The module itself is :class:`momoprt_torch.transfer.TransferRegression`.
 
 from .adam import evaluate_regression, fit_adam
 from .ridge import DEFAULT_RIDGE_GRID, NormalEquations, RankDeficiencyWarning, RidgeFit, fit_ridge, ridge_path
-from .training_set import fit_from_training_set, open_training_set, split_holdout
+from .training_set import fit_from_training_set, open_training_set, split_holdout, training_batches
 
 __all__ = [
     "DEFAULT_RIDGE_GRID",
@@ -19,4 +19,5 @@ __all__ = [
     "open_training_set",
     "ridge_path",
     "split_holdout",
+    "training_batches",
 ]

@@ -32,7 +32,7 @@ from ..transfer import (
 from .adam import fit_adam
 from .ridge import DEFAULT_RIDGE_GRID, fit_ridge
 
-__all__ = ["fit_from_training_set", "open_training_set", "split_holdout"]
+__all__ = ["fit_from_training_set", "open_training_set", "split_holdout", "training_batches"]
 
 
 def open_training_set(training_set: Any) -> Any:
@@ -244,3 +244,23 @@ def fit_from_training_set(
     }
     return module, report
 
+
+def training_batches(training_set, coefficients: Sequence[tuple[str, int]], samples: range | None = None,
+                     ) -> Iterator[tuple[torch.Tensor, torch.Tensor]]:
+    """Stream ``(theta (N, P), targets (N, V*D))`` from a training set, one shard at a time, keeping only
+    the samples whose index lies in ``samples``: the batches :func:`~momoprt_torch.regression.fit_ridge`
+    takes, for fits on a prefix or a chosen slice of a set (training-size and driving-coefficient studies).
+
+    Args:
+        training_set: a :class:`~momoprt_torch.prt.TrainingSet` (or anything with ``iter_shards()``).
+        coefficients: the driving coefficients, ``[("shape", 0), ...]``.
+        samples: sample indices to keep (``None``: all).
+    """
+    for shard in training_set.iter_shards():
+        keep = torch.ones_like(shard["index"], dtype=torch.bool)
+        if samples is not None:
+            keep = (shard["index"] >= samples.start) & (shard["index"] < samples.stop)
+        if not bool(keep.any()):
+            continue
+        theta = theta_from_coefficients(shard["shape"][keep], shard["expression"][keep], coefficients)
+        yield theta.double(), shard["transfer"][keep].reshape(int(keep.sum()), -1)
