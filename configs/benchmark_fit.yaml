@@ -6,7 +6,8 @@
 #   python scripts/benchmark_fit.py
 #   python scripts/benchmark_fit.py momo_prt.checkpoint=outputs/train/<date_time>/momoprt.safetensors
 #
-# Writes fit_speed.{json,md} and metrics.json to the Hydra run dir.
+# Writes fit_speed.{json,md} and metrics.json to the Hydra run dir: per-iteration and whole-fit times, the
+# memory a fit adds, and the throughput of a batch of fits.
 defaults:
   - fit
   - regression: ridge   # its params: the default drivers (one source)
@@ -17,6 +18,7 @@ iterations: 20         # timed photometric iterations, after warmup
 warmup: 3
 shadings: [local, momo_prt]
 whole_fit: true        # also the whole default fit (landmark stage, photometric stage with early stopping)
+batch: 8               # also this many targets fitted in one batch against one by one (0: skip)
 threads: 1
 momo_prt:
   checkpoint: null     # null: a stand-in of the default drivers' size (timing depends on sizes, not weights)

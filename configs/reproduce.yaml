@@ -193,11 +193,13 @@ experiments:
     script: benchmark_fit
     overrides: ["momo_prt.checkpoint={runs}/train/momoprt.safetensors", progress=false]
     quick: [width=32, iterations=2, warmup=1, whole_fit=false, momo_prt.checkpoint=null, momo_prt.num_rays=8,
-            "momo_prt.params=shape:0-1", model=synthetic, model.resolution=24]
+            "momo_prt.params=shape:0-1", model=synthetic, model.resolution=24, batch=2]
     report: fit_speed.md
     summary:
       "fitting iteration, MoMo-PRT, 256 px (ms)": iteration_ms/momo_prt
       "whole default fit, MoMo-PRT, 256 px (s)": fit_seconds/momo_prt
+      "whole default fit, MoMo-PRT, memory added (MB)": fit_memory_mb/momo_prt
+      "8 MoMo-PRT fits in one batch: throughput gain over one by one (x)": batch_throughput/momo_prt
   albedo_study:
     title: "De-lit albedo on targets with a known albedo"
     script: albedo

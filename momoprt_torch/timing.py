@@ -18,12 +18,13 @@ import contextlib
 import math
 import os
 import statistics
+import threading
 import time
 from collections.abc import Callable, Iterator, Mapping
 from dataclasses import asdict, dataclass, field
 
-__all__ = ["CLOCKS", "TimingStats", "machine_info", "process_cpu_seconds", "time_call", "time_once",
-           "time_round_robin", "torch_threads"]
+__all__ = ["CLOCKS", "MemoryPeak", "TimingStats", "machine_info", "peak_memory", "process_cpu_seconds",
+           "resident_bytes", "time_call", "time_once", "time_round_robin", "torch_threads"]
 
 #: ``wall``: elapsed time (what a user waits); ``cpu``: CPU time of this process (all its threads), far
 #: less sensitive to other jobs on the machine but blind to work done in child processes.
@@ -176,6 +177,67 @@ def process_cpu_seconds(pid: int) -> float:
         return (int(fields[11]) + int(fields[12])) / os.sysconf("SC_CLK_TCK")
     except (OSError, ValueError, IndexError):
         return math.nan
+
+
+def resident_bytes() -> int:
+    """Resident set size of this process in bytes (Linux ``/proc/self/statm``); -1 where unavailable."""
+    try:
+        with open("/proc/self/statm") as f:
+            return int(f.read().split()[1]) * os.sysconf("SC_PAGE_SIZE")
+    except (OSError, ValueError, IndexError):
+        return -1
+
+
+@dataclass
+class MemoryPeak:
+    """What :func:`peak_memory` saw: resident bytes at the start, the highest sample, and their difference
+    (the memory a block needed on top of what the process already held)."""
+
+    start_bytes: int = -1
+    peak_bytes: int = -1
+
+    @property
+    def increase_mb(self) -> float:
+        """``(peak - start) / 2**20``; NaN where the resident size cannot be read."""
+        if self.start_bytes < 0 or self.peak_bytes < 0:
+            return math.nan
+        return (self.peak_bytes - self.start_bytes) / 2**20
+
+    @property
+    def peak_mb(self) -> float:
+        return self.peak_bytes / 2**20 if self.peak_bytes >= 0 else math.nan
+
+
+def _sample_resident(out: MemoryPeak, stop: threading.Event, interval_s: float) -> None:
+    while not stop.wait(interval_s):
+        out.peak_bytes = max(out.peak_bytes, resident_bytes())
+
+
+@contextlib.contextmanager
+def peak_memory(interval_s: float = 0.002) -> Iterator[MemoryPeak]:
+    """Sample this process's resident size every ``interval_s`` seconds in a thread while a block runs.
+
+    torch's CPU allocator returns freed blocks to the system, so the resident size follows the tensors a
+    block holds; a peak shorter than the interval can be missed (a lower bound, then).
+
+    Example:
+        >>> import torch
+        >>> with peak_memory() as mem:
+        ...     x = torch.ones(64, 2**20 // 4)  # 64 MiB
+        ...     y = x.sum()
+        >>> mem.increase_mb > 60 or mem.increase_mb != mem.increase_mb  # NaN without /proc
+        True
+    """
+    out = MemoryPeak(resident_bytes(), resident_bytes())
+    stop = threading.Event()
+    thread = threading.Thread(target=_sample_resident, args=(out, stop, interval_s), daemon=True)
+    thread.start()
+    try:
+        yield out
+    finally:
+        stop.set()
+        thread.join()
+        out.peak_bytes = max(out.peak_bytes, resident_bytes())
 
 
 def machine_info() -> dict:

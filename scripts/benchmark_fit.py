@@ -35,6 +35,7 @@ def main(cfg: DictConfig) -> float:
         seed=int(cfg.seed),
         schedule=OmegaConf.to_container(cfg.fit),
         mask=cfg.target.mask,
+        batch=int(cfg.batch),
     )
     return float(m.get("iteration_ms/momo_prt", m.get("iteration_ms/local")))
 

@@ -35,10 +35,11 @@ from ..morphable import faces_as_they_occur
 from ..prt import bake_transfer
 from ..rendering import face_camera, render
 from ..sh import light_preset
-from ..timing import machine_info, torch_threads
+from ..timing import machine_info, peak_memory, torch_threads
 from ..transfer import TransferRegression, parse_coefficients
 
 __all__ = [
+    "batch_throughput",
     "benchmark_fit_step",
     "fit_speed_markdown",
     "stand_in_regression",
@@ -123,15 +124,19 @@ def benchmark_fit_step(
     seed: int = 0,
     schedule: Schedule | Mapping | str | None = None,
     mask: str | None = "landmarks",
+    batch: int = 8,
 ) -> dict:
     """Time the real fitting iteration (and the whole fit) per shading mode; write ``fit_speed.json`` /
     ``fit_speed.md`` / ``metrics.json`` to ``output_dir`` and return the metrics.
 
     ``fitter``, ``schedule`` and ``mask`` (the image-loss pixels: ``"landmarks"``, the target's landmark
     face mask, or ``None``) are those of the fit being timed (``scripts/benchmark_fit.py`` takes them from
-    ``configs/fit.yaml``)."""
-    if int(iterations) < 1 or int(warmup) < 0:
-        raise ValueError(f"iterations >= 1 and warmup >= 0 expected, got {iterations} and {warmup}")
+    ``configs/fit.yaml``). The whole fit's memory is the resident size it added (:func:`peak_memory`).
+    ``batch > 1`` also times ``batch`` targets fitted in one batch against one by one
+    (:func:`batch_throughput`)."""
+    if int(iterations) < 1 or int(warmup) < 0 or int(batch) < 0:
+        raise ValueError(f"iterations >= 1, warmup >= 0 and batch >= 0 expected, got {iterations}, {warmup} "
+                         f"and {batch}")
     bad = [s for s in shadings if s not in ("local", "momo_prt")]
     if bad:
         raise ValueError(f"shadings: expected local and / or momo_prt, got {bad}")
@@ -187,21 +192,27 @@ def benchmark_fit_step(
             }
             if whole_fit:
                 t0, c0 = time.perf_counter(), time.process_time()
-                full = fit(
-                    tgt["image"],
-                    model,
-                    tgt["camera"],
-                    tgt["landmarks"],
-                    shading=shading,
-                    transfer=transfer if shading == "momo_prt" else None,
-                    schedule=schedule,
-                    progress=False,
-                    **options,
-                )
+                with peak_memory() as mem:
+                    full = fit(
+                        tgt["image"],
+                        model,
+                        tgt["camera"],
+                        tgt["landmarks"],
+                        shading=shading,
+                        transfer=transfer if shading == "momo_prt" else None,
+                        schedule=schedule,
+                        progress=False,
+                        **options,
+                    )
                 rows[shading].update(
                     fit_seconds=time.perf_counter() - t0,
                     fit_cpu_seconds=time.process_time() - c0,
                     fit_iterations=len(full.history["seconds"]),
+                    fit_memory_mb=mem.increase_mb,
+                )
+            if int(batch) > 1:
+                rows[shading]["batch"] = batch_throughput(
+                    model, transfer, shading, int(batch), int(width), n, int(warmup), schedule, options, seed
                 )
             log.info(
                 "%s: %.1f ms per iteration (%.1f ms CPU)",
@@ -231,15 +242,50 @@ def benchmark_fit_step(
         metrics[f"iteration_cpu_ms/{shading}"] = r["iteration_cpu_ms"]
         if "fit_seconds" in r:
             metrics[f"fit_seconds/{shading}"] = r["fit_seconds"]
+            metrics[f"fit_memory_mb/{shading}"] = r["fit_memory_mb"]
+        if "batch" in r:
+            metrics[f"batch_throughput/{shading}"] = r["batch"]["throughput_ratio"]
+            metrics[f"batch_max_shape_difference/{shading}"] = r["batch"]["max_shape_difference"]
     if {"local", "momo_prt"} <= set(rows):
         metrics["ratio/momo_prt_vs_local"] = rows["momo_prt"]["iteration_ms"] / rows["local"]["iteration_ms"]
         metrics["goal/momo_prt_iteration_25ms"] = bool(rows["momo_prt"]["iteration_ms"] <= 25.0)
         if whole_fit:
             metrics["goal/momo_prt_fit_6s"] = bool(rows["momo_prt"]["fit_seconds"] <= 6.0)
+    if "batch" in rows.get("momo_prt", {}):
+        metrics["goal/batch_throughput_2x"] = bool(rows["momo_prt"]["batch"]["throughput_ratio"] >= 2.0)
     (out / "fit_speed.json").write_text(json.dumps(metrics, indent=1, default=str))
     (out / "metrics.json").write_text(json.dumps(metrics, indent=1, default=str))
     (out / "fit_speed.md").write_text(fit_speed_markdown(metrics))
     return metrics
+
+
+def batch_throughput(model, transfer, shading: str, batch: int, width: int, iterations: int, warmup: int,
+                     schedule, options: Mapping[str, Any], seed: int = 0) -> dict:
+    """``batch`` different targets fitted in one batched :func:`fit` against one by one, for ``iterations``
+    photometric iterations each (after a warm-up fit): CPU seconds of both, their ratio (the batch's
+    throughput gain), and the largest difference of the fitted shape coefficients between the two (batch
+    elements are independent fits, so it is rounding only)."""
+    targets = [synthetic_target(model, transfer, width, seed + i) for i in range(batch)]
+    masks = torch.stack([landmark_face_mask(t["landmarks"], None, width, width) for t in targets])
+    kw = dict(options)
+    kw.pop("pixel_mask", None)
+    kw.update(shading=shading, transfer=transfer if shading == "momo_prt" else None,
+              schedule=step_schedule(iterations, schedule), progress=False)
+    fit(targets[0]["image"], model, targets[0]["camera"], targets[0]["landmarks"], pixel_mask=masks[0],
+        **{**kw, "schedule": step_schedule(max(warmup, 1), schedule)})
+    c0 = time.process_time()
+    singles = [fit(t["image"], model, t["camera"], t["landmarks"], pixel_mask=masks[i], **kw)
+               for i, t in enumerate(targets)]
+    single_s = time.process_time() - c0
+    c0 = time.process_time()
+    with peak_memory() as mem:
+        together = fit(torch.stack([t["image"] for t in targets]), model, targets[0]["camera"],
+                       torch.stack([t["landmarks"] for t in targets]), pixel_mask=masks, **kw)
+    batch_s = time.process_time() - c0
+    diff = max(float((together.shape[i] - s.shape[0]).abs().max()) for i, s in enumerate(singles))
+    return {"batch": batch, "iterations": iterations, "single_cpu_s": single_s, "batch_cpu_s": batch_s,
+            "throughput_ratio": single_s / max(batch_s, 1e-12), "max_shape_difference": diff,
+            "batch_memory_mb": mem.increase_mb}
 
 
 def fit_speed_markdown(m: Mapping[str, Any]) -> str:
@@ -284,12 +330,31 @@ def fit_speed_markdown(m: Mapping[str, Any]) -> str:
             + " | ".join(str(m["modes"][s]["fit_iterations"]) for s in modes)
             + " |"
         )
+    if all("fit_memory_mb" in m["modes"][s] for s in modes):
+        lines.append("| whole default fit, memory added MB | "
+                     + " | ".join(f"{m['modes'][s]['fit_memory_mb']:.0f}" for s in modes) + " |")
+    if all("batch" in m["modes"][s] for s in modes):
+        b = {s: m["modes"][s]["batch"] for s in modes}
+        lines += [
+            f"| {b[modes[0]]['batch']} targets one by one, CPU s | "
+            + " | ".join(f"{b[s]['single_cpu_s']:.1f}" for s in modes) + " |",
+            f"| {b[modes[0]]['batch']} targets in one batch, CPU s | "
+            + " | ".join(f"{b[s]['batch_cpu_s']:.1f}" for s in modes) + " |",
+            "| batch throughput gain (x) | "
+            + " | ".join(f"{b[s]['throughput_ratio']:.2f}" for s in modes) + " |",
+            "| batch vs one by one, max shape difference (sigma) | "
+            + " | ".join(f"{b[s]['max_shape_difference']:.2g}" for s in modes) + " |",
+            "| batch, memory added MB | "
+            + " | ".join(f"{b[s]['batch_memory_mb']:.0f}" for s in modes) + " |",
+        ]
     if "ratio/momo_prt_vs_local" in m:
         lines += [
             "",
             f"MoMo-PRT / local per iteration: {m['ratio/momo_prt_vs_local']:.2f}x. Goals: "
             f"iteration <= 25 ms: {m['goal/momo_prt_iteration_25ms']}"
             + (f"; whole fit <= 6 s: {m['goal/momo_prt_fit_6s']}" if "goal/momo_prt_fit_6s" in m else "")
+            + (f"; batch throughput >= 2x: {m['goal/batch_throughput_2x']}" if "goal/batch_throughput_2x" in m
+               else "")
             + ".",
         ]
     return "\n".join(lines) + "\n"
