@@ -212,6 +212,34 @@ def test_update_mesh_moves_the_silhouette(mi):
         mb.update_mesh(scene, moved)
 
 
+@needs_mitsuba
+def test_path_traced_scene_interface_agrees_with_the_rasterizer(mi):
+    """The backend-neutral interface (rendering.path_traced_scene): coverage, the triangle under each pixel,
+    moving the mesh, visibility of points and a render, each checked against our rasterizer or geometry."""
+    from momoprt_torch.rendering import PathTracedScene, path_traced_scene
+
+    v, f, n = _sphere(2, radius=30.0)
+    cam = face_camera(32, distance=300.0, field_of_view_mm=150.0)
+    albedo = torch.full_like(v, 0.5)
+    scene = path_traced_scene(v, f, albedo, cam, ambient_light(), normals=n)
+    assert isinstance(scene, PathTracedScene) and scene.backend == "mitsuba"
+    assert (scene.height, scene.width) == (32, 32)
+    ours = render(v, f, albedo, ambient_light(), cam, normals=n)
+    assert float((scene.coverage() == ours.mask[0]).float().mean()) > 0.99
+    prim = scene.primitives()
+    both = (prim >= 0) & (ours.fragments.triangle_id[0] >= 0)
+    assert float((prim[both] == ours.fragments.triangle_id[0][both]).float().mean()) > 0.97
+    # the sphere's near pole is seen from the camera, its far pole is hidden behind the sphere
+    poles = torch.tensor([[0.0, 0.0, 30.0], [0.0, 0.0, -30.0]])
+    assert scene.visible(cam.center[0], poles).tolist() == [True, False]
+    # ambient light 0.5 on albedo 0.5 with no occlusion: radiance = albedo * light_0 * Y_0 everywhere
+    img = scene.render(16, seed=1)
+    assert abs(float(img[ours.mask[0]].mean()) - float(ours.image[0][ours.mask[0]].mean())) < 0.01
+    scene.update(v + torch.tensor([35.0, 0.0, 0.0]))
+    moved = render(v + torch.tensor([35.0, 0.0, 0.0]), f, albedo, ambient_light(), cam).mask[0]
+    assert float((scene.coverage() == moved).float().mean()) > 0.99
+
+
 # --------------------------------------------------------------------------------------------- light
 @needs_mitsuba
 def test_envmap_orientation_emitter_eval(mi):

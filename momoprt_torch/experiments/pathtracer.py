@@ -39,7 +39,7 @@ from ..metrics import masked_rms
 from ..plotting import save_figure
 from ..prt import bake_transfer
 from ..rendering import mitsuba as mb
-from ..rendering import render
+from ..rendering import path_traced_scene, render
 from ..rendering.camera import framing_camera
 from ..rendering.compare import difference_norm, save_comparison_figure
 from ..timing import machine_info, time_once, time_round_robin
@@ -277,11 +277,10 @@ def run_mitsuba_comparison(
 
     # ---- Mitsuba scene
     t0 = time.perf_counter()
-    scene_dict = mb.mitsuba_scene(verts, faces, albedo, cam, light, normals=normals,
-                                  envmap_size=tuple(int(s) for s in mcfg["envmap_size"]), negative=negative,
-                                  emitter_samples=int(mcfg["emitter_samples"]),
-                                  bsdf_samples=int(mcfg["bsdf_samples"]))
-    scene = mb.load_scene(scene_dict)
+    scene = path_traced_scene(verts, faces, albedo, cam, light, backend="mitsuba", normals=normals,
+                              envmap_size=tuple(int(s) for s in mcfg["envmap_size"]), negative=negative,
+                              emitter_samples=int(mcfg["emitter_samples"]),
+                              bsdf_samples=int(mcfg["bsdf_samples"]))
     scene_build_s = time.perf_counter() - t0
     ms_kwargs = {"pixel_sampling": str(mcfg["pixel_sampling"]), "max_lanes": int(mcfg["max_lanes"])}
 
@@ -289,7 +288,7 @@ def run_mitsuba_comparison(
     with torch.no_grad():
         base = render(verts, faces, albedo, light_ours, cam, normals=normals)
     ours_mask = base.mask[0]
-    mi_mask = mb.mitsuba_mask(scene)
+    mi_mask = scene.coverage()
     mask_agreement = float((ours_mask == mi_mask).float().mean())
     tri = base.fragments.triangle_id[0]
     region_px = (tri >= 0) & inside[tri.clamp_min(0)] & mi_mask
@@ -301,8 +300,8 @@ def run_mitsuba_comparison(
     first_v, first_n = shape_fn()
 
     def one_frame():
-        mb.update_mesh(scene, first_v, first_n)
-        return mb.render_mitsuba(scene, 1, seed=int(mcfg["seed"]) + 7, **ms_kwargs)
+        scene.update(first_v, first_n)
+        return scene.render(1, seed=int(mcfg["seed"]) + 7, **ms_kwargs)
 
     (first_frame_s, _), jit = mb.jit_statistics(lambda: time_once(one_frame, str(tcfg["clock"])))
     second_frame_s, _ = time_once(one_frame, str(tcfg["clock"]))
@@ -313,9 +312,9 @@ def run_mitsuba_comparison(
     bar = tqdm(total=2 + len(spps) + len(pcfg["kinds"]) * len(pcfg["ray_counts"]) + 2, desc="pathtracer",
                disable=not progress)
     t0 = time.perf_counter()
-    gt_a = mb.render_mitsuba(scene, half, seed=seed0 + 1_000_001, **ms_kwargs)
+    gt_a = scene.render(half, seed=seed0 + 1_000_001, **ms_kwargs)
     bar.update()
-    gt_b = mb.render_mitsuba(scene, ref_spp - half, seed=seed0 + 2_000_003, **ms_kwargs)
+    gt_b = scene.render(ref_spp - half, seed=seed0 + 2_000_003, **ms_kwargs)
     bar.update()
     reference_s = time.perf_counter() - t0
     gt = (gt_a * half + gt_b * (ref_spp - half)) / ref_spp
@@ -337,9 +336,9 @@ def run_mitsuba_comparison(
     def mitsuba_frame(spp: int):
         def fn():
             v, n = shape_fn()
-            mb.update_mesh(scene, v, n)
+            scene.update(v, n)
             frame_seed[0] += 1
-            return mb.render_mitsuba(scene, spp, seed=frame_seed[0], **ms_kwargs)
+            return scene.render(spp, seed=frame_seed[0], **ms_kwargs)
         return fn
 
     for spp in spps:

@@ -43,9 +43,8 @@ from ..metrics import masked_rms
 from ..morphable.albedo import with_smooth_albedo
 from ..plotting import save_figure
 from ..prt import bake_transfer
-from ..rendering import face_camera, interpolate, render
-from ..rendering import mitsuba as mb
-from ..rendering.mitsuba import lobe_light, mitsuba_available
+from ..rendering import backend_available, face_camera, interpolate, path_traced_scene, render
+from ..rendering.mitsuba import lobe_light
 from ..sh import ambient_light, irradiance, light_preset
 from ..timing import machine_info
 from .training import ensure_transfer
@@ -712,9 +711,9 @@ def make_target(model, seed: int, settings: TargetSettings, face_regions=("face"
         verts = model(coeffs["shape"][None].to(dt), coeffs["expression"][None].to(dt))[0]
     cam = benchmark_camera(model, settings).with_pose(torch.tensor(pose["axis_angle"], dtype=dt),
                                                       torch.tensor(pose["translation"], dtype=dt))
-    scene = mb.load_scene(mb.mitsuba_scene(verts, model.faces, albedo, cam, light,
-                                           envmap_size=tuple(settings.envmap_size)))
-    prim = mb.mitsuba_primitives(scene)
+    scene = path_traced_scene(verts, model.faces, albedo, cam, light, backend="mitsuba",
+                              envmap_size=tuple(settings.envmap_size))
+    prim = scene.primitives()
     face_tri = model.region_mask(list(face_regions)).cpu()[model.faces.cpu()].all(-1)
     face_mask = (prim >= 0) & face_tri[prim.clamp_min(0)]
     if not bool(face_mask.any()):
@@ -723,8 +722,8 @@ def make_target(model, seed: int, settings: TargetSettings, face_regions=("face"
     a = b = None
     while True:
         # two independent halves; the noise of their mean from their difference (var(a - b) = 4 var(mean))
-        a2 = mb.render_mitsuba(scene, half, seed=2 * int(seed) + 7919 * rounds)
-        b2 = mb.render_mitsuba(scene, half, seed=2 * int(seed) + 1 + 7919 * rounds)
+        a2 = scene.render(half, seed=2 * int(seed) + 7919 * rounds)
+        b2 = scene.render(half, seed=2 * int(seed) + 1 + 7919 * rounds)
         a = a2 if a is None else (a * spp + a2 * 2 * half) / (spp + 2 * half)
         b = b2 if b is None else (b * spp + b2 * 2 * half) / (spp + 2 * half)
         spp, rounds = spp + 2 * half, rounds + 1
@@ -737,8 +736,7 @@ def make_target(model, seed: int, settings: TargetSettings, face_regions=("face"
     with torch.no_grad():
         lms = cam.project_points(verts[lm_idx][None])[0].double()
     lms = lms + float(settings.landmark_noise_px) * torch.randn(lms.shape, generator=gen, dtype=torch.float64)
-    visible = mb.mitsuba_points_visible(scene, cam.center[0], verts[lm_idx],
-                                        float(settings.occlusion_tolerance_mm))
+    visible = scene.visible(cam.center[0], verts[lm_idx], float(settings.occlusion_tolerance_mm))
     visible &= (model.landmarks >= 0).cpu()
     inside = (lms[:, 0] >= 0) & (lms[:, 0] <= settings.width) & (lms[:, 1] >= 0) & (lms[:,
                                                                                         1] <= settings.width)
@@ -859,7 +857,7 @@ def make_targets(model, settings: TargetSettings, seeds: Sequence[int], cache_di
     folders = []
     todo = [s for s in seeds if not (target_folder(cache_dir, model, settings, s) / "truth.json").is_file()]
     if todo:
-        ok, reason = mitsuba_available()
+        ok, reason = backend_available("mitsuba")
         if not ok:
             raise RuntimeError(f"{len(todo)} benchmark targets need rendering but Mitsuba is "
                                f"unavailable: {reason}")

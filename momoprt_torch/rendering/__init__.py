@@ -8,12 +8,15 @@ The pipeline is ``camera -> rasterize -> interpolate -> shade -> (antialias) -> 
   :func:`rasterize_reference` is the slow obvious version it is tested against;
 * :func:`interpolate` vertex attributes; :func:`antialias` silhouettes;
 * shading (:mod:`.shading`): local SH, vector / matrix PRT transfer;
-* :func:`render` and :class:`Renderer` compose everything.
+* :func:`render` and :class:`Renderer` compose everything;
+* path-traced references behind one interface (:func:`path_traced_scene`, :class:`PathTracedScene`;
+  the optional Mitsuba 3 backend in :mod:`.mitsuba`).
 """
 
 from .antialias import antialias, edge_neighbours
 from .camera import Camera, apply_pose, face_camera, framing_camera, look_at, pose_matrix
 from .interpolation import interpolate, interpolate_pixels, scatter_pixels
+from .path_tracing import BACKENDS, PathTracedScene, backend_available, path_traced_scene
 from .rasterizer import SUBPIXEL_BITS, Fragments, pixel_barycentrics, rasterize, rasterize_triangle_ids
 from .reference import rasterize_reference
 from .renderer import Renderer, RenderOutput, expand_transfer, render, shade_fragments
@@ -30,14 +33,17 @@ from .shading import (
 )
 
 __all__ = [
+    "BACKENDS",
     "SHADING_MODES",
     "SUBPIXEL_BITS",
     "Camera",
     "Fragments",
+    "PathTracedScene",
     "RenderOutput",
     "Renderer",
     "antialias",
     "apply_pose",
+    "backend_available",
     "edge_neighbours",
     "expand_transfer",
     "face_camera",
@@ -48,6 +54,7 @@ __all__ = [
     "lambertian",
     "local_irradiance",
     "look_at",
+    "path_traced_scene",
     "pixel_barycentrics",
     "pose_matrix",
     "rasterize",

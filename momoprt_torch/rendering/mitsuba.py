@@ -70,10 +70,12 @@ from ..sh import (
     sh_to_envmap,
 )
 from .camera import Camera
+from .path_tracing import PathTracedScene
 
 __all__ = [
     "DEFAULT_VARIANT",
     "LLVM_ENV_VAR",
+    "MitsubaScene",
     "MitsubaUnavailableError",
     "camera_to_sensor",
     "clamped_light",
@@ -661,3 +663,34 @@ def render_mitsuba(scene, spp: int, seed: int = 0, *, pixel_sampling: str = "cen
         acc = dr.block_sum(mi.Color3f(spec), s) if s > 1 else mi.Color3f(spec)  # sum the spp of each pixel
         total += np.array(acc, dtype=np.float64).reshape(3, h * w).T  # Color3f -> (3, pixels), channel-major
     return torch.from_numpy((total / spp).reshape(h, w, 3).astype(np.float32))
+
+
+class MitsubaScene(PathTracedScene):
+    """The ``"mitsuba"`` backend of :func:`~momoprt_torch.rendering.path_traced_scene`: the scene of
+    :func:`mitsuba_scene`, loaded once (arguments as there)."""
+
+    backend = "mitsuba"
+
+    def __init__(self, vertices, faces, albedo, camera, light, **options) -> None:
+        self.faces = faces
+        self.scene = load_scene(mitsuba_scene(vertices, faces, albedo, camera, light, **options))
+        self.height, self.width = _size(self.scene)
+
+    @staticmethod
+    def available() -> tuple[bool, str]:
+        return mitsuba_available()
+
+    def render(self, spp: int, seed: int = 0, *, pixel_sampling: str = "center", **options) -> torch.Tensor:
+        return render_mitsuba(self.scene, spp, seed, pixel_sampling=pixel_sampling, **options)
+
+    def update(self, vertices, normals=None, albedo=None) -> None:
+        update_mesh(self.scene, vertices, normals, faces=self.faces, albedo=albedo)
+
+    def coverage(self) -> torch.Tensor:
+        return mitsuba_mask(self.scene)
+
+    def primitives(self) -> torch.Tensor:
+        return mitsuba_primitives(self.scene)
+
+    def visible(self, origin, points, tolerance: float = 1.0) -> torch.Tensor:
+        return mitsuba_points_visible(self.scene, origin, points, tolerance)
