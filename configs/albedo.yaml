@@ -12,6 +12,7 @@ defaults:
   - model: ict
   - loss: default
   - fit: reconstruction
+  - fitter/full_prt: default       # momoprt_torch.fitting.FullPRTOptions (fitter.full_prt.*)
   - experiment: null
 
 num_targets: 3
@@ -29,7 +30,6 @@ threads: 1
 figure: null           # also copy albedo_study.png to this path
 fitter:                # Fitter options of the fit mode
   light_mode: closed_form
-  full_prt: {kind: matrix, num_rays: 256, rebake_every: 10, workers: 1, regions: [face]}
 albedo:                # delit_albedo options
   smoothness: 0.3
   prior_weight: 0.01

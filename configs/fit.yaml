@@ -18,6 +18,8 @@ defaults:
   - model: ict
   - loss: default
   - fit: default
+  - fitter/illumination: default   # momoprt_torch.fitting.IlluminationOptions (fitter.illumination.*)
+  - fitter/full_prt: default       # momoprt_torch.fitting.FullPRTOptions (fitter.full_prt.*)
   - experiment: null
 
 seed: 0
@@ -101,15 +103,3 @@ fitter:
   image_regions: [face]      # model regions whose pixels enter the image loss and the light solve
   expression_mode: project   # blendshape weights (ICT): project (clamp after each step) | sigmoid
   coefficient_bound: null    # clamp shape / colour coefficients to +-bound (standard deviations)
-  illumination:
-    prior_weight: 1.0e-4
-    prior_std: null          # per band; null = (10, 2, 1)
-    saturation: 0.99         # drop pixels with a channel >= this from the light solve
-    differentiable: true     # backpropagate through the closed-form light
-    max_pixels: 8192         # pixels per image used by the light solve (evenly strided)
-  full_prt:
-    kind: matrix
-    num_rays: 256
-    rebake_every: 10
-    workers: 1
-    regions: [face]

@@ -22,6 +22,8 @@ defaults:
   - model: ict_head
   - loss: default
   - fit: default
+  - fitter/illumination: default   # momoprt_torch.fitting.IlluminationOptions (fitter.illumination.*)
+  - fitter/full_prt: default       # momoprt_torch.fitting.FullPRTOptions (fitter.full_prt.*)
   - experiment: null
 
 protocol: independent
@@ -86,18 +88,6 @@ fitter:
   antialias: false
   cull_backfaces: true
   image_regions: [face]
-  illumination:
-    prior_weight: 1.0e-4
-    prior_std: null
-    saturation: 0.99
-    differentiable: true
-    max_pixels: 8192
-  full_prt:
-    kind: matrix
-    num_rays: 256
-    rebake_every: 10
-    workers: 1
-    regions: [face]
 momo_prt:
   checkpoint: null   # TransferRegression .safetensors; null = train one in-process (training set cached)
   train:             # in-process training (momoprt_torch.experiments.training.ensure_transfer)

@@ -10,6 +10,7 @@ from __future__ import annotations
 import hydra
 from omegaconf import DictConfig, OmegaConf
 
+from momoprt_torch.config_store import register_configs
 from momoprt_torch.experiments.albedo import run_albedo_study
 from momoprt_torch.fitting import Schedule
 from momoprt_torch.timing import torch_threads
@@ -31,6 +32,9 @@ def run(cfg: DictConfig) -> dict:
                          **OmegaConf.to_container(cfg.fitter, resolve=True)},
             albedo=OmegaConf.to_container(cfg.albedo, resolve=True), regions=list(cfg.regions),
             progress=bool(cfg.progress), figure=cfg.figure)
+
+
+register_configs()  # the typed fitter settings its config composes (fitter/illumination, ...)
 
 
 @hydra.main(config_path="../configs", config_name="albedo", version_base="1.3")

@@ -14,6 +14,7 @@ import logging
 import hydra
 from omegaconf import DictConfig, OmegaConf
 
+from momoprt_torch.config_store import register_configs
 from momoprt_torch.experiments.folder import run_folder
 from momoprt_torch.experiments.photo import run_fit
 from momoprt_torch.fitting import Schedule
@@ -88,6 +89,9 @@ def _run_folder(cfg: DictConfig, model) -> dict:
 
 class FolderRunFailed(RuntimeError):
     """Some images of a folder run failed; the others are fitted and the summary is written."""
+
+
+register_configs()  # the typed fitter settings its config composes (fitter/illumination, ...)
 
 
 @hydra.main(config_path="../configs", config_name="fit", version_base="1.3")

@@ -15,6 +15,7 @@ import hydra
 from omegaconf import DictConfig, OmegaConf
 
 from momoprt_torch.checks import name_list
+from momoprt_torch.config_store import register_configs
 from momoprt_torch.experiments.reconstruction import run_benchmark, run_reconstruction
 from momoprt_torch.fitting import Schedule
 from momoprt_torch.timing import torch_threads
@@ -90,6 +91,9 @@ def _same_renderer(cfg: DictConfig, model) -> dict:
     log.info("\n%s", metrics["table"])
     log.info("goals: %s", metrics["goals"])
     return {k: metrics[k] for k in ("means", "goals", "tests")}
+
+
+register_configs()  # the typed fitter settings its config composes (fitter/illumination, ...)
 
 
 @hydra.main(config_path="../configs", config_name="reconstruction", version_base="1.3")

@@ -3,7 +3,10 @@
 import pytest
 
 from momoprt_torch import load_model
+from momoprt_torch.config_store import register_configs
 from momoprt_torch.timing import torch_threads
+
+register_configs()  # the typed settings the configs compose (as every script that needs them does)
 
 
 def pytest_addoption(parser):

@@ -104,3 +104,29 @@ def test_a_single_region_name_is_one_region():
     assert name_list(_compose("train", ["regions=null"]).regions, "regions") is None
     with pytest.raises(ValueError, match="regions: expected one or more names"):
         name_list(_compose("train", ["regions=[]"]).regions, "regions")
+
+
+def test_scripts_register_the_typed_settings_their_config_composes():
+    """A config that composes a ConfigStore group (momoprt_torch.config_store) fails to compose unless its
+    script registers the schemas first; every such script must."""
+    import re
+
+    from momoprt_torch.config_store import SCHEMAS
+
+    groups = {g for g, _ in SCHEMAS}
+    scripts = Path(__file__).resolve().parents[1] / "scripts"
+    users = set()
+    for script in scripts.glob("*.py"):
+        text = script.read_text()
+        name = re.search(r'config_name="([^"]+)"', text)
+        if name is None:
+            continue
+        cfg = OmegaConf.to_container(OmegaConf.load(CONFIGS / f"{name.group(1)}.yaml"))
+        parents = [d for d in cfg.get("defaults", [])
+                   if isinstance(d, str) and (CONFIGS / f"{d}.yaml").is_file()]
+        chain = [cfg] + [OmegaConf.to_container(OmegaConf.load(CONFIGS / f"{d}.yaml")) for d in parents]
+        used = {next(iter(d)) for c in chain for d in c.get("defaults", []) if isinstance(d, dict)} & groups
+        if used:
+            users.add(script.name)
+            assert "register_configs()" in text, f"{script.name}: composes {sorted(used)}, unregistered"
+    assert {"fit.py", "reconstruction.py", "albedo.py", "benchmark_fit.py"} <= users

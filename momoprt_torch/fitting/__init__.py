@@ -8,6 +8,7 @@ Building blocks:
 * :mod:`.landmarks`: 68-point iBUG landmarks from JSON / ``.pts`` files, index groups, pixel conventions.
 * :mod:`.detect`: :func:`detect_landmarks`, 68 iBUG landmarks from a photograph (dlib; the ``photo`` extra).
 
+* :mod:`.options`: :class:`IlluminationOptions`, :class:`FullPRTOptions`, the fitter's typed settings.
 * :mod:`.schedule`: :class:`Schedule` / :class:`Stage`, the staged optimisation plan.
 * :mod:`.pose`: :func:`default_camera`, :func:`pose_from_landmarks` (POSIT), the fit's set-up.
 * :mod:`.result`: :class:`FitResult`, :class:`FitStep`, :class:`FitError`, what a fit returns.
@@ -51,6 +52,7 @@ from .losses import (
     light_prior_loss,
     masked_mean,
 )
+from .options import FullPRTOptions, IlluminationOptions
 from .pose import default_camera, pose_from_landmarks
 from .result import FitError, FitResult, FitStep
 from .schedule import Schedule, Stage
@@ -65,7 +67,9 @@ __all__ = [
     "FitResult",
     "FitStep",
     "Fitter",
+    "FullPRTOptions",
     "IlluminationEstimator",
+    "IlluminationOptions",
     "ImageLoss",
     "LandmarkError",
     "LandmarkLoss",

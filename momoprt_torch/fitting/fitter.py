@@ -20,20 +20,20 @@ shadow-aware least squares of :func:`~momoprt_torch.fitting.estimate_illuminatio
 row per covered face pixel built exactly as the renderer shades it (per-pixel interpolated transfer
 and normals: ``(A_l Y(n_p))^T T_p`` for matrix transfer, ``t_p`` for vector transfer, ``A_l Y(n_p)``
 for the local model), clipped pixels dropped (:func:`~momoprt_torch.fitting.saturation_weights`) and
-at most ``illumination["max_pixels"]`` evenly strided pixels per image (27 unknowns need far fewer than
+at most ``illumination.max_pixels`` evenly strided pixels per image (27 unknowns need far fewer than
 a face's pixels). On a noise-free rendering it returns the true light. The solve is differentiable
-(``illumination["differentiable"]``, default on), so the image loss sees the light that is optimal for
+(``illumination.differentiable``, default on), so the image loss sees the light that is optimal for
 the current geometry and albedo (variable projection); off, the light is treated as a constant per
 step (exact for an L2 loss by the envelope theorem, about 30 % cheaper per step with matrix transfer).
 In closed-form mode the light's regularisation is the solver's Gaussian prior
-(``illumination["prior_weight"]``, ``["prior_std"]``), not the ``light`` terms of the loss.
+(``illumination.prior_weight``, ``.prior_std``), not the ``light`` terms of the loss.
 ``light_mode="optimise"`` makes the light an ``nn.Parameter`` instead, initialised once in closed form
 when its first photometric stage begins, and regularised by the ``light`` / ``light_negative`` terms of
 :class:`~momoprt_torch.fitting.FitLoss`.
 
 **Shading.** ``"local"`` (no shadowing), ``"momo_prt"`` (a :class:`~momoprt_torch.TransferRegression`
 evaluated at the current driving coefficients, differentiable in them; or a fixed transfer tensor)
-and ``"full_prt"`` (an embree bake of the *current* shape, re-baked every ``full_prt["rebake_every"]``
+and ``"full_prt"`` (an embree bake of the *current* shape, re-baked every ``full_prt.rebake_every``
 iterations; the bake itself has no gradient with respect to the shape, but with matrix transfer the
 current normals still enter the shading, so shading still responds to every shape coefficient between
 bakes. A fixed transfer tensor may be passed instead.) Vertices outside the transfer's vertex set are
@@ -77,10 +77,9 @@ from torch import nn
 from torch.autograd.profiler import record_function
 from tqdm.auto import tqdm
 
-from ..checks import ShapeError, check_keys, check_number, check_shape, check_tensor
+from ..checks import ShapeError, check_number, check_shape, check_tensor
 from ..mesh import safe_normalize, vertex_normals
 from ..prt import bake_transfer
-from ..prt.sampling import KINDS
 from ..rendering import (
     Camera,
     antialias,
@@ -96,6 +95,7 @@ from ..sh import ambient_light, num_coeffs
 from .illumination import estimate_illumination, saturation_weights
 from .landmarks import LandmarkError, check_landmarks
 from .losses import FitLoss
+from .options import FullPRTOptions, IlluminationOptions
 from .pose import default_camera, pose_from_landmarks
 from .result import FitResult, FitStep, record_step
 from .schedule import Schedule, Stage
@@ -112,65 +112,6 @@ STEP_STAGES = {name: f"fit/{name}" for name in (
 
 LIGHT_MODES = ("closed_form", "optimise")
 EXPRESSION_MODES = ("project", "sigmoid")
-
-
-_DEFAULT_FULL_PRT = {
-    "kind": "matrix",
-    "num_rays": 256,
-    "rebake_every": 10,
-    "workers": 1,
-    "regions": ["face"],
-    "seed": 0,
-    "offset_scale": 1e-4,
-}
-_DEFAULT_ILLUMINATION = {
-    "prior_weight": 1e-4,
-    "prior_std": None,
-    "saturation": 0.99,
-    "differentiable": True,
-    "max_pixels": 8192,
-}
-
-
-def _illumination_options(options: Mapping[str, Any] | None, num_unknowns: int) -> dict[str, Any]:
-    """The closed-form light options over their defaults, validated (a misspelt key is an error)."""
-    opts = dict(options or {})
-    check_keys(opts, _DEFAULT_ILLUMINATION, "illumination")
-    opts = {**_DEFAULT_ILLUMINATION, **opts}
-    check_number(opts["prior_weight"], "illumination.prior_weight", minimum=0)
-    std = opts["prior_std"]
-    for i, v in enumerate([] if std is None else [std] if isinstance(std, (int, float)) else list(std)):
-        check_number(v, f"illumination.prior_std[{i}]", minimum=0, strict=True)
-    check_number(opts["saturation"], "illumination.saturation", minimum=0, strict=True, allow_none=True)
-    if not isinstance(opts["differentiable"], bool):
-        raise TypeError(f"illumination.differentiable: expected a bool, got {opts['differentiable']!r}")
-    # the light has num_unknowns coefficients per channel: fewer pixels leave the solve to the prior alone
-    opts["max_pixels"] = check_number(
-        opts["max_pixels"], "illumination.max_pixels", minimum=num_unknowns, integer=True, allow_none=True
-    )
-    return opts
-
-
-def _full_prt_options(options: Mapping[str, Any] | None) -> dict[str, Any]:
-    """The full-PRT bake options over their defaults, validated."""
-    opts = dict(options or {})
-    check_keys(opts, _DEFAULT_FULL_PRT, "full_prt")
-    opts = {**_DEFAULT_FULL_PRT, **opts}
-    if opts["kind"] not in KINDS:
-        raise ValueError(f"full_prt.kind: expected one of {KINDS}, got {opts['kind']!r}")
-    opts["num_rays"] = check_number(opts["num_rays"], "full_prt.num_rays", minimum=1, integer=True)
-    opts["rebake_every"] = check_number(
-        opts["rebake_every"], "full_prt.rebake_every", minimum=1, integer=True
-    )
-    opts["workers"] = check_number(opts["workers"], "full_prt.workers", integer=True)
-    opts["seed"] = check_number(opts["seed"], "full_prt.seed", minimum=0, integer=True)
-    opts["offset_scale"] = check_number(opts["offset_scale"], "full_prt.offset_scale", minimum=0)
-    if opts["regions"] is not None and not list(opts["regions"]):
-        raise ValueError(
-            "full_prt.regions: expected region names, or None to bake every vertex; got an empty list"
-        )
-    return opts
-
 
 
 def _as_batch_image(target: torch.Tensor | None, name: str = "target") -> torch.Tensor | None:
@@ -267,13 +208,12 @@ class Fitter(nn.Module):
         background: linear background colour of the rendering (scalar or 3 values).
         image_regions: model regions whose pixels enter the image loss and the light solve (``None``:
             every covered pixel).
-        illumination: options of the closed-form light: ``prior_weight``, ``prior_std`` (see
-            :func:`estimate_illumination`), ``saturation`` (pixels with a channel at or above it are
-            dropped; ``None`` keeps all), ``differentiable`` (backpropagate through the solve),
-            ``max_pixels`` (rows per image, evenly strided; ``None``: all).
-        full_prt: bake options for ``shading="full_prt"``: ``kind`` (``"matrix"``), ``num_rays``,
-            ``rebake_every`` (iterations), ``workers``, ``regions`` (baked vertices; others local),
-            ``seed``, ``offset_scale``.
+        illumination: the closed-form light's :class:`~momoprt_torch.fitting.IlluminationOptions` (or a
+            mapping of some of its fields: ``prior_weight``, ``prior_std``, ``saturation``,
+            ``differentiable``, ``max_pixels``).
+        full_prt: the bakes of ``shading="full_prt"``: :class:`~momoprt_torch.fitting.FullPRTOptions` (or a
+            mapping of some of its fields: ``kind``, ``num_rays``, ``rebake_every``, ``workers``,
+            ``regions``, ``seed``, ``offset_scale``).
         expression_mode: ``"project"`` or ``"sigmoid"`` for models with ``expression_range``.
         coefficient_bound: if set, shape and colour coefficients are clamped to ``[-b, b]`` after every
             step (standard deviations).
@@ -347,16 +287,19 @@ class Fitter(nn.Module):
             coefficient_bound, "coefficient_bound", minimum=0, strict=True, allow_none=True
         )
         self.loss = loss if loss is not None else FitLoss(bands=self.bands)
-        self.illumination = _illumination_options(illumination, num_coeffs(self.bands))
-        self.full_prt = _full_prt_options(full_prt)
+        self.illumination = IlluminationOptions.coerce(illumination)
+        # fewer rows than light coefficients per channel would leave the solve to the prior alone
+        check_number(self.illumination.max_pixels, "illumination.max_pixels", minimum=num_coeffs(self.bands),
+                     integer=True, allow_none=True)
+        self.full_prt = FullPRTOptions.coerce(full_prt)
         if image_regions is not None and not list(image_regions):
             raise ValueError(
                 "image_regions: expected region names, or None for every covered pixel; got an empty list"
             )
         self.image_regions = list(image_regions) if image_regions is not None else None
-        if self.full_prt["regions"] is not None and shading == "full_prt":
+        if self.full_prt.regions is not None and shading == "full_prt":
             # unknown names fail here, not at the first bake
-            model.region_mask(list(self.full_prt["regions"]))
+            model.region_mask(list(self.full_prt.regions))
 
         def count(n, total, what):
             n = total if n is None else int(n)
@@ -590,7 +533,7 @@ class Fitter(nn.Module):
 
     # ------------------------------------------------------------------ transfer
     def _baked_vertices(self) -> torch.Tensor:
-        regions = self.full_prt.get("regions")
+        regions = self.full_prt.regions
         if regions:
             return torch.nonzero(self.model.region_mask(list(regions)).cpu()).squeeze(1)
         return torch.arange(self.model.num_vertices)
@@ -608,14 +551,14 @@ class Fitter(nn.Module):
                 verts[b].cpu(),
                 self.model.faces.cpu(),
                 bands=self.bands,
-                kind=opts["kind"],
-                num_rays=int(opts["num_rays"]),
+                kind=opts.kind,
+                num_rays=opts.num_rays,
                 vertex_mask=index,
-                seed=int(opts["seed"]),
-                workers=int(opts["workers"]),
+                seed=opts.seed,
+                workers=opts.workers,
                 progress=False,
                 return_ao=False,
-                offset_scale=float(opts["offset_scale"]),
+                offset_scale=float(opts.offset_scale),
             )
             rows.append(res.transfer)
         t = torch.stack(rows).to(device=verts.device, dtype=verts.dtype)
@@ -648,12 +591,12 @@ class Fitter(nn.Module):
     def closed_form_light(self, fragments, normals, albedo, transfer, target, pixel_weight) -> torch.Tensor:
         """Shadow-aware least-squares light ``(B, K, 3)`` from the covered pixels (Eq. 8-9).
 
-        With ``illumination["differentiable"]`` False the solve runs without autograd. For the L2
+        With ``illumination.differentiable`` False the solve runs without autograd. For the L2
         objective the solved light is a minimiser, so its derivative does not change the gradient
         (envelope theorem); with a robust image loss it is an approximation that saves most of the
         backward cost of the per-pixel rows.
         """
-        if not self.illumination.get("differentiable", True):
+        if not self.illumination.differentiable:
             with torch.no_grad():
                 return self._closed_form_light(fragments, normals, albedo, transfer, target, pixel_weight)
         return self._closed_form_light(fragments, normals, albedo, transfer, target, pixel_weight)
@@ -664,11 +607,11 @@ class Fitter(nn.Module):
         opts = self.illumination
         obs_all = target.reshape(-1, 3).index_select(0, fragments.pixel_index)
         w_all = pixel_weight
-        if opts.get("saturation") is not None:
-            w_all = w_all * saturation_weights(obs_all, high=float(opts["saturation"]))
+        if opts.saturation is not None:
+            w_all = w_all * saturation_weights(obs_all, high=float(opts.saturation))
         # Rows only for the pixels that count, and at most max_pixels of them per image (evenly strided,
         # deterministic): 27 unknowns need far fewer than the ~10^4-10^5 pixels of a face.
-        max_px = opts.get("max_pixels")
+        max_px = opts.max_pixels
         keep = []
         pb = fragments.pixel_batch
         for b in range(bsz):
@@ -721,8 +664,8 @@ class Fitter(nn.Module):
                     None if normals_px is None else normals_px[sl],
                     weights=w[sl],
                     prior=prior,
-                    prior_weight=float(opts["prior_weight"]),
-                    prior_std=opts.get("prior_std"),
+                    prior_weight=float(opts.prior_weight),
+                    prior_std=opts.prior_std,
                     bands=self.bands,
                 )
             )
@@ -952,7 +895,7 @@ class Fitter(nn.Module):
             self._light_initialised = True
         opt, decay = _optimizer(schedule, stage, params)
         tolerance = schedule.tolerance if stage.tolerance is None else stage.tolerance
-        rebake_every = self.full_prt["rebake_every"]
+        rebake_every = self.full_prt.rebake_every
         totals: list[float] = []
         bar = tqdm(range(stage.iterations), desc=f"fit {stage.name}", disable=not progress, leave=False)
         for it in bar:
