@@ -2,7 +2,7 @@
 # own script, then write docs/results.md, docs/figures/ and the README's results block from the runs.
 #
 #   python scripts/reproduce.py                     # everything (hours); resumes: finished runs are kept
-#   python scripts/reproduce.py only=[table1_ict]   # one experiment again (the documents are rewritten whole)
+#   python scripts/reproduce.py only=[table1_ict]   # one experiment; sections without a run here are kept
 #   python scripts/reproduce.py force=[train]       # rerun a finished one
 #   python scripts/reproduce.py --quick             # tiny settings, documents in the run dir (CI)
 #

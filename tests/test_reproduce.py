@@ -77,6 +77,44 @@ def test_a_failing_experiment_is_reported_and_fails_the_run(tmp_path):
     assert f"Made: commit {made['commit'][:12]}" in text and f"started {made['started']}" in text
 
 
+def test_a_partial_rerun_keeps_the_published_sections_whose_runs_are_absent(tmp_path):
+    # a fresh clone has docs/results.md and the README block but no run folders (outputs/ is not in git)
+    cost = Experiment("cost", "Regression cost", "benchmark_regression",
+                      quick=["vertices=[100]", "params=[2]", "batch=[1]", "kinds=[vector]", "repeats=1",
+                             "warmup=0", "min_time=0"], report="benchmark_regression.md",
+                      summary={"cost rows": "summary.goal_by_group.0.B"})
+    earlier = Experiment("earlier", "An earlier one", "benchmark_regression", summary={"old value": "x"})
+    never = Experiment("never", "Never run", "benchmark_regression", summary={"never value": "y"})
+    docs, readme = tmp_path / "docs", tmp_path / "README.md"
+    docs.mkdir()
+    (docs / "results.md").write_text(
+        "# Results\n\n| experiment | status | minutes |\n|---|---|---|\n"
+        "| [Regression cost](#regression-cost) | ok | 1.0 |\n"
+        "| [An earlier one](#an-earlier-one) | ok | 12.5 |\n"
+        "| [Never run](#never-run) | not run | 0.0 |\n\n"
+        "## Regression cost\n\nstale cost section\n\n"
+        "## An earlier one\n\nCommand: `python scripts/x.py`\n\nMade: commit abc.\n\n"
+        "### its table\n| 42 |\n\n"
+        "## Never run\n\n**Not available**: not run (no metrics).\n")
+    readme.write_text(f"intro\n{README_BEGIN}\n| result | value | experiment |\n|---|---|---|\n"
+                      "| cost rows | 99 | [Regression cost](docs/results.md#regression-cost) |\n"
+                      "| old value | 0.5 | [An earlier one](docs/results.md#an-earlier-one) |\n"
+                      f"| never value | not run | [Never run](docs/results.md#never-run) |\n{README_END}\n")
+    summary = run_reproduction([cost, earlier, never], tmp_path / "runs", quick=True, docs_dir=docs,
+                               readme=readme, only=["cost"], progress=False)
+    assert summary["failed"] == [] and summary["records"]["cost"]["status"] == "ok"
+    text = (docs / "results.md").read_text()
+    # the rerun replaces its own section, keeps the earlier one verbatim, and still says what never ran
+    assert "stale cost section" not in text and "| kind | V | P | B |" in text
+    kept = "## An earlier one\n\nCommand: `python scripts/x.py`\n\nMade: commit abc.\n\n### its table\n| 42 |"
+    assert kept in text
+    assert "| [An earlier one](#an-earlier-one) | ok (published; run folder absent) | 12.5 |" in text
+    assert "## Never run" in text and "**Not available**: not run" in text
+    rows = readme.read_text()
+    assert "| old value | 0.5 |" in rows and "| never value | not run |" in rows
+    assert "| cost rows | 1 |" in rows and "| cost rows | 99 |" not in rows
+
+
 def test_readme_block_is_rewritten_between_the_markers(tmp_path):
     readme = tmp_path / "README.md"
     readme.write_text(f"intro\n{README_BEGIN}\nold numbers\n{README_END}\nafter\n")

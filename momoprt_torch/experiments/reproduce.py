@@ -10,8 +10,11 @@ markdown report (which the experiment code writes from its metrics); its figures
 ``<!-- results:end -->`` is rewritten from the listed metrics. Nothing in these places is typed by hand.
 
 A rerun skips experiments whose run finished (``metrics.json`` present and ``job_status.json`` completed),
-so a crashed reproduction resumes. ``quick=true`` (or ``--quick``) runs every experiment with tiny settings
-and writes the documents into the run dir instead of ``docs/`` (CI runs it so the pipeline cannot rot).
+so a crashed reproduction resumes. Run folders are not in git: on a fresh clone, ``only=[name]`` reruns one
+experiment and every other section of ``docs/results.md`` (and its README rows) is kept as published, with
+its own "Made:" line, instead of being replaced by "not run". ``quick=true`` (or ``--quick``) runs every
+experiment with tiny settings and writes the documents into the run dir instead of ``docs/`` (CI runs it so
+the pipeline cannot rot).
 """
 
 from __future__ import annotations
@@ -44,6 +47,8 @@ __all__ = [
     "environment",
     "experiment_command",
     "provenance",
+    "published_rows",
+    "published_sections",
     "read_run",
     "results_markdown",
     "run_experiment",
@@ -290,16 +295,67 @@ def _section(exp: Experiment, run: dict, record: dict, run_dir: Path, figure_pre
     return lines
 
 
-def summary_markdown(experiments: Sequence[Experiment], runs: Mapping[str, dict]) -> str:
-    """The README's results table: one row per listed metric, with the experiment it comes from."""
+def summary_markdown(experiments: Sequence[Experiment], runs: Mapping[str, dict],
+                     published: Mapping[str, str] | None = None) -> str:
+    """The README's results table: one row per listed metric, with the experiment it comes from.
+
+    ``published`` (``{label: value}``, see :func:`published_rows`) supplies the rows of experiments that have
+    no run here (a fresh clone), so that a partial rerun keeps them."""
     rows = ["| result | value | experiment |", "|---|---|---|"]
     for exp in experiments:
-        flat = runs.get(exp.name, {}).get("flat", {})
+        run = runs.get(exp.name, {})
+        flat = run.get("flat", {})
         for label, key in exp.summary.items():
-            value = flat.get(key, "not run")
-            rows.append(f"| {label} | {_format(value)} | "
+            value = _format(flat[key]) if key in flat else "not run"
+            if not run and published and published.get(label, "not run") != "not run":
+                value = published[label]
+            rows.append(f"| {label} | {value} | "
                         f"[{exp.title}](docs/results.md#{_anchor(exp.title)}) |")
     return "\n".join(rows)
+
+
+def published_rows(readme_text: str) -> dict[str, str]:
+    """``{label: value}`` of the README's results block (what :func:`summary_markdown` wrote last).
+
+    Example:
+        >>> published_rows(f"{README_BEGIN}\\n| result | value | experiment |\\n|---|---|---|\\n"
+        ...                f"| side error | 0.12 | [T](docs/results.md#t) |\\n{README_END}")
+        {'side error': '0.12'}
+    """
+    if README_BEGIN not in readme_text or README_END not in readme_text:
+        return {}
+    block = readme_text.split(README_BEGIN, 1)[1].split(README_END, 1)[0]
+    rows = {}
+    for line in block.splitlines()[2:]:
+        cells = [c.strip() for c in line.strip().strip("|").split(" | ")]
+        if len(cells) == 3:
+            rows[cells[0]] = cells[1]
+    return rows
+
+
+def published_sections(results_text: str) -> dict[str, dict]:
+    """The sections of an earlier ``docs/results.md`` that hold results: ``{title: {"lines", "minutes"}}``
+    (sections marked "Not available" are left out).
+
+    Example:
+        >>> text = ("# Results\\n\\n| experiment | status | minutes |\\n|---|---|---|\\n"
+        ...         "| [A](#a) | ok | 2.5 |\\n| [B](#b) | not run | 0.0 |\\n\\n## A\\n\\nCommand: `x`\\n\\n"
+        ...         "### table\\n1\\n\\n## B\\n\\n**Not available**: not run (no metrics).\\n")
+        >>> sections = published_sections(text)
+        >>> list(sections), sections["A"]["lines"][-2:], sections["A"]["minutes"]
+        (['A'], ['### table', '1'], 2.5)
+    """
+    minutes = {}
+    for m in re.finditer(r"^\| \[(.+?)\]\(#[^)]*\) \| ([^|]+) \| ([0-9.]+) \|$", results_text, re.MULTILINE):
+        minutes[m.group(1)] = float(m.group(3))
+    sections = {}
+    for chunk in re.split(r"^## ", results_text, flags=re.MULTILINE)[1:]:
+        title, _, body = chunk.partition("\n")
+        if "**Not available**" in body:
+            continue
+        lines = [f"## {title}", *body.rstrip("\n").split("\n")]
+        sections[title.strip()] = {"lines": lines, "minutes": minutes.get(title.strip(), 0.0)}
+    return sections
 
 
 def _relative(path: Path) -> str:
@@ -314,8 +370,11 @@ def _anchor(title: str) -> str:
 
 
 def results_markdown(experiments: Sequence[Experiment], runs: Mapping[str, dict], records: Mapping[str, dict],
-                     run_root: Path, env: dict, quick: bool, figure_prefix: str = "figures/") -> str:
-    """``docs/results.md``: the environment, then one section per experiment."""
+                     run_root: Path, env: dict, quick: bool, figure_prefix: str = "figures/",
+                     published: Mapping[str, dict] | None = None) -> str:
+    """``docs/results.md``: the environment, then one section per experiment. An experiment without a run
+    here keeps its section from ``published`` (see :func:`published_sections`) when there is one."""
+    published = published or {}
     m = env["machine"]
     head = [
         "# Results", "",
@@ -330,13 +389,20 @@ def results_markdown(experiments: Sequence[Experiment], runs: Mapping[str, dict]
         "",
         "| experiment | status | minutes |", "|---|---|---|",
     ]
+    kept = {e.name for e in experiments if not runs.get(e.name) and e.title in published
+            and records.get(e.name, {}).get("status") != "failed"}
     for exp in experiments:
         rec = records.get(exp.name, {})
         status = {"skipped": "ok (earlier run)"}.get(rec.get("status"), rec.get("status", "not run"))
-        head.append(f"| [{exp.title}](#{_anchor(exp.title)}) | {status} | "
-                    f"{rec.get('seconds', 0.0) / 60:.1f} |")
+        minutes = rec.get("seconds", 0.0) / 60
+        if exp.name in kept:
+            status, minutes = "ok (published; run folder absent)", published[exp.title]["minutes"]
+        head.append(f"| [{exp.title}](#{_anchor(exp.title)}) | {status} | {minutes:.1f} |")
     body: list[str] = [""]
     for exp in experiments:
+        if exp.name in kept:
+            body += [*published[exp.title]["lines"], ""]
+            continue
         body += _section(exp, runs.get(exp.name, {}), records.get(exp.name, {"command": shown_command(
             exp, run_root, quick)}), run_root / exp.name, figure_prefix)
     return "\n".join(head + body) + "\n"
@@ -378,7 +444,8 @@ def run_reproduction(experiments: Sequence[Experiment], run_root: str | Path, *,
         quick: tiny settings (each experiment's ``quick`` overrides).
         docs_dir: where ``results.md`` and ``figures/`` go (default: ``run_root/docs``).
         readme: a README whose results block is rewritten (``None``: none).
-        only: names to run (the others still get their sections from earlier runs in ``run_root``).
+        only: names to run (the others still get their sections from earlier runs in ``run_root``, or,
+            without a run there, keep their sections of the existing ``results.md`` and README rows).
         force: names to run again even when their run finished.
         timeout_s: per experiment.
 
@@ -413,8 +480,11 @@ def run_reproduction(experiments: Sequence[Experiment], run_root: str | Path, *,
     figures = [f for e in experiments for f in _copy_figures(e, run_root / e.name, docs / "figures")]
     docs.mkdir(parents=True, exist_ok=True)
     results = docs / "results.md"
-    results.write_text(results_markdown(experiments, runs, records, run_root, env, quick))
-    updated = update_readme(Path(readme), summary_markdown(experiments, runs)) if readme else False
+    earlier = published_sections(results.read_text()) if results.is_file() else {}
+    results.write_text(results_markdown(experiments, runs, records, run_root, env, quick, published=earlier))
+    earlier_rows = published_rows(Path(readme).read_text()) if readme and Path(readme).is_file() else {}
+    updated = (update_readme(Path(readme), summary_markdown(experiments, runs, published=earlier_rows))
+               if readme else False)
     failed = [n for n, r in records.items() if r["status"] == "failed"]
     summary = {"records": records, "failed": failed, "results": str(results), "figures": figures,
                "readme_updated": updated, "environment": env}
