@@ -1,8 +1,9 @@
 # Bake a MoMo-PRT training set: n shapes of the model, each ray traced with embree ("full PRT"),
 # written as resumable safetensors shards (see momoprt_torch/prt/dataset.py for the format).
 #
-#   python scripts/bake.py                                   # synthetic head, default settings
-#   python scripts/bake.py model=ict vertex_regions=[face] bake=accurate
+#   python scripts/bake.py                                   # ICT-FaceKit (model=ict), default settings
+#   python scripts/bake.py vertex_regions=[face] bake=accurate
+#   python scripts/bake.py model=synthetic dataset=tiny bake=fast                       # synthetic head, smoke test
 #   python scripts/bake.py -m worker.index=0,1 worker.count=2 hydra/launcher=joblib      # 2 local jobs
 #   python scripts/bake.py -m 'worker.index=range(16)' worker.count=16 workers=8 \
 #       hydra/launcher=submitit_slurm hydra.launcher.partition=cpu hydra.launcher.cpus_per_task=8

@@ -3,9 +3,10 @@
 # bake of the exact shape). Writes <mode>.png/.exr, side_by_side.png, comparison.png (with the heat
 # map of the RGB difference norm) and metrics.json under the Hydra run dir.
 #
-#   python scripts/render.py                                         # synthetic head, side light
-#   python scripts/render.py momo_prt.checkpoint=outputs/train/.../transfer.safetensors
-#   python scripts/render.py model=ict light=ambient render=hd camera=three_quarter
+#   python scripts/render.py                                         # ICT-FaceKit (model=ict), side light
+#   python scripts/render.py momo_prt.checkpoint=outputs/train/<date_time>/momoprt.safetensors
+#   python scripts/render.py light=ambient render=hd camera=three_quarter
+#   python scripts/render.py model=synthetic                         # the synthetic head
 #   python scripts/render.py coefficients.expression='[1.5,0,0.8]' pose.axis_angle='[0,0.3,0]'
 defaults:
   - _self_

@@ -3,8 +3,9 @@ the same rays, 1 -> N process scaling, irradiance error against ray count. Write
 benchmark_bake.md under the run directory. Thin Hydra wrapper over
 :func:`momoprt_torch.prt.pipeline.benchmark_from_config`.
 
-    python scripts/benchmark_bake.py                          # synthetic head
-    python scripts/benchmark_bake.py model=ict vertex_regions=[face]
+    python scripts/benchmark_bake.py                          # ICT-FaceKit (model=ict), every vertex
+    python scripts/benchmark_bake.py vertex_regions=[face]    # ICT-FaceKit, the face region baked
+    python scripts/benchmark_bake.py model=synthetic          # the synthetic head
 """
 
 from __future__ import annotations

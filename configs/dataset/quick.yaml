@@ -1,5 +1,5 @@
-# The main job's default set (python scripts/train.py), sized for minutes on 2 cores: 128 shapes (the 64
-# corners of the +/-2 sigma cube of 3 shape + 3 expression components, then 64 random ones).
+# A small set (the main job, scripts/train.py, uses dataset=faces), sized for minutes on 2 cores: 128 shapes
+# (the 64 corners of the +/-2 sigma cube of 3 shape + 3 expression components, then 64 random ones).
 defaults:
   - default
   - _self_

@@ -25,5 +25,6 @@ evaluation:
 hydra:
   sweeper:
     params:
-      # 1 + 1, 3 + 3 (the paper), 6 + 6 (lists: the node is a list, so a list replaces it)
+      # 1 + 1, 3 + 3 (the paper), 6 + 6 (regression.params takes a spec string or a list; each value
+      # here is a list, so its commas do not split the sweep)
       regression.params: "[shape:0,expression:0],[shape:0,shape:1,shape:2,expression:0,expression:1,expression:2],[shape:0,shape:1,shape:2,shape:3,shape:4,shape:5,expression:0,expression:1,expression:2,expression:3,expression:4,expression:5]"
