@@ -5,12 +5,17 @@ compose through their defaults lists (``- fitter/illumination: default``), inste
 values; a value set in a YAML file or on the command line is then checked against the field's type. Every
 script calls it before Hydra composes (and ``tests/conftest.py`` before the tests compose).
 
-=============================  ======================================================
-group (package)                dataclass
-=============================  ======================================================
+=============================  ==============================================================
+group                          dataclass
+=============================  ==============================================================
 ``fitter/illumination``        :class:`momoprt_torch.fitting.IlluminationOptions`
 ``fitter/full_prt``            :class:`momoprt_torch.fitting.FullPRTOptions`
-=============================  ======================================================
+``pareto/<section>``           each section of :class:`momoprt_torch.experiments.pareto.ParetoSettings`
+                               (``baseline``, ``training``, ...; ``- pareto/baseline@baseline: default``)
+=============================  ==============================================================
+
+Experiment schemas are named by import path, like a ``_target_``, so that the library imports no
+experiment code (they load when registered).
 
 Example:
     >>> from pathlib import Path
@@ -26,17 +31,23 @@ Example:
 from __future__ import annotations
 
 from hydra.core.config_store import ConfigStore
+from hydra.utils import get_class
 
 from .fitting.options import FullPRTOptions, IlluminationOptions
 
 __all__ = ["SCHEMAS", "register_configs"]
 
-#: ``(group, dataclass)`` stored as option ``default`` of each group
-SCHEMAS = (("fitter/illumination", IlluminationOptions), ("fitter/full_prt", FullPRTOptions))
+#: ``(group, dataclass or its import path)`` stored as option ``default`` of each group
+_PARETO = {"baseline": "Baseline", "training": "Training", "ground_truth": "GroundTruth",
+           "evaluation": "Evaluation", "camera": "Camera", "knobs": "Knob", "timing": "Timing",
+           "recommend": "Recommend"}
+SCHEMAS = (("fitter/illumination", IlluminationOptions), ("fitter/full_prt", FullPRTOptions),
+           *[(f"pareto/{section}", f"momoprt_torch.experiments.pareto.{cls}Settings")
+             for section, cls in _PARETO.items()])
 
 
 def register_configs() -> None:
     """Store :data:`SCHEMAS` in Hydra's ConfigStore (idempotent)."""
     store = ConfigStore.instance()
     for group, node in SCHEMAS:
-        store.store(group=group, name="default", node=node)
+        store.store(group=group, name="default", node=get_class(node) if isinstance(node, str) else node)

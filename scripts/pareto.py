@@ -12,24 +12,22 @@ import hydra
 from omegaconf import DictConfig, OmegaConf
 
 from momoprt_torch.checks import name_list
-from momoprt_torch.experiments.pareto import run_pareto
+from momoprt_torch.config_store import register_configs
+from momoprt_torch.experiments.pareto import SECTIONS, run_pareto
 from momoprt_torch.timing import torch_threads
 
 log = logging.getLogger("pareto")
+register_configs()
 
 
 @hydra.main(config_path="../configs", config_name="pareto", version_base="1.3")
 def main(cfg: DictConfig) -> float:
     model = hydra.utils.instantiate(cfg.model)
     with torch_threads(cfg.threads):
-        sections = {
-            k: OmegaConf.to_container(cfg[k], resolve=True)
-            for k in ("baseline", "training", "ground_truth", "evaluation", "camera", "knobs", "timing")
-        }
+        settings = {k: OmegaConf.to_container(cfg[k], resolve=True) for k in SECTIONS}
         metrics = run_pareto(model, cfg.paths.output_dir, cfg.paths.cache_dir,
-                             regions=name_list(cfg.regions, "regions"),
-                             recommend_options=OmegaConf.to_container(cfg.recommend, resolve=True),
-                             workers=cfg.workers, progress=cfg.progress, **sections)
+                             regions=name_list(cfg.regions, "regions"), settings=settings,
+                             workers=cfg.workers, progress=cfg.progress)
     for use, pick in metrics["recommendations"].items():
         log.info("%s: %s", use, pick["message"])
     return float(metrics.get("baseline/error", float("nan")))

@@ -125,8 +125,9 @@ def test_scripts_register_the_typed_settings_their_config_composes():
         parents = [d for d in cfg.get("defaults", [])
                    if isinstance(d, str) and (CONFIGS / f"{d}.yaml").is_file()]
         chain = [cfg] + [OmegaConf.to_container(OmegaConf.load(CONFIGS / f"{d}.yaml")) for d in parents]
-        used = {next(iter(d)) for c in chain for d in c.get("defaults", []) if isinstance(d, dict)} & groups
+        used = {next(iter(d)).split("@")[0] for c in chain for d in c.get("defaults", [])
+                if isinstance(d, dict)} & groups
         if used:
             users.add(script.name)
             assert "register_configs()" in text, f"{script.name}: composes {sorted(used)}, unregistered"
-    assert {"fit.py", "reconstruction.py", "albedo.py", "benchmark_fit.py"} <= users
+    assert {"fit.py", "reconstruction.py", "albedo.py", "benchmark_fit.py", "pareto.py"} <= users

@@ -39,6 +39,7 @@ from __future__ import annotations
 
 import copy
 import csv
+import functools
 import json
 import logging
 import math
@@ -47,9 +48,9 @@ import re
 import time
 import warnings
 from collections.abc import Callable, Mapping, Sequence
-from dataclasses import dataclass, field
+from dataclasses import asdict, dataclass, field, fields
 from pathlib import Path
-from typing import Any
+from typing import Any, Optional
 
 import torch
 from tqdm.auto import tqdm
@@ -71,13 +72,28 @@ log = logging.getLogger(__name__)
 
 __all__ = [
     "DEFAULTS",
+    "SECTIONS",
     "USE_CASES",
+    "BaselineSettings",
+    "CameraSettings",
+    "EvaluationSettings",
+    "GroundTruthSettings",
+    "KnobSettings",
+    "ParetoSettings",
+    "RecommendSettings",
+    "TimingSettings",
+    "TrainingSettings",
+    "bake_full_prt",
     "box_downsample",
+    "measure_errors",
+    "momo_prt_variants",
     "pareto_front",
     "plot_pareto",
     "recommend",
     "recommend_per_knob",
+    "reference_variants",
     "run_pareto",
+    "time_variants",
     "write_outputs",
 ]
 
@@ -85,34 +101,223 @@ MOMO, LOCAL, FULL = "MoMo-PRT", "local", "full PRT"
 BASELINE = "baseline"
 REFERENCE = "reference"
 
-#: Every option of :func:`run_pareto`, by section (``configs/pareto.yaml`` mirrors it).
-DEFAULTS: dict[str, dict[str, Any]] = {
-    "baseline": {"kind": "matrix", "bands": 3, "coefficients": None, "per_pixel": True, "resolution": 256,
-                 "dtype": "float32", "num_rays": 512, "n": 128},
-    "training": {"k": 3, "seed": 0, "shard_size": 16, "random_shape": "all", "random_expression": "all",
-                 "ridge_grid": [0.0, 1e-6, 1e-4, 1e-2, 1.0], "holdout_fraction": 0.2},
-    "ground_truth": {"kind": "vector", "bands": 5, "num_rays": 4096, "seed": 7, "resolution": None},
-    "evaluation": {"distances": [0.5, 1.0, 1.5], "per_distance": 2, "seed": 1000, "coefficients": "all",
-                   "lights": ["side", "ambient"], "error": "mean"},
-    "camera": {"distance": 600.0, "margin": 1.05},
-    "knobs": {"full_prt_rays": [64, 256, 1024], "full_prt_bands": [2, 3, 4, 5],
-              "full_prt_kinds": ["vector", "matrix"],
-              "full_prt_knob_rays": 1024, "training_rays": [64, 256, 512], "bands": [2, 3, 4],
-              "kinds": ["vector", "matrix"],
-              "coefficients": [2, 6, 12, "all"],
-              "training_sizes": [16, 32, 64, 128], "ridges": [0.0, 1e-2, 100.0], "per_pixel": [False, True],
-              "resolutions": [128, 256, 512],
-              "dtypes": ["float32", "float64"], "references": ["local", "full_prt_ground_truth_settings"]},
-    "timing": {"repeats": 15, "warmup": 2, "min_time": 0.0, "clock": "cpu", "rebake_every": 10,
-               "fit_iterations": True, "bake_repeats": 3},
-    "recommend": {"frame_budget_ms": 33.0, "error_tolerance": 1.0, "ground_truth_budget_s": 60.0,
-                  "error_tie": 0.02, "resolution": "baseline"},
-}
+
 
 #: Use cases of :func:`recommend`.
 USE_CASES = ("interactive", "fitting", "ground_truth")
 
 _DTYPES = {"float32": torch.float32, "float64": torch.float64}
+
+
+# ============================================================================================ settings
+# typing.Optional, not "X | None": OmegaConf's structured configs read these annotations at runtime.
+@dataclass
+class BaselineSettings:
+    """The setting every knob varies from (the library's defaults)."""
+
+    kind: str = "matrix"
+    bands: int = 3
+    coefficients: Any = None      # driving coefficients; None = the paper's first 3 shape + 3 expression
+    per_pixel: bool = True
+    resolution: int = 256
+    dtype: str = "float32"
+    num_rays: int = 512           # rays per vertex of the training bakes (scripts/train.py's default)
+    n: int = 128                  # training shapes (scripts/train.py's default)
+
+
+@dataclass
+class TrainingSettings:
+    """Training-set options (:func:`~momoprt_torch.prt.bake_training_set`) and the ridge fit."""
+
+    k: int = 3
+    seed: int = 0
+    shard_size: int = 16
+    random_shape: Any = "all"          # components the random samples vary ("all": every one, so that
+    random_expression: Any = "all"     # every driving-coefficient set can learn from them)
+    ridge_grid: list[float] = field(default_factory=lambda: [0.0, 1e-6, 1e-4, 1e-2, 1.0])
+    holdout_fraction: float = 0.2
+    options: dict[str, Any] = field(default_factory=dict)  # further bake_training_set options
+
+
+@dataclass
+class GroundTruthSettings:
+    """ONE ground truth: vector transfer with the lights' bands is exact for those band-limited lights."""
+
+    kind: str = "vector"
+    bands: int = 5                # bands of the lights too: the side light's lobe has energy above band 3
+    num_rays: int = 4096
+    seed: int = 7                 # independent of the training (0) and full-PRT (0) seeds
+    # of error_filtered's anti-aliased reference: None = the largest tested, which every tested one divides
+    resolution: Optional[int] = None  # noqa: UP045
+
+
+@dataclass
+class EvaluationSettings:
+    """Held-out shapes, lights, and the error the front and the rules use."""
+
+    distances: list[float] = field(default_factory=lambda: [0.5, 1.0, 1.5])
+    per_distance: int = 2
+    seed: int = 1000
+    coefficients: Any = "all"     # which coefficients the held-out shapes vary
+    lights: list[str] = field(default_factory=lambda: ["side", "ambient"])
+    error: str = "mean"           # mean | max over the lights, or one light's name
+
+
+@dataclass
+class CameraSettings:
+    """The frontal camera."""
+
+    distance: float = 600.0       # mm
+    margin: float = 1.05          # field of view / the baked region's extent
+
+
+@dataclass
+class KnobSettings:
+    """The values tried per knob (an empty list skips a knob)."""
+
+    full_prt_rays: list[int] = field(default_factory=lambda: [64, 256, 1024])
+    full_prt_bands: list[int] = field(default_factory=lambda: [2, 3, 4, 5])
+    full_prt_kinds: list[str] = field(default_factory=lambda: ["vector", "matrix"])
+    full_prt_knob_rays: int = 1024    # rays of the full-PRT bands and kind knobs
+    training_rays: list[int] = field(default_factory=lambda: [64, 256, 512])
+    bands: list[int] = field(default_factory=lambda: [2, 3, 4])
+    kinds: list[str] = field(default_factory=lambda: ["vector", "matrix"])
+    # P: the first ceil(P/2) shape + P//2 expression components; "all": every one; or explicit specs
+    coefficients: list[Any] = field(default_factory=lambda: [2, 6, 12, "all"])
+    training_sizes: list[int] = field(default_factory=lambda: [16, 32, 64, 128])
+    # fixed ridge weights (the baseline picks one from training.ridge_grid on held-out shapes)
+    ridges: list[float] = field(default_factory=lambda: [0.0, 1e-2, 100.0])
+    per_pixel: list[bool] = field(default_factory=lambda: [False, True])
+    resolutions: list[int] = field(default_factory=lambda: [128, 256, 512])
+    dtypes: list[str] = field(default_factory=lambda: ["float32", "float64"])
+    references: list[str] = field(
+        default_factory=lambda: ["local", "full_prt_ground_truth_settings"])
+
+
+@dataclass
+class TimingSettings:
+    """Round-robin timing."""
+
+    repeats: int = 15             # timed rounds (median reported) after warmup rounds
+    warmup: int = 2
+    min_time: float = 0.0
+    clock: str = "cpu"            # cpu (process CPU time: robust to other jobs) | wall
+    rebake_every: int = 10        # full PRT fitting re-bakes every 10 iterations (the fitter's default)
+    fit_iterations: bool = True
+    bake_repeats: int = 3         # offline cost: median of this many bakes of the mean shape (after warm-up)
+
+
+@dataclass
+class RecommendSettings:
+    """The rules that turn the table into recommendations (see :func:`recommend`)."""
+
+    frame_budget_ms: float = 33.0       # interactive: lowest error within this frame time
+    error_tolerance: float = 1.0        # fitting: fastest iteration with error <= this (% of white)
+    ground_truth_budget_s: float = 60.0  # ground truth: lowest error within this time per frame
+    error_tie: float = 0.02             # errors within 2 % of the lowest count as equal: the faster wins
+    resolution: Any = "baseline"        # output size the overall picks must have (baseline | px | None)
+
+
+#: ``{section: dataclass}`` of :class:`ParetoSettings`
+SECTIONS = {"baseline": BaselineSettings, "training": TrainingSettings, "ground_truth": GroundTruthSettings,
+             "evaluation": EvaluationSettings, "camera": CameraSettings, "knobs": KnobSettings,
+             "timing": TimingSettings, "recommend": RecommendSettings}
+_REFERENCES = ("local", "full_prt_ground_truth_settings")
+
+
+@dataclass
+class ParetoSettings:
+    """Every option of :func:`run_pareto`, by section: the only home of their defaults
+    (``configs/pareto.yaml`` composes this schema, stored as ``pareto/settings`` by
+    :func:`momoprt_torch.config_store.register_configs`).
+
+    Example:
+        >>> s = ParetoSettings.coerce({"baseline": {"n": 64}, "knobs": {"resolutions": [128]}})
+        >>> s.baseline.n, s.baseline.kind, s.resolutions(), s.ground_truth_resolution()
+        (64, 'matrix', [128, 256], 256)
+        >>> ParetoSettings.coerce({"timing": {"repeat": 3}})  # doctest: +ELLIPSIS
+        Traceback (most recent call last):
+        ...
+        ValueError: timing: unknown options ['repeat']; expected some of [...]
+    """
+
+    baseline: BaselineSettings = field(default_factory=BaselineSettings)
+    training: TrainingSettings = field(default_factory=TrainingSettings)
+    ground_truth: GroundTruthSettings = field(default_factory=GroundTruthSettings)
+    evaluation: EvaluationSettings = field(default_factory=EvaluationSettings)
+    camera: CameraSettings = field(default_factory=CameraSettings)
+    knobs: KnobSettings = field(default_factory=KnobSettings)
+    timing: TimingSettings = field(default_factory=TimingSettings)
+    recommend: RecommendSettings = field(default_factory=RecommendSettings)
+
+    @classmethod
+    def coerce(cls, sections: Mapping[str, Any] | None = None) -> ParetoSettings:
+        """From ``{section: options}`` (mappings, dataclasses or ``None``); unknown sections and options
+        fail, naming them. Unknown ``training`` options go to ``training.options`` (passed on to
+        :func:`~momoprt_torch.prt.bake_training_set`). Validates the combination (see :meth:`validate`)."""
+        sections = dict(sections or {})
+        unknown = set(sections) - set(SECTIONS)
+        if unknown:
+            raise ValueError(f"pareto settings: unknown sections {sorted(unknown)}; expected some of "
+                             f"{sorted(SECTIONS)}")
+        values = {name: _coerce_section(name, sections.get(name)) for name in SECTIONS}
+        out = cls(**values)
+        out.validate()
+        return out
+
+    def resolutions(self) -> list[int]:
+        """Every tested output size, the baseline's included."""
+        return sorted({int(self.baseline.resolution), *[int(r) for r in self.knobs.resolutions]})
+
+    def ground_truth_resolution(self) -> int:
+        return int(self.ground_truth.resolution or max(self.resolutions()))
+
+    def validate(self) -> None:
+        """Fail before any bake on combinations that cannot be measured."""
+        _dtype(self.baseline.dtype)
+        for d in self.knobs.dtypes:
+            _dtype(d)
+        gt_res, resolutions = self.ground_truth_resolution(), self.resolutions()
+        if any(gt_res % r for r in resolutions):
+            raise ValueError(f"ground_truth.resolution: {gt_res} px must be a multiple of every tested "
+                             f"resolution ({resolutions}) so the ground truth can be box-filtered to it")
+        bands = [self.baseline.bands, *self.knobs.bands, *self.knobs.full_prt_bands]
+        if max(int(b) for b in bands) > int(self.ground_truth.bands):
+            raise ValueError(f"ground_truth.bands: {self.ground_truth.bands} must be at least the largest "
+                             f"tested band count ({max(int(b) for b in bands)}): the light is defined in the "
+                             "ground truth's bands")
+        ev = self.evaluation
+        if ev.error not in ("mean", "max", *ev.lights):
+            raise ValueError(f"evaluation.error: expected 'mean', 'max' or one of {list(ev.lights)}, got "
+                             f"{ev.error!r}")
+        unknown = set(self.knobs.references) - set(_REFERENCES)
+        if unknown:
+            raise ValueError(f"knobs.references: unknown {sorted(unknown)}; expected one of "
+                             f"{list(_REFERENCES)}")
+
+
+def _coerce_section(name: str, given: Any):
+    cls = SECTIONS[name]
+    if given is None:
+        return cls()
+    if isinstance(given, cls):
+        return copy.deepcopy(given)
+    if not isinstance(given, Mapping):
+        raise TypeError(f"{name}: expected a {cls.__name__} or a mapping of its options, got "
+                        f"{type(given).__name__}")
+    opts = {k: v for k, v in dict(given).items() if k != "_target_"}
+    known = {f.name for f in fields(cls)}
+    unknown = sorted(set(opts) - known)
+    if unknown and name == "training":
+        extra = {k: opts.pop(k) for k in unknown}
+        opts["options"] = {**dict(opts.get("options") or {}), **extra}
+    elif unknown:
+        raise ValueError(f"{name}: unknown options {unknown}; expected some of {sorted(known)}")
+    return cls(**copy.deepcopy(opts))
+
+
+#: The defaults of every section of :class:`ParetoSettings`, as plain dicts.
+DEFAULTS: dict[str, dict[str, Any]] = {name: asdict(cls()) for name, cls in SECTIONS.items()}
 
 
 # ============================================================================================ pure functions
@@ -296,6 +501,10 @@ def recommend(
     return out
 
 
+def _knob_label(row: Mapping, own: Sequence[Mapping]) -> str:
+    return BASELINE if row not in own else str(row["setting"])
+
+
 def recommend_per_knob(
     rows: Sequence[Mapping],
     *,
@@ -325,8 +534,7 @@ def recommend_per_knob(
         else:
             base = [r for r in rows if r["knob"] == BASELINE and own[0].get("pipeline") == MOMO]
         group = own + [r for r in base if r not in own]
-        def label(r, own=own):
-            return BASELINE if r not in own else str(r["setting"])
+        label = functools.partial(_knob_label, own=own)
 
         valid = [r for r in group if _finite(r.get(error_key)) and _finite(r.get("frame_ms"))]
         picks = {}
@@ -373,15 +581,6 @@ class _Variant:
         return f"{self.knob}: {self.setting}"
 
 
-def _section(name: str, given: Mapping | None) -> dict:
-    out = copy.deepcopy(DEFAULTS[name])
-    unknown = set(given or {}) - set(out)
-    if unknown and name not in ("training",):
-        raise ValueError(f"{name}: unknown options {sorted(unknown)}; expected some of {sorted(out)}")
-    out.update(dict(given or {}))
-    return out
-
-
 def _dtype(name: str) -> torch.dtype:
     if name not in _DTYPES:
         raise ValueError(f"dtype: expected one of {sorted(_DTYPES)}, got {name!r}")
@@ -426,12 +625,438 @@ def _slug(text: str) -> str:
     return re.sub(r"[^a-z0-9]+", "_", str(text).lower()).strip("_")
 
 
+class _Scene:
+    """What every phase shares: the model in each dtype, the baked region, the held-out shapes, lights and
+    cameras (cached per resolution and dtype)."""
+
+    def __init__(self, model: MorphableModel, settings: ParetoSettings, regions: Sequence[str] | None,
+                 cache_dir: str | Path, workers: int, progress: bool):
+        self.settings, self.cache_dir, self.workers, self.progress = settings, cache_dir, workers, progress
+        self.clock = str(settings.timing.clock)
+        self.model = model
+        self.vertex_index = model.region_indices(regions).cpu()
+        self.mask = torch.zeros(model.num_vertices, dtype=torch.bool)
+        self.mask[self.vertex_index] = True
+        self.faces = model.faces.cpu()
+        self.face_in_region = self.mask[self.faces].all(1)
+        ev = settings.evaluation
+        self.base_coeffs = _coefficients(settings.baseline.coefficients, model)
+        self.shapes = evaluation_shapes(model, _coefficients(ev.coefficients, model),
+                                        distances=[float(d) for d in ev.distances],
+                                        per_distance=int(ev.per_distance), seed=int(ev.seed))
+        self.num_shapes = int(self.shapes.distance.numel())
+        self.gt_bands = int(settings.ground_truth.bands)
+        self.lights = list(ev.lights)
+        self.lights64 = {name: light_preset(name, bands=self.gt_bands, dtype=torch.float64)
+                         for name in self.lights}
+        # the model per dtype (the float64 variant runs everything in float64)
+        self.models = {torch.float32: model if model.dtype == torch.float32
+                       else copy.deepcopy(model).to(torch.float32)}
+        used = {_dtype(settings.baseline.dtype), torch.float64, *[_dtype(d) for d in settings.knobs.dtypes]}
+        for dt in used - set(self.models):
+            self.models[dt] = copy.deepcopy(self.models[torch.float32]).to(dt)
+        with torch.no_grad():
+            self.region_mean = self.models[torch.float64].mean[self.vertex_index]
+        self.extent = float((self.region_mean.amax(0) - self.region_mean.amin(0))[:2].max())
+        self._cameras: dict = {}
+
+    def camera(self, res: int, dt: torch.dtype):
+        if (res, dt) not in self._cameras:
+            cam = self.settings.camera
+            self._cameras[(res, dt)] = framing_camera(self.region_mean.to(dt), res,
+                                                      distance=float(cam.distance),
+                                                      field_of_view_mm=float(cam.margin) * self.extent)
+        return self._cameras[(res, dt)]
+
+    def light(self, name: str, bands: int, dt: torch.dtype) -> torch.Tensor:
+        return self.lights64[name][: bands * bands].to(dt)  # truncation = the same preset in fewer bands
+
+    def coefficients(self, i: int, dt: torch.dtype):
+        return self.shapes.shape[i : i + 1].to(dt), self.shapes.expression[i : i + 1].to(dt)
+
+
+class _GroundTruth:
+    """Cached ground-truth bakes of the held-out shapes, rendered per resolution, and box-filtered."""
+
+    def __init__(self, scene: _Scene):
+        gt = scene.settings.ground_truth
+        self.scene, self.resolution = scene, scene.settings.ground_truth_resolution()
+        bake = {"num_rays": int(gt.num_rays), "seed": int(gt.seed), "workers": scene.workers}
+        self.transfers, self.bake_s = cached_reference_transfers(
+            scene.model, scene.shapes, scene.gt_bands, str(gt.kind), scene.vertex_index, bake,
+            scene.cache_dir, scene.progress)
+        self._renders: dict[int, tuple[list, list]] = {}
+        self._filtered: dict[int, tuple[list, list]] = {}
+
+    def at(self, res: int):
+        """Ground-truth images ``[{light: (res, res, 3)}]`` and baked-region pixel masks, one per shape (the
+        same pixel centres as the image it is compared with)."""
+        if res not in self._renders:
+            sc, m64 = self.scene, self.scene.models[torch.float64]
+            images, regions = [], []
+            for i in range(sc.num_shapes):
+                s, e = sc.coefficients(i, torch.float64)
+                with torch.no_grad():
+                    verts = m64(s, e)
+                    imgs = {}
+                    for lname in sc.lights:
+                        out = render(verts, m64.faces, m64.albedo_mean, sc.lights64[lname],
+                                     sc.camera(res, torch.float64), shading="full_prt",
+                                     transfer=self.transfers[i][None], transfer_vertices=sc.vertex_index,
+                                     per_pixel=True)
+                        imgs[lname] = out.image[0]
+                tri = out.fragments.triangle_id[0]
+                regions.append((tri >= 0) & sc.face_in_region[tri.clamp(min=0)])
+                images.append(imgs)
+            self._renders[res] = (images, regions)
+        return self._renders[res]
+
+    def filtered(self, res: int):
+        """The ground truth at its own resolution box-filtered to ``res`` (the ideal anti-aliased image) and
+        the pixels whose whole footprint lies in the baked region."""
+        if res not in self._filtered:
+            images, regions = self.at(self.resolution)
+            imgs = [{k: box_downsample(v, res) for k, v in d.items()} for d in images]
+            masks = [box_downsample(r.double(), res) >= 1.0 - 1e-12 for r in regions]
+            self._filtered[res] = (imgs, masks)
+        return self._filtered[res]
+
+
+class _Trainer:
+    """MoMo-PRT variants: training sets (cached, shared with ``scripts/train.py``), the ridge fits and their
+    offline cost."""
+
+    def __init__(self, scene: _Scene):
+        self.scene = scene
+        tr = scene.settings.training
+        self.sample_opts = {"k": tr.k, "seed": tr.seed, "shard_size": tr.shard_size,
+                            "random_shape": tr.random_shape, "random_expression": tr.random_expression,
+                            **tr.options}
+        for key, size in (("random_shape", scene.model.num_shape),
+                          ("random_expression", scene.model.num_expression)):
+            if self.sample_opts.get(key) == "all":
+                self.sample_opts[key] = size
+        self._sets: dict[tuple, Any] = {}
+        self._bake_s: dict[tuple, float] = {}
+        self.bar = tqdm(desc="fits", disable=not scene.progress, leave=False)
+
+    def training_set(self, kind: str, bands: int, rays: int):
+        key = (kind, bands, rays)
+        if key not in self._sets:
+            sc = self.scene
+            opts = dict(bands=bands, kind=kind, num_rays=rays, n=int(sc.settings.baseline.n),
+                        **self.sample_opts, vertex_mask=sc.mask)
+            self._sets[key] = bake_training_set(sc.model, training_set_dir(sc.cache_dir, sc.model, opts),
+                                                workers=sc.workers, progress=sc.progress, **opts)
+        return self._sets[key]
+
+    def bake_seconds_per_shape(self, kind: str, bands: int, rays: int) -> float:
+        """Median of timed bakes of the mean shape with these settings (after a warm-up)."""
+        key = (kind, bands, rays)
+        if key not in self._bake_s:
+            sc = self.scene
+            with torch.no_grad():
+                mean_verts = sc.model.mean.detach().cpu()
+            bake = functools.partial(bake_transfer, mean_verts, sc.faces, bands=bands, kind=kind,
+                                     num_rays=rays, vertex_mask=sc.mask, workers=1, progress=False)
+            stats = time_round_robin({"bake": bake}, repeats=int(sc.settings.timing.bake_repeats), warmup=1,
+                                     clock=sc.clock)
+            self._bake_s[key] = stats["bake"].median
+        return self._bake_s[key]
+
+    def fit(self, kind: str, bands: int, rays: int, coefficients, n: int, source_bands: int | None = None,
+            ridge: float | None = None):
+        """A regression on the first ``n`` shapes of a training set (a ``source_bands`` bake truncated to
+        ``bands``), the ridge chosen on held-out shapes unless fixed; returns ``(module, offline cost)``."""
+        sc, tr = self.scene, self.scene.settings.training
+        source_bands = source_bands or bands
+        ts = self.training_set(kind, source_bands, rays)
+        nv = int(ts.num_vertices)
+        grid = [float(r) for r in tr.ridge_grid] if ridge is None else [float(ridge)]  # fixed: no selection
+        n_val = max(1, int(round(float(tr.holdout_fraction) * n))) if len(grid) > 1 else 0
+        train = _truncated(training_batches(ts, coefficients, range(n - n_val)), nv, kind, source_bands,
+                           bands)
+        val = (_truncated(training_batches(ts, coefficients, range(n - n_val, n)), nv, kind, source_bands,
+                          bands) if n_val else None)
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore")  # rank messages of tiny prefixes are expected and logged below
+            secs, result = time_once(functools.partial(fit_ridge, train, ridge=grid if n_val else grid[:1],
+                                                       validation=val), sc.clock)
+        for msg in result.report.get("warnings", []):
+            log.info("fit %s %d bands n=%d P=%d: %s", kind, bands, n, len(coefficients), msg)
+        module = result.to_module(bands, kind, coefficients, vertex_index=ts.vertex_index,
+                                  model_hash=sc.model.model_hash())
+        offline = {"training_shapes": n, "bake_s_per_shape": self.bake_seconds_per_shape(kind, bands, rays),
+                   "fit_s": secs, "ridge": result.ridge}
+        offline["offline_s"] = n * offline["bake_s_per_shape"] + secs
+        self.bar.update()
+        return module, offline
+
+    def variant(self, knob: str, setting: str, **change) -> _Variant:
+        """A MoMo-PRT row: the baseline with ``change`` (``kind``, ``bands``, ``rays``, ``coefficients``,
+        ``n``, ``ridge``, ``per_pixel``, ``resolution``, ``dtype``, or a trained ``module`` and its
+        ``offline`` cost to reuse; ``timed_as``: the row whose per-frame timing this one shares)."""
+        base = self.scene.settings.baseline
+        kind, bands = change.get("kind", str(base.kind)), change.get("bands", int(base.bands))
+        rays, n = change.get("rays", int(base.num_rays)), change.get("n", int(base.n))
+        dtype = change.get("dtype", _dtype(base.dtype))
+        module, offline = change.get("module"), change.get("offline")
+        if module is None:
+            # fewer bands than the baseline's: the baseline's bake truncated (exactly a bake with fewer bands)
+            source = int(base.bands) if (kind == base.kind and rays == base.num_rays
+                                         and bands < base.bands) else None
+            coefficients = change.get("coefficients", self.scene.base_coeffs)
+            module, offline = self.fit(kind, bands, rays, coefficients, n, source, change.get("ridge"))
+        if dtype != module.dtype:
+            module = copy.deepcopy(module).to(dtype)
+        return _Variant(knob, setting, MOMO, kind, bands, change.get("per_pixel", bool(base.per_pixel)),
+                        change.get("resolution", int(base.resolution)), dtype, module=module,
+                        offline=dict(offline or {}), timed_as=change.get("timed_as"))
+
+
+_SHADING_NAME = {True: "per-pixel", False: "per-vertex"}
+
+
+def momo_prt_variants(trainer: _Trainer) -> list[_Variant]:
+    """The baseline and one MoMo-PRT row per value of each MoMo-PRT knob (the baseline first)."""
+    sc = trainer.scene
+    base, kn = sc.settings.baseline, sc.settings.knobs
+    base_v = trainer.variant(
+        BASELINE, f"{MOMO}: {base.kind}, {base.bands} bands, {_coefficient_label(sc.base_coeffs)} driving "
+        f"coefficients, {_SHADING_NAME[bool(base.per_pixel)]}, {base.resolution} px, {base.dtype}, "
+        f"{base.n} shapes x {base.num_rays} rays")
+    out = [base_v]
+    same_frame = {"timed_as": base_v.name}
+    trained = {"module": base_v.module, "offline": base_v.offline}
+    for n in (int(n) for n in kn.training_sizes):
+        if n > base.n:
+            warnings.warn(f"knobs.training_sizes: {n} exceeds the baseline training set ({base.n} "
+                          "shapes); skipped", stacklevel=3)
+        elif n != base.n:
+            out.append(trainer.variant("training shapes", str(n), n=n, **same_frame))
+    out += [trainer.variant("ridge weight", f"{float(r):g}", ridge=float(r), **same_frame) for r in kn.ridges]
+    out += [trainer.variant("bake rays (training)", str(int(r)), rays=int(r), **same_frame)
+            for r in kn.training_rays if int(r) != base.num_rays]
+    for spec in kn.coefficients:
+        c = _coefficients(spec, sc.model)
+        if c != sc.base_coeffs:
+            label = _coefficient_label(c) if spec != "all" else f"all: {_coefficient_label(c)}"
+            out.append(trainer.variant("driving coefficients", label, coefficients=c))
+    out += [trainer.variant("transfer kind", str(k), kind=str(k)) for k in kn.kinds if k != base.kind]
+    out += [trainer.variant("SH bands", str(b), bands=b)
+            for b in sorted({int(b) for b in kn.bands} - {base.bands})]
+    out += [trainer.variant("shading", _SHADING_NAME[bool(pp)], per_pixel=bool(pp), **trained)
+            for pp in kn.per_pixel if bool(pp) != bool(base.per_pixel)]
+    out += [trainer.variant("resolution", f"{int(r)} px", resolution=int(r), **trained)
+            for r in kn.resolutions if int(r) != base.resolution]
+    out += [trainer.variant("precision", str(d), dtype=_dtype(d), **trained)
+            for d in kn.dtypes if _dtype(d) != _dtype(base.dtype)]
+    base_v.baseline_of = list(dict.fromkeys(v.knob for v in out[1:]))
+    trainer.bar.close()
+    return out
+
+
+def reference_variants(settings: ParetoSettings) -> list[_Variant]:
+    """Local shading and the full-PRT rows (a bake of every held-out shape): its ray, band and kind knobs
+    and, as a reference, the ground truth's own settings with another seed."""
+    base, kn, gt = settings.baseline, settings.knobs, settings.ground_truth
+    out = []
+    if "local" in kn.references:
+        out.append(_Variant(REFERENCE, "local (no shadows)", LOCAL, "none", int(base.bands),
+                            bool(base.per_pixel), int(base.resolution), _dtype(base.dtype)))
+    knob_rays = int(kn.full_prt_knob_rays)
+    spec = {"kind": str(base.kind), "bands": int(base.bands), "num_rays": knob_rays, "seed": 0}
+    full = [("bake rays (full PRT)", str(int(r)), {**spec, "num_rays": int(r)}) for r in kn.full_prt_rays]
+    knobs = [("SH bands (full PRT)", str(b), {**spec, "bands": b})
+             for b in sorted({int(b) for b in kn.full_prt_bands} - {int(base.bands)})]
+    knobs += [("transfer kind (full PRT)", str(k), {**spec, "kind": str(k)}) for k in kn.full_prt_kinds
+              if k != base.kind]
+    if knobs and knob_rays not in [int(r) for r in kn.full_prt_rays]:
+        full.append(("bake rays (full PRT)", str(knob_rays), spec))
+    full += knobs
+    if "full_prt_ground_truth_settings" in kn.references:
+        setting = (f"full PRT with the ground truth's settings ({gt.kind}, {gt.bands} bands, "
+                   f"{int(gt.num_rays)} rays, another seed)")
+        full.append((REFERENCE, setting,
+                     {"kind": str(gt.kind), "bands": int(gt.bands), "num_rays": int(gt.num_rays), "seed": 0}))
+    for knob, setting, bake in full:
+        v = _Variant(knob, setting, FULL, bake["kind"], bake["bands"], bool(base.per_pixel),
+                     int(base.resolution), _dtype(base.dtype), bake=bake)
+        if knob == "bake rays (full PRT)" and setting == str(knob_rays):
+            v.baseline_of = list(dict.fromkeys(k for k, _, _ in knobs))
+        out.append(v)
+    return out
+
+
+def bake_full_prt(scene: _Scene, variants: Sequence[_Variant]) -> None:
+    """Bake every held-out shape for each full-PRT row, timing each bake (one process: the per-frame cost)."""
+    full = [v for v in variants if v.pipeline == FULL]
+    model32 = scene.models[torch.float32]
+    bar = tqdm(total=len(full) * scene.num_shapes, desc="full PRT bakes", disable=not scene.progress,
+               leave=False)
+    for v in full:
+        for i in range(scene.num_shapes):
+            with torch.no_grad():
+                verts = model32(*scene.coefficients(i, torch.float32))[0].cpu()
+                normals = model32.vertex_normals(verts)
+            b = v.bake
+            secs, res = time_once(functools.partial(
+                bake_transfer, verts, scene.faces, normals=normals, bands=b["bands"], kind=b["kind"],
+                num_rays=b["num_rays"], seed=b["seed"], vertex_mask=scene.mask, workers=1, progress=False),
+                scene.clock)
+            v.transfers.append(res.transfer)
+            v.bake_seconds.append(secs)
+            bar.update()
+    bar.close()
+
+
+def _shade(scene: _Scene, v: _Variant, i: int, light_t: torch.Tensor, shape, expr, camera, albedo=None):
+    """The image of row ``v`` for held-out shape ``i`` (whose bake full PRT uses) at these coefficients."""
+    mdl = scene.models[v.dtype]
+    verts = mdl(shape, expr)
+    kw: dict[str, Any] = {"per_pixel": v.per_pixel, "normals": mdl.vertex_normals(verts)}
+    if v.pipeline == MOMO:
+        kw.update(shading="momo_prt", transfer=v.module, theta=v.module.theta_from_coefficients(shape, expr))
+    elif v.pipeline == FULL:
+        kw.update(shading="full_prt", transfer=v.transfers[i][None].to(v.dtype),
+                  transfer_vertices=scene.vertex_index)
+    albedo = mdl.albedo_mean if albedo is None else albedo
+    return render(verts, mdl.faces, albedo, light_t, camera, **kw).image[0]
+
+
+def _example_label(v: _Variant) -> str:
+    return ("MoMo-PRT (baseline)" if v.knob == BASELINE else "local" if v.pipeline == LOCAL
+            else f"full PRT, {v.setting} rays")
+
+
+def measure_errors(scene: _Scene, truth: _GroundTruth, variants: Sequence[_Variant]):
+    """Per row and light, the mean image error (% of white) over the held-out shapes against the ground
+    truth at the same resolution and against its box-filtered version; and the first shape's images of the
+    baseline, local and the most-rayed full PRT (for ``examples.png``)."""
+    first_light = scene.lights[0]
+    shown = {variants[0].name, *[v.name for v in variants if v.pipeline == LOCAL],
+             *[v.name for v in variants if v.pipeline == FULL and v.knob == "bake rays (full PRT)"][-1:]}
+    errors, filtered, examples = {}, {}, {}
+    for v in tqdm(variants, desc="errors", disable=not scene.progress, leave=False):
+        refs_r, masks_r = truth.at(v.resolution)
+        refs_f, masks_f = truth.filtered(v.resolution)
+        per_light = {name: [] for name in scene.lights}
+        per_light_f = {name: [] for name in scene.lights}
+        for i in range(scene.num_shapes):
+            s, e = scene.coefficients(i, v.dtype)
+            for lname in scene.lights:
+                with torch.no_grad():
+                    img = _shade(scene, v, i, scene.light(lname, v.bands, v.dtype), s, e,
+                                 scene.camera(v.resolution, v.dtype))
+                per_light[lname].append(masked_rms(img, refs_r[i][lname], masks_r[i]))
+                per_light_f[lname].append(masked_rms(img, refs_f[i][lname], masks_f[i]))
+                if i == 0 and lname == first_light and v.name in shown:
+                    examples[_example_label(v)] = img.double()
+        errors[v.name] = {lname: 100.0 * _nanmean(vals) for lname, vals in per_light.items()}
+        filtered[v.name] = {lname: 100.0 * _nanmean(vals) for lname, vals in per_light_f.items()}
+    return errors, filtered, examples
+
+
+def _render_frame(scene: _Scene, v: _Variant, shape, expr, light_t, camera):
+    with torch.no_grad():
+        return _shade(scene, v, 0, light_t, shape, expr, camera)
+
+
+def _frame(scene: _Scene, v: _Variant) -> Callable[[], object]:
+    """One frame of row ``v``: coefficients -> vertices -> normals -> transfer -> shading -> image."""
+    s, e = scene.coefficients(0, v.dtype)
+    return functools.partial(_render_frame, scene, v, s, e, scene.light(scene.lights[0], v.bands, v.dtype),
+                             scene.camera(v.resolution, v.dtype))
+
+
+def _fit_iteration(scene: _Scene, v: _Variant, params: dict, target: torch.Tensor, camera):
+    mdl = scene.models[v.dtype]
+    albedo = mdl.albedo(params["color"])[0] if mdl.num_color else None
+    img = _shade(scene, v, 0, params["light"], params["shape"], params["expression"],
+                 camera.with_pose(params["rotation"], params["translation"]), albedo)
+    loss = (img - target).square().mean()
+    loss.backward()
+    for p in params.values():
+        p.grad = None
+    return loss
+
+
+def _fit_step(scene: _Scene, truth: _GroundTruth, v: _Variant) -> Callable[[], object]:
+    """One fitting iteration of row ``v``: the frame with gradients (shape, expression, colour, light,
+    pose) of an image loss, forward + backward."""
+    mdl = scene.models[v.dtype]
+    s0, e0 = scene.coefficients(0, v.dtype)
+    params = {"shape": s0.clone(), "expression": e0.clone(),
+              "color": torch.zeros(1, mdl.num_color, dtype=v.dtype),
+              "light": scene.light(scene.lights[0], v.bands, v.dtype).clone(),
+              "rotation": torch.zeros(1, 3, dtype=v.dtype), "translation": torch.zeros(1, 3, dtype=v.dtype)}
+    params = {k: p.requires_grad_(True) for k, p in params.items() if p.numel()}
+    target = truth.at(v.resolution)[0][0][scene.lights[0]].to(v.dtype)
+    return functools.partial(_fit_iteration, scene, v, params, target, scene.camera(v.resolution, v.dtype))
+
+
+def time_variants(scene: _Scene, truth: _GroundTruth, variants: Sequence[_Variant]):
+    """Round-robin medians of a frame and of a fitting iteration of every row with its own per-frame work."""
+    tm = scene.settings.timing
+    timed = [v for v in variants if v.timed_as is None]
+    reps = {"repeats": int(tm.repeats), "warmup": int(tm.warmup), "min_time": float(tm.min_time),
+            "clock": scene.clock}
+    frames = time_round_robin({v.name: _frame(scene, v) for v in timed}, **reps)
+    fits = (time_round_robin({v.name: _fit_step(scene, truth, v) for v in timed}, **reps)
+            if tm.fit_iterations else {})
+    return frames, fits
+
+
+def _aggregate(per_light: Mapping[str, float], how: str) -> float:
+    vals = list(per_light.values())
+    return sum(vals) / len(vals) if how == "mean" else max(vals) if how == "max" else per_light[how]
+
+
+def _row(v: _Variant, errors: Mapping, filtered: Mapping, frames: Mapping, fits: Mapping,
+         settings: ParetoSettings) -> dict:
+    src = v.timed_as or v.name
+    frame_ms = 1e3 * frames[src].median
+    fit_ms = 1e3 * fits[src].median if src in fits else float("nan")
+    bake_ms = 1e3 * _median(v.bake_seconds) if v.bake_seconds else 0.0
+    how = str(settings.evaluation.error)
+    return {
+        "knob": v.knob, "setting": v.setting, "pipeline": v.pipeline, "kind": v.kind, "bands": v.bands,
+        "per_pixel": v.per_pixel, "resolution": v.resolution, "dtype": str(v.dtype).replace("torch.", ""),
+        "driving_coefficients": v.module.num_params if v.module is not None else "",
+        "frame_ms": frame_ms + bake_ms, "render_ms": frame_ms, "bake_ms": bake_ms,
+        "fit_ms": fit_ms + bake_ms / max(int(settings.timing.rebake_every), 1),
+        "frame_q1_ms": 1e3 * frames[src].q1 + bake_ms,
+        "frame_q3_ms": 1e3 * frames[src].q3 + bake_ms,
+        "time_note": ("same per-frame work as the baseline (the knob changes the offline cost only)"
+                      if v.timed_as else "bake of the shape + render" if v.pipeline == FULL else "measured"),
+        "training_shapes": v.offline.get("training_shapes", ""),
+        "offline_bake_s_per_shape": v.offline.get("bake_s_per_shape", float("nan")),
+        "offline_fit_s": v.offline.get("fit_s", float("nan")),
+        "offline_s": v.offline.get("offline_s", float("nan")),
+        "ridge": v.offline.get("ridge", ""),
+        "baseline_of": list(v.baseline_of),
+        **{f"error_{k}": val for k, val in errors[v.name].items()},
+        "error": _aggregate(errors[v.name], how),
+        **{f"filtered_{k}": val for k, val in filtered[v.name].items()},
+        "error_filtered": _aggregate(filtered[v.name], how),
+    }
+
+
+def _mark_fronts(rows: list[dict], fit_iterations: bool) -> None:
+    front = pareto_front([r["frame_ms"] for r in rows], [r["error"] for r in rows])
+    fit_front = (pareto_front([r["fit_ms"] for r in rows], [r["error"] for r in rows]) if fit_iterations
+                 else [False] * len(rows))
+    for r, f, ff in zip(rows, front, fit_front):
+        r["pareto"], r["pareto_fit"] = bool(f), bool(ff)
+
+
 def run_pareto(
     model: MorphableModel,
     output_dir: str | Path,
     cache_dir: str | Path,
     *,
     regions: Sequence[str] | None = ("face",),
+    settings: ParetoSettings | Mapping | None = None,
     baseline: Mapping | None = None,
     training: Mapping | None = None,
     ground_truth: Mapping | None = None,
@@ -445,489 +1070,83 @@ def run_pareto(
 ) -> dict:
     """Time and score every knob of the pipeline against one ground truth; write table, plot, picks.
 
+    Phases: the ground truth (:class:`_GroundTruth`), the MoMo-PRT rows (:func:`momo_prt_variants`) and the
+    references (:func:`reference_variants`), their full-PRT bakes (:func:`bake_full_prt`), errors
+    (:func:`measure_errors`), timing (:func:`time_variants`), then rows, fronts, picks and outputs.
+
     Args:
         model: the morphable model.
-        output_dir: ``pareto.csv``, ``pareto.md``, ``pareto.png``, ``recommendations.md`` and
-            ``metrics.json`` go here.
+        output_dir: ``pareto.csv``, ``pareto.md``, ``pareto.png``, ``recommendations.md``, ``examples.png``
+            and ``metrics.json`` go here.
         cache_dir: training sets (keyed by model hash and every bake setting, shared with
             ``scripts/train.py``) and ground-truth bakes are cached here.
         regions: baked and regressed vertices (all geometry occludes); errors count their pixels only.
-        baseline: the setting every knob varies from: ``kind``, ``bands``, ``coefficients`` (driving
-            coefficients, ``None`` = the paper's 3 + 3), ``per_pixel``, ``resolution``, ``dtype``,
-            ``num_rays`` and ``n`` of the training bakes.
-        training: further training-set options (``k``, ``seed``, ``shard_size``, ``random_shape`` and
-            ``random_expression``: components the random samples vary, ``"all"`` for every one, ...) and
-            ``ridge_grid`` / ``holdout_fraction`` of the ridge fit.
-        ground_truth: ``kind``, ``bands`` (the lights' bands too; at least the largest tested), ``num_rays``,
-            ``seed`` (not the training or full-PRT seed) and ``resolution`` of the anti-aliased reference of
-            ``error_filtered`` (default the largest tested; every tested resolution must divide it). The bakes
-            are also rendered at every tested resolution for the main error.
-        evaluation: held-out shapes (``distances``, ``per_distance``, ``seed``, ``coefficients`` they vary,
-            ``"all"`` by default), ``lights`` (presets) and ``error`` (``"mean"`` or ``"max"`` over the
-            lights, or a light name: the error the front and the rules use).
-        camera: ``distance`` (mm) and ``margin`` (field of view / the region's extent) of the frontal camera.
-        knobs: the values tried per knob (see :data:`DEFAULTS`; an empty list skips a knob):
-            ``full_prt_rays``, ``full_prt_bands`` and ``full_prt_kinds`` (full PRT bakes with
-            ``full_prt_knob_rays`` rays), ``training_rays``, ``bands``, ``kinds``, ``coefficients`` (counts
-            ``P``: the first ``ceil(P/2)`` shape and ``P//2`` expression components; ``"all"``; or explicit
-            specs), ``training_sizes``, ``ridges`` (fixed ridge weights instead of the held-out choice from
-            ``training.ridge_grid``), ``per_pixel``, ``resolutions``, ``dtypes``, ``references`` (``local``,
-            ``full_prt_ground_truth_settings``).
-        timing: ``repeats``, ``warmup``, ``min_time``, ``clock`` (``cpu``: process CPU time, robust on a
-            shared machine; ``wall``), ``rebake_every`` (full PRT fitting), ``fit_iterations`` (time them),
-            ``bake_repeats`` (median of this many bakes of the mean shape per training setting, after a
-            warm-up).
-        recommend_options: ``frame_budget_ms``, ``error_tolerance`` (%), ``ground_truth_budget_s``,
-            ``error_tie`` and ``resolution`` (the output size the overall picks must have: ``"baseline"``, a
-            number, or ``None`` for any; see :func:`recommend`).
+        settings: a :class:`ParetoSettings` (or ``{section: options}``); the keyword sections below, when
+            given, replace its sections: ``baseline`` (the setting every knob varies from), ``training``,
+            ``ground_truth`` (its ``bands`` are the lights' bands too: at least the largest tested),
+            ``evaluation``, ``camera``, ``knobs`` (the values tried per knob; an empty list skips one),
+            ``timing`` and ``recommend_options`` (the ``recommend`` section). See each section's dataclass
+            for its options and defaults.
         workers: ray-casting processes for the training sets and ground truth (timed bakes use one).
         progress: progress bars.
 
     Returns:
         The flat metrics dict written to ``metrics.json`` (headline keys; every row's numbers are in
         ``pareto.csv``), plus ``"rows"`` (the table as dicts), ``"recommendations"`` (:func:`recommend`) and
-        ``"per_knob"`` (:func:`recommend_per_knob`). Also writes ``examples.png`` (the first held-out shape:
-        ground truth, baseline, local, full PRT and their difference maps).
+        ``"per_knob"`` (:func:`recommend_per_knob`).
     """
     t_start = time.perf_counter()
+    sections = asdict(settings) if isinstance(settings, ParetoSettings) else dict(settings or {})
+    given = {"baseline": baseline, "training": training, "ground_truth": ground_truth,
+             "evaluation": evaluation, "camera": camera, "knobs": knobs, "timing": timing,
+             "recommend": recommend_options}
+    sections.update({k: v for k, v in given.items() if v is not None})
+    settings = ParetoSettings.coerce(sections)
     output_dir = Path(output_dir)
     output_dir.mkdir(parents=True, exist_ok=True)
-    base = _section("baseline", baseline)
-    train_cfg = _section("training", training)
-    gt = _section("ground_truth", ground_truth)
-    ev = _section("evaluation", evaluation)
-    cam_cfg = _section("camera", camera)
-    kn = _section("knobs", knobs)
-    tm = _section("timing", timing)
-    rec = _section("recommend", recommend_options)
-    clock = str(tm["clock"])
-
-    base_dtype = _dtype(base["dtype"])
-    base_kind, base_bands, base_res = str(base["kind"]), int(base["bands"]), int(base["resolution"])
-    base_rays, base_n = int(base["num_rays"]), int(base["n"])
-    gt_bands = int(gt["bands"])
-    resolutions = sorted({base_res, *[int(r) for r in kn["resolutions"]]})
-    gt_res = int(gt["resolution"] or max(resolutions))
-    for r in resolutions:
-        if gt_res % r:
-            raise ValueError(f"ground_truth.resolution: {gt_res} px must be a multiple of every tested "
-                             "resolution "
-                             f"({resolutions}) so the ground truth can be box-filtered to it")
-    all_bands = [base_bands, *[int(b) for b in kn["bands"]], *[int(b) for b in kn["full_prt_bands"]]]
-    if max(all_bands) > gt_bands:
-        raise ValueError(f"ground_truth.bands: {gt_bands} must be at least the largest tested band count "
-                         f"({max(all_bands)}): the light is defined in the ground truth's bands")
-    if ev["error"] not in ("mean", "max", *ev["lights"]):
-        raise ValueError(f"evaluation.error: expected 'mean', 'max' or one of {list(ev['lights'])}, got "
-                         f"{ev['error']!r}")
-
-    vertex_index = model.region_indices(regions).cpu()
-    mask = torch.zeros(model.num_vertices, dtype=torch.bool)
-    mask[vertex_index] = True
-    faces = model.faces.cpu()
-    face_in_region = mask[faces].all(1)
-    base_coeffs = _coefficients(base["coefficients"], model)
-    eval_coeffs = _coefficients(ev["coefficients"], model)
-    shapes = evaluation_shapes(model, eval_coeffs, distances=[float(d) for d in ev["distances"]],
-                               per_distance=int(ev["per_distance"]), seed=int(ev["seed"]))
-    num_shapes = int(shapes.distance.numel())
-    lights64 = {name: light_preset(name, bands=gt_bands, dtype=torch.float64) for name in ev["lights"]}
-    log.info("pareto: model %s, %d baked vertices, %d held-out shapes, ground truth %s %d bands %d "
-             "rays at %d px",
-             model.name, vertex_index.numel(), num_shapes, gt["kind"], gt_bands, gt["num_rays"], gt_res)
-
-    # models, cameras and lights per dtype (the float64 variant runs everything in float64)
-    models = {torch.float32: model if model.dtype == torch.float32
-              else copy.deepcopy(model).to(torch.float32)}
-    dtypes_used = {base_dtype, torch.float64, *[_dtype(d) for d in kn["dtypes"]]}
-    for dt in dtypes_used:
-        if dt not in models:
-            models[dt] = copy.deepcopy(models[torch.float32]).to(dt)
-    with torch.no_grad():
-        region_mean = models[torch.float64].mean[vertex_index]
-    extent = float((region_mean.amax(0) - region_mean.amin(0))[:2].max())
-    cameras: dict = {}
-
-    def cam(res: int, dt: torch.dtype):
-        if (res, dt) not in cameras:
-            cameras[(res, dt)] = framing_camera(region_mean.to(dt), res, distance=float(cam_cfg["distance"]),
-                                              field_of_view_mm=float(cam_cfg["margin"]) * extent)
-        return cameras[(res, dt)]
-
-    def light(name: str, bands: int, dt: torch.dtype) -> torch.Tensor:
-        return lights64[name][: bands * bands].to(dt)  # truncation = the same preset in fewer bands
-
-    def coeffs_of(i: int, dt: torch.dtype):
-        return shapes.shape[i : i + 1].to(dt), shapes.expression[i : i + 1].to(dt)
-
+    scene = _Scene(model, settings, regions, cache_dir, workers, progress)
+    log.info("pareto: model %s, %d baked vertices, %d held-out shapes, ground truth %s %d bands %d rays at "
+             "%d px", model.name, scene.vertex_index.numel(), scene.num_shapes, settings.ground_truth.kind,
+             scene.gt_bands, settings.ground_truth.num_rays, settings.ground_truth_resolution())
     steps = tqdm(total=6, desc="pareto", disable=not progress)
-
-    # ---------------------------------------------------------------- 1. ground truth (cached bakes)
-    gt_bake = {"num_rays": int(gt["num_rays"]), "seed": int(gt["seed"]), "workers": workers}
-    gt_transfers, gt_bake_s = cached_reference_transfers(model, shapes, gt_bands, str(gt["kind"]),
-                                                         vertex_index, gt_bake, cache_dir, progress)
-    m64 = models[torch.float64]
-    gt_renders: dict[int, tuple[list, list]] = {}
-
-    def render_ground_truth(res: int):
-        """Ground-truth images ``[{light: (res, res, 3)}]`` and baked-region pixel masks, one per shape."""
-        if res not in gt_renders:
-            images, regions = [], []
-            for i in range(num_shapes):
-                s, e = coeffs_of(i, torch.float64)
-                with torch.no_grad():
-                    verts = m64(s, e)
-                    imgs = {}
-                    for lname in ev["lights"]:
-                        out = render(verts, m64.faces, m64.albedo_mean, lights64[lname],
-                                     cam(res, torch.float64),
-                                     shading="full_prt", transfer=gt_transfers[i][None],
-                                     transfer_vertices=vertex_index, per_pixel=True)
-                        imgs[lname] = out.image[0]
-                tri = out.fragments.triangle_id[0]
-                regions.append((tri >= 0) & face_in_region[tri.clamp(min=0)])
-                images.append(imgs)
-            gt_renders[res] = (images, regions)
-        return gt_renders[res]
-
-    filtered_cache: dict[int, tuple[list, list]] = {}
-
-    def reference(res: int):
-        """The ground truth rendered at ``res`` (the same pixel centres as the image it is compared with)."""
-        return render_ground_truth(res)
-
-    def reference_filtered(res: int):
-        """The ground truth at ``gt_res`` box-filtered to ``res`` (the ideal anti-aliased image) and the
-        pixels
-        whose whole footprint lies in the baked region."""
-        if res not in filtered_cache:
-            images, regions = render_ground_truth(gt_res)
-            imgs = [{k: box_downsample(v, res) for k, v in d.items()} for d in images]
-            masks = [box_downsample(r.double(), res) >= 1.0 - 1e-12 for r in regions]
-            filtered_cache[res] = (imgs, masks)
-        return filtered_cache[res]
-
-    render_ground_truth(gt_res)
+    truth = _GroundTruth(scene)
+    truth.at(truth.resolution)
+    steps.update()
+    variants = momo_prt_variants(_Trainer(scene)) + reference_variants(settings)
+    steps.update()
+    bake_full_prt(scene, variants)
+    steps.update()
+    errors, filtered, examples = measure_errors(scene, truth, variants)
+    steps.update()
+    frames, fits = time_variants(scene, truth, variants)
     steps.update()
 
-    # ---------------------------------------------------------------- 2. training sets and fits
-    sample_opts = {k: v for k, v in train_cfg.items() if k not in ("ridge_grid", "holdout_fraction")}
-    for key, size in (("random_shape", model.num_shape), ("random_expression", model.num_expression)):
-        if sample_opts.get(key) == "all":
-            sample_opts[key] = size
-    ridge_grid = [float(r) for r in train_cfg["ridge_grid"]]
-    sets: dict[tuple, Any] = {}
-
-    def training_set(kind: str, bands: int, rays: int):
-        key = (kind, bands, rays)
-        if key not in sets:
-            opts = dict(bands=bands, kind=kind, num_rays=rays, n=base_n, **sample_opts, vertex_mask=mask)
-            sets[key] = bake_training_set(model, training_set_dir(cache_dir, model, opts), workers=workers,
-                                          progress=progress, **opts)
-        return sets[key]
-
-    per_shape_bake: dict[tuple, float] = {}
-
-    def bake_seconds_per_shape(kind: str, bands: int, rays: int) -> float:
-        key = (kind, bands, rays)
-        if key not in per_shape_bake:
-            with torch.no_grad():
-                mean_verts = model.mean.detach().cpu()
-            stats = time_round_robin({"bake": lambda: bake_transfer(
-                mean_verts, faces, bands=bands, kind=kind, num_rays=rays, vertex_mask=mask, workers=1,
-                progress=False)}, repeats=int(tm["bake_repeats"]), warmup=1, clock=clock)
-            per_shape_bake[key] = stats["bake"].median
-        return per_shape_bake[key]
-
-    def fit(kind: str, bands: int, rays: int, coefficients, n: int, source_bands: int | None = None,
-            ridge: float | None = None):
-        source_bands = source_bands or bands
-        ts = training_set(kind, source_bands, rays)
-        nv = int(ts.num_vertices)
-        grid = ridge_grid if ridge is None else [float(ridge)]  # a fixed ridge: no held-out selection
-        n_val = max(1, int(round(float(train_cfg["holdout_fraction"]) * n))) if len(grid) > 1 else 0
-
-        def batches(rng):
-            return _truncated(training_batches(ts, coefficients, rng), nv, kind, source_bands, bands)
-
-        with warnings.catch_warnings():
-            warnings.simplefilter("ignore")  # rank messages of tiny prefixes are expected and logged below
-            secs, result = time_once(lambda: fit_ridge(
-                batches(range(n - n_val)), ridge=grid if n_val else grid[:1],
-                validation=batches(range(n - n_val, n)) if n_val else None), clock)
-        for msg in result.report.get("warnings", []):
-            log.info("fit %s %d bands n=%d P=%d: %s", kind, bands, n, len(coefficients), msg)
-        module = result.to_module(bands, kind, coefficients, vertex_index=ts.vertex_index,
-                                  model_hash=model.model_hash())
-        offline = {"training_shapes": n, "bake_s_per_shape": bake_seconds_per_shape(kind, bands, rays),
-                   "fit_s": secs, "ridge": result.ridge}
-        offline["offline_s"] = n * offline["bake_s_per_shape"] + secs
-        return module, offline
-
-    def momo(knob, setting, *, kind=base_kind, bands=base_bands, rays=base_rays, coefficients=base_coeffs,
-             n=base_n, per_pixel=bool(base["per_pixel"]), resolution=base_res, dtype=base_dtype,
-             module=None, offline=None, timed_as=None, ridge=None) -> _Variant:
-        if module is None:
-            source = base_bands if (kind == base_kind and rays == base_rays and bands < base_bands) else None
-            module, offline = fit(kind, bands, rays, coefficients, n, source, ridge)
-        if dtype != module.dtype:
-            module = copy.deepcopy(module).to(dtype)
-        return _Variant(knob, setting, MOMO, kind, bands, per_pixel, resolution, dtype, module=module,
-                        offline=dict(offline or {}), timed_as=timed_as)
-
-    variants: list[_Variant] = []
-    pp_name = {True: "per-pixel", False: "per-vertex"}
-    base_v = momo(BASELINE,
-                  f"{MOMO}: {base_kind}, {base_bands} bands, {_coefficient_label(base_coeffs)} driving "
-                  "coefficients, "
-                  f"{pp_name[bool(base['per_pixel'])]}, {base_res} px, {base['dtype']}, "
-                  f"{base_n} shapes x {base_rays} rays")
-    variants.append(base_v)
-    base_name = base_v.name
-    fit_bar = tqdm(desc="fits", disable=not progress, leave=False)
-    for n in kn["training_sizes"]:
-        n = int(n)
-        if n == base_n:
-            continue
-        if n > base_n:
-            warnings.warn(f"knobs.training_sizes: {n} exceeds the baseline training set ({base_n} "
-                          "shapes); skipped", stacklevel=2)
-            continue
-        variants.append(momo("training shapes", str(n), n=n, timed_as=base_name))
-        fit_bar.update()
-    for r in kn.get("ridges") or []:
-        variants.append(momo("ridge weight", f"{float(r):g}", ridge=float(r), timed_as=base_name))
-        fit_bar.update()
-    for rays in kn["training_rays"]:
-        if int(rays) != base_rays:
-            variants.append(momo("bake rays (training)", str(int(rays)), rays=int(rays), timed_as=base_name))
-            fit_bar.update()
-    for spec in kn["coefficients"] or []:
-        c = _coefficients(spec, model)
-        if c != base_coeffs:
-            label = _coefficient_label(c) if spec != "all" else f"all: {_coefficient_label(c)}"
-            variants.append(momo("driving coefficients", label, coefficients=c))
-            fit_bar.update()
-    for kind in kn["kinds"]:
-        if kind != base_kind:
-            variants.append(momo("transfer kind", str(kind), kind=str(kind)))
-            fit_bar.update()
-    for b in sorted({int(b) for b in kn["bands"]} - {base_bands}):
-        variants.append(momo("SH bands", str(b), bands=b))
-        fit_bar.update()
-    fit_bar.close()
-    for pp in kn["per_pixel"]:
-        if bool(pp) != bool(base["per_pixel"]):
-            variants.append(momo("shading", pp_name[bool(pp)], per_pixel=bool(pp), module=base_v.module,
-                                 offline=base_v.offline))
-    for r in kn["resolutions"]:
-        if int(r) != base_res:
-            variants.append(momo("resolution", f"{int(r)} px", resolution=int(r), module=base_v.module,
-                                 offline=base_v.offline))
-    for d in kn["dtypes"]:
-        if _dtype(d) != base_dtype:
-            variants.append(momo("precision", str(d), dtype=_dtype(d), module=base_v.module,
-                                 offline=base_v.offline))
-    refs = list(kn["references"] or [])
-    if "local" in refs:
-        variants.append(_Variant(REFERENCE, "local (no shadows)", LOCAL, "none", base_bands,
-                                 bool(base["per_pixel"]), base_res, base_dtype))
-    def full_spec(kind=base_kind, bands=base_bands, rays=int(kn["full_prt_knob_rays"])):
-        return {"kind": str(kind), "bands": int(bands), "num_rays": int(rays), "seed": 0}
-
-    knob_rays = int(kn["full_prt_knob_rays"])
-    full_specs = [("bake rays (full PRT)", f"{int(r)}", full_spec(rays=int(r))) for r in kn["full_prt_rays"]]
-    full_knobs = []
-    for b in sorted({int(b) for b in kn["full_prt_bands"]} - {base_bands}):
-        full_knobs.append(("SH bands (full PRT)", str(b), full_spec(bands=b)))
-    for kind in kn["full_prt_kinds"]:
-        if kind != base_kind:
-            full_knobs.append(("transfer kind (full PRT)", str(kind), full_spec(kind=kind)))
-    if full_knobs and knob_rays not in [int(r) for r in kn["full_prt_rays"]]:
-        full_specs.append(("bake rays (full PRT)", str(knob_rays), full_spec()))
-    full_specs += full_knobs
-    if "full_prt_ground_truth_settings" in refs:
-        full_specs.append((REFERENCE,
-                           (f"full PRT with the ground truth's settings ({gt['kind']}, {gt_bands} bands, "
-                                      f"{int(gt['num_rays'])} rays, another seed)"),
-                           {"kind": str(gt["kind"]), "bands": gt_bands, "num_rays": int(gt["num_rays"]),
-                            "seed": 0}))
-    unknown = set(refs) - {"local", "full_prt_ground_truth_settings"}
-    if unknown:
-        raise ValueError(f"knobs.references: unknown {sorted(unknown)}; expected 'local', "
-                         "'full_prt_ground_truth_settings'")
-    for knob, setting, spec in full_specs:
-        variants.append(_Variant(knob, setting, FULL, spec["kind"], spec["bands"], bool(base["per_pixel"]),
-                                 base_res, base_dtype, bake=spec))
-    momo_knobs = list(dict.fromkeys(v.knob for v in variants if v.pipeline == MOMO and v.knob != BASELINE))
-    base_v.baseline_of = momo_knobs
-    for v in variants:
-        if v.knob == "bake rays (full PRT)" and v.setting == str(knob_rays):
-            v.baseline_of = list(dict.fromkeys(k for k, _, _ in full_knobs))
-    steps.update()
-
-    # --------------------------------------------------------------- 3. full PRT bakes of the held-out shapes
-    full = [v for v in variants if v.pipeline == FULL]
-    bar = tqdm(total=len(full) * num_shapes, desc="full PRT bakes", disable=not progress, leave=False)
-    for v in full:
-        for i in range(num_shapes):
-            with torch.no_grad():
-                s, e = coeffs_of(i, torch.float32)
-                verts = models[torch.float32](s, e)[0].cpu()
-                normals = models[torch.float32].vertex_normals(verts)
-            secs, res = time_once(lambda verts=verts, normals=normals, b=v.bake: bake_transfer(
-                verts, faces, normals=normals, bands=b["bands"], kind=b["kind"], num_rays=b["num_rays"],
-                seed=b["seed"], vertex_mask=mask, workers=1, progress=False), clock)
-            v.transfers.append(res.transfer)
-            v.bake_seconds.append(secs)
-            bar.update()
-    bar.close()
-    steps.update()
-
-    # ---------------------------------------------------------------- 4. errors against the ground truth
-    def shade(v: _Variant, i: int, light_t: torch.Tensor, shape, expr, camera, albedo=None):
-        mdl = models[v.dtype]
-        verts = mdl(shape, expr)
-        normals = mdl.vertex_normals(verts)
-        kw: dict[str, Any] = {"per_pixel": v.per_pixel, "normals": normals}
-        if v.pipeline == MOMO:
-            kw.update(shading="momo_prt", transfer=v.module,
-                      theta=v.module.theta_from_coefficients(shape, expr))
-        elif v.pipeline == FULL:
-            kw.update(shading="full_prt", transfer=v.transfers[i][None].to(v.dtype),
-                      transfer_vertices=vertex_index)
-        return render(verts, mdl.faces, mdl.albedo_mean if albedo is None else albedo, light_t, camera,
-                      **kw).image[0]
-
-    errors: dict[str, dict[str, float]] = {}
-    first_light = next(iter(ev["lights"]))
-    example_names = [base_v.name] + [v.name for v in variants if v.pipeline == LOCAL] + \
-        [v.name for v in variants if v.pipeline == FULL and v.knob == "bake rays (full PRT)"][-1:]
-    examples: dict[str, torch.Tensor] = {}
-    bar = tqdm(total=len(variants), desc="errors", disable=not progress, leave=False)
-    filtered_errors: dict[str, dict[str, float]] = {}
-    for v in variants:
-        refs_r, masks_r = reference(v.resolution)
-        refs_f, masks_f = reference_filtered(v.resolution)
-        per_light: dict[str, list[float]] = {name: [] for name in ev["lights"]}
-        per_light_f: dict[str, list[float]] = {name: [] for name in ev["lights"]}
-        for i in range(num_shapes):
-            s, e = coeffs_of(i, v.dtype)
-            for lname in ev["lights"]:
-                with torch.no_grad():
-                    img = shade(v, i, light(lname, v.bands, v.dtype), s, e, cam(v.resolution, v.dtype))
-                per_light[lname].append(masked_rms(img, refs_r[i][lname], masks_r[i]))
-                per_light_f[lname].append(masked_rms(img, refs_f[i][lname], masks_f[i]))
-                if i == 0 and lname == first_light and v.name in example_names:
-                    label = ("MoMo-PRT (baseline)" if v.knob == BASELINE else "local" if v.pipeline == LOCAL
-                             else f"full PRT, {v.setting} rays")
-                    examples[label] = img.double()
-        errors[v.name] = {lname: 100.0 * _nanmean(vals) for lname, vals in per_light.items()}
-        filtered_errors[v.name] = {lname: 100.0 * _nanmean(vals) for lname, vals in per_light_f.items()}
-        bar.update()
-    bar.close()
-    steps.update()
-
-    # ---------------------------------------------------------------- 5. timing, round robin
-    timed = [v for v in variants if v.timed_as is None]
-
-    def frame_fn(v: _Variant) -> Callable[[], object]:
-        s, e = coeffs_of(0, v.dtype)
-        lt, camera = light(first_light, v.bands, v.dtype), cam(v.resolution, v.dtype)
-
-        def frame():
-            with torch.no_grad():
-                return shade(v, 0, lt, s, e, camera)
-        return frame
-
-    def fit_fn(v: _Variant) -> Callable[[], object]:
-        mdl = models[v.dtype]
-        s0, e0 = coeffs_of(0, v.dtype)
-        shape = s0.clone().requires_grad_(True)
-        expr = e0.clone().requires_grad_(True)
-        color = torch.zeros(1, mdl.num_color, dtype=v.dtype, requires_grad=mdl.num_color > 0)
-        lt = light(first_light, v.bands, v.dtype).clone().requires_grad_(True)
-        aa = torch.zeros(1, 3, dtype=v.dtype, requires_grad=True)
-        tr = torch.zeros(1, 3, dtype=v.dtype, requires_grad=True)
-        target = reference(v.resolution)[0][0][first_light].to(v.dtype)
-        camera = cam(v.resolution, v.dtype)
-        leaves = [p for p in (shape, expr, color, lt, aa, tr) if p.requires_grad]
-
-        def step():
-            albedo = mdl.albedo(color)[0] if mdl.num_color else None
-            img = shade(v, 0, lt, shape, expr, camera.with_pose(aa, tr), albedo)
-            loss = (img - target).square().mean()
-            loss.backward()
-            for p in leaves:
-                p.grad = None
-            return loss
-        return step
-
-    reps = {"repeats": int(tm["repeats"]), "warmup": int(tm["warmup"]), "min_time": float(tm["min_time"]),
-            "clock": clock}
-    frame_stats = time_round_robin({v.name: frame_fn(v) for v in timed}, **reps)
-    fit_stats = time_round_robin({v.name: fit_fn(v) for v in timed}, **reps) if tm["fit_iterations"] else {}
-    steps.update()
-
-    # ---------------------------------------------------------------- 6. rows, front, picks, outputs
-    agg = str(ev["error"])
-    rows: list[dict] = []
-    for v in variants:
-        src = v.timed_as or v.name
-        frame_ms = 1e3 * frame_stats[src].median
-        fit_ms = 1e3 * fit_stats[src].median if src in fit_stats else float("nan")
-        bake_ms = 1e3 * _median(v.bake_seconds) if v.bake_seconds else 0.0
-        err = errors[v.name]
-        vals = list(err.values())
-        vals_f = list(filtered_errors[v.name].values())
-        row = {
-            "knob": v.knob, "setting": v.setting, "pipeline": v.pipeline, "kind": v.kind, "bands": v.bands,
-            "per_pixel": v.per_pixel, "resolution": v.resolution, "dtype": str(v.dtype).replace("torch.", ""),
-            "driving_coefficients": v.module.num_params if v.module is not None else "",
-            "frame_ms": frame_ms + bake_ms, "render_ms": frame_ms, "bake_ms": bake_ms,
-            "fit_ms": fit_ms + bake_ms / max(int(tm["rebake_every"]), 1),
-            "frame_q1_ms": 1e3 * frame_stats[src].q1 + bake_ms,
-            "frame_q3_ms": 1e3 * frame_stats[src].q3 + bake_ms,
-            "time_note": ("same per-frame work as the baseline (the knob changes the offline cost only)"
-                          if v.timed_as else "bake of the shape + render" if v.pipeline == FULL
-                          else "measured"),
-            "training_shapes": v.offline.get("training_shapes", ""),
-            "offline_bake_s_per_shape": v.offline.get("bake_s_per_shape", float("nan")),
-            "offline_fit_s": v.offline.get("fit_s", float("nan")),
-            "offline_s": v.offline.get("offline_s", float("nan")),
-            "ridge": v.offline.get("ridge", ""),
-            "baseline_of": list(v.baseline_of),
-            **{f"error_{k}": val for k, val in err.items()},
-            "error": (sum(vals) / len(vals)) if agg == "mean" else max(vals) if agg == "max" else err[agg],
-            **{f"filtered_{k}": val for k, val in filtered_errors[v.name].items()},
-            "error_filtered": ((sum(vals_f) / len(vals_f)) if agg == "mean" else max(vals_f) if agg == "max"
-                               else filtered_errors[v.name][agg]),
-        }
-        rows.append(row)
-    front = pareto_front([r["frame_ms"] for r in rows], [r["error"] for r in rows])
-    fit_front = pareto_front([r["fit_ms"] for r in rows],
-                             [r["error"] for r in rows]) if tm["fit_iterations"] \
-        else [False] * len(rows)
-    for r, f, ff in zip(rows, front, fit_front):
-        r["pareto"] = bool(f)
-        r["pareto_fit"] = bool(ff)
-    rules = {k: float(rec[k])
+    rows = [_row(v, errors, filtered, frames, fits, settings) for v in variants]
+    _mark_fronts(rows, bool(settings.timing.fit_iterations))
+    rec = settings.recommend
+    rules = {k: float(getattr(rec, k))
              for k in ("frame_budget_ms", "error_tolerance", "ground_truth_budget_s", "error_tie")}
-    pick_res = base_res if rec["resolution"] == "baseline" else None if rec["resolution"] is None \
-        else int(rec["resolution"])
+    base_res = int(settings.baseline.resolution)
+    pick_res = base_res if rec.resolution == "baseline" else None if rec.resolution is None \
+        else int(rec.resolution)
     picks = recommend(rows, **rules, resolution=pick_res)
     per_knob = recommend_per_knob(rows, **rules)
+    gt, tm = settings.ground_truth, settings.timing
     setup = {
-        "model": model.name, "model_hash": model.model_hash(), "baked_vertices": int(vertex_index.numel()),
-        "held_out_shapes": num_shapes, "distances": list(ev["distances"]), "lights": list(ev["lights"]),
-        "error": agg, "gt": {**{k: gt[k] for k in ("kind", "num_rays", "seed")}, "bands": gt_bands,
-                             "resolution": gt_res, "bake_s_per_shape": gt_bake_s},
-        "clock": clock, "repeats": int(tm["repeats"]), "threads": torch.get_num_threads(), "workers": workers,
-        "rebake_every": int(tm["rebake_every"]), "rules": _rules(**rules), **rules,
-        "pick_resolution": pick_res, "full_prt_knob_rays": knob_rays,
+        "model": model.name, "model_hash": model.model_hash(),
+        "baked_vertices": int(scene.vertex_index.numel()),
+        "held_out_shapes": scene.num_shapes, "distances": list(settings.evaluation.distances),
+        "lights": scene.lights, "error": str(settings.evaluation.error),
+        "gt": {"kind": gt.kind, "num_rays": gt.num_rays, "seed": gt.seed, "bands": scene.gt_bands,
+               "resolution": truth.resolution, "bake_s_per_shape": truth.bake_s},
+        "clock": scene.clock, "repeats": int(tm.repeats), "threads": torch.get_num_threads(),
+        "workers": workers,
+        "rebake_every": int(tm.rebake_every), "rules": _rules(**rules), **rules,
+        "pick_resolution": pick_res, "full_prt_knob_rays": int(settings.knobs.full_prt_knob_rays),
     }
     write_outputs(rows, picks, per_knob, setup, output_dir)
-    _plot_examples(examples, *[x[0] for x in reference(base_res)], first_light, output_dir / "examples.png")
+    first_images, first_mask = (x[0] for x in truth.at(base_res))
+    _plot_examples(examples, first_images, first_mask, scene.lights[0], output_dir / "examples.png")
     metrics = _flat_metrics(rows, picks, setup, time.perf_counter() - t_start)
     (output_dir / "metrics.json").write_text(json.dumps(metrics, indent=1, default=str))
     steps.update()
