@@ -7,7 +7,13 @@
 #   python scripts/table1.py experiment=table1_synthetic    # the paper's size: 50,248 vertices / 100,492 triangles
 #   python scripts/table1.py momo_prt.checkpoint=outputs/train/<date>/momoprt.safetensors
 #   python scripts/table1.py model=synthetic model.resolution=16 render.width=32 repeats=2 full_prt.repeats=1   # smoke test
+# full_prt, ray_selection and momo_prt (with momo_prt.train): the dataclasses FullPRTSettings,
+# RaySelectionSettings and MomoPRTSettings of momoprt_torch.experiments.speed hold their options, defaults
+# and meanings (ConfigStore schemas table1/*; `python scripts/table1.py --cfg job` prints them).
 defaults:
+  - table1/full_prt@full_prt: default           # the embree bake of every new sample
+  - table1/ray_selection@ray_selection: default  # the full-PRT ray count, measured on the first sample
+  - table1/momo_prt@momo_prt: default           # kinds, checkpoint, the small in-run regression (train)
   - _self_
   - hydra: default
   - paths: default
@@ -30,30 +36,5 @@ warmup: 2
 min_time: 0.0       # > 0: more rounds until each method ran this many seconds
 cpu_clock: true     # a second round robin on the process CPU clock (load-robust MoMo/local ratio)
 threads: 1          # torch intra-op threads for local and MoMo-PRT (the paper: 1); null = torch default
-full_prt:
-  kind: matrix      # the paper's 9x9 transfer matrices (vector bakes trace the same rays)
-  workers: 2        # bake processes (the paper: 6 threads); 1 = in the main process
-  repeats: 3
-  warmup: 1
-  seed: 0
-  default_rays: 1024   # the library default, timed beside the selected count
-  num_rays: null       # null = the smallest count of ray_selection within its tolerance
-ray_selection:      # measured on the first sample
-  ray_counts: [64, 128, 256, 512, 1024]
-  reference_rays: 8192
-  reference_seed: 1000003
-  tolerance: 0.01   # relative RMS shadowed irradiance over the baked vertices
-  light: side
-momo_prt:
-  kinds: [vector, matrix]
-  checkpoint: null  # a TransferRegression (.safetensors) for its kind; kinds without one are trained here
-  train:            # a small real regression (its weights do not change the timing; its images are real)
-    num_rays: 64
-    n: 32
-    k: 2
-    seed: 0
-    shard_size: 8
-    params: null    # driving coefficients; null = the paper's first 3 shape + 3 expression
-    workers: 2
 save_images: true
 progress: true

@@ -7,10 +7,12 @@ Every public function of the package validates its tensors with these helpers in
 
 from __future__ import annotations
 
+import copy
+import dataclasses
 import hashlib
 import math
 from collections.abc import Iterable, Mapping, Sequence
-from typing import Any
+from typing import Any, TypeVar
 
 import numpy as np
 import torch
@@ -25,6 +27,7 @@ __all__ = [
     "check_shape",
     "check_tensor",
     "check_unit_vectors",
+    "coerce_settings",
     "name_list",
     "tensor_checksum",
     "vertex_mask_indices",
@@ -211,6 +214,37 @@ def check_keys(options: Mapping[str, Any], allowed: Iterable[str], name: str) ->
     unknown = sorted(str(k) for k in options if k not in allowed)
     if unknown:
         raise ValueError(f"{name}: unknown option(s) {unknown}; expected keys from {sorted(allowed)}")
+
+
+_Settings = TypeVar("_Settings")
+
+
+def coerce_settings(cls: type[_Settings], value: Any, name: str) -> _Settings:
+    """A settings dataclass from ``None`` (its defaults), an instance (a copy) or a mapping of its fields
+    (a config node as a dict; a ``_target_`` key is ignored); an unknown key fails, naming it.
+
+    Example:
+        >>> from dataclasses import dataclass
+        >>> @dataclass
+        ... class Timing:
+        ...     repeats: int = 3
+        >>> coerce_settings(Timing, {"repeats": 5}, "timing"), coerce_settings(Timing, None, "timing")
+        (Timing(repeats=5), Timing(repeats=3))
+        >>> coerce_settings(Timing, {"repeat": 5}, "timing")
+        Traceback (most recent call last):
+        ...
+        ValueError: timing: unknown option(s) ['repeat']; expected keys from ['repeats']
+    """
+    if value is None:
+        return cls()
+    if isinstance(value, cls):
+        return copy.deepcopy(value)
+    if not isinstance(value, Mapping):
+        raise TypeError(f"{name}: expected a {cls.__name__} or a mapping of its options, got "
+                        f"{type(value).__name__}")
+    opts = {k: v for k, v in dict(value).items() if k != "_target_"}
+    check_keys(opts, {f.name for f in dataclasses.fields(cls)}, name)
+    return cls(**copy.deepcopy(opts))
 
 
 def check_unit_vectors(x: torch.Tensor, name: str, tol: float = 1e-2) -> None:

@@ -12,6 +12,9 @@ group                          dataclass
 ``fitter/full_prt``            :class:`momoprt_torch.fitting.FullPRTOptions`
 ``pareto/<section>``           each section of :class:`momoprt_torch.experiments.pareto.ParetoSettings`
                                (``baseline``, ``training``, ...; ``- pareto/baseline@baseline: default``)
+``table1/full_prt``            :class:`momoprt_torch.experiments.speed.FullPRTSettings`
+``table1/ray_selection``       :class:`momoprt_torch.experiments.speed.RaySelectionSettings`
+``table1/momo_prt``            :class:`momoprt_torch.experiments.speed.MomoPRTSettings`
 =============================  ==============================================================
 
 Experiment schemas are named by import path, like a ``_target_``, so that the library imports no
@@ -43,7 +46,10 @@ _PARETO = {"baseline": "Baseline", "training": "Training", "ground_truth": "Grou
            "recommend": "Recommend"}
 SCHEMAS = (("fitter/illumination", IlluminationOptions), ("fitter/full_prt", FullPRTOptions),
            *[(f"pareto/{section}", f"momoprt_torch.experiments.pareto.{cls}Settings")
-             for section, cls in _PARETO.items()])
+             for section, cls in _PARETO.items()],
+           ("table1/full_prt", "momoprt_torch.experiments.speed.FullPRTSettings"),
+           ("table1/ray_selection", "momoprt_torch.experiments.speed.RaySelectionSettings"),
+           ("table1/momo_prt", "momoprt_torch.experiments.speed.MomoPRTSettings"))
 
 
 def register_configs() -> None:

@@ -19,45 +19,29 @@ import hydra
 from omegaconf import DictConfig, OmegaConf
 
 from momoprt_torch.checks import name_list
+from momoprt_torch.config_store import register_configs
+from momoprt_torch.experiments.speed import run_table1
 from momoprt_torch.timing import torch_threads
 
 log = logging.getLogger("table1")
+register_configs()
+#: the keys of the render group run_table1 takes
+RENDER_KEYS = ("width", "height", "per_pixel", "antialias", "cull_backfaces", "background")
 
 
 def run(cfg: DictConfig) -> dict:
     """The script's work on a composed config; returns the metrics dict."""
-    from momoprt_torch.experiments.speed import run_table1
-
     model = hydra.utils.instantiate(cfg.model)
     light = hydra.utils.instantiate(cfg.light)
+    render = OmegaConf.to_container(cfg.render, resolve=True)
+    options = {k: cfg[k] for k in ("bands", "sigma", "seed", "repeats", "warmup", "min_time", "cpu_clock",
+                                   "save_images", "progress")}
+    sections = {k: OmegaConf.to_container(cfg[k], resolve=True)
+                for k in ("camera", "full_prt", "ray_selection", "momo_prt")}
     with torch_threads(cfg.threads):
-        r = cfg.render
-        metrics = run_table1(
-            model,
-            cfg.paths.output_dir,
-            cache_dir=cfg.paths.cache_dir,
-            regions=name_list(cfg.regions, "regions"),
-            bands=int(cfg.bands),
-            light=light,
-            width=int(r.width),
-            height=None if r.height is None else int(r.height),
-            per_pixel=bool(r.per_pixel),
-            antialias=bool(r.antialias),
-            cull_backfaces=bool(r.cull_backfaces),
-            background=list(r.background),
-            camera=OmegaConf.to_container(cfg.camera, resolve=True),
-            sigma=float(cfg.sigma),
-            seed=int(cfg.seed),
-            repeats=int(cfg.repeats),
-            warmup=int(cfg.warmup),
-            min_time=float(cfg.min_time),
-            cpu_clock=bool(cfg.cpu_clock),
-            full_prt=OmegaConf.to_container(cfg.full_prt, resolve=True),
-            ray_selection=OmegaConf.to_container(cfg.ray_selection, resolve=True),
-            momo_prt=OmegaConf.to_container(cfg.momo_prt, resolve=True),
-            save_images=bool(cfg.save_images),
-            progress=bool(cfg.progress),
-        )
+        metrics = run_table1(model, cfg.paths.output_dir, cache_dir=cfg.paths.cache_dir,
+                             regions=name_list(cfg.regions, "regions"), light=light, **options, **sections,
+                             **{k: render[k] for k in RENDER_KEYS})
     path = Path(cfg.paths.output_dir) / "metrics.json"
     path.write_text(json.dumps(metrics, indent=2, default=str))
     log.info("\n%s", (Path(cfg.paths.output_dir) / "table1.md").read_text())

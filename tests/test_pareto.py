@@ -250,7 +250,7 @@ def test_run_pareto_rejects_bad_settings(tmp_path):
         _tiny_run(tmp_path, ground_truth={"resolution": 30})
     with pytest.raises(ValueError, match="at least the largest tested band count"):
         _tiny_run(tmp_path, ground_truth={"bands": 2})
-    with pytest.raises(ValueError, match="unknown options"):
+    with pytest.raises(ValueError, match=r"timing: unknown option\(s\) \['repeat'\]"):
         _tiny_run(tmp_path, timing={"repeat": 3})
 
 

@@ -173,7 +173,7 @@ def test_train_small_regression_is_real(tiny, tmp_path):
     index = torch.arange(tiny.num_vertices)
     with pytest.warns(UserWarning):  # 8 shapes for 6 coefficients: the ridge path warns, as it should
         reg, info = train_small_regression(tiny, tmp_path, index, kind="matrix", num_rays=16, n=8, k=1,
-                                           shard_size=4)
+                                           shard_size=4, workers=1)
     assert info["trained"] and reg.kind == "matrix" and reg.num_vertices == tiny.num_vertices
     # the mean shape's transfer is close to its own bake (the regression learnt something real)
     t = reg(torch.zeros(1, reg.num_params))[0]

@@ -55,7 +55,7 @@ from typing import Any, Optional
 import torch
 from tqdm.auto import tqdm
 
-from ..checks import ShapeError
+from ..checks import ShapeError, coerce_settings
 from ..io import linear_to_srgb
 from ..metrics import masked_rms
 from ..morphable import MorphableModel
@@ -238,7 +238,7 @@ class ParetoSettings:
         >>> ParetoSettings.coerce({"timing": {"repeat": 3}})  # doctest: +ELLIPSIS
         Traceback (most recent call last):
         ...
-        ValueError: timing: unknown options ['repeat']; expected some of [...]
+        ValueError: timing: unknown option(s) ['repeat']; expected keys from [...]
     """
 
     baseline: BaselineSettings = field(default_factory=BaselineSettings)
@@ -297,23 +297,12 @@ class ParetoSettings:
 
 
 def _coerce_section(name: str, given: Any):
-    cls = SECTIONS[name]
-    if given is None:
-        return cls()
-    if isinstance(given, cls):
-        return copy.deepcopy(given)
-    if not isinstance(given, Mapping):
-        raise TypeError(f"{name}: expected a {cls.__name__} or a mapping of its options, got "
-                        f"{type(given).__name__}")
-    opts = {k: v for k, v in dict(given).items() if k != "_target_"}
-    known = {f.name for f in fields(cls)}
-    unknown = sorted(set(opts) - known)
-    if unknown and name == "training":
-        extra = {k: opts.pop(k) for k in unknown}
-        opts["options"] = {**dict(opts.get("options") or {}), **extra}
-    elif unknown:
-        raise ValueError(f"{name}: unknown options {unknown}; expected some of {sorted(known)}")
-    return cls(**copy.deepcopy(opts))
+    if name == "training" and isinstance(given, Mapping):
+        known = {f.name for f in fields(TrainingSettings)}
+        extra = {k: v for k, v in given.items() if k not in known}
+        given = {**{k: v for k, v in given.items() if k in known},
+                 "options": {**dict(given.get("options") or {}), **extra}}
+    return coerce_settings(SECTIONS[name], given, name)
 
 
 #: The defaults of every section of :class:`ParetoSettings`, as plain dicts.

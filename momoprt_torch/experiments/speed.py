@@ -37,11 +37,13 @@ import math
 import time
 import warnings
 from collections.abc import Mapping, Sequence
+from dataclasses import asdict, dataclass, field
 from pathlib import Path
-from typing import Any
+from typing import Any, Optional
 
 import torch
 
+from ..checks import coerce_settings
 from ..io import linear_to_srgb, write_image
 from ..mesh import vertex_normals
 from ..metrics import masked_rms, relative_rms
@@ -65,7 +67,11 @@ log = logging.getLogger(__name__)
 __all__ = [
     "PAPER_SPEEDUP",
     "STAGES",
+    "FullPRTSettings",
+    "MomoPRTSettings",
+    "RaySelectionSettings",
     "SampleRenderer",
+    "SmallRegressionSettings",
     "plot_table1",
     "ray_count_errors",
     "run_table1",
@@ -83,6 +89,72 @@ PAPER_SPEEDUP = {"full_prt": 1.0, "momo_prt": 685.0, "local": 1410.0}
 #: time of the local model.
 GOAL_SPEEDUP = 1000.0
 GOAL_LOCAL_RATIO = 1.25
+
+
+# --------------------------------------------------------------------------------------- settings
+# typing.Optional, not "X | None": OmegaConf's structured configs read these annotations at runtime.
+@dataclass
+class FullPRTSettings:
+    """Full PRT in Table 1: an embree bake of every new sample."""
+
+    kind: str = "matrix"          # the paper's 9x9 transfer matrices (vector bakes trace the same rays)
+    workers: int = 2              # bake processes (the paper: 6 threads); 1 = in the main process
+    repeats: int = 3
+    warmup: int = 1
+    seed: int = 0
+    default_rays: int = 1024      # the library default, timed beside the selected count
+    # None = the smallest count of the ray selection within its tolerance
+    num_rays: Optional[int] = None  # noqa: UP045
+
+    def __post_init__(self):
+        _check_kind(self.kind, "full_prt.kind")
+        if int(self.repeats) < 1:
+            raise ValueError(f"full_prt.repeats: expected >= 1, got {self.repeats}")
+
+
+@dataclass
+class RaySelectionSettings:
+    """The full-PRT ray count, measured on the first sample against a high-ray reference."""
+
+    ray_counts: list[int] = field(default_factory=lambda: [64, 128, 256, 512, 1024])
+    reference_rays: int = 8192
+    reference_seed: int = 1_000_003
+    tolerance: float = 0.01       # relative RMS shadowed irradiance over the baked vertices
+    light: str = "side"
+
+
+@dataclass
+class SmallRegressionSettings:
+    """A small real MoMo-PRT regression trained in the run (:func:`train_small_regression`): its weights do
+    not change the timing, its images are real."""
+
+    num_rays: int = 64
+    n: int = 32
+    k: int = 2
+    seed: int = 0
+    shard_size: int = 8
+    params: Any = None            # driving coefficients; None = the paper's first 3 shape + 3 expression
+    workers: int = 2
+
+
+@dataclass
+class MomoPRTSettings:
+    """The MoMo-PRT methods of Table 1."""
+
+    kinds: list[str] = field(default_factory=lambda: ["vector", "matrix"])
+    # a TransferRegression (.safetensors) for its kind; kinds without one are trained in the run
+    checkpoint: Optional[str] = None  # noqa: UP045
+    train: SmallRegressionSettings = field(default_factory=SmallRegressionSettings)
+
+    def __post_init__(self):
+        for k in self.kinds:
+            _check_kind(k, "momo_prt.kinds")
+        self.train = coerce_settings(SmallRegressionSettings, self.train, "momo_prt.train")
+
+
+def _check_kind(kind: str, name: str) -> None:
+    if kind not in ("vector", "matrix"):
+        raise ValueError(f"{name}: expected transfer kind 'vector' or 'matrix', got {kind!r}")
 
 
 # --------------------------------------------------------------------------------------- the ray count
@@ -380,42 +452,39 @@ def train_small_regression(
     *,
     kind: str,
     bands: int = 3,
-    num_rays: int = 64,
-    n: int = 16,
-    k: int = 1,
-    seed: int = 0,
-    shard_size: int = 8,
-    params: Any = None,
-    workers: int = 1,
+    settings: SmallRegressionSettings | Mapping[str, Any] | None = None,
     progress: bool = True,
+    **options: Any,
 ):
     """A real, small MoMo-PRT regression trained in the run: a tiny training set baked with embree (cached
     in ``cache_dir``) and the closed-form ridge fit (:func:`momoprt_torch.regression.fit_from_training_set`).
 
     Its weights' values do not change the timing (one GEMM over the same bytes); its images are real.
+    ``settings`` (:class:`SmallRegressionSettings`) with ``options`` (its fields) replacing some.
 
     Returns:
         ``(regression, info)`` with the training-set folder, sizes and seconds.
     """
+    s = coerce_settings(SmallRegressionSettings, settings, "train")
+    s = coerce_settings(SmallRegressionSettings, {**asdict(s), **options}, "train")
     mask = torch.zeros(model.num_vertices, dtype=torch.bool)
     mask[vertex_index] = True
-    options = {"bands": int(bands), "kind": kind, "num_rays": int(num_rays), "n": int(n), "k": int(k),
-               "seed": int(seed), "shard_size": int(shard_size), "vertex_mask": mask}
-    out = training_set_dir(cache_dir, model, options)
+    bake = {"bands": int(bands), "kind": kind, "num_rays": int(s.num_rays), "n": int(s.n), "k": int(s.k),
+            "seed": int(s.seed), "shard_size": int(s.shard_size), "vertex_mask": mask}
+    out = training_set_dir(cache_dir, model, bake)
     t0 = time.perf_counter()
-    ts = bake_training_set(model, out, workers=int(workers), progress=progress, **options)
+    ts = bake_training_set(model, out, workers=int(s.workers), progress=progress, **bake)
     t_bake = time.perf_counter() - t0
     t0 = time.perf_counter()
-    reg, report = fit_from_training_set(ts, params=params, model=model, progress=progress)
-    info = {"trained": True, "training_set": str(out), "samples": int(n), "num_rays": int(num_rays),
+    reg, report = fit_from_training_set(ts, params=s.params, model=model, progress=progress)
+    info = {"trained": True, "training_set": str(out), "samples": int(s.n), "num_rays": int(s.num_rays),
             "bake_seconds": t_bake, "fit_seconds": time.perf_counter() - t0,
             "validation_relative": (report.get("validation") or {}).get("relative")}
     return reg, info
 
 
-def _regressions(
-    model, kinds, checkpoint, train, cache_dir, vertex_index, bands, progress
-) -> tuple[dict, dict]:
+def _regressions(model, mp: MomoPRTSettings, cache_dir, vertex_index, bands, progress) -> tuple[dict, dict]:
+    kinds, checkpoint = mp.kinds, mp.checkpoint
     regs, info = {}, {}
     if checkpoint:
         path = Path(str(checkpoint))
@@ -440,7 +509,7 @@ def _regressions(
             continue
         log.info("training a small MoMo-PRT regression (%s) in the run", kind)
         regs[kind], info[kind] = train_small_regression(model, cache_dir, vertex_index, kind=kind,
-                                                        bands=bands, progress=progress, **dict(train or {}))
+                                                        bands=bands, settings=mp.train, progress=progress)
     for kind, reg in regs.items():
         reg.requires_grad_(False)
         info[kind].update(vertices=int(reg.num_vertices), params=int(reg.num_params),
@@ -453,6 +522,140 @@ def _regressions(
 def _stats_ms(s: TimingStats) -> dict:
     return {"median": 1e3 * s.median, "q1": 1e3 * s.q1, "q3": 1e3 * s.q3, "min": 1e3 * s.min,
             "repeats": s.repeats, "clock": s.clock}
+
+
+@dataclass
+class _Sampling:
+    """What every method of one run shares: the model, camera, light, sample sequence and render flags."""
+
+    model: Any
+    camera: Camera
+    light: torch.Tensor
+    vertex_index: torch.Tensor
+    pool: Any
+    options: dict  # sigma, seed, per_pixel, antialias, cull_backfaces, background
+
+    def renderer(self, method: str, **kw) -> SampleRenderer:
+        return SampleRenderer(self.model, self.camera, self.light, method, vertex_index=self.vertex_index,
+                              pool=self.pool, **self.options, **kw)
+
+
+def _full_prt_ray_count(sampling: _Sampling, fp: FullPRTSettings, rs: RaySelectionSettings, bands: int,
+                        progress: bool) -> tuple[dict, dict | None]:
+    """The given ray count, or the smallest within tolerance measured on the first sample (and the sweep)."""
+    if fp.num_rays:
+        return {"num_rays": int(fp.num_rays), "met": None, "error": None, "tolerance": rs.tolerance,
+                "given": True}, None
+    first = SampleRenderer(sampling.model, sampling.camera, sampling.light, "local", **sampling.options)
+    first()
+    sweep = ray_count_errors(first.last["vertices"][0], sampling.model.faces, first.last["normals"][0],
+                             sampling.vertex_index, kind=fp.kind, bands=bands, ray_counts=rs.ray_counts,
+                             reference_rays=rs.reference_rays, light=rs.light, seed=fp.seed,
+                             reference_seed=rs.reference_seed, pool=sampling.pool, progress=progress)
+    return {**select_ray_count(sweep["errors"], float(rs.tolerance)), "given": False}, sweep
+
+
+def _first_sample_images(sampling: _Sampling, renderers: Mapping[str, SampleRenderer],
+                         references: Mapping[str, SampleRenderer], kinds: Sequence[str]):
+    """The first sample's image per method (and full PRT per transfer kind), the shadowed region's pixels,
+    and each image's RMS against full PRT of the same kind (local: against both)."""
+    images, outputs = {}, {}
+    for name, r in [*renderers.items(), *((f"full_prt_{k}", r) for k, r in references.items())]:
+        r.reset()
+        outputs[name] = r()
+        images[name] = outputs[name].image[0]
+        r.reset()
+    model = sampling.model
+    baked = torch.zeros(model.num_vertices, dtype=torch.bool)
+    baked[sampling.vertex_index] = True
+    tri_baked = baked[model.faces].all(1)
+    tid = outputs["local"].fragments.triangle_id[0]
+    region_px = (tid >= 0) & tri_baked[tid.clamp_min(0)]
+    rmse = {}
+    for kind in kinds:
+        full = images[f"full_prt_{kind}"]
+        rmse[f"momo_prt_{kind}_vs_full_prt"] = masked_rms(images[f"momo_prt_{kind}"], full, region_px)
+        rmse[f"local_vs_full_prt_{kind}"] = masked_rms(images["local"], full, region_px)
+    return images, region_px, rmse
+
+
+def _time_methods(renderers: Mapping[str, SampleRenderer], full: Mapping[str, SampleRenderer],
+                  fp: FullPRTSettings, repeats: int, warmup: int, min_time: float, cpu_clock: bool) -> dict:
+    """Local and MoMo-PRT round robin (wall, and again on the CPU clock), then full PRT over fewer rounds;
+    the per-stage medians of each."""
+    log.info("timing local and MoMo-PRT: %d rounds after %d warm-up", repeats, warmup)
+    rounds = {"repeats": int(repeats), "warmup": int(warmup), "min_time": float(min_time)}
+    for r in renderers.values():
+        r.reset()
+    fast = time_round_robin(renderers, **rounds, clock="wall")
+    stages = {name: r.stage_medians(fast[name].repeats) for name, r in renderers.items()}
+    fast_cpu = None
+    if cpu_clock:
+        for r in renderers.values():
+            r.reset()
+        fast_cpu = time_round_robin(renderers, **rounds, clock="cpu")
+    log.info("timing full PRT (%s, %s rays, %d processes): %d rounds after %d warm-up", fp.kind,
+             sorted({r.bake["num_rays"] for r in full.values()}), fp.workers, fp.repeats, fp.warmup)
+    for r in full.values():
+        r.reset()
+    slow = time_round_robin(full, repeats=int(fp.repeats), warmup=int(fp.warmup), clock="wall")
+    stages.update({name: r.stage_medians(slow[name].repeats) for name, r in full.items()})
+    full_cpu = {name: TimingStats.from_samples(r.cpu_seconds[-slow[name].repeats:], "cpu")
+                for name, r in full.items()}
+    return {"fast": fast, "fast_cpu": fast_cpu, "slow": slow, "full_cpu": full_cpu, "stages": stages}
+
+
+def _headline_metrics(t: Mapping[str, Any], kinds: Sequence[str], n_def: int, n_sel: int,
+                      image_rmse: Mapping[str, float]) -> dict:
+    """Times, speed-ups against full PRT (selected and default rays, wall and CPU), MoMo-PRT against local,
+    image errors and the goals, as flat keys."""
+    fast, fast_cpu, full_cpu, stages = t["fast"], t["fast_cpu"], t["full_cpu"], t["stages"]
+    timed: dict[str, TimingStats] = {**fast, **t["slow"]}
+    ref_default = f"full_prt_{n_def}rays" if n_def != n_sel else "full_prt"
+    metrics: dict[str, Any] = {f"time_ms/{name}": 1e3 * s.median for name, s in timed.items()}
+    metrics.update({f"speedup/{name}": timed["full_prt"].median / s.median for name, s in timed.items()})
+    metrics.update({f"speedup_{n_def}rays/{name}": timed[ref_default].median / s.median
+                    for name, s in timed.items()})
+    if fast_cpu is not None:
+        # Load-robust: CPU time of local / MoMo-PRT against full PRT's critical-path CPU time (this
+        # process + the busiest bake worker), i.e. what idle cores would give.
+        metrics.update({f"speedup_cpu/{name}": full_cpu["full_prt"].median / s.median
+                        for name, s in fast_cpu.items()})
+    metrics["time_ms_cpu/full_prt"] = 1e3 * full_cpu["full_prt"].median
+    for kind in kinds:
+        name = f"momo_prt_{kind}"
+        metrics[f"speedup_transfer/{name}"] = stages["full_prt"]["transfer"] / stages[name]["transfer"]
+        metrics[f"ratio/{name}_vs_local"] = fast[name].median / fast["local"].median
+        if fast_cpu is not None:
+            metrics[f"ratio_cpu/{name}_vs_local"] = fast_cpu[name].median / fast_cpu["local"].median
+    metrics.update({f"image_rmse/{key}": val for key, val in image_rmse.items()})
+    for kind in kinds:
+        name = f"momo_prt_{kind}"
+        metrics[f"goal/{name}_{GOAL_SPEEDUP:g}x_full_prt"] = bool(metrics[f"speedup/{name}"] >= GOAL_SPEEDUP)
+        metrics[f"goal/{name}_within_{GOAL_LOCAL_RATIO:g}x_local"] = bool(metrics[f"ratio/{name}_vs_local"]
+                                                                          <= GOAL_LOCAL_RATIO)
+    return metrics
+
+
+def _method_details(t: Mapping[str, Any], metrics: Mapping[str, Any], full: Mapping[str, SampleRenderer],
+                    fp: FullPRTSettings) -> dict:
+    """Per method: timing statistics, stage medians, speed-up and what it is."""
+    fast, fast_cpu = t["fast"], t["fast_cpu"]
+    methods = {}
+    for name, s in {**fast, **t["slow"]}.items():
+        m = {"time_ms": _stats_ms(s), "stages_ms": {k: 1e3 * v for k, v in t["stages"][name].items()},
+             "speedup": metrics[f"speedup/{name}"]}
+        if name in fast:
+            m["method"] = "local" if name == "local" else "momo_prt"
+            if fast_cpu is not None:
+                m["cpu_time_ms"] = _stats_ms(fast_cpu[name])
+        else:
+            m.update(method="full_prt", kind=fp.kind, num_rays=full[name].bake["num_rays"],
+                     workers=int(fp.workers), cpu_time_ms=_stats_ms(t["full_cpu"][name]))
+        if name.startswith("momo_prt_"):
+            m["kind"] = name[len("momo_prt_"):]
+        methods[name] = m
+    return methods
 
 
 def run_table1(
@@ -476,13 +679,16 @@ def run_table1(
     warmup: int = 2,
     min_time: float = 0.0,
     cpu_clock: bool = True,
-    full_prt: Mapping[str, Any] | None = None,
-    ray_selection: Mapping[str, Any] | None = None,
-    momo_prt: Mapping[str, Any] | None = None,
+    full_prt: FullPRTSettings | Mapping[str, Any] | None = None,
+    ray_selection: RaySelectionSettings | Mapping[str, Any] | None = None,
+    momo_prt: MomoPRTSettings | Mapping[str, Any] | None = None,
     save_images: bool = True,
     progress: bool = True,
 ) -> dict:
     """Run Table 1; write ``table1.json``, ``table1.md``, ``table1.png`` (and ``renders/``) to ``output_dir``.
+
+    Phases: the MoMo-PRT regressions (a checkpoint, or trained in the run), the full-PRT ray count
+    (:func:`ray_count_errors`), the first sample's images, round-robin timing, then the metrics.
 
     Args:
         model: the morphable model (its mesh is the one timed).
@@ -497,12 +703,9 @@ def run_table1(
         sigma, seed: the sample sequence (sample ``i`` is the same for every method).
         repeats, warmup, min_time: round-robin timing of local and MoMo-PRT (medians of ``repeats``).
         cpu_clock: also time local and MoMo-PRT on the process CPU clock (ratios robust to machine load).
-        full_prt: ``kind`` (matrix), ``workers`` (2 processes), ``repeats`` (3), ``warmup`` (1), ``seed``
-            (0), ``default_rays`` (1024, also timed), ``num_rays`` (``None``: selected in the run).
-        ray_selection: ``ray_counts`` (64..1024), ``reference_rays`` (8192), ``reference_seed``,
-            ``tolerance`` (0.01), ``light`` ("side").
-        momo_prt: ``kinds`` ([vector, matrix]), ``checkpoint`` (a TransferRegression for its kind; other
-            kinds are trained), ``train`` (:func:`train_small_regression` options).
+        full_prt: :class:`FullPRTSettings` (or a mapping of its fields).
+        ray_selection: :class:`RaySelectionSettings`.
+        momo_prt: :class:`MomoPRTSettings` (``train``: :class:`SmallRegressionSettings`).
         save_images: write the first sample's render per method to ``renders/`` and ``renders.png``.
         progress: progress bars.
 
@@ -514,184 +717,72 @@ def run_table1(
         ``momo_prt``, ``settings``, ``machine``.
     """
     t_start = time.perf_counter()
+    fp = coerce_settings(FullPRTSettings, full_prt, "full_prt")
+    rs = coerce_settings(RaySelectionSettings, ray_selection, "ray_selection")
+    mp = coerce_settings(MomoPRTSettings, momo_prt, "momo_prt")
+    if int(repeats) < 1:
+        raise ValueError(f"repeats: expected >= 1, got {repeats}")
     out = Path(output_dir)
     out.mkdir(parents=True, exist_ok=True)
     cache_dir = Path(cache_dir) if cache_dir is not None else out / "cache"
-    fp = {"kind": "matrix", "workers": 2, "repeats": 3, "warmup": 1, "seed": 0, "default_rays": 1024,
-          "num_rays": None, **dict(full_prt or {})}
-    rs = {"ray_counts": [64, 128, 256, 512, 1024], "reference_rays": 8192, "reference_seed": 1_000_003,
-          "tolerance": 0.01, "light": "side", **dict(ray_selection or {})}
-    mp = {"kinds": ["vector", "matrix"], "checkpoint": None, "train": {}, **dict(momo_prt or {})}
-    kinds = list(mp["kinds"])
-    for k in kinds + [fp["kind"]]:
-        if k not in ("vector", "matrix"):
-            raise ValueError(f"transfer kind: expected 'vector' or 'matrix', got {k!r}")
-    if int(repeats) < 1 or int(fp["repeats"]) < 1:
-        raise ValueError(f"repeats: expected >= 1, got {repeats} (local/MoMo) and {fp['repeats']} (full PRT)")
+    kinds = list(mp.kinds)
     machine_start = machine_info()
     dtype = model.dtype
     vertex_index = model.region_indices(regions).cpu()
-    lt = (light_preset(light, bands, dtype=dtype) if isinstance(light,
-                                                                str) else torch.as_tensor(light)).to(dtype)
-    bg = float(background) if isinstance(background, (int, float)) else torch.as_tensor(list(background),
-                                                                                        dtype=dtype)
+    lt = light_preset(light, bands, dtype=dtype) if isinstance(light, str) else torch.as_tensor(light)
+    lt = lt.to(dtype)
+    bg = (float(background) if isinstance(background, (int, float))
+          else torch.as_tensor(list(background), dtype=dtype))
     cam = framing_camera(model.mean.detach(), int(width), None if height is None else int(height),
                          **dict(camera or {}))
-    common = {"sigma": sigma, "seed": seed, "per_pixel": per_pixel, "antialias": antialias,
-              "cull_backfaces": cull_backfaces, "background": bg}
+    options = {"sigma": sigma, "seed": seed, "per_pixel": per_pixel, "antialias": antialias,
+               "cull_backfaces": cull_backfaces, "background": bg}
     log.info("Table 1 on %s: %d vertices, %d triangles, %d shadowed (regions %s), %dx%d px", model.name,
              model.num_vertices, model.num_faces, vertex_index.numel(), list(regions) if regions else "all",
              cam.width, cam.height)
 
     # MoMo-PRT before the bake pool starts: its training set bakes with its own processes.
     t0 = time.perf_counter()
-    regs, momo_info = _regressions(model, kinds, mp["checkpoint"], mp["train"], cache_dir, vertex_index,
-                                   bands, progress)
+    regs, momo_info = _regressions(model, mp, cache_dir, vertex_index, bands, progress)
     momo_seconds = time.perf_counter() - t0
 
-    workers = int(fp["workers"])
+    workers = int(fp.workers)
     with (BakePool(workers) if workers > 1 else contextlib.nullcontext()) as pool:
-        # -- the full-PRT ray count, measured on the first sample
-        first = SampleRenderer(model, cam, lt, "local", **common)
-        first()
-        v0, n0 = first.last["vertices"][0], first.last["normals"][0]
-        if fp["num_rays"]:
-            selection = {"num_rays": int(fp["num_rays"]), "met": None, "error": None,
-                         "tolerance": rs["tolerance"], "given": True}
-            sweep = None
-        else:
-            sweep = ray_count_errors(v0, model.faces, n0, vertex_index, kind=fp["kind"], bands=bands,
-                                     ray_counts=rs["ray_counts"], reference_rays=rs["reference_rays"],
-                                     light=rs["light"], seed=fp["seed"], reference_seed=rs["reference_seed"],
-                                     pool=pool, progress=progress)
-            selection = {**select_ray_count(sweep["errors"], float(rs["tolerance"])), "given": False}
-        n_sel = int(selection["num_rays"])
-        n_def = int(fp["default_rays"])
+        sampling = _Sampling(model, cam, lt, vertex_index, pool, options)
+        selection, sweep = _full_prt_ray_count(sampling, fp, rs, bands, progress)
+        n_sel, n_def = int(selection["num_rays"]), int(fp.default_rays)
         log.info("full PRT ray count: %d (%s)", n_sel, selection)
-
-        def make(method, **kw):
-            return SampleRenderer(model, cam, lt, method, vertex_index=vertex_index, pool=pool, **common,
-                                  **kw)
-
-        bake_kw = {"kind": fp["kind"], "seed": int(fp["seed"]), "workers": workers}
-        renderers = {"local": make("local")}
-        for kind in kinds:
-            renderers[f"momo_prt_{kind}"] = make("momo_prt", regression=regs[kind])
-        full = {"full_prt": make("full_prt", bake={**bake_kw, "num_rays": n_sel})}
+        bake = {"kind": fp.kind, "seed": int(fp.seed), "workers": workers}
+        renderers = {"local": sampling.renderer("local"),
+                     **{f"momo_prt_{k}": sampling.renderer("momo_prt", regression=regs[k]) for k in kinds}}
+        full = {"full_prt": sampling.renderer("full_prt", bake={**bake, "num_rays": n_sel})}
         if n_def != n_sel:
-            full[f"full_prt_{n_def}rays"] = make("full_prt", bake={**bake_kw, "num_rays": n_def})
-
-        # -- sanity: the first sample's images (MoMo-PRT against full PRT of the same transfer kind)
-        images, outputs = {}, {}
-        fprt_first = {fp["kind"]: full["full_prt"]}
-        for kind in kinds:
-            if kind not in fprt_first:
-                fprt_first[kind] = make("full_prt", bake={**bake_kw, "kind": kind, "num_rays": n_sel})
-        for name, r in [*renderers.items(), *((f"full_prt_{k}", r) for k, r in fprt_first.items())]:
-            r.reset()
-            outputs[name] = r()
-            images[name] = outputs[name].image[0]
-            r.reset()
-        frag = outputs["local"].fragments
-        baked = torch.zeros(model.num_vertices, dtype=torch.bool)
-        baked[vertex_index] = True
-        tri_baked = baked[model.faces].all(1)
-        tid = frag.triangle_id[0]
-        region_px = (tid >= 0) & tri_baked[tid.clamp_min(0)]
-        image_rmse = {}
-        for kind in kinds:
-            image_rmse[f"momo_prt_{kind}_vs_full_prt"] = masked_rms(images[f"momo_prt_{kind}"],
-                                                                     images[f"full_prt_{kind}"], region_px)
-            image_rmse[f"local_vs_full_prt_{kind}"] = masked_rms(images["local"], images[f"full_prt_{kind}"],
-                                                                  region_px)
-
-        # -- timing: local and MoMo-PRT side by side, round robin
-        log.info("timing local and MoMo-PRT: %d rounds after %d warm-up", repeats, warmup)
-        for r in renderers.values():
-            r.reset()
-        fast = time_round_robin(renderers, repeats=int(repeats), warmup=int(warmup), min_time=float(min_time),
-                                clock="wall")
-        stages = {name: r.stage_medians(fast[name].repeats) for name, r in renderers.items()}
-        fast_cpu = None
-        if cpu_clock:
-            for r in renderers.values():
-                r.reset()
-            fast_cpu = time_round_robin(renderers, repeats=int(repeats), warmup=int(warmup),
-                                        min_time=float(min_time), clock="cpu")
-        # -- timing: full PRT (fewer rounds: seconds per sample)
-        log.info("timing full PRT (%s, %s rays, %d processes): %d rounds after %d warm-up", fp["kind"],
-                 sorted({n_sel, n_def}), workers, fp["repeats"], fp["warmup"])
-        for r in full.values():
-            r.reset()
-        slow = time_round_robin(full, repeats=int(fp["repeats"]), warmup=int(fp["warmup"]), clock="wall")
-        stages.update({name: r.stage_medians(slow[name].repeats) for name, r in full.items()})
-        full_cpu = {name: TimingStats.from_samples(r.cpu_seconds[-slow[name].repeats:], "cpu")
-                    for name, r in full.items()}
+            full[f"full_prt_{n_def}rays"] = sampling.renderer("full_prt", bake={**bake, "num_rays": n_def})
+        # the first sample's images: MoMo-PRT against full PRT of the same transfer kind
+        references = {fp.kind: full["full_prt"], **{
+            k: sampling.renderer("full_prt", bake={**bake, "kind": k, "num_rays": n_sel})
+            for k in kinds if k != fp.kind}}
+        images, region_px, image_rmse = _first_sample_images(sampling, renderers, references, kinds)
+        timing = _time_methods(renderers, full, fp, repeats, warmup, min_time, cpu_clock)
     machine_end = machine_info()
 
-    timed: dict[str, TimingStats] = {**fast, **slow}
-    ref_name = "full_prt"
-    ref_default = f"full_prt_{n_def}rays" if n_def != n_sel else "full_prt"
-    metrics: dict[str, Any] = {}
-    for name, s in timed.items():
-        metrics[f"time_ms/{name}"] = 1e3 * s.median
-    for name, s in timed.items():
-        metrics[f"speedup/{name}"] = timed[ref_name].median / s.median
-    for name, s in timed.items():
-        metrics[f"speedup_{n_def}rays/{name}"] = timed[ref_default].median / s.median
-    if fast_cpu is not None:
-        # Load-robust: CPU time of local / MoMo-PRT against full PRT's critical-path CPU time (this
-        # process + the busiest bake worker), i.e. what idle cores would give.
-        for name, s in fast_cpu.items():
-            metrics[f"speedup_cpu/{name}"] = full_cpu[ref_name].median / s.median
-    metrics[f"time_ms_cpu/{ref_name}"] = 1e3 * full_cpu[ref_name].median
-    ref_transfer = stages[ref_name]["transfer"]
-    for kind in kinds:
-        name = f"momo_prt_{kind}"
-        metrics[f"speedup_transfer/{name}"] = ref_transfer / stages[name]["transfer"]
-        metrics[f"ratio/{name}_vs_local"] = fast[name].median / fast["local"].median
-        if fast_cpu is not None:
-            metrics[f"ratio_cpu/{name}_vs_local"] = fast_cpu[name].median / fast_cpu["local"].median
-    for key, val in image_rmse.items():
-        metrics[f"image_rmse/{key}"] = val
-    metrics["full_prt/num_rays"] = n_sel
-    metrics["full_prt/selection_met"] = selection["met"]
-    metrics["full_prt/selection_error"] = selection["error"]
-    metrics["full_prt/kind"] = fp["kind"]
-    metrics["full_prt/workers"] = workers
-    for kind in kinds:
-        name = f"momo_prt_{kind}"
-        metrics[f"goal/{name}_{GOAL_SPEEDUP:g}x_full_prt"] = bool(metrics[f"speedup/{name}"] >= GOAL_SPEEDUP)
-        metrics[f"goal/{name}_within_{GOAL_LOCAL_RATIO:g}x_local"] = bool(metrics[f"ratio/{name}_vs_local"]
-                                                                          <= GOAL_LOCAL_RATIO)
+    metrics = _headline_metrics(timing, kinds, n_def, n_sel, image_rmse)
     metrics.update({
+        "full_prt/num_rays": n_sel, "full_prt/selection_met": selection["met"],
+        "full_prt/selection_error": selection["error"], "full_prt/kind": fp.kind, "full_prt/workers": workers,
         "mesh/name": model.name, "mesh/vertices": int(model.num_vertices), "mesh/faces": int(model.num_faces),
         "mesh/shadowed_vertices": int(vertex_index.numel()), "image/width": cam.width,
         "image/height": cam.height,
     })
-    methods = {}
-    for name, s in timed.items():
-        m = {"time_ms": _stats_ms(s), "stages_ms": {k: 1e3 * v for k, v in stages[name].items()},
-             "speedup": metrics[f"speedup/{name}"]}
-        if name in fast:
-            m["method"] = "local" if name == "local" else "momo_prt"
-            if fast_cpu is not None:
-                m["cpu_time_ms"] = _stats_ms(fast_cpu[name])
-        else:
-            m.update(method="full_prt", kind=fp["kind"], num_rays=full[name].bake["num_rays"],
-                     workers=workers, cpu_time_ms=_stats_ms(full_cpu[name]))
-        if name.startswith("momo_prt_"):
-            m["kind"] = name[len("momo_prt_"):]
-        methods[name] = m
     metrics.update({
-        "methods": methods,
-        "ray_selection": {"selection": selection, "sweep": sweep, **{k: rs[k] for k in rs}},
+        "methods": _method_details(timing, metrics, full, fp),
+        "ray_selection": {"selection": selection, "sweep": sweep, **asdict(rs)},
         "momo_prt": {"regressions": momo_info, "setup_seconds": momo_seconds},
         "settings": {"regions": list(regions) if regions else None, "bands": bands,
                      "light": light if isinstance(light, str) else "custom", "per_pixel": per_pixel,
                      "antialias": antialias, "cull_backfaces": cull_backfaces, "sigma": sigma, "seed": seed,
                      "repeats": int(repeats), "warmup": int(warmup), "min_time": float(min_time),
-                     "full_prt": fp, "momo_prt_kinds": kinds, "camera": dict(camera or {})},
+                     "full_prt": asdict(fp), "momo_prt_kinds": kinds, "camera": dict(camera or {})},
         "paper": {"speedup": PAPER_SPEEDUP, "mesh": "about 50k vertices / 100k triangles",
                   "threads": "full PRT 6 threads (octree tracer), local and MoMo-PRT 1 thread"},
         "machine": {"start": machine_start, "end": machine_end},

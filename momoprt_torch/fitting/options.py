@@ -18,26 +18,13 @@ Example:
 from __future__ import annotations
 
 from collections.abc import Mapping
-from dataclasses import dataclass, field, fields
+from dataclasses import dataclass, field
 from typing import Any, Optional
 
-from ..checks import check_keys, check_number
+from ..checks import check_number, coerce_settings
 from ..prt.sampling import KINDS
 
 __all__ = ["FullPRTOptions", "IlluminationOptions"]
-
-
-def _coerce(cls, value, name: str):
-    if value is None:
-        return cls()
-    if isinstance(value, cls):
-        return value
-    if not isinstance(value, Mapping):
-        raise TypeError(f"{name}: expected a {cls.__name__} or a mapping of its options, got "
-                        f"{type(value).__name__}")
-    opts = {k: v for k, v in dict(value).items() if k != "_target_"}
-    check_keys(opts, {f.name for f in fields(cls)}, name)
-    return cls(**opts)
 
 
 # typing.Optional, not "X | None": OmegaConf's structured configs read these annotations at runtime.
@@ -77,7 +64,7 @@ class IlluminationOptions:
     @classmethod
     def coerce(cls, value: IlluminationOptions | Mapping | None) -> IlluminationOptions:
         """From itself, a mapping of options (a misspelt key is an error naming it) or ``None``."""
-        return _coerce(cls, value, "illumination")
+        return coerce_settings(cls, value, "illumination")
 
 
 @dataclass
@@ -120,5 +107,5 @@ class FullPRTOptions:
     @classmethod
     def coerce(cls, value: FullPRTOptions | Mapping | None) -> FullPRTOptions:
         """From itself, a mapping of options (a misspelt key is an error naming it) or ``None``."""
-        return _coerce(cls, value, "full_prt")
+        return coerce_settings(cls, value, "full_prt")
 
