@@ -1,7 +1,9 @@
 """momoprt-torch: MoMo-PRT self-shadowing for 3D Morphable Face Models, in PyTorch (CPU first).
 
-The public API is imported lazily so that ``import momoprt_torch`` stays fast and optional backends
-(embree, OpenImageIO) load only when used.
+The public API is imported lazily so that ``import momoprt_torch`` stays fast: a subpackage (and its
+dependencies: embree, OpenImageIO, kornia) loads when one of its names is first used. Inside the package,
+imports sit at module level, except the optional backends (Mitsuba, dlib, scikit-image), matplotlib, and a
+few heavy imports used by one function (scipy.stats, h5py and scipy.io for BFM files, trimesh's export).
 """
 
 from __future__ import annotations

@@ -11,7 +11,9 @@ from __future__ import annotations
 import os
 from pathlib import Path
 
+import kornia.color
 import numpy as np
+import OpenImageIO as oiio
 import torch
 
 from .checks import ShapeError
@@ -33,8 +35,6 @@ def linear_to_srgb(image: torch.Tensor) -> torch.Tensor:
     Inputs are clamped to [0, 1] first (an sRGB image cannot hold more); the gradient of the curve near
     0 is bounded by kornia's linear toe (slope 12.92), so it stays finite.
     """
-    import kornia.color
-
     x = image.clamp(0.0, 1.0)
     if x.dim() >= 3 and x.shape[-3] == 3:
         return kornia.color.linear_rgb_to_rgb(x)
@@ -59,8 +59,6 @@ def read_image(path: str | os.PathLike, linear: bool = True,
         FileNotFoundError: the file does not exist.
         OSError: OpenImageIO cannot read it (its message is included).
     """
-    import OpenImageIO as oiio
-
     path = str(path)
     if not os.path.exists(path):
         raise FileNotFoundError(f"image not found: {path}")
@@ -96,8 +94,6 @@ def write_image(path: str | os.PathLike, image: torch.Tensor, linear: bool = Tru
     Returns:
         The path written.
     """
-    import OpenImageIO as oiio
-
     path = Path(path)
     img = image.detach().to("cpu", torch.float32)
     if img.dim() == 2:

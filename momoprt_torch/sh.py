@@ -28,6 +28,7 @@ import math
 from collections.abc import Callable
 from functools import cache, lru_cache
 
+import numpy as np
 import torch
 
 from .checks import ShapeError, check_finite, check_shape
@@ -212,8 +213,6 @@ def sphere_quadrature(
     Returns:
         directions ``(n_theta * 2 n_theta, 3)`` and weights summing to ``4 pi``.
     """
-    import numpy as np
-
     dtype = dtype or torch.get_default_dtype()
     nodes, w = np.polynomial.legendre.leggauss(n_theta)
     n_phi = 2 * n_theta

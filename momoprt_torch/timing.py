@@ -17,11 +17,14 @@ from __future__ import annotations
 import contextlib
 import math
 import os
+import platform
 import statistics
 import threading
 import time
 from collections.abc import Callable, Iterator, Mapping
 from dataclasses import asdict, dataclass, field
+
+import torch
 
 __all__ = ["CLOCKS", "MemoryPeak", "TimingStats", "machine_info", "peak_memory", "process_cpu_seconds",
            "resident_bytes", "time_call", "time_once", "time_round_robin", "torch_threads"]
@@ -158,8 +161,6 @@ def torch_threads(threads: int | None) -> Iterator[None]:
     The scripts default to one thread: on a shared 2-core machine two OpenMP threads competing with another
     process make every op wait for a time slice, and the paper times MoMo-PRT on one thread.
     """
-    import torch
-
     before = torch.get_num_threads()
     if threads:
         torch.set_num_threads(int(threads))
@@ -243,11 +244,6 @@ def peak_memory(interval_s: float = 0.002) -> Iterator[MemoryPeak]:
 def machine_info() -> dict:
     """What a timing ran on: Python, torch and its threads, CPUs, processor, platform and the load average
     (timings on a shared machine are only comparable with the load next to them)."""
-    import os
-    import platform
-
-    import torch
-
     load = os.getloadavg() if hasattr(os, "getloadavg") else (float("nan"),) * 3
     return {"python": platform.python_version(), "torch": torch.__version__,
             "torch_threads": torch.get_num_threads(),

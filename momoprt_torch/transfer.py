@@ -34,7 +34,10 @@ from collections.abc import Sequence
 from pathlib import Path
 from typing import Any
 
+import safetensors
 import torch
+from safetensors import SafetensorError, safe_open
+from safetensors.torch import load_file, save_file
 from torch import nn
 
 from . import __version__
@@ -960,9 +963,6 @@ class TransferRegression(nn.Module):
         the argument: training settings, report...), library versions and ``checksum`` (sha256 of the
         tensors, :func:`~momoprt_torch.checks.tensor_checksum`, verified by :meth:`load`).
         """
-        import safetensors
-        from safetensors.torch import save_file
-
         meta = dict(self.metadata)
         meta.update(metadata or {})
         header = {
@@ -995,8 +995,6 @@ class TransferRegression(nn.Module):
     @staticmethod
     def read_metadata(path: str | os.PathLike) -> dict:
         """The decoded header of a checkpoint (without loading the tensors)."""
-        from safetensors import SafetensorError, safe_open
-
         try:
             with safe_open(str(path), framework="pt") as f:
                 raw = f.metadata() or {}
@@ -1040,9 +1038,6 @@ class TransferRegression(nn.Module):
             >>> path = "outputs/train/.../transfer.safetensors"
             >>> reg = TransferRegression.load(path, model=model)  # doctest: +SKIP
         """
-        from safetensors import SafetensorError
-        from safetensors.torch import load_file
-
         meta = cls.read_metadata(path)
         if meta["format_version"] > FORMAT_VERSION:
             raise ValueError(f"{path}: format version {meta['format_version']} is newer than this library "

@@ -28,6 +28,7 @@ from __future__ import annotations
 import json
 import logging
 import math
+import shutil
 import time
 from collections.abc import Mapping, Sequence
 from pathlib import Path
@@ -245,8 +246,6 @@ def run_albedo_study(
     if target0 is not None:
         fig = _figure(model, target0, first, out / "albedo_study.png", int(width))
         if figure:
-            import shutil
-
             Path(figure).parent.mkdir(parents=True, exist_ok=True)
             shutil.copyfile(fig, figure)
     summary: dict[str, Any] = {}

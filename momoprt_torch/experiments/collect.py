@@ -45,6 +45,11 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
+from hydra._internal.core_plugins.basic_sweeper import BasicSweeper
+from hydra.core.override_parser.overrides_parser import OverridesParser
+from hydra.core.utils import JobStatus
+from omegaconf import OmegaConf
+
 log = logging.getLogger(__name__)
 
 __all__ = [
@@ -278,8 +283,6 @@ def expected_sweep_jobs(multirun_cfg: Any) -> tuple[list[list[str]] | None, str]
         ``(jobs, note)``: ``jobs`` in job-number order (``None`` when they cannot be derived, e.g. another
         sweeper such as Optuna's), and a note saying why not.
     """
-    from omegaconf import OmegaConf
-
     cfg = OmegaConf.create(multirun_cfg) if not OmegaConf.is_config(multirun_cfg) else multirun_cfg
     hydra = OmegaConf.to_container(cfg.get("hydra", {}), resolve=False)
     sweeper = hydra.get("sweeper") or {}
@@ -290,9 +293,6 @@ def expected_sweep_jobs(multirun_cfg: Any) -> tuple[list[list[str]] | None, str]
     task = list((hydra.get("overrides") or {}).get("task") or [])
     args = [f"{k}={v}" for k, v in params.items()] + [str(t) for t in task]
     try:
-        from hydra._internal.core_plugins.basic_sweeper import BasicSweeper
-        from hydra.core.override_parser.overrides_parser import OverridesParser
-
         overrides = OverridesParser.create().parse_overrides(args)
         batches = BasicSweeper.split_arguments(overrides, None)
     except Exception as e:  # noqa: BLE001 - e.g. glob() sweeps need the config loader: report, do not crash
@@ -301,8 +301,6 @@ def expected_sweep_jobs(multirun_cfg: Any) -> tuple[list[list[str]] | None, str]
 
 
 def _load_yaml(path: Path, problems: list[str]) -> Any:
-    from omegaconf import OmegaConf
-
     try:
         return OmegaConf.to_container(OmegaConf.load(path), resolve=False)
     except Exception as e:  # noqa: BLE001 - any unreadable file is a reported problem, not a crash
@@ -728,8 +726,6 @@ class JobStatusCallback(_HydraCallback):
                              "started": time.strftime("%Y-%m-%dT%H:%M:%S")})
 
     def on_job_end(self, config: Any, job_return: Any = None, **kwargs: Any) -> None:
-        from hydra.core.utils import JobStatus
-
         data = {"pid": os.getpid(), "host": socket.gethostname(), "ended": time.strftime("%Y-%m-%dT%H:%M:%S"),
                 "seconds": time.time() - getattr(self, "_start", time.time())}
         if job_return is not None and job_return.status == JobStatus.FAILED:

@@ -36,6 +36,7 @@ import json
 import logging
 import math
 import time
+import warnings
 from collections.abc import Sequence
 from pathlib import Path
 from typing import Any
@@ -162,8 +163,6 @@ def subset_error(train: NormalEquations, validation: NormalEquations, indices: S
                  num_lights: int) -> torch.Tensor:
     """Held-out RMS radiance error ``(L,)`` per light of the ridge fit on ``train`` with the parameters
     ``indices`` (projected statistics: outputs light-major, vertex-minor)."""
-    import warnings
-
     sub_t, sub_v = train.select(indices), validation.select(indices)
     with warnings.catch_warnings():
         warnings.simplefilter("ignore")  # rank warnings are expected while scanning candidates
@@ -218,8 +217,6 @@ def _transfer_statistics(ts, coefficients, train_ids, val_ids, progress: bool):
 
 def _solve_subset(train, validation, indices, ridge_grid) -> tuple[torch.Tensor, torch.Tensor, float]:
     """Ridge weight chosen on the held-out statistics, then the solve on all of them."""
-    import warnings
-
     sub_t, sub_v = train.select(indices), validation.select(indices)
     with warnings.catch_warnings():
         warnings.simplefilter("ignore")

@@ -27,6 +27,7 @@ from pathlib import Path
 from typing import Any
 
 import torch
+from torch.profiler import ProfilerActivity, profile
 
 from ..fitting import Schedule, fit
 from ..fitting.fitter import STEP_STAGES
@@ -101,8 +102,6 @@ def step_schedule(iterations: int, schedule: Schedule | Mapping | str | None = N
 
 def _profiled_stages(run, iterations: int) -> dict[str, float]:
     """CPU milliseconds per iteration of each labelled stage, from one profiled run."""
-    from torch.profiler import ProfilerActivity, profile
-
     with profile(activities=[ProfilerActivity.CPU]) as prof:
         run()
     totals = {e.key: e.cpu_time_total for e in prof.key_averages()}  # microseconds, children included

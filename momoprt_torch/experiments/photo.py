@@ -19,11 +19,14 @@ from __future__ import annotations
 import json
 import logging
 import math
+import shutil
 import time
 from collections.abc import Mapping, Sequence
 from pathlib import Path
 from typing import Any
 
+import kornia.geometry.transform as kt
+import numpy as np
 import torch
 
 from ..checks import check_number, check_tensor
@@ -96,7 +99,6 @@ def load_photo(path: str | Path, landmarks: str | Path | None = None, linear: bo
 
 def astronaut_target() -> dict:
     """``skimage.data.astronaut()`` (sRGB -> linear, 512 x 512) with the shipped hand-placed landmarks."""
-    import numpy as np
     from skimage import data
 
     img = torch.from_numpy(np.asarray(data.astronaut(), dtype=np.float32) / 255.0)
@@ -149,7 +151,6 @@ def resize_target(image: torch.Tensor, landmarks: torch.Tensor | None,
     h, w = image.shape[:2]
     if width is None or width == w:
         return image, landmarks
-    import kornia.geometry.transform as kt
 
     nw = int(width)
     nh = max(1, round(h * nw / w))
@@ -370,7 +371,6 @@ def _error_plot(err: torch.Tensor, valid: torch.Tensor, path: Path, title: str) 
 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
-    import numpy as np
 
     e = np.where(valid.cpu().numpy(), err.detach().cpu().numpy(), np.nan)
     vmax = float(np.nanpercentile(e, 99)) if np.isfinite(e).any() else 1.0
@@ -388,13 +388,12 @@ def _error_plot(err: torch.Tensor, valid: torch.Tensor, path: Path, title: str) 
 def write_mesh(path: Path, vertices: torch.Tensor, faces: torch.Tensor,
                albedo: torch.Tensor | None = None) -> Path:
     """A PLY or OBJ (by extension) of the fitted shape in model space (mm), vertex colours = sRGB albedo."""
-    import numpy as np
-    import trimesh
-
     colors = None
     if albedo is not None:
         colors = (np.clip(srgb_array(albedo), 0, 1) * 255).round().astype(np.uint8)
         colors = np.concatenate([colors, np.full((colors.shape[0], 1), 255, np.uint8)], 1)
+    import trimesh  # lazy: ~1.8 s to import, for the mesh export only
+
     mesh = trimesh.Trimesh(vertices.detach().cpu().double().numpy(), faces.cpu().numpy(),
                            vertex_colors=colors, process=False)
     path.parent.mkdir(parents=True, exist_ok=True)
@@ -820,13 +819,9 @@ def run_fit(
                                 title=f"{tgt['name']} ({model.name}): layers of each fit"
                                 + (" (landmarks detected)" if photo and photo["detected"] else ""))
         if dict(layers or {}).get("figure"):
-            import shutil
-
             Path(layers["figure"]).parent.mkdir(parents=True, exist_ok=True)
             shutil.copyfile(lay_fig, layers["figure"])
     if figure:
-        import shutil
-
         Path(figure).parent.mkdir(parents=True, exist_ok=True)
         shutil.copyfile(comp, figure)
     metrics = {"target": {"name": tgt["name"], "size": list(image.shape[:2]),

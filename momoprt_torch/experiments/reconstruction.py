@@ -22,18 +22,26 @@ MoMo-PRT needs a trained checkpoint; without one, :func:`ensure_transfer` trains
 
 from __future__ import annotations
 
+import hashlib
 import itertools
 import json
 import logging
 import math
+import os
 import re
+import shutil
+import statistics
 import time
 from collections.abc import Mapping, Sequence
-from dataclasses import dataclass, field, replace
+from dataclasses import asdict, dataclass, field, replace
 from pathlib import Path
 from typing import Any
 
+import numpy as np
 import torch
+import torch.nn.functional as F
+from kornia.geometry.conversions import rotation_matrix_to_axis_angle
+from tqdm.auto import tqdm
 
 from ..checks import check_tensor
 from ..fitting import Schedule, default_camera, fit
@@ -135,8 +143,6 @@ def wilcoxon_tests(local: Sequence[float], momo: Sequence[float]) -> dict[str, f
     mean and median relative change ``(momo - local) / local`` and ``wins`` (faces where MoMo-PRT is
     lower). With fewer than 2 pairs, or all differences zero, the p-values are NaN.
     """
-    from scipy.stats import wilcoxon
-
     a = torch.tensor(list(local), dtype=torch.float64)
     b = torch.tensor(list(momo), dtype=torch.float64)
     ok = torch.isfinite(a) & torch.isfinite(b)
@@ -150,6 +156,8 @@ def wilcoxon_tests(local: Sequence[float], momo: Sequence[float]) -> dict[str, f
            else float("nan"),
            "p_two_sided": float("nan"), "p_less": float("nan"), "statistic": float("nan")}
     if a.numel() >= 2 and bool((a != b).any()):
+        from scipy.stats import wilcoxon  # lazy: scipy.stats takes ~2 s to import, for these tests only
+
         res = wilcoxon(b.numpy(), a.numpy())
         out["p_two_sided"], out["statistic"] = float(res.pvalue), float(res.statistic)
         out["p_less"] = float(wilcoxon(b.numpy(), a.numpy(), alternative="less").pvalue)
@@ -295,7 +303,6 @@ def run_reconstruction(
     region_w = face_v.to(dt).reshape(-1, 1)
     rows: list[dict] = []
     pose = {"axis_angle": torch.zeros(3, dtype=dt), "translation": torch.zeros(3, dtype=dt)}
-    from tqdm.auto import tqdm
 
     bake_s = []
     for i in tqdm(range(num_faces), desc="reconstruction: faces", disable=not progress):
@@ -477,15 +484,11 @@ class TargetSettings:
             raise ValueError(f"hardness: expected 1 <= lo <= hi, got {self.hardness}")
 
     def to_dict(self) -> dict:
-        from dataclasses import asdict
-
         return {k: list(v) if isinstance(v, tuple) else v for k, v in asdict(self).items()}
 
     def key(self, model) -> str:
         """Cache key: the model's hash and these settings (fields that are ``None`` are left out, so an
         optional field added later keeps existing caches valid)."""
-        import hashlib
-
         settings = {k: v for k, v in self.to_dict().items() if v is not None}
         text = json.dumps({"model": model.model_hash(), "settings": settings}, sort_keys=True)
         return f"{model.model_hash()[:10]}_{hashlib.sha256(text.encode()).hexdigest()[:10]}"
@@ -682,8 +685,6 @@ def sample_light(
 def sample_pose(gen: torch.Generator, settings: TargetSettings) -> dict:
     """Yaw (about model ``y``) and pitch (about model ``x``) uniform in ``+-`` the ranges, a small
     translation."""
-    from kornia.geometry.conversions import rotation_matrix_to_axis_angle
-
     yaw, pitch = _uniform(gen, -settings.yaw_degrees, settings.yaw_degrees), _uniform(
         gen, -settings.pitch_degrees, settings.pitch_degrees)
     cy, sy = math.cos(math.radians(yaw)), math.sin(math.radians(yaw))
@@ -767,9 +768,6 @@ def make_target(model, seed: int, settings: TargetSettings, face_regions=("face"
 def write_target(folder: str | Path, target: Mapping[str, Any]) -> Path:
     """Write a target folder (``image.exr``, ``face_mask.png``, ``landmarks.json``, ``truth.json``,
     ``preview.png``) atomically: into a temporary sibling, renamed into place when complete."""
-    import os
-    import shutil
-
     folder = Path(folder)
     tmp = folder.with_name(f".{folder.name}.tmp{os.getpid()}")
     if tmp.exists():
@@ -830,8 +828,6 @@ def downsample_target(target: Mapping[str, Any], width: int) -> dict:
     """The target at a lower resolution ``width`` (an integer divisor of its own): the image box-filtered
     (area average), the face mask where most of a block is face, landmarks scaled (pixel-centre
     convention)."""
-    import torch.nn.functional as F
-
     size = int(target["image"].shape[1])
     if width == size:
         return dict(target)
@@ -852,8 +848,6 @@ def target_folder(cache_dir: str | Path, model, settings: TargetSettings, seed: 
 def make_targets(model, settings: TargetSettings, seeds: Sequence[int], cache_dir: str | Path,
                  face_regions=("face",), progress: bool = True) -> list[Path]:
     """Render (or reuse from the cache) the targets of ``seeds``; returns their folders."""
-    from tqdm.auto import tqdm
-
     folders = []
     todo = [s for s in seeds if not (target_folder(cache_dir, model, settings, s) / "truth.json").is_file()]
     if todo:
@@ -941,8 +935,6 @@ def evaluate_fit(model, result, target: Mapping[str, Any], face_mask_v: torch.Te
 def split_schedule(schedule, loss=None):
     """``(landmark part, photometric part)`` of a schedule: the stages before the first one with an image
     term, and the rest (each a :class:`~momoprt_torch.fitting.Schedule` with the same step sizes)."""
-    from dataclasses import replace
-
     schedule = Schedule.coerce(schedule)
     default_image = float((loss.weights if loss is not None else {}).get("image", 1.0))
     first = next((i for i, s in enumerate(schedule.stages)
@@ -1017,8 +1009,6 @@ def fit_target(model, camera, target: Mapping[str, Any], out_dir: str | Path, *,
     :func:`fit_settings_hashes`) are not refitted.
 
     Returns ``{"target": name, <method>: metrics, ...}`` plus the target's light hardness / albedo kind."""
-    import numpy as np
-
     out_dir = Path(out_dir)
     out_dir.mkdir(parents=True, exist_ok=True)
     lm_schedule, photo_schedule = split_schedule(schedule, loss)
@@ -1119,8 +1109,6 @@ def transfer_error_at_truth(model, target: Mapping[str, Any], camera, transfer, 
 
 def load_vertex_errors(out_dir: str | Path, method: str) -> torch.Tensor:
     """The per-vertex errors ``fit_target`` stored for ``method``."""
-    import numpy as np
-
     return torch.from_numpy(np.load(Path(out_dir) / f"{method}_errors.npy"))
 
 
@@ -1138,8 +1126,6 @@ def summarise_benchmark(rows: Sequence[Mapping], methods: Sequence[str], alpha: 
                         hardness_bins: Sequence[float] = (2, 5, 12, 1000)) -> dict:
     """Means / medians per method and metric, paired Wilcoxon tests, goals and shape error by light
     hardness."""
-    import statistics
-
     names = [*BASELINES, *methods]
     means: dict[str, dict[str, float]] = {}
     for n in names:
@@ -1168,7 +1154,6 @@ def summarise_benchmark(rows: Sequence[Mapping], methods: Sequence[str], alpha: 
             entry[n] = float(sum(vals) / len(vals)) if vals else float("nan")
         by_hardness.append(entry)
     hardness = {}
-    from scipy.stats import spearmanr
 
     for label, fn in (("local", lambda r: r["local"]["shape"]),
                       ("local_minus_momo_prt", lambda r: r["local"]["shape"] - r["momo_prt"]["shape"]),
@@ -1176,6 +1161,8 @@ def summarise_benchmark(rows: Sequence[Mapping], methods: Sequence[str], alpha: 
         sel = [r for r in rows if all(k in r for k in ("local", *(["momo_prt"] if "momo" in label else []),
                                                        *(["full_prt"] if "full" in label else [])))]
         if len(sel) >= 3:
+            from scipy.stats import spearmanr  # lazy: ~2 s to import
+
             res = spearmanr([r["hardness"] for r in sel], [fn(r) for r in sel])
             hardness[label] = {"n": len(sel), "spearman_rho": float(res.statistic), "p": float(res.pvalue)}
     goals = {}
@@ -1317,8 +1304,6 @@ def plot_error_maps(model, errors: Mapping[str, torch.Tensor], face_mask_v: torc
 def transfer_fingerprint(transfer) -> str:
     """A content hash of a MoMo-PRT regression (its coefficients, kind and basis), not of where it came
     from."""
-    import hashlib
-
     h = hashlib.sha256(json.dumps([getattr(transfer, "coefficient_names", None),
                                    getattr(transfer, "kind", None)],
                                   default=str).encode())
@@ -1339,9 +1324,6 @@ def fit_settings_hashes(schedule, loss, fitter: Mapping[str, Any], transfer_info
     with only a new MoMo-PRT regression keeps all but its MoMo-PRT fits).
 
     ``extra``: further settings of the photometric fits (loss pixels, albedo basis, resolution, ...)."""
-    import hashlib
-    from dataclasses import asdict
-
     def digest(obj) -> str:
         return hashlib.sha256(json.dumps(obj, sort_keys=True, default=str).encode()).hexdigest()[:12]
 
@@ -1397,9 +1379,6 @@ def run_benchmark(
     Returns:
         The metrics (``means``, ``tests``, ``goals``, ``by_hardness``, ``noise``, ``table``, ...).
     """
-    import numpy as np
-    from tqdm.auto import tqdm
-
     t_start = time.perf_counter()
     targets = targets if isinstance(targets, TargetSettings) else TargetSettings(**dict(targets or {}))
     bench = benchmark if isinstance(benchmark,

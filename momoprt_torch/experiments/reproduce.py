@@ -19,6 +19,7 @@ the pipeline cannot rot).
 
 from __future__ import annotations
 
+import importlib.metadata as md
 import json
 import logging
 import os
@@ -213,8 +214,6 @@ def read_run(run_dir: Path, script: str) -> dict:
 
 def environment() -> dict:
     """Machine, versions, threads, load, commit and date of a reproduction (the header of the results)."""
-    import importlib.metadata as md
-
     versions = {}
     for pkg in ("torch", "numpy", "embreex", "kornia", "mitsuba", "drjit", "hydra-core", "trimesh",
                 "OpenImageIO"):

@@ -10,7 +10,9 @@ from __future__ import annotations
 
 from collections.abc import Mapping, Sequence
 
+import kornia.losses
 import torch
+from kornia.geometry.transform import build_pyramid
 from torch import nn
 
 from ..checks import ShapeError, check_shape, check_tensor
@@ -52,8 +54,6 @@ def robust_penalty(residual: torch.Tensor, kind: str = "charbonnier", scale: flo
     if kind == "l1":
         return residual.abs()
     if kind == "charbonnier":
-        import kornia.losses
-
         if not scale > 0:
             raise ValueError(f"scale: expected > 0 for the Charbonnier penalty, got {scale}")
         r = residual / scale
@@ -152,8 +152,6 @@ def image_loss(
     # torch.where, not a plain blend, so that an inf/NaN background of the rendering cannot leak in.
     pred = torch.where(mm > 0, mm * pred + (1 - mm) * tgt, tgt)
     if levels > 1:
-        from kornia.geometry.transform import build_pyramid
-
         if min(pred.shape[-2:]) < 2 ** (levels - 1):
             raise ValueError(
                 f"levels: {levels} pyramid levels need images of at least {2 ** (levels - 1)} pixels "
@@ -173,8 +171,6 @@ def image_loss(
         per_pixel = robust_penalty(p - t, robust, scale).mean(1, keepdim=True)  # (B, 1, h, w)
         term = masked_mean(per_pixel, mk, dim=(1, 2, 3))
         if ssim_weight:
-            import kornia.losses
-
             # Coarse levels can be smaller than the window: shrink it to the largest odd size that fits.
             side = min(p.shape[-2:])
             win = min(ssim_window, side if side % 2 else side - 1)

@@ -6,6 +6,7 @@ from __future__ import annotations
 import math
 
 import torch
+from kornia.geometry.conversions import rotation_matrix_to_axis_angle
 
 from ..checks import ShapeError, check_tensor
 from ..rendering import Camera, framing_camera
@@ -67,8 +68,6 @@ def pose_from_landmarks(
         LandmarkError: the usable image points are collapsed (:func:`check_landmarks`), or the solve does
             not put the face at a finite depth in front of the camera.
     """
-    from kornia.geometry.conversions import rotation_matrix_to_axis_angle
-
     check_tensor(model_points, ("N", 3), "model_points", finite=False)
     check_tensor(image_points, ("N", 2), "image_points", {"N": model_points.shape[0]}, finite=False)
     if camera.batch_size != 1:

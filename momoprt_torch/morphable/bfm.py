@@ -357,11 +357,11 @@ def load_bfm2017(
         >>> model.num_shape, model.num_expression, model.num_color  # doctest: +SKIP
         (199, 100, 199)
     """
-    import h5py
-
     path = Path(path).expanduser()
     if not path.is_file():
         raise FileNotFoundError(f"BFM 2017/2019 file not found: {path}")
+    import h5py  # lazy here and below: h5py and scipy.io add ~1 s to every model import, for BFM files only
+
     if not h5py.is_hdf5(path):
         raise ValueError(f"{path}: not an HDF5 file; expected a BFM 2017/2019 .h5 (statismo layout)")
     with h5py.File(path, "r") as f:
@@ -486,6 +486,7 @@ _BFM2009_VARS = ("shapeMU", "shapePC", "shapeEV", "texMU", "texPC", "texEV", "tl
 
 def _read_mat(path: Path, num_shape: int | None, num_color: int | None) -> dict[str, np.ndarray]:
     import h5py
+    import scipy.io
 
     out: dict[str, np.ndarray] = {}
     if h5py.is_hdf5(path):
@@ -502,7 +503,6 @@ def _read_mat(path: Path, num_shape: int | None, num_color: int | None) -> dict[
                 else:
                     out[name] = np.asarray(ds[()]).T
         return out
-    import scipy.io
 
     try:
         data = scipy.io.loadmat(str(path), variable_names=list(_BFM2009_VARS))

@@ -50,6 +50,7 @@ from typing import TYPE_CHECKING
 
 import numpy as np
 import torch
+from tqdm.auto import tqdm
 
 from ..checks import check_shape, vertex_mask_indices
 from ..mesh import check_faces
@@ -422,7 +423,6 @@ def bake_transfer(
     workers = resolve_workers(workers) if pool is None else pool.workers
     if pool is None and workers > 1 and len(chunks) > 1:
         own_pool = pool = BakePool(workers)
-    from tqdm.auto import tqdm
 
     transfer = np.empty((m, k) if kind == "vector" else (m, k, k), dtype=np.float32)
     ao = np.empty(m, dtype=np.float32)

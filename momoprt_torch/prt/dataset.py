@@ -50,8 +50,13 @@ import weakref
 from collections.abc import Callable, Iterator, Sequence
 from pathlib import Path
 
+import embreex
 import numpy as np
+import safetensors
 import torch
+from safetensors import SafetensorError, safe_open
+from safetensors.torch import save_file
+from tqdm.auto import tqdm
 
 from .. import __version__
 from ..checks import check_number, tensor_checksum, vertex_mask_indices
@@ -406,9 +411,6 @@ def _differences(a: dict, b: dict) -> list[str]:
 
 
 def _versions() -> dict:
-    import embreex
-    import safetensors
-
     return {"momoprt_torch": __version__, "torch": torch.__version__, "numpy": np.__version__,
             "embreex": getattr(embreex, "__version__", "unknown"), "safetensors": safetensors.__version__,
             "python": platform.python_version()}
@@ -454,8 +456,6 @@ def _atomic_write_bytes(path: Path, data: bytes) -> None:
 
 def _write_shard(path: Path, tensors: dict[str, torch.Tensor], settings: dict, shard: int,
                  callback: Callable | None) -> None:
-    from safetensors.torch import save_file
-
     meta = {"format": FORMAT, "settings": _canonical(settings), "shard": str(shard),
             "versions": json.dumps(_versions(), sort_keys=True), "checksum": tensor_checksum(tensors)}
     tmp = _temporary(path)
@@ -547,8 +547,6 @@ class TrainingSet:
         """``(V,)`` int64: model vertex of each baked vertex (read from the first present shard)."""
         for i, p in enumerate(self.shard_paths):
             if p.exists():
-                from safetensors import safe_open
-
                 with safe_open(str(p), "pt") as f:
                     return f.get_tensor("vertex_index").clone()
         raise TrainingSetError(f"{self.path}: no shard baked yet")
@@ -635,8 +633,6 @@ def _ranges(idx: Sequence[int]) -> str:
 
 
 def _read_header(path: Path) -> dict:
-    from safetensors import SafetensorError, safe_open
-
     try:
         with safe_open(str(path), "pt") as f:
             return dict(f.metadata() or {})
@@ -645,8 +641,6 @@ def _read_header(path: Path) -> dict:
 
 
 def _load(path: Path) -> tuple[dict[str, torch.Tensor], dict]:
-    from safetensors import SafetensorError, safe_open
-
     try:
         with safe_open(str(path), "pt") as f:
             meta = dict(f.metadata() or {})
@@ -850,7 +844,6 @@ def bake_training_set(
         # per shape) keep every process busy; chunking never changes the baked bits (tested).
         chunk = b["chunk_size"] if pool is None else min(b["chunk_size"],
                                                          max(256, -(-index.numel() // (4 * pool.workers))))
-        from tqdm.auto import tqdm
 
         total = sum(len(range(i * shard_size, min((i + 1) * shard_size, n))) for i in todo)
         try:

@@ -12,6 +12,9 @@ import time
 from pathlib import Path
 
 import torch
+from hydra.core.hydra_config import HydraConfig
+from hydra.utils import instantiate
+from omegaconf import OmegaConf
 
 from ..checks import name_list
 from ..mesh import vertex_normals
@@ -38,16 +41,12 @@ def resolve_path(path: str | os.PathLike) -> Path:
     if p.is_absolute():
         return p
     try:
-        from hydra.core.hydra_config import HydraConfig
-
         return Path(HydraConfig.get().runtime.cwd) / p
     except Exception:  # noqa: BLE001 - no Hydra context: plain cwd
         return Path.cwd() / p
 
 
 def _model_and_mask(cfg):
-    from hydra.utils import instantiate
-
     model = instantiate(cfg.model)
     mask = None
     vertex_regions = name_list(cfg.get("vertex_regions"), "vertex_regions")
@@ -57,8 +56,6 @@ def _model_and_mask(cfg):
 
 
 def _bake_kwargs(cfg) -> dict:
-    from omegaconf import OmegaConf
-
     b, d = cfg.bake, cfg.dataset
     kw = {"bands": int(b.bands), "kind": str(b.kind), "num_rays": int(b.num_rays), "n": int(d.n),
           "k": int(d.k),

@@ -16,6 +16,8 @@ import time
 from functools import cache
 
 import numpy as np
+from embreex import rtcore_scene
+from embreex.mesh_construction import TriangleMesh
 
 __all__ = [
     "bake_chunk", "build_scene", "chunk_rays", "finish_chunk", "occluded", "ping", "sh_basis_np",
@@ -33,9 +35,6 @@ def build_scene(vertices: np.ndarray, faces: np.ndarray, robust: bool = True):
     ``robust=True`` asks embree for watertight traversal, so rays through shared edges cannot slip
     between two triangles.
     """
-    from embreex import rtcore_scene
-    from embreex.mesh_construction import TriangleMesh
-
     scene = rtcore_scene.EmbreeScene(robust=robust)
     verts = np.ascontiguousarray(vertices, dtype=np.float32)
     tris = np.ascontiguousarray(faces, dtype=np.int32)

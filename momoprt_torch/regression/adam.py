@@ -8,6 +8,7 @@ import time
 from collections.abc import Callable, Iterable
 
 import torch
+from tqdm.auto import tqdm
 
 from ..checks import ShapeError, check_tensor
 from ..transfer import TransferRegression
@@ -96,8 +97,6 @@ def fit_adam(
         A report dict: ``method``, ``epochs`` (per-epoch ``train_mse`` and optional ``validation``),
         ``train`` and ``validation`` metrics (as :func:`evaluate_regression`), ``time_s``.
     """
-    from tqdm.auto import tqdm
-
     t_start = time.perf_counter()
     gen = torch.Generator().manual_seed(seed)
     dev, dt = module.device, module.dtype

@@ -23,11 +23,13 @@ grows with ``V`` and ``P``).
 
 from __future__ import annotations
 
+import json
 import statistics
 from collections.abc import Callable, Sequence
 from pathlib import Path
 
 import torch
+from tqdm.auto import tqdm
 
 from ..plotting import save_figure
 from ..timing import time_round_robin
@@ -132,8 +134,6 @@ def benchmark_regression(
         seconds per operation and ``ratio`` (median / matmul median) per operation, the order
         ``auto`` chose and which explicit order was fastest.
     """
-    from tqdm.auto import tqdm
-
     gen = torch.Generator().manual_seed(seed)
     rows, skipped = [], []
     grid = [(kind, v, p, b) for kind in kinds for v in vertices for p in params for b in batch]
@@ -333,8 +333,6 @@ def run_benchmark(output_dir, threads: int | None = None, **kwargs) -> dict:
         A metrics dict: the result plus the paths written and the summary (:func:`summarise`: median ratio
         of every operation to the plain matmul, the goal per kind and batch size, the growth fits).
     """
-    import json
-
     if threads:
         torch.set_num_threads(int(threads))
     result = benchmark_regression(**kwargs)

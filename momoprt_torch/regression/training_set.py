@@ -17,6 +17,7 @@ from collections.abc import Iterator, Sequence
 from typing import Any
 
 import torch
+from tqdm.auto import tqdm
 
 from ..checks import ShapeError
 from ..prt.dataset import TrainingSet
@@ -115,8 +116,6 @@ def fit_from_training_set(
         ``(module, report)``; the module carries ``model_hash``, ``vertex_index`` and the training
         settings in ``metadata`` (so :meth:`TransferRegression.save` records them).
     """
-    from tqdm.auto import tqdm
-
     t_start = time.perf_counter()
     if method not in ("ridge", "adam"):
         raise ValueError(f"method: expected 'ridge' or 'adam', got {method!r}")

@@ -14,6 +14,8 @@ from collections.abc import Callable
 
 import numpy as np
 import torch
+from embreex import rtcore_scene
+from embreex.mesh_construction import TriangleMesh
 
 from ..morphable import load_model
 from ..sh import light_preset
@@ -36,9 +38,6 @@ def median_ms(fn: Callable[[], object], repeats: int) -> dict[str, float]:
 
 def embree_primary_rays(vertices: torch.Tensor, faces: torch.Tensor, camera: Camera):
     """An embree scene of the mesh and a function tracing the camera's primary rays (returns ids)."""
-    from embreex import rtcore_scene
-    from embreex.mesh_construction import TriangleMesh
-
     scene = rtcore_scene.EmbreeScene()
     TriangleMesh(scene, vertices.detach().cpu().numpy().astype(np.float32),
                  faces.cpu().numpy().astype(np.int32))

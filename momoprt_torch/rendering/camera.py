@@ -19,6 +19,7 @@ import math
 from dataclasses import dataclass, replace
 
 import torch
+from kornia.geometry.conversions import axis_angle_to_rotation_matrix
 
 from ..checks import ShapeError, check_finite, check_shape, check_tensor
 
@@ -305,8 +306,6 @@ class Camera:
 def pose_matrix(axis_angle: torch.Tensor, translation: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
     """Axis-angle + translation to ``(R (B, 3, 3), t (B, 3))`` with kornia's conversion (differentiable,
     also at zero angle)."""
-    from kornia.geometry.conversions import axis_angle_to_rotation_matrix
-
     aa = axis_angle.unsqueeze(0) if axis_angle.dim() == 1 else axis_angle
     tr = translation.unsqueeze(0) if translation.dim() == 1 else translation
     check_tensor(aa, ("B", 3), "axis_angle")

@@ -161,7 +161,7 @@ def render_shading_comparison(
         elif mode == "full_prt":
             fn = bake_fn
             if fn is None:
-                try:
+                try:  # lazy on purpose: full PRT is skipped (logged) if the bake is unavailable (bake_fn)
                     from ..prt import bake_transfer as fn
                 except (ImportError, AttributeError) as exc:
                     msg = f"momoprt_torch.prt.bake_transfer unavailable ({exc})"
