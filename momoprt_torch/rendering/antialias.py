@@ -143,33 +143,34 @@ def antialias(
         c_occ = torch.where(a_front.unsqueeze(1), ca, ca + step)
         c_oth = torch.where(a_front.unsqueeze(1), ca + step, ca)
         # The silhouette edge may belong to the occluder or, when the occluder's neighbour is a sliver
-        # seen edge-on that covers no pixel centre, to one of its neighbours: search both, first hit.
-        cands = [occ] + [neighbours[occ, k] for k in range(3)]
-        done = torch.zeros_like(occ, dtype=torch.bool)
-        alpha_all = torch.zeros(occ.shape[0], dtype=screen.dtype, device=screen.device)
-        for tri in cands:
-            valid_tri = tri >= 0
-            tri_c = tri.clamp_min(0)
-            same_side = facing[bi, tri_c] == facing[bi, occ]
-            for k in range(3):
-                va = screen_flat.index_select(0, faces[tri_c, k] + bi * nv)
-                vb = screen_flat.index_select(0, faces[tri_c, (k + 1) % 3] + bi * nv)
-                e = vb - va
-                f_occ = (c_occ[:, 0] - va[:, 0]) * e[:, 1] - (c_occ[:, 1] - va[:, 1]) * e[:, 0]
-                f_oth = (c_oth[:, 0] - va[:, 0]) * e[:, 1] - (c_oth[:, 1] - va[:, 1]) * e[:, 0]
-                nb = neighbours[tri_c, k]
-                silhouette = (nb < 0) | (facing[bi, nb.clamp_min(0)] != facing[bi, tri_c])
-                # each edge is handled by the pair direction it is more perpendicular to
-                steep = e[:, 1].abs() >= e[:, 0].abs() if axis == 2 else e[:, 0].abs() > e[:, 1].abs()
-                crossing = (
-                    (f_occ.detach() * f_oth.detach() < 0) & silhouette & steep & valid_tri & same_side & ~done
-                )
-                if not bool(crossing.any()):
-                    continue
-                denom = torch.where(crossing, f_occ - f_oth, torch.ones_like(f_occ))
-                t = torch.where(crossing, f_occ / denom, torch.full_like(f_occ, 0.5))
-                alpha_all = alpha_all + (t - 0.5).clamp(-0.5, 0.5) * crossing
-                done = done | crossing
+        # seen edge-on that covers no pixel centre, to one of its neighbours: all 4 candidate triangles x 3
+        # edges are tested at once, and the first hit (candidate order, then edge order) is used.
+        n = occ.shape[0]
+        cands = torch.cat([occ.unsqueeze(1), neighbours.index_select(0, occ)], 1)  # (N, 4)
+        tri_c = cands.clamp_min(0)
+        b4 = bi.unsqueeze(1)
+        tri_facing = facing[b4, tri_c]  # (N, 4)
+        usable = (cands >= 0) & (tri_facing == facing[bi, occ].unsqueeze(1))
+        corners = faces[tri_c] + (bi * nv).view(-1, 1, 1)  # (N, 4, 3): edge k runs from corner k to k + 1
+        va = screen_flat[corners]  # (N, 4, 3, 2)
+        e = screen_flat[corners.roll(-1, dims=2)] - va
+        f_occ = ((c_occ[:, None, None, 0] - va[..., 0]) * e[..., 1]
+                 - (c_occ[:, None, None, 1] - va[..., 1]) * e[..., 0])
+        f_oth = ((c_oth[:, None, None, 0] - va[..., 0]) * e[..., 1]
+                 - (c_oth[:, None, None, 1] - va[..., 1]) * e[..., 0])
+        nb = neighbours[tri_c]  # (N, 4, 3)
+        silhouette = (nb < 0) | (facing[b4.unsqueeze(2), nb.clamp_min(0)] != tri_facing.unsqueeze(2))
+        # each edge is handled by the pair direction it is more perpendicular to
+        steep = e[..., 1].abs() >= e[..., 0].abs() if axis == 2 else e[..., 0].abs() > e[..., 1].abs()
+        crossing = (f_occ.detach() * f_oth.detach() < 0) & silhouette & steep & usable.unsqueeze(2)
+        crossing = crossing.reshape(n, 12)
+        done = crossing.any(1)
+        first = crossing.to(torch.uint8).argmax(1, keepdim=True)  # the first True (ties: the first index)
+        fo_hit = f_occ.reshape(n, 12).gather(1, first).squeeze(1)
+        ft_hit = f_oth.reshape(n, 12).gather(1, first).squeeze(1)
+        denom = torch.where(done, fo_hit - ft_hit, torch.ones_like(fo_hit))
+        t = torch.where(done, fo_hit / denom, torch.full_like(fo_hit, 0.5))
+        alpha_all = (t - 0.5).clamp(-0.5, 0.5) * done
         if not bool(done.any()):
             continue
         diff = flat_img.index_select(0, p_occ) - flat_img.index_select(0, p_oth)
