@@ -10,7 +10,13 @@
 #   python scripts/mitsuba_compare.py experiment=mitsuba_ict           # ICT-FaceKit
 #   python scripts/mitsuba_compare.py mitsuba.threads=2 width=128 mitsuba.reference_spp=1024
 #   python scripts/mitsuba_compare.py light.name=side negative=clamp   # the side preset, clamped at 0
+# full_prt, mitsuba and timing: the dataclasses FullPRTSweepSettings, MitsubaSettings and FrameTimingSettings
+# of momoprt_torch.experiments.pathtracer hold their options, defaults and meanings (ConfigStore schemas
+# pathtracer/*; `python scripts/mitsuba_compare.py --cfg job` prints them).
 defaults:
+  - pathtracer/full_prt@full_prt: default   # a bake of the exact shape per frame, at several ray counts
+  - pathtracer/mitsuba@mitsuba: default     # spp, reference_spp, threads, variant, env map, sampling
+  - pathtracer/timing@timing: default       # repeats, budget_s, clock
   - _self_
   - hydra: default
   - paths: default
@@ -64,24 +70,4 @@ momo_prt:
       num_rays: 1024
       lights: [side]
       other_sigma: 1.0
-full_prt:             # bake of the exact shape (momoprt_torch.prt.bake_transfer) + per-pixel shading
-  kinds: [vector, matrix]
-  ray_counts: [64, 256, 1024, 4096]
-  workers: 1
-  seed: 0
-mitsuba:
-  spp: [1, 4, 16, 64, 256, 1024]
-  reference_spp: 4096         # ground truth (rendered as two independent halves to measure its noise)
-  threads: 1                  # Dr.Jit LLVM worker threads (same CPU budget as torch by default)
-  variant: llvm_ad_rgb
-  envmap_size: [128, 256]     # lat-long texels (height, width)
-  pixel_sampling: center      # center (like our rasterizer) | box (mi.render with a box filter)
-  emitter_samples: 1
-  bsdf_samples: 1
-  max_lanes: 4194304          # samples traced at once (memory bound)
-  seed: 0
-timing:
-  repeats: 7                  # at most this many timed frames per method (median reported)
-  budget_s: 20.0              # seconds of repeated frames per method (slow ones get fewer, at least 1)
-  clock: cpu                  # cpu (process CPU time, all threads: load-independent) | wall
 progress: true

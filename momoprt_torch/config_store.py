@@ -15,6 +15,9 @@ group                          dataclass
 ``table1/full_prt``            :class:`momoprt_torch.experiments.speed.FullPRTSettings`
 ``table1/ray_selection``       :class:`momoprt_torch.experiments.speed.RaySelectionSettings`
 ``table1/momo_prt``            :class:`momoprt_torch.experiments.speed.MomoPRTSettings`
+``pathtracer/mitsuba``         :class:`momoprt_torch.experiments.pathtracer.MitsubaSettings`
+``pathtracer/full_prt``        :class:`momoprt_torch.experiments.pathtracer.FullPRTSweepSettings`
+``pathtracer/timing``          :class:`momoprt_torch.experiments.pathtracer.FrameTimingSettings`
 =============================  ==============================================================
 
 Experiment schemas are named by import path, like a ``_target_``, so that the library imports no
@@ -49,7 +52,10 @@ SCHEMAS = (("fitter/illumination", IlluminationOptions), ("fitter/full_prt", Ful
              for section, cls in _PARETO.items()],
            ("table1/full_prt", "momoprt_torch.experiments.speed.FullPRTSettings"),
            ("table1/ray_selection", "momoprt_torch.experiments.speed.RaySelectionSettings"),
-           ("table1/momo_prt", "momoprt_torch.experiments.speed.MomoPRTSettings"))
+           ("table1/momo_prt", "momoprt_torch.experiments.speed.MomoPRTSettings"),
+           ("pathtracer/mitsuba", "momoprt_torch.experiments.pathtracer.MitsubaSettings"),
+           ("pathtracer/full_prt", "momoprt_torch.experiments.pathtracer.FullPRTSweepSettings"),
+           ("pathtracer/timing", "momoprt_torch.experiments.pathtracer.FrameTimingSettings"))
 
 
 def register_configs() -> None:

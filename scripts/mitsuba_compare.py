@@ -16,10 +16,12 @@ import torch
 from omegaconf import DictConfig, OmegaConf
 
 from momoprt_torch.checks import name_list
+from momoprt_torch.config_store import register_configs
 from momoprt_torch.experiments.pathtracer import run_mitsuba_comparison
 from momoprt_torch.timing import torch_threads
 
 log = logging.getLogger("mitsuba_compare")
+register_configs()
 
 
 def run(cfg: DictConfig) -> dict:

@@ -130,4 +130,5 @@ def test_scripts_register_the_typed_settings_their_config_composes():
         if used:
             users.add(script.name)
             assert "register_configs()" in text, f"{script.name}: composes {sorted(used)}, unregistered"
-    assert {"fit.py", "reconstruction.py", "albedo.py", "benchmark_fit.py", "pareto.py", "table1.py"} <= users
+    assert {"fit.py", "reconstruction.py", "albedo.py", "benchmark_fit.py", "pareto.py", "table1.py",
+            "mitsuba_compare.py"} <= users

@@ -21,12 +21,14 @@ log time against log spp) at MoMo-PRT's error.
 from __future__ import annotations
 
 import csv
+import functools
 import json
 import logging
 import math
 import os
 import time
 from collections.abc import Sequence
+from dataclasses import asdict, dataclass, field
 from pathlib import Path
 from typing import Any
 
@@ -34,6 +36,7 @@ import numpy as np
 import torch
 from tqdm.auto import tqdm
 
+from ..checks import coerce_settings
 from ..io import linear_to_srgb, write_image
 from ..metrics import masked_rms
 from ..plotting import save_figure
@@ -47,7 +50,10 @@ from .training import ensure_transfer
 
 log = logging.getLogger(__name__)
 
-__all__ = ["face_coefficients", "interpolate_loglog", "plot_time_vs_error", "run_mitsuba_comparison"]
+__all__ = ["FrameTimingSettings", "FullPRTSweepSettings", "MitsubaSettings", "face_coefficients",
+           "interpolate_loglog", "plot_time_vs_error", "run_mitsuba_comparison"]
+
+_DTYPE = torch.float32  # every method renders in float32
 
 
 # --------------------------------------------------------------------------------------------- helpers
@@ -169,7 +175,233 @@ def _machine() -> dict:
     return info
 
 
+# --------------------------------------------------------------------------------------------- settings
+@dataclass
+class MitsubaSettings:
+    """Mitsuba 3 in the comparison (``direct`` integrator on the CPU LLVM variant)."""
+
+    spp: list[int] = field(default_factory=lambda: [1, 4, 16, 64, 256, 1024])
+    reference_spp: int = 4096     # ground truth, rendered as two independent halves to measure its noise
+    threads: int = 1              # Dr.Jit LLVM worker threads (same CPU budget as torch by default)
+    variant: str = mb.DEFAULT_VARIANT
+    envmap_size: list[int] = field(default_factory=lambda: [128, 256])  # lat-long texels (height, width)
+    pixel_sampling: str = "center"  # center (like our rasterizer) | box (mi.render with a box filter)
+    emitter_samples: int = 1
+    bsdf_samples: int = 1
+    max_lanes: int = 1 << 22      # samples traced at once (memory bound)
+    seed: int = 0
+
+    def __post_init__(self):
+        if int(self.reference_spp) < 2 or any(int(s) < 1 for s in self.spp):
+            raise ValueError("mitsuba.spp: expected positive sample counts and reference_spp >= 2, got "
+                             f"{sorted(self.spp)}, {self.reference_spp}")
+
+
+@dataclass
+class FullPRTSweepSettings:
+    """Full PRT in the comparison: a bake of the exact shape (:func:`~momoprt_torch.prt.bake_transfer`) per
+    frame, at several ray counts, then per-pixel shading."""
+
+    kinds: list[str] = field(default_factory=lambda: ["vector", "matrix"])
+    ray_counts: list[int] = field(default_factory=lambda: [64, 256, 1024, 4096])
+    workers: int = 1
+    seed: int = 0
+
+
+@dataclass
+class FrameTimingSettings:
+    """Per-method frame timing."""
+
+    repeats: int = 7              # at most this many timed frames per method (median reported)
+    budget_s: float = 20.0        # seconds of repeated frames per method (slow ones get fewer, at least 1)
+    clock: str = "cpu"            # cpu (process CPU time, all threads: load-independent) | wall
+
+
 # --------------------------------------------------------------------------------------------- experiment
+class _Frames:
+    """One face, camera, light and Mitsuba scene, and each method's frame for a new shape: the model
+    evaluated, then the method's transfer (if any) and its render."""
+
+    def __init__(self, model, coeffs: dict, albedo, camera, light: torch.Tensor, bands: int,
+                 vertex_mask: torch.Tensor, regression, scene, mitsuba: MitsubaSettings,
+                 full_prt: FullPRTSweepSettings):
+        self.model, self.coeffs, self.albedo, self.camera = model, coeffs, albedo, camera
+        self.faces, self.light, self.bands, self.vertex_mask = model.faces, light, bands, vertex_mask
+        self.regression, self.scene, self.full_prt_settings = regression, scene, full_prt
+        self.theta_args = (coeffs["shape"].to(_DTYPE), coeffs["expression"].to(_DTYPE))
+        self.ms_kwargs = {"pixel_sampling": str(mitsuba.pixel_sampling), "max_lanes": int(mitsuba.max_lanes)}
+        self.frame_seed = int(mitsuba.seed) + 17
+        self.bakes: dict[tuple[str, int], Any] = {}
+
+    def shape(self):
+        with torch.no_grad():
+            v = self.model(self.coeffs["shape"], self.coeffs["expression"])[0].to(_DTYPE)
+            return v, self.model.vertex_normals(v[None])[0]
+
+    def mitsuba(self, spp: int) -> torch.Tensor:
+        v, n = self.shape()
+        self.scene.update(v, n)
+        self.frame_seed += 1
+        return self.scene.render(spp, seed=self.frame_seed, **self.ms_kwargs)
+
+    def local(self) -> torch.Tensor:
+        v, n = self.shape()
+        with torch.no_grad():
+            return render(v, self.faces, self.albedo, self.light, self.camera, normals=n).image[0]
+
+    def momo_prt(self) -> torch.Tensor:
+        v, n = self.shape()
+        reg = self.regression
+        with torch.no_grad():
+            t = reg(reg.theta_from_coefficients(*self.theta_args))
+            return render(v, self.faces, self.albedo, self.light, self.camera, shading="momo_prt", transfer=t,
+                          transfer_vertices=reg.vertex_index, normals=n).image[0]
+
+    def full_prt(self, kind: str, rays: int) -> torch.Tensor:
+        v, n = self.shape()
+        s = self.full_prt_settings
+        res = bake_transfer(v, self.faces, n, bands=self.bands, kind=kind, num_rays=rays,
+                            vertex_mask=self.vertex_mask, seed=int(s.seed), workers=int(s.workers),
+                            progress=False)
+        self.bakes[(kind, rays)] = res
+        with torch.no_grad():
+            return render(v, self.faces, self.albedo, self.light, self.camera, shading="full_prt",
+                          transfer=res.transfer, transfer_vertices=res.vertex_index, normals=n).image[0]
+
+
+@dataclass
+class _Errors:
+    """Error against the ground truth over the region's pixels, as is and with its noise taken out."""
+
+    ground_truth: torch.Tensor
+    noise: float
+    region_px: torch.Tensor
+
+    def __call__(self, img: torch.Tensor) -> dict:
+        e = masked_rms(img, self.ground_truth, self.region_px)
+        return {"error": e, "error_true": self.true(e),
+                "bias": float((img.double() - self.ground_truth.double())[self.region_px].mean())}
+
+    def true(self, e: float) -> float:
+        return math.sqrt(max(e * e - self.noise * self.noise, 0.0))
+
+
+def _ground_truth(scene, mitsuba: MitsubaSettings, ms_kwargs: dict, region_px: torch.Tensor, bar):
+    """Mitsuba at ``reference_spp`` as two independent halves: their mean, its noise, and the seconds."""
+    ref_spp, seed0 = int(mitsuba.reference_spp), int(mitsuba.seed)
+    half = ref_spp // 2
+    t0 = time.perf_counter()
+    gt_a = scene.render(half, seed=seed0 + 1_000_001, **ms_kwargs)
+    bar.update()
+    gt_b = scene.render(ref_spp - half, seed=seed0 + 2_000_003, **ms_kwargs)
+    bar.update()
+    seconds = time.perf_counter() - t0
+    gt = (gt_a * half + gt_b * (ref_spp - half)) / ref_spp
+    # Var(gt) = Var(a-b) * h (N-h) / N^2 for halves of h and N-h samples
+    noise = masked_rms(gt_a, gt_b, region_px) * math.sqrt(half * (ref_spp - half)) / ref_spp
+    return gt, noise, seconds
+
+
+def _row(method: str, samples, stats: dict, errors: dict) -> dict:
+    return {"method": method, "samples": samples, "time_s": stats["median"], "first_s": stats["first"],
+            "repeats": stats["repeats"], "q1_s": stats["q1"], "q3_s": stats["q3"], **errors}
+
+
+def _time_methods(frames: _Frames, errors: _Errors, spps: Sequence[int], full_prt: FullPRTSweepSettings,
+                  timing: FrameTimingSettings, out: Path, bar):
+    """Every method's frame timed and scored: Mitsuba per spp, local, MoMo-PRT, full PRT per kind and ray
+    count. Returns the rows, the images by label and the full-PRT images by ``(kind, rays)``."""
+    clock, reps, budget = str(timing.clock), int(timing.repeats), float(timing.budget_s)
+    rows: list[dict] = []
+    images: dict[str, torch.Tensor] = {"ground truth": errors.ground_truth}
+    for spp in spps:
+        stats, img = _time(functools.partial(frames.mitsuba, spp), reps, budget, clock)
+        rows.append(_row("mitsuba", spp, stats, errors(img)))
+        for ext in ("exr", "png"):
+            write_image(out / "images" / f"mitsuba_{spp}.{ext}", img)
+        images[f"mitsuba {spp} spp"] = img
+        bar.update()
+    for name, fn in (("local", frames.local), ("momo_prt", frames.momo_prt)):
+        stats, img = _time(fn, reps, budget, clock)
+        rows.append(_row(name, "", stats, errors(img)))
+        for ext in ("png", "exr"):
+            write_image(out / "images" / f"{name}.{ext}", img)
+        images[name] = img
+        bar.update()
+    full_images: dict[tuple[str, int], torch.Tensor] = {}
+    for kind in full_prt.kinds:
+        for rays in sorted(int(r) for r in full_prt.ray_counts):
+            stats, img = _time(functools.partial(frames.full_prt, kind, rays), reps, budget, clock)
+            rows.append(_row(f"full_prt_{kind}", rays, stats, errors(img)))
+            full_images[(kind, rays)] = img
+            bar.update()
+    return rows, images, full_images
+
+
+def _equal_error_costs(rows: Sequence[dict], kinds: Sequence[str]) -> tuple[dict, dict]:
+    """What Mitsuba (and full PRT per kind) would cost at MoMo-PRT's error, interpolated on their curves."""
+    mit = [r for r in rows if r["method"] == "mitsuba"]
+    momo = next(r for r in rows if r["method"] == "momo_prt")
+    target = max(momo["error_true"], 1e-12)
+    curve = [(r["samples"], max(r["error_true"], 1e-12), r["time_s"]) for r in mit]
+    spp_eq, how = interpolate_loglog([c[0] for c in curve], [c[1] for c in curve], target, slope=-0.5)
+    time_eq = _interp_log([c[0] for c in curve], [c[2] for c in curve],
+                          spp_eq) if math.isfinite(spp_eq) else float("inf")
+    equal = {"error": target, "spp": spp_eq, "time_s": time_eq, "how": how,
+             "speedup": time_eq / momo["time_s"] if momo["time_s"] > 0 else float("nan")}
+    equal_full = {}
+    for kind in kinds:
+        fr = [r for r in rows if r["method"] == f"full_prt_{kind}"]
+        if fr:
+            xs = [r["samples"] for r in fr]
+            ys = [max(r["error_true"], 1e-12) for r in fr]
+            rays_eq, how_f = interpolate_loglog(xs, ys, target)
+            if how_f == "extrapolated" and ys[-1] > 0.8 * ys[0]:
+                how_f, rays_eq = "unreachable (error floor)", float("inf")
+            t_f = (_interp_log(xs, [r["time_s"] for r in fr], rays_eq) if math.isfinite(rays_eq)
+                   else float("inf"))
+            equal_full[kind] = {"rays": rays_eq, "time_s": t_f, "how": how_f}
+    return equal, equal_full
+
+
+def _full_prt_against_ground_truth(model, bake, img: torch.Tensor, errors: _Errors, tri: torch.Tensor):
+    """Where full PRT differs from the ground truth: how concentrated the squared error is (the worst 1 %
+    of the pixels) and the error over smooth against crease triangles (the AO range across a triangle)."""
+    ao = torch.ones(model.num_vertices)
+    if getattr(bake, "ao", None) is not None:
+        ao[bake.vertex_index] = bake.ao.float().cpu()
+    ao_range = ao[model.faces].amax(1) - ao[model.faces].amin(1)  # per triangle
+    px_range = ao_range[tri.clamp_min(0)]
+    gt, region_px = errors.ground_truth, errors.region_px
+    sq = (img.double() - gt.double())[region_px].square().mean(-1).sort(descending=True).values
+    top = max(1, sq.numel() // 100)
+    interp_top = {"top1pct_share": float(sq[:top].sum() / sq.sum().clamp_min(1e-30)),
+                  "without_top1pct": math.sqrt(max(float(sq[top:].mean()) - errors.noise ** 2, 0.0))}
+    interp = {}
+    for label, sel in (("smooth", region_px & (px_range < 0.05)), ("crease", region_px & (px_range >= 0.05))):
+        if bool(sel.any()):
+            e = masked_rms(img, gt, sel)
+            interp[label] = {"pixels": int(sel.sum()), "fraction": float(sel.sum() / region_px.sum()),
+                             "error": e, "error_true": errors.true(e),
+                             "bias": float((img.double() - gt.double())[sel].mean())}
+    return interp, interp_top
+
+
+def _figures(out: Path, images: dict, full_images: dict, best_full, errors: _Errors, spps: Sequence[int]):
+    gt, region_px = errors.ground_truth, errors.region_px
+    srgb = {k: linear_to_srgb(v) for k, v in images.items() if k in ("ground truth", "local", "momo_prt")
+            or k.startswith("full PRT") or k == f"mitsuba {spps[0]} spp" or k == f"mitsuba {spps[-1]} spp"}
+    diff = difference_norm(images["momo_prt"], gt)
+    save_comparison_figure(srgb, diff, "MoMo-PRT - GT (linear)", out / "comparison.png", region_px)
+    write_image(out / "difference_momo_prt.exr", diff.unsqueeze(-1))
+    if best_full is not None:
+        dfull = difference_norm(full_images[best_full], gt)
+        write_image(out / "difference_full_prt.exr", dfull.unsqueeze(-1))
+        _heatmaps(out / "difference.png",
+                  {"MoMo-PRT - GT": diff, f"full PRT {best_full[0]} {best_full[1]} - GT": dfull,
+                   "local - GT": difference_norm(images["local"], gt)}, region_px)
+
+
 def run_mitsuba_comparison(
     model,
     output_dir: str | Path,
@@ -184,12 +416,16 @@ def run_mitsuba_comparison(
     checkpoint: str | None = None,
     train: dict | None = None,
     cache_dir: str | Path = "outputs/cache",
-    full_prt: dict | None = None,
-    mitsuba: dict | None = None,
-    timing: dict | None = None,
+    full_prt: FullPRTSweepSettings | dict | None = None,
+    mitsuba: MitsubaSettings | dict | None = None,
+    timing: FrameTimingSettings | dict | None = None,
     progress: bool = True,
 ) -> dict:
     """Render one face with every method, time them per frame and measure their error against Mitsuba.
+
+    Phases: the face, camera and light; MoMo-PRT (a checkpoint or trained); the Mitsuba scene and its
+    coverage against our rasterizer; Mitsuba's first-frame cost; the ground truth; every method's frames
+    (:class:`_Frames`, timed); costs at equal error; where full PRT differs; figures, tables, metrics.
 
     Args:
         model: a :class:`~momoprt_torch.MorphableModel`.
@@ -209,12 +445,10 @@ def run_mitsuba_comparison(
         checkpoint: a MoMo-PRT checkpoint; None trains a small one in-process (cached training set) with
             ``train`` (options of :func:`momoprt_torch.experiments.training.ensure_transfer`).
         cache_dir: training-set cache.
-        full_prt: ``kinds`` (``[vector, matrix]``), ``ray_counts``, ``workers``, ``seed``.
-        mitsuba: ``spp`` (list), ``reference_spp``, ``threads``, ``variant``, ``envmap_size``,
-            ``pixel_sampling``, ``emitter_samples``, ``bsdf_samples``, ``max_lanes``, ``seed``.
-        timing: ``repeats`` (max timed frames per method), ``budget_s`` (seconds of repeats per method),
-            ``clock`` (``cpu``: CPU time of this process, all its threads, which on a shared machine is what
-            the frame costs on an idle core; ``wall``: elapsed time).
+        full_prt: :class:`FullPRTSweepSettings` (or a mapping of its fields).
+        mitsuba: :class:`MitsubaSettings`.
+        timing: :class:`FrameTimingSettings` (``clock="cpu"``: CPU time of this process, all its threads,
+            which on a shared machine is what the frame costs on an idle core).
         progress: progress bars.
 
     Returns:
@@ -223,177 +457,66 @@ def run_mitsuba_comparison(
     Raises:
         MitsubaUnavailableError: Mitsuba or LLVM is missing (Mitsuba is an optional dependency).
     """
+    mcfg = coerce_settings(MitsubaSettings, mitsuba, "mitsuba")
+    pcfg = coerce_settings(FullPRTSweepSettings, full_prt, "full_prt")
+    tcfg = coerce_settings(FrameTimingSettings, timing, "timing")
     out = Path(output_dir)
     out.mkdir(parents=True, exist_ok=True)
     (out / "images").mkdir(exist_ok=True)
-    mcfg = {"spp": [1, 4, 16, 64, 256, 1024], "reference_spp": 4096, "threads": 1,
-            "variant": mb.DEFAULT_VARIANT,
-            "envmap_size": [128, 256], "pixel_sampling": "center", "emitter_samples": 1, "bsdf_samples": 1,
-            "max_lanes": 1 << 22, "seed": 0, **dict(mitsuba or {})}
-    pcfg = {"kinds": ["vector", "matrix"], "ray_counts": [64, 256, 1024, 4096], "workers": 1, "seed": 0,
-            **dict(full_prt or {})}
-    tcfg = {"repeats": 7, "budget_s": 20.0, "clock": "cpu", **dict(timing or {})}
-    spps = sorted({int(s) for s in mcfg["spp"]})
-    ref_spp = int(mcfg["reference_spp"])
-    if ref_spp < 2 or any(s < 1 for s in spps):
-        raise ValueError("mitsuba.spp: expected positive sample counts and reference_spp >= 2, got "
-                         f"{spps}, {ref_spp}")
+    spps = sorted({int(s) for s in mcfg.spp})
     t_all = time.perf_counter()
-    mb.import_mitsuba(str(mcfg["variant"]), threads=mcfg["threads"])
-    dtype = torch.float32
+    mb.import_mitsuba(str(mcfg.variant), threads=mcfg.threads)
 
-    # ---- the face, camera, light
+    # the face, camera, light
     coeffs = face_coefficients(model, **dict(face or {}))
     with torch.no_grad():
-        verts = model(coeffs["shape"], coeffs["expression"])[0].to(dtype)
-        albedo = model.albedo(coeffs["color"], clamp=True)[0].to(dtype)
+        verts = model(coeffs["shape"], coeffs["expression"])[0].to(_DTYPE)
+        albedo = model.albedo(coeffs["color"], clamp=True)[0].to(_DTYPE)
         normals = model.vertex_normals(verts[None])[0]
     faces = model.faces
     cam = framing_camera(verts, int(width),
                          **{"distance": 600.0, "field_of_view_mm": 260.0, **dict(camera or {})})
-    bands = 3
-    if light is None:
-        light = mb.lobe_light(bands=bands, dtype=torch.float64)
-    light = light.to(torch.float64)
+    light = (mb.lobe_light(bands=3, dtype=torch.float64) if light is None else light).to(torch.float64)
     bands = math.isqrt(light.shape[0])
     neg = mb.negative_radiance(light)
     light_sh = mb.clamped_light(light) if negative == "clamp" and neg["fraction"] > 0 else light
-    light_ours = light_sh.to(dtype)
-
     vertex_index = model.region_indices(None if regions is None else list(regions)).cpu()
     vmask = torch.zeros(model.num_vertices, dtype=torch.bool)
     vmask[vertex_index] = True
     inside = vmask[faces].all(1)  # triangles of the region
 
-    def shape_fn():
-        with torch.no_grad():
-            v = model(coeffs["shape"], coeffs["expression"])[0].to(dtype)
-            return v, model.vertex_normals(v[None])[0]
-
-    # ---- MoMo-PRT
     reg, reg_info = ensure_transfer(model, checkpoint, out, cache_dir, train, progress=progress)
-    reg = reg.to(dtype=dtype)
-    theta_args = (coeffs["shape"].to(dtype), coeffs["expression"].to(dtype))
+    reg = reg.to(dtype=_DTYPE)
 
-    # ---- Mitsuba scene
     t0 = time.perf_counter()
     scene = path_traced_scene(verts, faces, albedo, cam, light, backend="mitsuba", normals=normals,
-                              envmap_size=tuple(int(s) for s in mcfg["envmap_size"]), negative=negative,
-                              emitter_samples=int(mcfg["emitter_samples"]),
-                              bsdf_samples=int(mcfg["bsdf_samples"]))
+                              envmap_size=tuple(int(s) for s in mcfg.envmap_size), negative=negative,
+                              emitter_samples=int(mcfg.emitter_samples), bsdf_samples=int(mcfg.bsdf_samples))
     scene_build_s = time.perf_counter() - t0
-    ms_kwargs = {"pixel_sampling": str(mcfg["pixel_sampling"]), "max_lanes": int(mcfg["max_lanes"])}
+    frames = _Frames(model, coeffs, albedo, cam, light_sh.to(_DTYPE), bands, vmask, reg, scene, mcfg, pcfg)
 
-    # ---- masks: our rasterizer vs Mitsuba's primary hits (the camera cross-check)
+    # masks: our rasterizer vs Mitsuba's primary hits (the camera cross-check)
     with torch.no_grad():
-        base = render(verts, faces, albedo, light_ours, cam, normals=normals)
-    ours_mask = base.mask[0]
+        base = render(verts, faces, albedo, frames.light, cam, normals=normals)
     mi_mask = scene.coverage()
-    mask_agreement = float((ours_mask == mi_mask).float().mean())
+    mask_agreement = float((base.mask[0] == mi_mask).float().mean())
     tri = base.fragments.triangle_id[0]
     region_px = (tri >= 0) & inside[tri.clamp_min(0)] & mi_mask
     if not bool(region_px.any()):
         raise ValueError(f"regions {regions}: no pixel of the region is visible from the camera")
 
-    # ---- Mitsuba's one-off cost: the first frame traces and JIT-compiles the kernels (or loads them from
+    # Mitsuba's one-off cost: the first frame traces and JIT-compiles the kernels (or loads them from
     # Dr.Jit's on-disk kernel cache); the second frame of the same kind shows what is left per frame
-    first_v, first_n = shape_fn()
+    first_v, first_n = frames.shape()
+    one_frame = functools.partial(_first_frame, scene, first_v, first_n, int(mcfg.seed) + 7, frames.ms_kwargs)
+    (first_frame_s, _), jit = mb.jit_statistics(functools.partial(time_once, one_frame, str(tcfg.clock)))
+    second_frame_s, _ = time_once(one_frame, str(tcfg.clock))
 
-    def one_frame():
-        scene.update(first_v, first_n)
-        return scene.render(1, seed=int(mcfg["seed"]) + 7, **ms_kwargs)
-
-    (first_frame_s, _), jit = mb.jit_statistics(lambda: time_once(one_frame, str(tcfg["clock"])))
-    second_frame_s, _ = time_once(one_frame, str(tcfg["clock"]))
-
-    # ---- ground truth: two independent halves
-    half = ref_spp // 2
-    seed0 = int(mcfg["seed"])
-    bar = tqdm(total=2 + len(spps) + len(pcfg["kinds"]) * len(pcfg["ray_counts"]) + 2, desc="pathtracer",
+    bar = tqdm(total=2 + len(spps) + len(pcfg.kinds) * len(pcfg.ray_counts) + 2, desc="pathtracer",
                disable=not progress)
-    t0 = time.perf_counter()
-    gt_a = scene.render(half, seed=seed0 + 1_000_001, **ms_kwargs)
-    bar.update()
-    gt_b = scene.render(ref_spp - half, seed=seed0 + 2_000_003, **ms_kwargs)
-    bar.update()
-    reference_s = time.perf_counter() - t0
-    gt = (gt_a * half + gt_b * (ref_spp - half)) / ref_spp
-    # Var(gt) = Var(a-b) * h (N-h) / N^2 for halves of h and N-h samples
-    noise = masked_rms(gt_a, gt_b, region_px) * math.sqrt(half * (ref_spp - half)) / ref_spp
-
-    def errors(img: torch.Tensor) -> dict:
-        e = masked_rms(img, gt, region_px)
-        return {"error": e, "error_true": math.sqrt(max(e * e - noise * noise, 0.0)),
-                "bias": float((img.double() - gt.double())[region_px].mean())}
-
-    rows: list[dict] = []
-    images: dict[str, torch.Tensor] = {"ground truth": gt}
-    clock, reps, budget = str(tcfg["clock"]), int(tcfg["repeats"]), float(tcfg["budget_s"])
-
-    # ---- Mitsuba at several spp (the first frame compiles the kernels)
-    frame_seed = [seed0 + 17]
-
-    def mitsuba_frame(spp: int):
-        def fn():
-            v, n = shape_fn()
-            scene.update(v, n)
-            frame_seed[0] += 1
-            return scene.render(spp, seed=frame_seed[0], **ms_kwargs)
-        return fn
-
-    for spp in spps:
-        stats, img = _time(mitsuba_frame(spp), reps, budget, clock)
-        rows.append({"method": "mitsuba", "samples": spp, "time_s": stats["median"],
-                     "first_s": stats["first"],
-                     "repeats": stats["repeats"], "q1_s": stats["q1"], "q3_s": stats["q3"], **errors(img)})
-        write_image(out / "images" / f"mitsuba_{spp}.exr", img)
-        write_image(out / "images" / f"mitsuba_{spp}.png", img)
-        images[f"mitsuba {spp} spp"] = img
-        bar.update()
-
-    # ---- local and MoMo-PRT
-    def local_frame():
-        v, n = shape_fn()
-        with torch.no_grad():
-            return render(v, faces, albedo, light_ours, cam, normals=n).image[0]
-
-    def momo_frame():
-        v, n = shape_fn()
-        with torch.no_grad():
-            t = reg(reg.theta_from_coefficients(*theta_args))
-            return render(v, faces, albedo, light_ours, cam, shading="momo_prt", transfer=t,
-                          transfer_vertices=reg.vertex_index, normals=n).image[0]
-
-    for name, fn in (("local", local_frame), ("momo_prt", momo_frame)):
-        stats, img = _time(fn, reps, budget, clock)
-        rows.append({"method": name, "samples": "", "time_s": stats["median"], "first_s": stats["first"],
-                     "repeats": stats["repeats"], "q1_s": stats["q1"], "q3_s": stats["q3"], **errors(img)})
-        write_image(out / "images" / f"{name}.png", img)
-        write_image(out / "images" / f"{name}.exr", img)
-        images[name] = img
-        bar.update()
-
-    # ---- full PRT: bake of the exact shape + shading
-    full_images: dict[tuple[str, int], torch.Tensor] = {}
-    bake_results: dict[tuple[str, int], Any] = {}
-    for kind in pcfg["kinds"]:
-        for rays in sorted(int(r) for r in pcfg["ray_counts"]):
-            def full_frame(kind=kind, rays=rays):
-                v, n = shape_fn()
-                res = bake_transfer(v, faces, n, bands=bands, kind=kind, num_rays=rays, vertex_mask=vmask,
-                                    seed=int(pcfg["seed"]), workers=int(pcfg["workers"]), progress=False)
-                bake_results[(kind, rays)] = res
-                with torch.no_grad():
-                    return render(v, faces, albedo, light_ours, cam, shading="full_prt",
-                                  transfer=res.transfer,
-                                  transfer_vertices=res.vertex_index, normals=n).image[0]
-
-            stats, img = _time(full_frame, reps, budget, clock)
-            rows.append({"method": f"full_prt_{kind}", "samples": rays, "time_s": stats["median"],
-                         "first_s": stats["first"], "repeats": stats["repeats"], "q1_s": stats["q1"],
-                         "q3_s": stats["q3"], **errors(img)})
-            full_images[(kind, rays)] = img
-            bar.update()
+    gt, noise, reference_s = _ground_truth(scene, mcfg, frames.ms_kwargs, region_px, bar)
+    errors = _Errors(gt, noise, region_px)
+    rows, images, full_images = _time_methods(frames, errors, spps, pcfg, tcfg, out, bar)
     bar.close()
     for (kind, rays), img in full_images.items():
         write_image(out / "images" / f"full_prt_{kind}_{rays}.png", img)
@@ -402,103 +525,45 @@ def run_mitsuba_comparison(
         kind0 = "vector" if any(k == "vector" for k, _ in full_images) else next(iter(full_images))[0]
         best_full = (kind0, max(r for k, r in full_images if k == kind0))
         images[f"full PRT {best_full[0]} {best_full[1]}"] = full_images[best_full]
-        write_image(out / "images" / "full_prt.png", full_images[best_full])
-        write_image(out / "images" / "full_prt.exr", full_images[best_full])
-    write_image(out / "images" / "ground_truth.exr", gt)
-    write_image(out / "images" / "ground_truth.png", gt)
+        for ext in ("png", "exr"):
+            write_image(out / "images" / f"full_prt.{ext}", full_images[best_full])
+    for ext in ("exr", "png"):
+        write_image(out / "images" / f"ground_truth.{ext}", gt)
 
-    # ---- cost at equal error (MoMo-PRT's error on Mitsuba's curve)
-    mit = [r for r in rows if r["method"] == "mitsuba"]
-    momo = next(r for r in rows if r["method"] == "momo_prt")
-    local = next(r for r in rows if r["method"] == "local")
-    target = max(momo["error_true"], 1e-12)
-    curve = [(r["samples"], max(r["error_true"], 1e-12), r["time_s"]) for r in mit]
-    spp_eq, how = interpolate_loglog([c[0] for c in curve], [c[1] for c in curve], target, slope=-0.5)
-    time_eq = _interp_log([c[0] for c in curve], [c[2] for c in curve],
-                          spp_eq) if math.isfinite(spp_eq) else float("inf")
-    equal = {"error": target, "spp": spp_eq, "time_s": time_eq, "how": how,
-             "speedup": time_eq / momo["time_s"] if momo["time_s"] > 0 else float("nan")}
-    # the same for full PRT (vector) if its curve gets there
-    equal_full = {}
-    for kind in pcfg["kinds"]:
-        fr = [r for r in rows if r["method"] == f"full_prt_{kind}"]
-        if len(fr) >= 1:
-            xs = [r["samples"] for r in fr]
-            ys = [max(r["error_true"], 1e-12) for r in fr]
-            rays_eq, how_f = interpolate_loglog(xs, ys, target)
-            if how_f == "extrapolated" and ys[-1] > 0.8 * ys[0]:
-                how_f = "unreachable (error floor)"
-                rays_eq = float("inf")
-            t_f = _interp_log(xs, [r["time_s"] for r in fr],
-                              rays_eq) if math.isfinite(rays_eq) else float("inf")
-            equal_full[kind] = {"rays": rays_eq, "time_s": t_f, "how": how_f}
-
-    # ---- full PRT against the ground truth: where do they differ (interpolation across triangles)
+    equal, equal_full = _equal_error_costs(rows, pcfg.kinds)
     interp, interp_top = {}, {}
-    if best_full is not None and bake_results.get(best_full) is not None:
-        res = bake_results[best_full]
-        ao = torch.ones(model.num_vertices)
-        if getattr(res, "ao", None) is not None:
-            ao[res.vertex_index] = res.ao.float().cpu()
-        ao_range = ao[faces].amax(1) - ao[faces].amin(1)  # per triangle
-        px_range = ao_range[tri.clamp_min(0)]
-        img = full_images[best_full]
-        # how concentrated the difference is: share of the squared error in the worst 1 % of the pixels
-        sq = (
-            (full_images[best_full].double() - gt.double())[region_px]
-            .square()
-            .mean(-1)
-            .sort(descending=True)
-            .values
-        )
-        top = max(1, sq.numel() // 100)
-        interp_top = {"top1pct_share": float(sq[:top].sum() / sq.sum().clamp_min(1e-30)),
-                      "without_top1pct": math.sqrt(max(float(sq[top:].mean()) - noise * noise, 0.0))}
-        for label, sel in (("smooth", region_px & (px_range < 0.05)),
-                           ("crease", region_px & (px_range >= 0.05))):
-            if bool(sel.any()):
-                e = masked_rms(img, gt, sel)
-                interp[label] = {"pixels": int(sel.sum()), "fraction": float(sel.sum() / region_px.sum()),
-                                 "error": e, "error_true": math.sqrt(max(e * e - noise * noise, 0.0)),
-                                 "bias": float((img.double() - gt.double())[sel].mean())}
-
-    # ---- how far MoMo-PRT and local are from full PRT itself (the regression's own error, as in Fig. 3)
+    if best_full is not None and frames.bakes.get(best_full) is not None:
+        interp, interp_top = _full_prt_against_ground_truth(model, frames.bakes[best_full],
+                                                            full_images[best_full], errors, tri)
+    # how far MoMo-PRT and local are from full PRT itself (the regression's own error, as in Fig. 3)
     vs_full = {}
     if full_images:
         kind_ref = reg.kind if any(k == reg.kind for k, _ in full_images) else best_full[0]
         ref_key = (kind_ref, max(r for k, r in full_images if k == kind_ref))
-        for name in ("momo_prt", "local"):
-            vs_full[name] = masked_rms(images[name], full_images[ref_key], region_px)
+        vs_full = {name: masked_rms(images[name], full_images[ref_key], region_px)
+                   for name in ("momo_prt", "local")}
         vs_full["reference"] = f"full_prt_{ref_key[0]}_{ref_key[1]}"
 
-    # ---- figures
-    srgb = {k: linear_to_srgb(v) for k, v in images.items() if k in ("ground truth", "local", "momo_prt")
-            or k.startswith("full PRT") or k == f"mitsuba {spps[0]} spp" or k == f"mitsuba {spps[-1]} spp"}
-    diff = difference_norm(images["momo_prt"], gt)
-    save_comparison_figure(srgb, diff, "MoMo-PRT - GT (linear)", out / "comparison.png", region_px)
-    write_image(out / "difference_momo_prt.exr", diff.unsqueeze(-1))
-    if best_full is not None:
-        dfull = difference_norm(full_images[best_full], gt)
-        write_image(out / "difference_full_prt.exr", dfull.unsqueeze(-1))
-        _heatmaps(out / "difference.png",
-                  {"MoMo-PRT - GT": diff, f"full PRT {best_full[0]} {best_full[1]} - GT": dfull,
-                                           "local - GT": difference_norm(images["local"], gt)}, region_px)
+    _figures(out, images, full_images, best_full, errors, spps)
+    clock = str(tcfg.clock)
     title = (f"{model.name}, {width}x{width}, light {light_name}, mitsuba {_machine().get('mitsuba', '?')} "
-             f"({mcfg['threads']} thread{'s' if mcfg['threads'] != 1 else ''}), torch 1 thread")
+             f"({mcfg.threads} thread{'s' if mcfg.threads != 1 else ''}), torch 1 thread")
     plot_time_vs_error(rows, out / "pathtracer.png", title, equal, clock=clock)
 
-    # ---- tables and metrics
     keys = ["method", "samples", "time_s", "first_s", "repeats", "q1_s", "q3_s", "error", "error_true",
             "bias"]
     with open(out / "pathtracer.csv", "w", newline="") as f:
         w = csv.DictWriter(f, fieldnames=keys)
         w.writeheader()
         w.writerows({k: r.get(k) for k in keys} for r in rows)
+    momo = next(r for r in rows if r["method"] == "momo_prt")
+    local = next(r for r in rows if r["method"] == "local")
     metrics: dict[str, Any] = {
         "model": model.name, "model_hash": model.model_hash(), "width": int(width), "light": light_name,
         "negative_mode": negative, "light_negative_fraction": neg["fraction"],
-        "mitsuba_version": _machine().get("mitsuba"), "mitsuba_threads": mcfg["threads"],
-        "pixel_sampling": mcfg["pixel_sampling"], "reference_spp": ref_spp, "reference_seconds": reference_s,
+        "mitsuba_version": _machine().get("mitsuba"), "mitsuba_threads": mcfg.threads,
+        "pixel_sampling": mcfg.pixel_sampling, "reference_spp": int(mcfg.reference_spp),
+        "reference_seconds": reference_s,
         "reference_noise": noise, "region_pixels": int(region_px.sum()), "mask_agreement": mask_agreement,
         "scene_build_s": scene_build_s, "mitsuba_first_frame_s": first_frame_s,
         "mitsuba_second_frame_s": second_frame_s, "mitsuba_jit_compile_s": jit["compile_s"],
@@ -530,8 +595,9 @@ def run_mitsuba_comparison(
     details = {"metrics": metrics, "rows": rows, "equal_error": equal, "equal_error_full_prt": equal_full,
                "full_prt_vs_gt": interp, "momo_prt": {k: v for k, v in reg_info.items() if k != "report"},
                "light": light.tolist(), "light_sh_ours": light_sh.tolist(), "negative_radiance": neg,
-               "settings": {"mitsuba": mcfg, "full_prt": pcfg, "timing": tcfg, "face": dict(face or {}),
-                            "camera": dict(camera or {}), "regions": list(regions) if regions else None},
+               "settings": {"mitsuba": asdict(mcfg), "full_prt": asdict(pcfg), "timing": asdict(tcfg),
+                            "face": dict(face or {}), "camera": dict(camera or {}),
+                            "regions": list(regions) if regions else None},
                "machine": _machine()}
     (out / "pathtracer.json").write_text(json.dumps(details, indent=1, default=_json_default))
     (out / "metrics.json").write_text(json.dumps(metrics, indent=1, default=_json_default))
@@ -540,6 +606,11 @@ def run_mitsuba_comparison(
              100 * momo["error_true"], 1e3 * momo["time_s"], equal["spp"], equal["how"], equal["time_s"],
              equal["speedup"])
     return metrics
+
+
+def _first_frame(scene, vertices, normals, seed: int, ms_kwargs: dict):
+    scene.update(vertices, normals)
+    return scene.render(1, seed=seed, **ms_kwargs)
 
 
 def _json_default(x):
