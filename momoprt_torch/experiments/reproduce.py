@@ -225,9 +225,14 @@ def environment() -> dict:
             "date": time.strftime("%Y-%m-%d %H:%M:%S %Z")}
 
 
+#: what "+dirty" looks at: the code and configs, not the documents a reproduction itself rewrites
+CODE_PATHS = ("momoprt_torch", "scripts", "configs", "pyproject.toml")
+
+
 def environment_commit() -> str:
-    """``git rev-parse HEAD`` of the repository, with ``+dirty`` when tracked files have changed."""
-    dirty = bool(_git("status", "--porcelain", "--untracked-files=no"))
+    """``git rev-parse HEAD`` of the repository, with ``+dirty`` when tracked code or configs
+    (:data:`CODE_PATHS`) have changed."""
+    dirty = bool(_git("status", "--porcelain", "--untracked-files=no", "--", *CODE_PATHS))
     return _git("rev-parse", "HEAD") + ("+dirty" if dirty else "")
 
 
