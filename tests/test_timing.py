@@ -1,3 +1,6 @@
+import math
+import subprocess
+import sys
 import time
 
 import pytest
@@ -78,3 +81,27 @@ def test_machine_info_keys():
 
     info = machine_info()
     assert {"python", "torch", "torch_threads", "cpu_count", "loadavg_1m"} <= set(info)
+
+
+_PEAK = """
+import time, torch
+from momoprt_torch.timing import peak_memory
+with peak_memory() as kept:
+    x = torch.ones(64, 2**20 // 4)  # 64 MiB, alive at the end of the block
+with peak_memory() as freed:
+    y = torch.ones(96, 2**20 // 4)  # 96 MiB, freed inside the block: only the sampling thread sees it
+    time.sleep(0.1)
+    del y
+print(kept.increase_mb, freed.increase_mb)
+"""
+
+
+def test_peak_memory_measures_a_tensor_kept_and_one_freed_inside_the_block():
+    # a fresh process: in a long-lived one, memory the allocator kept from earlier work is reused unseen
+    out = subprocess.run([sys.executable, "-c", _PEAK], capture_output=True, text=True, timeout=120,
+                         check=True)
+    kept, freed = (float(v) for v in out.stdout.split())
+    if math.isnan(kept):
+        pytest.skip("the resident size cannot be read on this platform (no /proc)")
+    # measured 64.0 and 96.0 MiB (the tensors' sizes); the bounds leave 8 MiB for allocator overhead
+    assert 60.0 <= kept <= 72.0 and 90.0 <= freed <= 104.0, (kept, freed)
