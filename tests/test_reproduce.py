@@ -85,33 +85,41 @@ def test_a_partial_rerun_keeps_the_published_sections_whose_runs_are_absent(tmp_
                       summary={"cost rows": "summary.goal_by_group.0.B"})
     earlier = Experiment("earlier", "An earlier one", "benchmark_regression", summary={"old value": "x"})
     never = Experiment("never", "Never run", "benchmark_regression", summary={"never value": "y"})
+    broken = Experiment("broken", "Broken now", "benchmark_regression", quick=["no_such_key=1"],
+                        summary={"broken value": "z"})
     docs, readme = tmp_path / "docs", tmp_path / "README.md"
     docs.mkdir()
     (docs / "results.md").write_text(
         "# Results\n\n| experiment | status | minutes |\n|---|---|---|\n"
         "| [Regression cost](#regression-cost) | ok | 1.0 |\n"
         "| [An earlier one](#an-earlier-one) | ok | 12.5 |\n"
-        "| [Never run](#never-run) | not run | 0.0 |\n\n"
+        "| [Never run](#never-run) | not run | 0.0 |\n| [Broken now](#broken-now) | ok | 3.0 |\n\n"
         "## Regression cost\n\nstale cost section\n\n"
         "## An earlier one\n\nCommand: `python scripts/x.py`\n\nMade: commit abc.\n\n"
-        "### its table\n| 42 |\n\n"
-        "## Never run\n\n**Not available**: not run (no metrics).\n")
+        "### its table\n| 42 |\n\n## a report's own heading, not a section\n\n"
+        "## Never run\n\n**Not available**: not run (no metrics).\n\n"
+        "## Broken now\n\nMade: commit old.\n\n| 7 |\n")
     readme.write_text(f"intro\n{README_BEGIN}\n| result | value | experiment |\n|---|---|---|\n"
                       "| cost rows | 99 | [Regression cost](docs/results.md#regression-cost) |\n"
                       "| old value | 0.5 | [An earlier one](docs/results.md#an-earlier-one) |\n"
-                      f"| never value | not run | [Never run](docs/results.md#never-run) |\n{README_END}\n")
-    summary = run_reproduction([cost, earlier, never], tmp_path / "runs", quick=True, docs_dir=docs,
-                               readme=readme, only=["cost"], progress=False)
-    assert summary["failed"] == [] and summary["records"]["cost"]["status"] == "ok"
+                      "| never value | not run | [Never run](docs/results.md#never-run) |\n"
+                      f"| broken value | 7 | [Broken now](docs/results.md#broken-now) |\n{README_END}\n")
+    summary = run_reproduction([cost, earlier, never, broken], tmp_path / "runs", quick=True, docs_dir=docs,
+                               readme=readme, only=["cost", "broken"], progress=False)
+    assert summary["failed"] == ["broken"] and summary["records"]["cost"]["status"] == "ok"
     text = (docs / "results.md").read_text()
     # the rerun replaces its own section, keeps the earlier one verbatim, and still says what never ran
     assert "stale cost section" not in text and "| kind | V | P | B |" in text
-    kept = "## An earlier one\n\nCommand: `python scripts/x.py`\n\nMade: commit abc.\n\n### its table\n| 42 |"
+    kept = ("## An earlier one\n\nCommand: `python scripts/x.py`\n\nMade: commit abc.\n\n"
+            "### its table\n| 42 |\n\n## a report's own heading, not a section\n")
     assert kept in text
+    # an experiment that failed now loses its published section and README row: they would not be its own
+    assert "## Broken now" in text and "**Not available**: failed" in text and "| 7 |" not in text
     assert "| [An earlier one](#an-earlier-one) | ok (published; run folder absent) | 12.5 |" in text
     assert "## Never run" in text and "**Not available**: not run" in text
     rows = readme.read_text()
     assert "| old value | 0.5 |" in rows and "| never value | not run |" in rows
+    assert "| broken value | not run |" in rows
     assert "| cost rows | 1 |" in rows and "| cost rows | 99 |" not in rows
 
 

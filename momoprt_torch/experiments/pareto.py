@@ -228,7 +228,7 @@ _REFERENCES = ("local", "full_prt_ground_truth_settings")
 @dataclass
 class ParetoSettings:
     """Every option of :func:`run_pareto`, by section: the only home of their defaults
-    (``configs/pareto.yaml`` composes this schema, stored as ``pareto/settings`` by
+    (``configs/pareto.yaml`` composes its sections, stored as ``pareto/<section>`` by
     :func:`momoprt_torch.config_store.register_configs`).
 
     Example:

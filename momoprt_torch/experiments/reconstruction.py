@@ -33,7 +33,7 @@ import shutil
 import statistics
 import time
 from collections.abc import Mapping, Sequence
-from dataclasses import asdict, dataclass, field, replace
+from dataclasses import asdict, dataclass, field, fields, replace
 from pathlib import Path
 from typing import Any
 
@@ -44,7 +44,7 @@ from kornia.geometry.conversions import rotation_matrix_to_axis_angle
 from tqdm.auto import tqdm
 
 from ..checks import check_tensor
-from ..fitting import Schedule, default_camera, fit
+from ..fitting import FullPRTOptions, Schedule, default_camera, fit
 from ..fitting.landmarks import landmark_face_mask, read_landmarks, write_landmarks_json
 from ..io import read_image, write_image
 from ..metrics import masked_rms
@@ -1317,6 +1317,21 @@ RENDER_OPTIONS = ("full_prt", "illumination", "antialias", "per_pixel", "cull_ba
                   "image_regions", "light_mode")
 
 
+#: full-PRT re-bake options that joined the typed settings later: hashed only when not at their default,
+#: so that runs made before them resume
+_LATE_FULL_PRT_OPTIONS = {f.name: f.default for f in fields(FullPRTOptions)
+                          if f.name in ("seed", "offset_scale")}
+
+
+def _hashed_fitter(fitter: Mapping[str, Any]) -> dict:
+    out = dict(fitter)
+    full = out.get("full_prt")
+    if isinstance(full, Mapping):
+        out["full_prt"] = {k: v for k, v in full.items()
+                           if not (k in _LATE_FULL_PRT_OPTIONS and v == _LATE_FULL_PRT_OPTIONS[k])}
+    return out
+
+
 def fit_settings_hashes(schedule, loss, fitter: Mapping[str, Any], transfer_info: Mapping[str, Any],
                         methods: Sequence[str], extra: Mapping[str, Any] | None = None) -> dict[str, str]:
     """Per method, a short hash of everything that changes its fit, so that a resumed run refuses cached fits
@@ -1327,6 +1342,7 @@ def fit_settings_hashes(schedule, loss, fitter: Mapping[str, Any], transfer_info
     def digest(obj) -> str:
         return hashlib.sha256(json.dumps(obj, sort_keys=True, default=str).encode()).hexdigest()[:12]
 
+    fitter = _hashed_fitter(fitter)
     lm_schedule, _ = split_schedule(schedule, loss)
     losses = {"loss": repr(loss) + json.dumps(getattr(loss, "weights", {}), sort_keys=True),
               "image_loss": repr(getattr(loss, "image", None)),

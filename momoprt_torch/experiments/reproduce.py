@@ -47,6 +47,7 @@ __all__ = [
     "Experiment",
     "environment",
     "experiment_command",
+    "kept_experiments",
     "provenance",
     "published_rows",
     "published_sections",
@@ -300,31 +301,32 @@ def _section(exp: Experiment, run: dict, record: dict, run_dir: Path, figure_pre
 
 
 def summary_markdown(experiments: Sequence[Experiment], runs: Mapping[str, dict],
-                     published: Mapping[str, str] | None = None) -> str:
+                     published: Mapping[tuple[str, str], str] | None = None, kept: Sequence[str] = ()) -> str:
     """The README's results table: one row per listed metric, with the experiment it comes from.
 
-    ``published`` (``{label: value}``, see :func:`published_rows`) supplies the rows of experiments that have
-    no run here (a fresh clone), so that a partial rerun keeps them."""
+    ``published`` (``{(experiment title, label): value}``, see :func:`published_rows`) supplies the rows of
+    the experiments in ``kept``: those without a run here whose published section is kept (a fresh clone),
+    so that a partial rerun keeps them."""
     rows = ["| result | value | experiment |", "|---|---|---|"]
     for exp in experiments:
-        run = runs.get(exp.name, {})
-        flat = run.get("flat", {})
+        flat = runs.get(exp.name, {}).get("flat", {})
         for label, key in exp.summary.items():
             value = _format(flat[key]) if key in flat else "not run"
-            if not run and published and published.get(label, "not run") != "not run":
-                value = published[label]
+            if exp.name in kept and published:
+                value = published.get((exp.title, label), "not run")
             rows.append(f"| {label} | {value} | "
                         f"[{exp.title}](docs/results.md#{_anchor(exp.title)}) |")
     return "\n".join(rows)
 
 
-def published_rows(readme_text: str) -> dict[str, str]:
-    """``{label: value}`` of the README's results block (what :func:`summary_markdown` wrote last).
+def published_rows(readme_text: str) -> dict[tuple[str, str], str]:
+    """``{(experiment title, label): value}`` of the README's results block (what :func:`summary_markdown`
+    wrote last).
 
     Example:
         >>> published_rows(f"{README_BEGIN}\\n| result | value | experiment |\\n|---|---|---|\\n"
-        ...                f"| side error | 0.12 | [T](docs/results.md#t) |\\n{README_END}")
-        {'side error': '0.12'}
+        ...                f"| side error | 0.12 | [Fig. 3 (ICT)](docs/results.md#fig-3) |\\n{README_END}")
+        {('Fig. 3 (ICT)', 'side error'): '0.12'}
     """
     if README_BEGIN not in readme_text or README_END not in readme_text:
         return {}
@@ -332,14 +334,16 @@ def published_rows(readme_text: str) -> dict[str, str]:
     rows = {}
     for line in block.splitlines()[2:]:
         cells = [c.strip() for c in line.strip().strip("|").split(" | ")]
-        if len(cells) == 3:
-            rows[cells[0]] = cells[1]
+        title = re.match(r"\[(.*)\]\(docs/results\.md#[^)]*\)$", cells[-1]) if len(cells) == 3 else None
+        if title:
+            rows[(title.group(1), cells[0])] = cells[1]
     return rows
 
 
-def published_sections(results_text: str) -> dict[str, dict]:
+def published_sections(results_text: str, titles: Sequence[str] | None = None) -> dict[str, dict]:
     """The sections of an earlier ``docs/results.md`` that hold results: ``{title: {"lines", "minutes"}}``
-    (sections marked "Not available" are left out).
+    (sections marked "Not available" are left out). With ``titles``, only ``## <title>`` lines of those
+    titles start a section (a report's own ``## `` line stays inside its section).
 
     Example:
         >>> text = ("# Results\\n\\n| experiment | status | minutes |\\n|---|---|---|\\n"
@@ -352,13 +356,19 @@ def published_sections(results_text: str) -> dict[str, dict]:
     minutes = {}
     for m in re.finditer(r"^\| \[(.+?)\]\(#[^)]*\) \| ([^|]+) \| ([0-9.]+) \|$", results_text, re.MULTILINE):
         minutes[m.group(1)] = float(m.group(3))
+    chunks: list[list[str]] = []
+    for line in results_text.split("\n"):
+        if line.startswith("## ") and (titles is None or line[3:].strip() in titles):
+            chunks.append([line])
+        elif chunks:
+            chunks[-1].append(line)
     sections = {}
-    for chunk in re.split(r"^## ", results_text, flags=re.MULTILINE)[1:]:
-        title, _, body = chunk.partition("\n")
-        if "**Not available**" in body:
-            continue
-        lines = [f"## {title}", *body.rstrip("\n").split("\n")]
-        sections[title.strip()] = {"lines": lines, "minutes": minutes.get(title.strip(), 0.0)}
+    for lines in chunks:
+        while lines and not lines[-1].strip():
+            lines.pop()
+        title = lines[0][3:].strip()
+        if not any("**Not available**" in line for line in lines):
+            sections[title] = {"lines": lines, "minutes": minutes.get(title, 0.0)}
     return sections
 
 
@@ -371,6 +381,14 @@ def _relative(path: Path) -> str:
 
 def _anchor(title: str) -> str:
     return re.sub(r"[^a-z0-9 -]", "", title.lower()).replace(" ", "-")
+
+
+def kept_experiments(experiments: Sequence[Experiment], runs: Mapping[str, dict], records: Mapping[str, dict],
+                     published: Mapping[str, dict]) -> set[str]:
+    """Names whose published section (and README rows) a rewrite keeps: no run here, a published section,
+    and not failed in this reproduction."""
+    return {e.name for e in experiments if not runs.get(e.name) and e.title in published
+            and records.get(e.name, {}).get("status") != "failed"}
 
 
 def results_markdown(experiments: Sequence[Experiment], runs: Mapping[str, dict], records: Mapping[str, dict],
@@ -393,8 +411,7 @@ def results_markdown(experiments: Sequence[Experiment], runs: Mapping[str, dict]
         "",
         "| experiment | status | minutes |", "|---|---|---|",
     ]
-    kept = {e.name for e in experiments if not runs.get(e.name) and e.title in published
-            and records.get(e.name, {}).get("status") != "failed"}
+    kept = kept_experiments(experiments, runs, records, published)
     for exp in experiments:
         rec = records.get(exp.name, {})
         status = {"skipped": "ok (earlier run)"}.get(rec.get("status"), rec.get("status", "not run"))
@@ -484,10 +501,12 @@ def run_reproduction(experiments: Sequence[Experiment], run_root: str | Path, *,
     figures = [f for e in experiments for f in _copy_figures(e, run_root / e.name, docs / "figures")]
     docs.mkdir(parents=True, exist_ok=True)
     results = docs / "results.md"
-    earlier = published_sections(results.read_text()) if results.is_file() else {}
+    titles = [e.title for e in experiments]
+    earlier = published_sections(results.read_text(), titles) if results.is_file() else {}
     results.write_text(results_markdown(experiments, runs, records, run_root, env, quick, published=earlier))
+    kept = kept_experiments(experiments, runs, records, earlier)
     earlier_rows = published_rows(Path(readme).read_text()) if readme and Path(readme).is_file() else {}
-    updated = (update_readme(Path(readme), summary_markdown(experiments, runs, published=earlier_rows))
+    updated = (update_readme(Path(readme), summary_markdown(experiments, runs, earlier_rows, kept))
                if readme else False)
     failed = [n for n, r in records.items() if r["status"] == "failed"]
     summary = {"records": records, "failed": failed, "results": str(results), "figures": figures,

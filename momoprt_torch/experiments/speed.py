@@ -460,7 +460,9 @@ def train_small_regression(
     in ``cache_dir``) and the closed-form ridge fit (:func:`momoprt_torch.regression.fit_from_training_set`).
 
     Its weights' values do not change the timing (one GEMM over the same bytes); its images are real.
-    ``settings`` (:class:`SmallRegressionSettings`) with ``options`` (its fields) replacing some.
+    ``settings`` (:class:`SmallRegressionSettings`, default 32 shapes, ``k=2``, 2 bake processes, as
+    ``configs/table1.yaml`` always had; Python callers got 16, 1 and 1 before these settings existed) with
+    ``options`` (its fields) replacing some.
 
     Returns:
         ``(regression, info)`` with the training-set folder, sizes and seconds.
