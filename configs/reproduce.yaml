@@ -198,7 +198,7 @@ experiments:
     summary:
       "fitting iteration, MoMo-PRT, 256 px (ms)": iteration_ms/momo_prt
       "whole default fit, MoMo-PRT, 256 px (s)": fit_seconds/momo_prt
-      "whole default fit, MoMo-PRT, memory added (MB)": fit_memory_mb/momo_prt
+      "whole default fit, MoMo-PRT, memory added (MB, a lower bound: freed memory is reused)": fit_memory_mb/momo_prt
       "8 MoMo-PRT fits in one batch: throughput gain over one by one (x)": batch_throughput/momo_prt
   albedo_study:
     title: "De-lit albedo on targets with a known albedo"

@@ -330,7 +330,7 @@ def fit_speed_markdown(m: Mapping[str, Any]) -> str:
             + " |"
         )
     if all("fit_memory_mb" in m["modes"][s] for s in modes):
-        lines.append("| whole default fit, memory added MB | "
+        lines.append("| whole default fit, memory added MB (lower bound) | "
                      + " | ".join(f"{m['modes'][s]['fit_memory_mb']:.0f}" for s in modes) + " |")
     if all("batch" in m["modes"][s] for s in modes):
         b = {s: m["modes"][s]["batch"] for s in modes}
@@ -343,9 +343,13 @@ def fit_speed_markdown(m: Mapping[str, Any]) -> str:
             + " | ".join(f"{b[s]['throughput_ratio']:.2f}" for s in modes) + " |",
             "| batch vs one by one, max shape difference (sigma) | "
             + " | ".join(f"{b[s]['max_shape_difference']:.2g}" for s in modes) + " |",
-            "| batch, memory added MB | "
+            "| batch, memory added MB (lower bound) | "
             + " | ".join(f"{b[s]['batch_memory_mb']:.0f}" for s in modes) + " |",
         ]
+    if any("fit_memory_mb" in m["modes"][s] or "batch" in m["modes"][s] for s in modes):
+        lines += ["", ("Memory added: what a run added to this process's resident size "
+                       "(`timing.peak_memory`), a lower bound here, since memory the earlier runs of the "
+                       "same process freed is reused unseen.")]
     if "ratio/momo_prt_vs_local" in m:
         lines += [
             "",
