@@ -36,20 +36,19 @@ Example:
 
 from __future__ import annotations
 
+from collections.abc import Mapping
+
 from hydra.core.config_store import ConfigStore
-from hydra.utils import get_class
+from hydra.utils import get_object
 
 from .fitting.options import FullPRTOptions, IlluminationOptions
 
-__all__ = ["SCHEMAS", "register_configs"]
+__all__ = ["SCHEMAS", "register_configs", "schemas"]
 
-#: ``(group, dataclass or its import path)`` stored as option ``default`` of each group
-_PARETO = {"baseline": "Baseline", "training": "Training", "ground_truth": "GroundTruth",
-           "evaluation": "Evaluation", "camera": "Camera", "knobs": "Knob", "timing": "Timing",
-           "recommend": "Recommend"}
+#: ``(group, dataclass or its import path)`` stored as option ``default`` of each group; a path to a
+#: ``{section: dataclass}`` mapping stores one group ``<group>/<section>`` per entry
 SCHEMAS = (("fitter/illumination", IlluminationOptions), ("fitter/full_prt", FullPRTOptions),
-           *[(f"pareto/{section}", f"momoprt_torch.experiments.pareto.{cls}Settings")
-             for section, cls in _PARETO.items()],
+           ("pareto", "momoprt_torch.experiments.pareto.SECTIONS"),
            ("table1/full_prt", "momoprt_torch.experiments.speed.FullPRTSettings"),
            ("table1/ray_selection", "momoprt_torch.experiments.speed.RaySelectionSettings"),
            ("table1/momo_prt", "momoprt_torch.experiments.speed.MomoPRTSettings"),
@@ -58,8 +57,20 @@ SCHEMAS = (("fitter/illumination", IlluminationOptions), ("fitter/full_prt", Ful
            ("pathtracer/timing", "momoprt_torch.experiments.pathtracer.FrameTimingSettings"))
 
 
-def register_configs() -> None:
-    """Store :data:`SCHEMAS` in Hydra's ConfigStore (idempotent)."""
-    store = ConfigStore.instance()
+def schemas() -> list[tuple[str, type]]:
+    """:data:`SCHEMAS` resolved: every ``(group, dataclass)`` pair (this imports the experiment modules)."""
+    out = []
     for group, node in SCHEMAS:
-        store.store(group=group, name="default", node=get_class(node) if isinstance(node, str) else node)
+        node = get_object(node) if isinstance(node, str) else node
+        if isinstance(node, Mapping):
+            out += [(f"{group}/{section}", cls) for section, cls in node.items()]
+        else:
+            out.append((group, node))
+    return out
+
+
+def register_configs() -> None:
+    """Store :func:`schemas` in Hydra's ConfigStore (idempotent)."""
+    store = ConfigStore.instance()
+    for group, node in schemas():
+        store.store(group=group, name="default", node=node)

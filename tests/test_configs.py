@@ -111,9 +111,9 @@ def test_scripts_register_the_typed_settings_their_config_composes():
     script registers the schemas first; every such script must."""
     import re
 
-    from momoprt_torch.config_store import SCHEMAS
+    from momoprt_torch.config_store import schemas
 
-    groups = {g for g, _ in SCHEMAS}
+    groups = {g for g, _ in schemas()}
     scripts = Path(__file__).resolve().parents[1] / "scripts"
     users = set()
     for script in scripts.glob("*.py"):

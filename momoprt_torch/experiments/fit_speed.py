@@ -17,6 +17,7 @@ Local and MoMo-PRT are measured side by side in one run, so their ratio holds up
 
 from __future__ import annotations
 
+import functools
 import json
 import logging
 import statistics
@@ -108,6 +109,14 @@ def _profiled_stages(run, iterations: int) -> dict[str, float]:
     return {name: totals.get(label, 0.0) / 1e3 / iterations for name, label in STEP_STAGES.items()}
 
 
+def _fit_target(tgt: Mapping, model, transfer: TransferRegression, shading: str, schedule: Schedule,
+                options: Mapping[str, Any]):
+    """:func:`fit` of a :func:`synthetic_target` with this shading and schedule, quietly."""
+    return fit(tgt["image"], model, tgt["camera"], tgt["landmarks"], shading=shading,
+               transfer=transfer if shading == "momo_prt" else None, schedule=schedule, progress=False,
+               **options)
+
+
 def benchmark_fit_step(
     model,
     transfer: TransferRegression,
@@ -153,20 +162,10 @@ def benchmark_fit_step(
         rows: dict[str, dict] = {}
         for shading in shadings:  # a short warm-up fit first, so that neither mode pays the first-call costs
 
-            def run(shading=shading, n=n):
-                return fit(
-                    tgt["image"],
-                    model,
-                    tgt["camera"],
-                    tgt["landmarks"],
-                    shading=shading,
-                    transfer=transfer if shading == "momo_prt" else None,
-                    schedule=step_schedule(n, schedule),
-                    progress=False,
-                    **options,
-                )
-
-            run(n=max(int(warmup), 1))  # the timed runs' own warm-up iterations follow; no need for n here
+            run = functools.partial(_fit_target, tgt, model, transfer, shading, step_schedule(n, schedule),
+                                    options)
+            # the timed runs' own warm-up iterations follow; no need for all n here
+            _fit_target(tgt, model, transfer, shading, step_schedule(max(int(warmup), 1), schedule), options)
             c0 = time.process_time()
             res = run()
             cpu = (time.process_time() - c0) / n
@@ -192,17 +191,7 @@ def benchmark_fit_step(
             if whole_fit:
                 t0, c0 = time.perf_counter(), time.process_time()
                 with peak_memory() as mem:
-                    full = fit(
-                        tgt["image"],
-                        model,
-                        tgt["camera"],
-                        tgt["landmarks"],
-                        shading=shading,
-                        transfer=transfer if shading == "momo_prt" else None,
-                        schedule=schedule,
-                        progress=False,
-                        **options,
-                    )
+                    full = _fit_target(tgt, model, transfer, shading, schedule, options)
                 rows[shading].update(
                     fit_seconds=time.perf_counter() - t0,
                     fit_cpu_seconds=time.process_time() - c0,
