@@ -6,6 +6,8 @@
 #   python scripts/albedo.py momo_prt.checkpoint=outputs/train/<ict run>/momoprt.safetensors
 #   python scripts/albedo.py model=synthetic num_targets=2 width=64 modes=[oracle]    # smoke test
 defaults:
+  - momo_prt/source@momo_prt: default   # momo_prt.checkpoint, or momo_prt.train (in-process training; TransferTraining)
+  - bake@momo_prt.train.bake: quick
   - _self_
   - hydra: default
   - paths: default
@@ -35,12 +37,3 @@ albedo:                # delit_albedo options
   prior_weight: 0.01
   mirror: true
   mirror_weight: 1.0
-momo_prt:
-  checkpoint: null     # null = train one in-process (momoprt_torch.experiments.training.ensure_transfer)
-  train:
-    params: all
-    regions: [face]
-    workers: 1
-    bake: {bands: 3, kind: matrix, num_rays: 512}
-    dataset: {n: 256, k: 3, seed: 0, shard_size: 16, random_shape: 100, random_expression: 100}
-    evaluation: {distances: [1.0, 2.0], per_distance: 2, num_rays: 1024, lights: [side], other_sigma: 1.0}

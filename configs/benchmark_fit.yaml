@@ -22,5 +22,6 @@ batch: 8               # also this many targets fitted in one batch against one 
 threads: 1
 momo_prt:
   checkpoint: null     # null: a stand-in of the default drivers' size (timing depends on sizes, not weights)
+stand_in:              # the stand-in regression without a checkpoint
   params: ${regression.params}
   num_rays: 64

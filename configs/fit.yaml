@@ -12,6 +12,11 @@
 #   python scripts/fit.py shadings=[local] fit=fast width=64       # quick look
 #   python scripts/fit.py momo_prt.checkpoint=outputs/train/<date>/momoprt.safetensors
 defaults:
+  # momo_prt.checkpoint, or momo_prt.train: how a regression is trained in-process without one (every
+  # component drives it; 256 shapes; momoprt_torch.experiments.training.TransferTraining), with the bakes of
+  # the bake/ group
+  - momo_prt/source@momo_prt: default
+  - bake@momo_prt.train.bake: quick
   - _self_
   - hydra: default
   - paths: default
@@ -79,15 +84,6 @@ albedo:                # de-lit albedo from the photo (momoprt_torch.fitting.alb
   prior_weight: 0.01   # pull toward the seen skin mean (and, where unseen, the mirrored side)
   mirror: true         # mirrored fill of unseen vertices from their mirror image across x = 0
   mirror_weight: 1.0
-momo_prt:
-  checkpoint: null     # TransferRegression .safetensors; null = train one in-process (training set cached)
-  train:               # in-process training (momoprt_torch.experiments.training.ensure_transfer)
-    params: all        # driving coefficients: all shape + expression components, or a list [shape:0, ...]
-    regions: [face]
-    workers: 1
-    bake: {bands: 3, kind: matrix, num_rays: 512}
-    dataset: {n: 256, k: 3, seed: 0, shard_size: 16, random_shape: 100, random_expression: 100}
-    evaluation: {distances: [1.0, 2.0], per_distance: 2, num_rays: 1024, lights: [side], other_sigma: 1.0}
 # momoprt_torch.fitting.Fitter options.
 fitter:
   light_mode: closed_form    # closed_form (Eq. 8-9 solved at every step) | optimise (light as a parameter)

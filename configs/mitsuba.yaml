@@ -14,6 +14,9 @@
 # of momoprt_torch.experiments.pathtracer hold their options, defaults and meanings (ConfigStore schemas
 # pathtracer/*; `python scripts/mitsuba_compare.py --cfg job` prints them).
 defaults:
+  - momo_prt/source@momo_prt: default       # momo_prt.checkpoint, or momo_prt.train (in-process training)
+  - bake@momo_prt.train.bake: quick
+  - camera: frontal                         # momoprt_torch.rendering.face_camera options (target: the face)
   - pathtracer/full_prt@full_prt: default   # a bake of the exact shape per frame, at several ray counts
   - pathtracer/mitsuba@mitsuba: default     # spp, reference_spp, threads, variant, env map, sampling
   - pathtracer/timing@timing: default       # repeats, budget_s, clock
@@ -40,34 +43,13 @@ face:                 # momoprt_torch.experiments.pathtracer.face_coefficients
   num_shape: null     # only the first n shape / expression components (null = all)
   num_expression: null
   color_sigma: null
-camera:               # momoprt_torch.rendering.face_camera options (target: the face's centre)
-  distance: 600.0
-  field_of_view_mm: 260.0
 regions: [face]       # baked / regressed vertices; the error is over their pixels
 momo_prt:
-  checkpoint: null    # TransferRegression .safetensors; null = train a small one in-process (cached bakes)
-  # momoprt_torch.experiments.training.ensure_transfer options: 128 training shapes varying every
-  # coefficient, 512-ray matrix bakes (cached under paths.cache_dir); all coefficients drive the regression,
+  # without a checkpoint a small regression is trained in-process (momo_prt/source, bakes of the bake/
+  # group, cached under paths.cache_dir): 128 shapes varying every coefficient; all coefficients drive it,
   # as the synthetic head's shadows depend on more than the paper's first 3 shape + 3 expression ones.
   train:
-    params: all
     regions: ${regions}
-    workers: 1
-    bake:
-      bands: ${bands}
-      kind: matrix
-      num_rays: 512
-    dataset:
-      n: 128
-      k: 3
-      seed: 0
-      shard_size: 16
-      random_shape: 100
-      random_expression: 100
-    evaluation:
-      distances: [1.0, 2.0]
-      per_distance: 2
-      num_rays: 1024
-      lights: [side]
-      other_sigma: 1.0
+    bake: {bands: "${bands}"}
+    dataset: {n: 128}
 progress: true

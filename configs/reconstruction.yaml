@@ -16,6 +16,8 @@
 #   python scripts/reconstruction.py experiment=benchmark_ict benchmark.split=test  # final numbers only
 #   python scripts/reconstruction.py experiment=same_renderer_ict
 defaults:
+  - momo_prt/source@momo_prt: default   # momo_prt.checkpoint, or momo_prt.train (in-process training; TransferTraining)
+  - bake@momo_prt.train.bake: quick
   - _self_
   - hydra: default
   - paths: default
@@ -88,15 +90,6 @@ fitter:
   antialias: false
   cull_backfaces: true
   image_regions: [face]
-momo_prt:
-  checkpoint: null   # TransferRegression .safetensors; null = train one in-process (training set cached)
-  train:             # in-process training (momoprt_torch.experiments.training.ensure_transfer)
-    params: all
-    regions: [face]
-    workers: 1
-    bake: {bands: 3, kind: matrix, num_rays: 512}
-    dataset: {n: 256, k: 3, seed: 0, shard_size: 16, random_shape: 100, random_expression: 100}
-    evaluation: {distances: [1.0, 2.0], per_distance: 2, num_rays: 1024, lights: [side], other_sigma: 1.0}
 
 # protocol=same_renderer (Table 2 as first reproduced; see experiment=same_renderer_*): full-PRT targets
 # (a ray-traced bake of each exact target shape) under the side light at the known pose.

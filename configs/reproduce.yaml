@@ -192,8 +192,8 @@ experiments:
     title: "The real fitting step and the whole fit"
     script: benchmark_fit
     overrides: ["momo_prt.checkpoint={runs}/train/momoprt.safetensors", progress=false]
-    quick: [width=32, iterations=2, warmup=1, whole_fit=false, momo_prt.checkpoint=null, momo_prt.num_rays=8,
-            "momo_prt.params=shape:0-1", model=synthetic, model.resolution=24, batch=2]
+    quick: [width=32, iterations=2, warmup=1, whole_fit=false, momo_prt.checkpoint=null, stand_in.num_rays=8,
+            "stand_in.params=shape:0-1", model=synthetic, model.resolution=24, batch=2]
     report: fit_speed.md
     summary:
       "fitting iteration, MoMo-PRT, 256 px (ms)": iteration_ms/momo_prt

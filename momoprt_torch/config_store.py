@@ -18,6 +18,9 @@ group                          dataclass
 ``pathtracer/mitsuba``         :class:`momoprt_torch.experiments.pathtracer.MitsubaSettings`
 ``pathtracer/full_prt``        :class:`momoprt_torch.experiments.pathtracer.FullPRTSweepSettings`
 ``pathtracer/timing``          :class:`momoprt_torch.experiments.pathtracer.FrameTimingSettings`
+``momo_prt/source``            :class:`momoprt_torch.experiments.training.TransferSource` (a checkpoint or
+                               in-process training; ``- momo_prt/source@momo_prt: default``, its bakes
+                               from the ``bake/`` group: ``- bake@momo_prt.train.bake: quick``)
 =============================  ==============================================================
 
 Experiment schemas are named by import path, like a ``_target_``, so that the library imports no
@@ -54,7 +57,8 @@ SCHEMAS = (("fitter/illumination", IlluminationOptions), ("fitter/full_prt", Ful
            ("table1/momo_prt", "momoprt_torch.experiments.speed.MomoPRTSettings"),
            ("pathtracer/mitsuba", "momoprt_torch.experiments.pathtracer.MitsubaSettings"),
            ("pathtracer/full_prt", "momoprt_torch.experiments.pathtracer.FullPRTSweepSettings"),
-           ("pathtracer/timing", "momoprt_torch.experiments.pathtracer.FrameTimingSettings"))
+           ("pathtracer/timing", "momoprt_torch.experiments.pathtracer.FrameTimingSettings"),
+           ("momo_prt/source", "momoprt_torch.experiments.training.TransferSource"))
 
 
 def schemas() -> list[tuple[str, type]]:

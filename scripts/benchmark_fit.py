@@ -23,7 +23,7 @@ def main(cfg: DictConfig) -> float:
     if cfg.momo_prt.checkpoint:
         reg = TransferRegression.load(cfg.momo_prt.checkpoint, model=model)
     else:
-        reg = stand_in_regression(model, cfg.momo_prt.params, num_rays=int(cfg.momo_prt.num_rays))
+        reg = stand_in_regression(model, cfg.stand_in.params, num_rays=int(cfg.stand_in.num_rays))
     m = benchmark_fit_step(
         model,
         reg,

@@ -132,3 +132,32 @@ def test_scripts_register_the_typed_settings_their_config_composes():
             assert "register_configs()" in text, f"{script.name}: composes {sorted(used)}, unregistered"
     assert {"fit.py", "reconstruction.py", "albedo.py", "benchmark_fit.py", "pareto.py", "table1.py",
             "mitsuba_compare.py"} <= users
+
+
+@pytest.mark.parametrize("name", ["fit", "reconstruction", "albedo", "mitsuba"])
+def test_in_process_training_is_one_typed_node_with_the_bake_group(name):
+    """momo_prt.train is TransferTraining (one home for its defaults) and its bakes come from the bake/ group,
+    so a bake preset or a single option can be chosen from the command line and a misspelt key fails."""
+    from momoprt_torch.experiments.training import TransferSource, TransferTraining
+
+    cfg = _compose(name)
+    quick = OmegaConf.load(CONFIGS / "bake" / "quick.yaml").num_rays
+    assert OmegaConf.get_type(cfg.momo_prt) is TransferSource
+    assert cfg.momo_prt.train.bake.num_rays == quick and cfg.momo_prt.train.bake.kind == "matrix"
+    assert _compose(name, ["bake@momo_prt.train.bake=fast"]).momo_prt.train.bake.num_rays == 128
+    assert _compose(name, ["momo_prt.train.dataset.n=8"]).momo_prt.train.dataset.k == 3
+    with pytest.raises(Exception, match="datset"):
+        _compose(name, ["momo_prt.train.datset=8"])
+    settings = OmegaConf.to_object(cfg.momo_prt)
+    assert isinstance(settings.train, TransferTraining) and settings.train.dataset["n"] in (128, 256)
+
+
+def test_in_process_training_rejects_bad_settings_before_baking():
+    from momoprt_torch.experiments.training import TransferTraining, ensure_transfer
+
+    with pytest.raises(ValueError, match="params: expected 'all'"):
+        TransferTraining(params="every")
+    with pytest.raises(ValueError, match="momo_prt.train.evaluation: unknown option"):
+        TransferTraining(evaluation={"distance": [1.0]})
+    with pytest.raises(ValueError, match="momo_prt.train: unknown option"):
+        ensure_transfer(None, None, "unused", "unused", {"num_rays": 16})

@@ -43,6 +43,6 @@ fit:
 momo_prt:
   train:
     params: ["shape:0", "shape:1", "expression:0"]
-    bake: {bands: 3, kind: matrix, num_rays: 16}
-    dataset: {n: 6, k: 1, seed: 0, shard_size: 3, random_shape: 2, random_expression: 1}
-    evaluation: {distances: [1.0], per_distance: 1, num_rays: 16, lights: [side], other_sigma: 1.0}
+    bake: {num_rays: 16}
+    dataset: {n: 6, k: 1, shard_size: 3, random_shape: 2, random_expression: 1}
+    evaluation: {distances: [1.0], per_distance: 1, num_rays: 16}

@@ -12,23 +12,7 @@ face:
   num_shape: 3
   num_expression: 3
 momo_prt:
-  train:
+  train:                 # what differs from momo_prt/source (mitsuba.yaml)
     params: null
-    workers: 1
-    bake:
-      bands: ${bands}
-      kind: matrix
-      num_rays: 512
-    dataset:
-      n: 128
-      k: 3
-      seed: 0
-      shard_size: 16
-      random_shape: 10
-      random_expression: 10
-    evaluation:
-      distances: [1.0, 2.0]
-      per_distance: 1
-      num_rays: 1024
-      lights: [side]
-      other_sigma: 0.0
+    dataset: {random_shape: 10, random_expression: 10}
+    evaluation: {per_distance: 1, other_sigma: 0.0}

@@ -37,6 +37,4 @@ fit:
 momo_prt:
   train:
     params: ["shape:0", "shape:1", "shape:2", "expression:0", "expression:1", "expression:2"]
-    regions: [face]
-    bake: {bands: 3, kind: matrix, num_rays: 512}
-    dataset: {n: 128, k: 3, seed: 0, shard_size: 16, random_shape: 10, random_expression: 10}
+    dataset: {n: 128, random_shape: 10, random_expression: 10}

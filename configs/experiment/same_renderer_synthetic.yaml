@@ -26,9 +26,3 @@ same_renderer:
     kind: matrix
     num_rays: 1024
     regions: null
-momo_prt:
-  train:
-    params: all
-    regions: [face]
-    bake: {bands: 3, kind: matrix, num_rays: 512}
-    dataset: {n: 256, k: 3, seed: 0, shard_size: 16, random_shape: 100, random_expression: 100}

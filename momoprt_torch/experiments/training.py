@@ -16,13 +16,14 @@ import logging
 import resource
 import time
 from collections.abc import Callable, Mapping, Sequence
+from dataclasses import dataclass, field
 from functools import partial
 from pathlib import Path
 from typing import Any
 
 import torch
 
-from ..checks import check_keys, check_number
+from ..checks import check_keys, check_number, coerce_settings
 from ..morphable import MorphableModel
 from ..prt import cached_training_set
 from ..regression import fit_from_training_set
@@ -42,8 +43,8 @@ from .approximation import (
 
 log = logging.getLogger(__name__)
 
-__all__ = ["EVALUATION_KEYS", "SETTING_TITLES", "check_evaluation", "ensure_transfer", "evaluate_setting",
-           "run_training"]
+__all__ = ["EVALUATION_KEYS", "SETTING_TITLES", "TransferSource", "TransferTraining", "check_evaluation",
+           "ensure_transfer", "evaluate_setting", "run_training"]
 
 #: The options of ``run_training(evaluation=...)``, and the default held-out distances.
 EVALUATION_KEYS = ("settings", "distances", "per_distance", "within", "seed", "num_rays", "lights",
@@ -310,21 +311,58 @@ def training_report(m: dict) -> str:
     return "\n".join(lines) + "\n"
 
 
+@dataclass
+class TransferTraining:
+    """How :func:`ensure_transfer` trains a MoMo-PRT regression in-process when no checkpoint is given: 256
+    training shapes in which every component varies, 512-ray matrix bakes of the face (the ``bake/quick``
+    config), every shape and expression component driving the regression. The training set is cached by
+    its settings, so equal settings bake once across scripts."""
+
+    params: Any = "all"           # "all" (every shape and expression component) | ["shape:0", ...] | None
+    regions: list[str] = field(default_factory=lambda: ["face"])
+    workers: int = 1              # ray-casting processes
+    # prt.bake_transfer options (configs compose the bake/ group here)
+    bake: dict[str, Any] = field(default_factory=lambda: {"bands": 3, "kind": "matrix", "num_rays": 512})
+    # prt.bake_training_set options
+    dataset: dict[str, Any] = field(default_factory=lambda: {
+        "n": 256, "k": 3, "seed": 0, "shard_size": 16, "random_shape": 100, "random_expression": 100})
+    # run_training(evaluation=...) options
+    evaluation: dict[str, Any] = field(default_factory=lambda: {
+        "distances": [1.0, 2.0], "per_distance": 2, "num_rays": 1024, "lights": ["side"], "other_sigma": 1.0})
+
+    def __post_init__(self):
+        check_number(self.workers, "momo_prt.train.workers", minimum=1, integer=True)
+        if isinstance(self.params, str) and self.params != "all":
+            raise ValueError("momo_prt.train.params: expected 'all', null or a list like ['shape:0', ...], "
+                             f"got {self.params!r}")
+        check_keys(self.evaluation, EVALUATION_KEYS, "momo_prt.train.evaluation")
+
+
+@dataclass
+class TransferSource:
+    """Where a script's MoMo-PRT regression comes from: a checkpoint, or trained in-process
+    (:func:`ensure_transfer`)."""
+
+    checkpoint: Any = None        # TransferRegression .safetensors; null = train one in-process (cached)
+    train: TransferTraining = field(default_factory=TransferTraining)
+
+    def __post_init__(self):
+        self.train = coerce_settings(TransferTraining, self.train, "momo_prt.train")
+
+
 def ensure_transfer(
     model,
     checkpoint: str | Path | None,
     output_dir: str | Path,
     cache_dir: str | Path,
-    train: Mapping[str, Any] | None = None,
+    train: TransferTraining | Mapping[str, Any] | None = None,
     progress: bool = True,
 ):
     """A :class:`~momoprt_torch.TransferRegression` for ``model``: loaded from ``checkpoint``, or trained
     in-process (cached training set) into ``output_dir / "momo_prt_training"``.
 
     Args:
-        train: ``bake`` (bake_transfer options), ``dataset`` (training shapes), ``params`` (driving
-            coefficients: a list like ``["shape:0", ...]`` or ``"all"`` for every shape and expression
-            component), ``regions``, ``evaluation`` (of :func:`run_training`), ``workers``.
+        train: :class:`TransferTraining` (or a mapping of its options; ``None``: its defaults).
 
     Returns:
         ``(regression, info)`` with ``info`` the checkpoint path and, when trained, its report.
@@ -335,8 +373,8 @@ def ensure_transfer(
             raise FileNotFoundError(f"momo_prt checkpoint {path} does not exist (train one with python "
                                     "scripts/train.py)")
         return TransferRegression.load(path, model=model), {"checkpoint": str(path), "trained": False}
-    train = dict(train or {})
-    params = train.get("params")
+    train = coerce_settings(TransferTraining, train, "momo_prt.train")
+    params = train.params
     if params == "all":
         params = {"shape": "all", "expression": "all"}
     out = Path(output_dir) / "momo_prt_training"
@@ -346,9 +384,8 @@ def ensure_transfer(
     metrics = run_training(
         model, out, cache_dir,
         fit=partial(fit_from_training_set, params=params, progress=progress),
-        bake=dict(train.get("bake") or {}), dataset=dict(train.get("dataset") or {}),
-        regions=list(train.get("regions") or ["face"]), evaluation=dict(train.get("evaluation") or {}),
-        compare_adam=False, workers=int(train.get("workers", 1)), progress=progress,
+        bake=dict(train.bake), dataset=dict(train.dataset), regions=list(train.regions or ["face"]),
+        evaluation=dict(train.evaluation), compare_adam=False, workers=train.workers, progress=progress,
     )
     reg = TransferRegression.load(metrics["checkpoint"], model=model)
     return reg, {"checkpoint": metrics["checkpoint"], "trained": True, "seconds": time.perf_counter() - t0,
