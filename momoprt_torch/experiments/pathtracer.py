@@ -27,7 +27,7 @@ import logging
 import math
 import os
 import time
-from collections.abc import Sequence
+from collections.abc import Mapping, Sequence
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
 from typing import Any
@@ -402,6 +402,78 @@ def _figures(out: Path, images: dict, full_images: dict, best_full, errors: _Err
                    "local - GT": difference_norm(images["local"], gt)}, region_px)
 
 
+def _mitsuba_startup(scene, frames: _Frames, mcfg: MitsubaSettings, tcfg: FrameTimingSettings):
+    """Mitsuba's one-off cost: the first frame traces and JIT-compiles the kernels (or loads them from
+    Dr.Jit's on-disk kernel cache); the second frame of the same kind shows what is left per frame.
+
+    Returns ``(first_frame_s, second_frame_s, jit_statistics)``."""
+    first_v, first_n = frames.shape()
+    one_frame = functools.partial(_first_frame, scene, first_v, first_n, int(mcfg.seed) + 7, frames.ms_kwargs)
+    (first_frame_s, _), jit = mb.jit_statistics(functools.partial(time_once, one_frame, str(tcfg.clock)))
+    second_frame_s, _ = time_once(one_frame, str(tcfg.clock))
+    return first_frame_s, second_frame_s, jit
+
+
+def _write_images(folder: Path, images: dict, full_images: dict, gt: torch.Tensor):
+    """Every full-PRT frame, the ground truth, and ``full_prt.*``: the most-rayed bake of the vector kind
+    (else the first kind), which also joins ``images``. Returns its ``(kind, rays)`` or ``None``."""
+    for (kind, rays), img in full_images.items():
+        write_image(folder / f"full_prt_{kind}_{rays}.png", img)
+    best_full = None
+    if full_images:
+        kind0 = "vector" if any(k == "vector" for k, _ in full_images) else next(iter(full_images))[0]
+        best_full = (kind0, max(r for k, r in full_images if k == kind0))
+        images[f"full PRT {best_full[0]} {best_full[1]}"] = full_images[best_full]
+        for ext in ("png", "exr"):
+            write_image(folder / f"full_prt.{ext}", full_images[best_full])
+    for ext in ("exr", "png"):
+        write_image(folder / f"ground_truth.{ext}", gt)
+    return best_full
+
+
+def _against_full_prt(kind: str, images: dict, full_images: dict, best_full, region_px) -> dict:
+    """How far MoMo-PRT and local are from full PRT itself (the regression's own error, as in Fig. 3),
+    against the most-rayed bake of the regression's kind."""
+    if not full_images:
+        return {}
+    kind_ref = kind if any(k == kind for k, _ in full_images) else best_full[0]
+    ref_key = (kind_ref, max(r for k, r in full_images if k == kind_ref))
+    vs_full: dict[str, Any] = {name: masked_rms(images[name], full_images[ref_key], region_px)
+                               for name in ("momo_prt", "local")}
+    vs_full["reference"] = f"full_prt_{ref_key[0]}_{ref_key[1]}"
+    return vs_full
+
+
+def _write_csv(path: Path, rows: Sequence[Mapping[str, Any]]) -> None:
+    keys = ["method", "samples", "time_s", "first_s", "repeats", "q1_s", "q3_s", "error", "error_true",
+            "bias"]
+    with open(path, "w", newline="") as f:
+        w = csv.DictWriter(f, fieldnames=keys)
+        w.writeheader()
+        w.writerows({k: r.get(k) for k in keys} for r in rows)
+
+
+def _row_metrics(rows, equal_full: Mapping[str, Any], interp_top: Mapping[str, Any],
+                 interp: Mapping[str, Any]) -> dict:
+    """The flat per-row metrics: each Mitsuba spp and full-PRT bake's error and time, equal-error costs and
+    full PRT against the ground truth."""
+    metrics: dict[str, Any] = {}
+    for r in rows:
+        if r["method"] in ("mitsuba",) or r["method"].startswith("full_prt"):
+            tag = f"{r['method']}_{r['samples']}"
+            metrics[f"error_{tag}"] = r["error_true"]
+            metrics[f"time_{tag}_s"] = r["time_s"]
+    for kind, e in equal_full.items():
+        metrics[f"equal_error_full_prt_{kind}_rays"] = e["rays"]
+        metrics[f"equal_error_full_prt_{kind}_time_s"] = e["time_s"]
+    for key, value in interp_top.items():
+        metrics[f"full_prt_vs_gt_{key}"] = value
+    for label, d in interp.items():
+        metrics[f"full_prt_vs_gt_{label}_error"] = d["error_true"]
+        metrics[f"full_prt_vs_gt_{label}_fraction"] = d["fraction"]
+    return metrics
+
+
 def run_mitsuba_comparison(
     model,
     output_dir: str | Path,
@@ -505,12 +577,7 @@ def run_mitsuba_comparison(
     if not bool(region_px.any()):
         raise ValueError(f"regions {regions}: no pixel of the region is visible from the camera")
 
-    # Mitsuba's one-off cost: the first frame traces and JIT-compiles the kernels (or loads them from
-    # Dr.Jit's on-disk kernel cache); the second frame of the same kind shows what is left per frame
-    first_v, first_n = frames.shape()
-    one_frame = functools.partial(_first_frame, scene, first_v, first_n, int(mcfg.seed) + 7, frames.ms_kwargs)
-    (first_frame_s, _), jit = mb.jit_statistics(functools.partial(time_once, one_frame, str(tcfg.clock)))
-    second_frame_s, _ = time_once(one_frame, str(tcfg.clock))
+    first_frame_s, second_frame_s, jit = _mitsuba_startup(scene, frames, mcfg, tcfg)
 
     bar = tqdm(total=2 + len(spps) + len(pcfg.kinds) * len(pcfg.ray_counts) + 2, desc="pathtracer",
                disable=not progress)
@@ -518,31 +585,14 @@ def run_mitsuba_comparison(
     errors = _Errors(gt, noise, region_px)
     rows, images, full_images = _time_methods(frames, errors, spps, pcfg, tcfg, out, bar)
     bar.close()
-    for (kind, rays), img in full_images.items():
-        write_image(out / "images" / f"full_prt_{kind}_{rays}.png", img)
-    best_full = None
-    if full_images:
-        kind0 = "vector" if any(k == "vector" for k, _ in full_images) else next(iter(full_images))[0]
-        best_full = (kind0, max(r for k, r in full_images if k == kind0))
-        images[f"full PRT {best_full[0]} {best_full[1]}"] = full_images[best_full]
-        for ext in ("png", "exr"):
-            write_image(out / "images" / f"full_prt.{ext}", full_images[best_full])
-    for ext in ("exr", "png"):
-        write_image(out / "images" / f"ground_truth.{ext}", gt)
+    best_full = _write_images(out / "images", images, full_images, gt)
 
     equal, equal_full = _equal_error_costs(rows, pcfg.kinds)
     interp, interp_top = {}, {}
     if best_full is not None and frames.bakes.get(best_full) is not None:
         interp, interp_top = _full_prt_against_ground_truth(model, frames.bakes[best_full],
                                                             full_images[best_full], errors, tri)
-    # how far MoMo-PRT and local are from full PRT itself (the regression's own error, as in Fig. 3)
-    vs_full = {}
-    if full_images:
-        kind_ref = reg.kind if any(k == reg.kind for k, _ in full_images) else best_full[0]
-        ref_key = (kind_ref, max(r for k, r in full_images if k == kind_ref))
-        vs_full = {name: masked_rms(images[name], full_images[ref_key], region_px)
-                   for name in ("momo_prt", "local")}
-        vs_full["reference"] = f"full_prt_{ref_key[0]}_{ref_key[1]}"
+    vs_full = _against_full_prt(reg.kind, images, full_images, best_full, region_px)
 
     _figures(out, images, full_images, best_full, errors, spps)
     clock = str(tcfg.clock)
@@ -550,12 +600,7 @@ def run_mitsuba_comparison(
              f"({mcfg.threads} thread{'s' if mcfg.threads != 1 else ''}), torch 1 thread")
     plot_time_vs_error(rows, out / "pathtracer.png", title, equal, clock=clock)
 
-    keys = ["method", "samples", "time_s", "first_s", "repeats", "q1_s", "q3_s", "error", "error_true",
-            "bias"]
-    with open(out / "pathtracer.csv", "w", newline="") as f:
-        w = csv.DictWriter(f, fieldnames=keys)
-        w.writeheader()
-        w.writerows({k: r.get(k) for k in keys} for r in rows)
+    _write_csv(out / "pathtracer.csv", rows)
     momo = next(r for r in rows if r["method"] == "momo_prt")
     local = next(r for r in rows if r["method"] == "local")
     metrics: dict[str, Any] = {
@@ -577,19 +622,7 @@ def run_mitsuba_comparison(
         "momo_prt_vs_full_prt": vs_full.get("momo_prt"), "local_vs_full_prt": vs_full.get("local"),
         "full_prt_reference": vs_full.get("reference"),
     }
-    for r in rows:
-        if r["method"] in ("mitsuba",) or r["method"].startswith("full_prt"):
-            tag = f"{r['method']}_{r['samples']}"
-            metrics[f"error_{tag}"] = r["error_true"]
-            metrics[f"time_{tag}_s"] = r["time_s"]
-    for kind, e in equal_full.items():
-        metrics[f"equal_error_full_prt_{kind}_rays"] = e["rays"]
-        metrics[f"equal_error_full_prt_{kind}_time_s"] = e["time_s"]
-    for key, value in interp_top.items():
-        metrics[f"full_prt_vs_gt_{key}"] = value
-    for label, d in interp.items():
-        metrics[f"full_prt_vs_gt_{label}_error"] = d["error_true"]
-        metrics[f"full_prt_vs_gt_{label}_fraction"] = d["fraction"]
+    metrics.update(_row_metrics(rows, equal_full, interp_top, interp))
     metrics["total_seconds"] = time.perf_counter() - t_all
     metrics = {k: (None if isinstance(v, float) and not math.isfinite(v) else v) for k, v in metrics.items()}
     details = {"metrics": metrics, "rows": rows, "equal_error": equal, "equal_error_full_prt": equal_full,

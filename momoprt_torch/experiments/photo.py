@@ -665,6 +665,51 @@ def photo_camera(model, width: int, height: int, camera: Mapping[str, Any] | Non
                        dtype=model.dtype, distance=float(ccfg.get("distance", 600.0)), **fov)
 
 
+def _read_photo_target(tcfg: Mapping[str, Any], width: int | None) -> dict | None:
+    """The photograph of ``target`` (``name`` or ``image``), its landmarks read or detected, cropped and
+    resized; ``None`` for a synthetic target."""
+    photo = None
+    if tcfg.get("name") == "astronaut":
+        photo = astronaut_target()
+    elif tcfg.get("name"):
+        raise ValueError(f"target.name: expected 'astronaut' or null, got {tcfg['name']!r}")
+    elif tcfg.get("image"):
+        lm_file = None if tcfg.get("landmarks") == "detect" else tcfg.get("landmarks")
+        photo = load_photo(tcfg["image"], lm_file, tcfg.get("linear"))
+    if photo is None:
+        return None
+    if tcfg.get("landmarks") == "detect":
+        photo = {**photo, "landmarks": None, "visible": None}
+    return prepare_photo(photo, width=width, crop=tcfg.get("crop"),
+                         crop_margin=float(tcfg.get("crop_margin", 0.6)), face=tcfg.get("face"),
+                         detector=str(tcfg.get("detector", "hog")), upsample=int(tcfg.get("upsample", 1)))
+
+
+def _synthetic_fit_target(model, cam, tcfg: Mapping[str, Any], transfer, image_regions) -> dict:
+    """:func:`synthetic_target` from the ``target`` options."""
+    return synthetic_target(model, cam, seed=int(tcfg.get("seed", 1)), sigma=float(tcfg.get("sigma", 1.0)),
+                            shading=str(tcfg.get("shading", "full_prt")), light=tcfg.get("light", "side"),
+                            num_rays=int(tcfg.get("num_rays", 1024)), kind=str(tcfg.get("kind", "matrix")),
+                            transfer=transfer, noise=float(tcfg.get("noise", 0.0)), pose=tcfg.get("pose"),
+                            face_regions=list(image_regions or ["face"]))
+
+
+def _fit_figures(out: Path, image, results, model, lms, delit, shadings, layers, figure, *, name: str,
+                 detected: bool) -> None:
+    """``comparison.png`` and ``layers.png`` of a run (and their copies to ``figure`` / ``layers.figure``)."""
+    comp = comparison_figure(image, results, model, out / "comparison.png", lms, delit=delit,
+                             title=f"{name}: target, fits, and albedo on the mean shape")
+    if dict(layers or {}).get("enabled", True):
+        lay_fig = layers_figure(out, shadings, out / "layers.png", title=f"{name}: layers of each fit"
+                                + (" (landmarks detected)" if detected else ""))
+        if dict(layers or {}).get("figure"):
+            Path(layers["figure"]).parent.mkdir(parents=True, exist_ok=True)
+            shutil.copyfile(lay_fig, layers["figure"])
+    if figure:
+        Path(figure).parent.mkdir(parents=True, exist_ok=True)
+        shutil.copyfile(comp, figure)
+
+
 def run_fit(
     model,
     output_dir: str | Path,
@@ -729,60 +774,34 @@ def run_fit(
     unknown = [s for s in shadings if s not in SHADING_MODES]
     if unknown or not shadings:
         raise ValueError(f"shadings: expected a non-empty list of {SHADING_MODES}, got {shadings}")
+    if tcfg.get("mask") not in (None, "landmarks"):
+        raise ValueError(f"target.mask: expected 'landmarks' or null, got {tcfg.get('mask')!r}")
     # A photograph is read, detected and cropped before anything is trained or written: a bad image
     # (unreadable, no face) fails here and leaves no half-written outputs.
-    photo = None
-    if tcfg.get("name") == "astronaut":
-        photo = astronaut_target()
-    elif tcfg.get("name"):
-        raise ValueError(f"target.name: expected 'astronaut' or null, got {tcfg['name']!r}")
-    elif tcfg.get("image"):
-        lm_file = None if tcfg.get("landmarks") == "detect" else tcfg.get("landmarks")
-        photo = load_photo(tcfg["image"], lm_file, tcfg.get("linear"))
-    if photo is not None and tcfg.get("landmarks") == "detect":
-        photo = {**photo, "landmarks": None, "visible": None}
-    if photo is not None:
-        photo = prepare_photo(photo, width=width, crop=tcfg.get("crop"),
-                              crop_margin=float(tcfg.get("crop_margin", 0.6)),
-                              face=tcfg.get("face"), detector=str(tcfg.get("detector", "hog")),
-                              upsample=int(tcfg.get("upsample", 1)))
-    transfer = None
-    transfer_info = None
-
-    truth = None
+    photo = _read_photo_target(tcfg, width)
+    transfer, transfer_info, truth, init = None, None, None, {}
     tgt = photo
     if tgt is not None:
-        image, lms = tgt["image"], tgt["landmarks"]
-        h, w = image.shape[:2]
-        cam = photo_camera(model, w, h, ccfg)
-        visible = tgt["visible"]
-        init: dict = {}
+        image, lms, visible = tgt["image"], tgt["landmarks"], tgt["visible"]
+        cam = photo_camera(model, image.shape[1], image.shape[0], ccfg)
         if lms is not None:  # bad landmarks fail here, before any training or fitting
-            check_landmarks(lms, (h, w), visible)
+            check_landmarks(lms, tuple(image.shape[:2]), visible)
     out.mkdir(parents=True, exist_ok=True)
     if "momo_prt" in shadings or (tgt is None and tcfg.get("shading") == "momo_prt"):
         mp = dict(momo_prt or {})
         transfer, transfer_info = ensure_transfer(model, mp.get("checkpoint"), out, cache_dir,
                                                   mp.get("train"), progress)
     if tgt is None:
-        size = int(width or 256)
-        cam = default_camera(model, size, **{k: float(v) for k, v in ccfg.items()})
-        tgt = synthetic_target(model, cam, seed=int(tcfg.get("seed", 1)), sigma=float(tcfg.get("sigma", 1.0)),
-                               shading=str(tcfg.get("shading", "full_prt")), light=tcfg.get("light", "side"),
-                               num_rays=int(tcfg.get("num_rays", 1024)), kind=str(tcfg.get("kind", "matrix")),
-                               transfer=transfer, noise=float(tcfg.get("noise", 0.0)), pose=tcfg.get("pose"),
-                               face_regions=list(fitter.get("image_regions") or ["face"]))
+        cam = default_camera(model, int(width or 256), **{k: float(v) for k, v in ccfg.items()})
+        tgt = _synthetic_fit_target(model, cam, tcfg, transfer, fitter.get("image_regions"))
         image, truth = tgt["image"], tgt["truth"]
         lms = tgt["landmarks"] if tcfg.get("use_landmarks", True) else None
         visible = tgt["visible"] if lms is not None else None
-        init = {}
         if init_pose == "truth":
             init = {"axis_angle": truth["pose"]["axis_angle"], "translation": truth["pose"]["translation"]}
     write_image(out / "target.png", image)
     write_image(out / "target.exr", image)
     pixel_mask = None
-    if tcfg.get("mask") not in (None, "landmarks"):
-        raise ValueError(f"target.mask: expected 'landmarks' or null, got {tcfg.get('mask')!r}")
     if tcfg.get("mask") == "landmarks" and lms is not None:
         pixel_mask = landmark_face_mask(lms, visible, image.shape[0], image.shape[1],
                                         forehead=float(tcfg.get("mask_forehead", 0.0)))
@@ -805,25 +824,8 @@ def run_fit(
         delit[shading] = info["delit_albedo"]
         log.info("%s: %s", shading,
                  {k: round(v, 5) for k, v in fits[shading].items() if isinstance(v, float)})
-    comp = comparison_figure(
-        image,
-        results,
-        model,
-        out / "comparison.png",
-        lms,
-        delit=delit,
-        title=f"{tgt['name']} ({model.name}): target, fits, and albedo on the mean shape",
-    )
-    if dict(layers or {}).get("enabled", True):
-        lay_fig = layers_figure(out, shadings, out / "layers.png",
-                                title=f"{tgt['name']} ({model.name}): layers of each fit"
-                                + (" (landmarks detected)" if photo and photo["detected"] else ""))
-        if dict(layers or {}).get("figure"):
-            Path(layers["figure"]).parent.mkdir(parents=True, exist_ok=True)
-            shutil.copyfile(lay_fig, layers["figure"])
-    if figure:
-        Path(figure).parent.mkdir(parents=True, exist_ok=True)
-        shutil.copyfile(comp, figure)
+    _fit_figures(out, image, results, model, lms, delit, shadings, layers, figure,
+                 name=f"{tgt['name']} ({model.name})", detected=bool(photo and photo["detected"]))
     metrics = {"target": {"name": tgt["name"], "size": list(image.shape[:2]),
                           "landmarks": None if lms is None else int(torch.isfinite(lms).all(-1).sum()),
                           **({k: tgt[k] for k in ("detected", "box", "crop", "scale")} if photo else {})},

@@ -34,6 +34,7 @@ import statistics
 import time
 from collections.abc import Mapping, Sequence
 from dataclasses import asdict, dataclass, field, fields, replace
+from functools import partial
 from pathlib import Path
 from typing import Any
 
@@ -289,7 +290,6 @@ def run_reconstruction(
     output_dir.mkdir(parents=True, exist_ok=True)
     dt = model.dtype
     light_t = light_preset(light, dtype=dt) if isinstance(light, str) else light.to(dt)
-    bands = math.isqrt(light_t.shape[0])
     target_bake = {"kind": "matrix", "num_rays": 1024, "regions": None, "workers": 1,
                    **dict(target_bake or {})}
     if transfer is None:
@@ -306,27 +306,10 @@ def run_reconstruction(
 
     bake_s = []
     for i in tqdm(range(num_faces), desc="reconstruction: faces", disable=not progress):
-        gen = torch.Generator().manual_seed(int(seed) + i)
-        c = model.sample(gen, batch=1, sigma=float(sigma))
-        verts = model(c["shape"], c["expression"])
-        albedo = model.albedo(c["color"])
-        regions = target_bake.get("regions")
-        mask = model.region_mask(list(regions)).cpu() if regions else None
-        t0 = time.perf_counter()
-        baked = bake_transfer(verts[0].detach().cpu(), model.faces.cpu(), bands=bands,
-                              kind=target_bake["kind"],
-                              num_rays=int(target_bake["num_rays"]), vertex_mask=mask,
-                              workers=int(target_bake.get("workers", 1)), seed=1000 + i, progress=False,
-                              return_ao=False)
-        bake_s.append(time.perf_counter() - t0)
-        out = render(verts, model.faces, albedo, light_t, cam, shading="full_prt",
-                     transfer=baked.transfer.to(dt), transfer_vertices=baked.vertex_index,
-                     per_pixel=bool(fitter.get("per_pixel", True)))
-        target = out.image
-        face_px = (interpolate(region_w, out.fragments)[0, ..., 0] > 0.5) & out.mask[0]
-        lms = cam.project_points(verts[:, model.landmarks.clamp_min(0)])[0]
-        lms = torch.where((model.landmarks >= 0)[:, None], lms, torch.full_like(lms, float("nan")))
-        truth = {"vertices": verts[0].detach(), "albedo": albedo[0].detach(), "light": light_t}
+        c, truth, target, face_px, lms, seconds = _same_renderer_target(
+            model, int(seed) + i, 1000 + i, float(sigma), light_t, cam, target_bake, region_w,
+            bool(fitter.get("per_pixel", True)))
+        bake_s.append(seconds)
         fits = {}
         for name in ("local", "momo_prt"):
             fits[name] = fit(target, model, cam, lms if use_landmarks else None, shading=name,
@@ -346,12 +329,7 @@ def run_reconstruction(
 
     tests = {m: wilcoxon_tests([r["local"][m] for r in rows],
                                [r["momo_prt"][m] for r in rows]) for m in METRICS}
-    shape_t, image_t = tests["shape"], tests["image"]
-    goals = {
-        "shape_significant": bool(math.isfinite(shape_t["p_less"]) and shape_t["p_less"] < alpha),
-        "image_significant": bool(math.isfinite(image_t["p_less"]) and image_t["p_less"] < alpha),
-        "shape_at_least_15_percent_lower": bool(shape_t["relative_change_of_means"] <= -0.15),
-    }
+    goals = _same_renderer_goals(tests, alpha)
     table = table_markdown(rows, tests, alpha)
     plot = paired_plot(rows, output_dir / "paired_errors.png", tests)
     metrics = {
@@ -387,6 +365,42 @@ def run_reconstruction(
               f"MoMo-PRT: {metrics['transfer']}", "", "![paired errors](paired_errors.png)", ""]
     (output_dir / "table2.md").write_text("\n".join(report))
     return metrics
+
+
+def _same_renderer_target(model, seed: int, bake_seed: int, sigma: float, light, cam, target_bake, region_w,
+                          per_pixel: bool):
+    """One same-renderer target: a model sample rendered with full PRT (a ray-traced bake of its exact
+    shape) at the known pose, its face pixels and exact landmarks (NaN where the model has none).
+
+    Returns ``(coefficients, truth, image, face_pixels, landmarks, bake_seconds)``."""
+    c = model.sample(torch.Generator().manual_seed(seed), batch=1, sigma=sigma)
+    verts = model(c["shape"], c["expression"])
+    albedo = model.albedo(c["color"])
+    regions = target_bake.get("regions")
+    mask = model.region_mask(list(regions)).cpu() if regions else None
+    t0 = time.perf_counter()
+    baked = bake_transfer(verts[0].detach().cpu(), model.faces.cpu(), bands=math.isqrt(light.shape[0]),
+                          kind=target_bake["kind"], num_rays=int(target_bake["num_rays"]), vertex_mask=mask,
+                          workers=int(target_bake.get("workers", 1)), seed=bake_seed, progress=False,
+                          return_ao=False)
+    seconds = time.perf_counter() - t0
+    out = render(verts, model.faces, albedo, light, cam, shading="full_prt",
+                 transfer=baked.transfer.to(model.dtype), transfer_vertices=baked.vertex_index,
+                 per_pixel=per_pixel)
+    face_px = (interpolate(region_w, out.fragments)[0, ..., 0] > 0.5) & out.mask[0]
+    lms = cam.project_points(verts[:, model.landmarks.clamp_min(0)])[0]
+    lms = torch.where((model.landmarks >= 0)[:, None], lms, torch.full_like(lms, float("nan")))
+    truth = {"vertices": verts[0].detach(), "albedo": albedo[0].detach(), "light": light}
+    return c, truth, out.image, face_px, lms, seconds
+
+
+def _same_renderer_goals(tests: Mapping[str, Any], alpha: float) -> dict:
+    shape_t, image_t = tests["shape"], tests["image"]
+    return {
+        "shape_significant": bool(math.isfinite(shape_t["p_less"]) and shape_t["p_less"] < alpha),
+        "image_significant": bool(math.isfinite(image_t["p_less"]) and image_t["p_less"] < alpha),
+        "shape_at_least_15_percent_lower": bool(shape_t["relative_change_of_means"] <= -0.15),
+    }
 
 
 # ============================================================================================================
@@ -999,6 +1013,33 @@ def _init_from_json(data: Mapping[str, Any], dtype) -> dict:
     return {k: torch.tensor(v, dtype=dtype) for k, v in data.items()}
 
 
+class _FitStore:
+    """One target's finished fits on disk: ``<method>.json`` (metrics and the settings hash they were made
+    with) and ``<method>_errors.npy`` (per-vertex errors), written atomically so a crash loses no fit."""
+
+    def __init__(self, out_dir: Path, settings_hashes: Mapping[str, str] | None):
+        self.out_dir, self.hashes = out_dir, dict(settings_hashes or {})
+
+    def cached(self, name: str) -> dict | None:
+        """The stored metrics of fit ``name``, or ``None``; a fit made with other settings is an error."""
+        path = self.out_dir / f"{name}.json"
+        if not path.is_file():
+            return None
+        data = json.loads(path.read_text())
+        if data.get("settings_hash") != self.hashes.get(name, ""):
+            raise TargetError(f"{path}: written with other fit settings ({data.get('settings_hash')} != "
+                              f"{self.hashes.get(name, '')}); use a new run directory or delete it")
+        return data
+
+    def store(self, name: str, metrics: Mapping[str, Any], errors: torch.Tensor) -> dict:
+        np.save(self.out_dir / f"{name}_errors.npy", errors.numpy())
+        metrics = {**metrics, "settings_hash": self.hashes.get(name, "")}
+        tmp = self.out_dir / f".{name}.json.tmp"
+        tmp.write_text(json.dumps(metrics, indent=1))
+        tmp.replace(self.out_dir / f"{name}.json")
+        return metrics
+
+
 def fit_target(model, camera, target: Mapping[str, Any], out_dir: str | Path, *, methods: Sequence[str],
                transfer=None, schedule=None, loss=None, fitter=None, face_mask_v: torch.Tensor,
                settings_hashes: Mapping[str, str] | None = None, save_images: bool = True,
@@ -1019,26 +1060,8 @@ def fit_target(model, camera, target: Mapping[str, Any], out_dir: str | Path, *,
                            "active_blendshapes": truth["active_blendshapes"],
                            "yaw": truth["pose"]["yaw_degrees"]}
 
-    hashes = dict(settings_hashes or {})
-
-    def cached(name):
-        path = out_dir / f"{name}.json"
-        if not path.is_file():
-            return None
-        data = json.loads(path.read_text())
-        if data.get("settings_hash") != hashes.get(name, ""):
-            raise TargetError(f"{path}: written with other fit settings ({data.get('settings_hash')} != "
-                              f"{hashes.get(name, '')}); use a new run directory or delete it")
-        return data
-
-    def store(name, metrics, errors):
-        np.save(out_dir / f"{name}_errors.npy", errors.numpy())
-        metrics = {**metrics, "settings_hash": hashes.get(name, "")}
-        tmp = out_dir / f".{name}.json.tmp"
-        tmp.write_text(json.dumps(metrics, indent=1))
-        tmp.replace(out_dir / f"{name}.json")
-        return metrics
-
+    fits = _FitStore(out_dir, settings_hashes)
+    cached, store = fits.cached, fits.store
     if (m := cached("mean_shape")) is None:
         m = store("mean_shape", *evaluate_fit(model, None, target, face_mask_v))
     row["mean_shape"] = m
@@ -1186,6 +1209,10 @@ def summarise_benchmark(rows: Sequence[Mapping], methods: Sequence[str], alpha: 
             "transfer_at_truth": at_truth, "goals": goals}
 
 
+def _cell(row: Mapping[str, Any], key: str, fmt: str = "{:.4f}") -> str:
+    return fmt.format(row[key]) if key in row else "-"
+
+
 def benchmark_table(summary: Mapping[str, Any], methods: Sequence[str]) -> str:
     """Markdown: one row per method (means; shape also relative to the mean-shape baseline), then the
     tests."""
@@ -1197,10 +1224,7 @@ def benchmark_table(summary: Mapping[str, Any], methods: Sequence[str]) -> str:
         m = means.get(n, {})
         if not m.get("n"):
             continue
-
-        def f(key, fmt="{:.4f}", m=m):
-            return fmt.format(m[key]) if key in m else "-"
-
+        f = partial(_cell, m)
         lines.append(f"| {n} | {m['n']} | {f('shape', '{:.3f}')} | {m['shape'] / base:.1%} | {f('image')} | "
                      f"{f('light')} | {f('total_seconds_median', '{:.1f}')} | "
                      f"{f('total_cpu_seconds_median', '{:.1f}')} |")
@@ -1332,6 +1356,10 @@ def _hashed_fitter(fitter: Mapping[str, Any]) -> dict:
     return out
 
 
+def _digest(obj) -> str:
+    return hashlib.sha256(json.dumps(obj, sort_keys=True, default=str).encode()).hexdigest()[:12]
+
+
 def fit_settings_hashes(schedule, loss, fitter: Mapping[str, Any], transfer_info: Mapping[str, Any],
                         methods: Sequence[str], extra: Mapping[str, Any] | None = None) -> dict[str, str]:
     """Per method, a short hash of everything that changes its fit, so that a resumed run refuses cached fits
@@ -1339,9 +1367,7 @@ def fit_settings_hashes(schedule, loss, fitter: Mapping[str, Any], transfer_info
     with only a new MoMo-PRT regression keeps all but its MoMo-PRT fits).
 
     ``extra``: further settings of the photometric fits (loss pixels, albedo basis, resolution, ...)."""
-    def digest(obj) -> str:
-        return hashlib.sha256(json.dumps(obj, sort_keys=True, default=str).encode()).hexdigest()[:12]
-
+    digest = _digest
     fitter = _hashed_fitter(fitter)
     lm_schedule, _ = split_schedule(schedule, loss)
     losses = {"loss": repr(loss) + json.dumps(getattr(loss, "weights", {}), sort_keys=True),
@@ -1410,18 +1436,8 @@ def run_benchmark(
     loaded = [load_target(f, model, targets.width) for f in folders]  # every file checked before any fit
     if bench.fit_width:
         loaded = [downsample_target(t, int(bench.fit_width)) for t in loaded]
-    transfer_info: dict[str, Any] = {}
-    if "momo_prt" in bench.methods:
-        if transfer is None:
-            trained = output_dir / "momo_prt_training" / "momoprt.safetensors"
-            if not checkpoint and trained.is_file():  # a resumed run keeps the regression it trained
-                checkpoint = trained
-            transfer, transfer_info = ensure_transfer(model, checkpoint, output_dir, cache_dir, train,
-                                                      bench.progress)
-        else:
-            transfer_info = {"given": True}
-        transfer_info.update(coefficients=len(getattr(transfer, "coefficient_names", []) or []),
-                             kind=getattr(transfer, "kind", None), fingerprint=transfer_fingerprint(transfer))
+    transfer, transfer_info = _benchmark_transfer(model, bench, output_dir, cache_dir, transfer, checkpoint,
+                                                  train)
     camera = benchmark_camera(model,
                               targets if not bench.fit_width else replace(targets,
                                                                           width=int(bench.fit_width)))
@@ -1434,33 +1450,16 @@ def run_benchmark(
     shash = fit_settings_hashes(Schedule.coerce(schedule), loss, fitter, transfer_info, bench.methods, extra)
     rows = []
     for tgt in tqdm(loaded, desc=f"benchmark {bench.split}", disable=not bench.progress):
-        # in the split, any shard
-        position = int(tgt["truth"]["seed"]) - int(bench.splits[bench.split]["seed"])
-        methods = [m for m in bench.methods
-                   if m != "full_prt" or bench.full_prt_targets is None
-                   or position < int(bench.full_prt_targets)]
-        rows.append(fit_target(fit_model, camera, tgt, output_dir / "fits" / tgt["name"], methods=methods,
-                               transfer=transfer, schedule=schedule, loss=loss, fitter=fitter,
-                               face_mask_v=face_v, settings_hashes=shash, save_images=bench.save_images,
+        rows.append(fit_target(fit_model, camera, tgt, output_dir / "fits" / tgt["name"],
+                               methods=_target_methods(bench, tgt), transfer=transfer, schedule=schedule,
+                               loss=loss, fitter=fitter, face_mask_v=face_v, settings_hashes=shash,
+                               save_images=bench.save_images,
                                pixel_mask=loss_pixel_mask(tgt, bench.loss_pixels, bench.forehead),
                                truth_bake_rays=bench.truth_bake_rays))
     summary = summarise_benchmark(rows, bench.methods, bench.alpha)
     table = benchmark_table(summary, bench.methods)
     noise = [t["truth"]["render"]["noise_rms"] for t in loaded]
-    errors = {}
-    for name in (*BASELINES, *bench.methods):
-        have = [load_vertex_errors(output_dir / "fits" / r["target"], name) for r in rows if name in r]
-        if have:
-            errors[name] = torch.stack(have).square().mean(0).sqrt()  # RMS over targets, per vertex
-    np.savez(output_dir / "vertex_errors.npz", **{k: v.numpy() for k, v in errors.items()})
-    maps = dict(errors)
-    if reference_errors:
-        ref = np.load(reference_errors)
-        maps = {**{f"before: {k}": torch.from_numpy(ref[k]) for k in ref.files if k in ("local", "momo_prt")},
-                **{f"after: {k}" if k in ("local", "momo_prt") else k: v for k, v in errors.items()}}
-    plots = {"shape_scatter": str(plot_shape_scatter(rows, output_dir / "shape_scatter.png",
-                                                     summary=summary)),
-             "error_maps": str(plot_error_maps(model, maps, face_v, output_dir / "error_maps.png"))}
+    plots = _benchmark_figures(model, rows, summary, bench.methods, face_v, output_dir, reference_errors)
     metrics = {
         "protocol": "independent",
         "split": bench.split, "seeds": seeds, "num_targets": len(rows),
@@ -1476,6 +1475,57 @@ def run_benchmark(
     }
     (output_dir / "per_target.json").write_text(json.dumps(rows, indent=1))
     (output_dir / "metrics.json").write_text(json.dumps(metrics, indent=2, default=str))
+    (output_dir / "benchmark.md").write_text(_benchmark_report(model, targets, bench, summary, table, noise,
+                                                               len(rows)))
+    return metrics
+
+
+def _benchmark_transfer(model, bench: BenchmarkSettings, output_dir: Path, cache_dir, transfer, checkpoint,
+                        train) -> tuple[Any, dict]:
+    """The MoMo-PRT regression of the fits (given, loaded or trained) and what identifies it."""
+    if "momo_prt" not in bench.methods:
+        return transfer, {}
+    if transfer is None:
+        trained = output_dir / "momo_prt_training" / "momoprt.safetensors"
+        if not checkpoint and trained.is_file():  # a resumed run keeps the regression it trained
+            checkpoint = trained
+        transfer, info = ensure_transfer(model, checkpoint, output_dir, cache_dir, train, bench.progress)
+    else:
+        info = {"given": True}
+    info.update(coefficients=len(getattr(transfer, "coefficient_names", []) or []),
+                kind=getattr(transfer, "kind", None), fingerprint=transfer_fingerprint(transfer))
+    return transfer, info
+
+
+def _target_methods(bench: BenchmarkSettings, target: Mapping[str, Any]) -> list[str]:
+    """The methods fitted to ``target``: full PRT only on the first ``full_prt_targets`` of the split (by
+    position in the split, so any shard agrees)."""
+    position = int(target["truth"]["seed"]) - int(bench.splits[bench.split]["seed"])
+    return [m for m in bench.methods
+            if m != "full_prt" or bench.full_prt_targets is None or position < int(bench.full_prt_targets)]
+
+
+def _benchmark_figures(model, rows, summary, methods, face_v, output_dir: Path, reference_errors) -> dict:
+    """``vertex_errors.npz`` (per-vertex RMS over the targets, per method), the shape scatter plot and the
+    error maps (with "before" rows from ``reference_errors``)."""
+    errors = {}
+    for name in (*BASELINES, *methods):
+        have = [load_vertex_errors(output_dir / "fits" / r["target"], name) for r in rows if name in r]
+        if have:
+            errors[name] = torch.stack(have).square().mean(0).sqrt()  # RMS over targets, per vertex
+    np.savez(output_dir / "vertex_errors.npz", **{k: v.numpy() for k, v in errors.items()})
+    maps = dict(errors)
+    if reference_errors:
+        ref = np.load(reference_errors)
+        maps = {**{f"before: {k}": torch.from_numpy(ref[k]) for k in ref.files if k in ("local", "momo_prt")},
+                **{f"after: {k}" if k in ("local", "momo_prt") else k: v for k, v in errors.items()}}
+    return {"shape_scatter": str(plot_shape_scatter(rows, output_dir / "shape_scatter.png", summary=summary)),
+            "error_maps": str(plot_error_maps(model, maps, face_v, output_dir / "error_maps.png"))}
+
+
+def _benchmark_report(model, targets: TargetSettings, bench: BenchmarkSettings, summary, table: str,
+                      noise: Sequence[float], count: int) -> str:
+    """``benchmark.md``: the protocol, the tables and the goals."""
     protocol = (f"Mitsuba targets ({targets.spp} spp, noise max {max(noise):.4f} of white), "
                 f"{targets.width} px, "
                 f"estimated pose, landmarks + N(0, {targets.landmark_noise_px} px). Shape: RMS over "
@@ -1483,8 +1533,7 @@ def run_benchmark(
                 "face pixels "
                 "(linear); light: sphere under light x mean face albedo. Times: medians per fit (landmark "
                 "stage included).")
-    report = [f"# Reconstruction benchmark ({bench.split}, {len(rows)} targets): {model.name}", "", protocol,
+    report = [f"# Reconstruction benchmark ({bench.split}, {count} targets): {model.name}", "", protocol,
               "", table, "", f"Goals: {summary['goals']}", "",
               "![shape scatter](shape_scatter.png)", "", "![error maps](error_maps.png)", ""]
-    (output_dir / "benchmark.md").write_text("\n".join(report))
-    return metrics
+    return "\n".join(report)

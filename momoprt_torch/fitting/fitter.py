@@ -182,6 +182,67 @@ def _stalled(totals: Sequence[float], schedule: Schedule, tolerance: float) -> b
 
 
 # --------------------------------------------------------------------------------------------- the module
+def _check_modes(model, camera, shading: str, light_mode: str, expression_mode: str) -> None:
+    if shading not in SHADING_MODES:
+        raise ValueError(f"shading: expected one of {SHADING_MODES}, got {shading!r}")
+    if light_mode not in LIGHT_MODES:
+        raise ValueError(f"light_mode: expected one of {LIGHT_MODES}, got {light_mode!r}")
+    if expression_mode not in EXPRESSION_MODES:
+        raise ValueError(f"expression_mode: expected one of {EXPRESSION_MODES}, got {expression_mode!r}")
+    if not isinstance(camera, Camera):
+        raise TypeError(f"camera: expected a momoprt_torch.rendering.Camera, got {type(camera).__name__}")
+    if model.dtype not in (torch.float32, torch.float64):
+        # Adam's epsilon (1e-8) and the squared moments underflow in half precision: the first step is NaN.
+        raise TypeError(f"model: fitting needs a float32 or float64 model, got {model.dtype}; "
+                        "convert it with model.float()")
+
+
+def _component_count(n: int | None, total: int, what: str) -> int:
+    """The leading components fitted (``None``: all ``total``)."""
+    n = total if n is None else int(n)
+    if not 0 <= n <= total:
+        raise ValueError(f"{what}: expected 0..{total} components, got {n}")
+    return n
+
+
+def _checked_transfer(transfer, shading: str, model, bands: int):
+    """``(fixed_transfer, regression)`` of a fitter: a fixed ``(B, V, K[, K])`` tensor in the model's dtype,
+    or a MoMo-PRT regression checked against the model and ``bands`` (either may be ``None``)."""
+    if shading == "momo_prt" and transfer is None:
+        raise ValueError("shading='momo_prt' needs transfer: a TransferRegression (or a fixed transfer "
+                         "tensor)")
+    if shading == "full_prt" and transfer is not None and not isinstance(transfer, torch.Tensor):
+        raise TypeError("shading='full_prt': transfer must be None (bake the current shape) or a fixed "
+                        f"(B, V, K[, K]) tensor, got {type(transfer).__name__}")
+    if shading != "local" and isinstance(transfer, torch.Tensor):
+        t = transfer.to(device=model.device, dtype=model.dtype)
+        transfer_kind(t, model.num_vertices, num_coeffs(bands))
+        return t, None
+    if shading != "momo_prt":
+        return None, None
+    if not callable(transfer):
+        raise TypeError(f"transfer: expected a TransferRegression or a tensor, got {type(transfer).__name__}")
+    if hasattr(transfer, "check_model"):
+        transfer.check_model(model)
+    if getattr(transfer, "bands", bands) != bands:
+        raise ValueError(f"transfer: has {transfer.bands} SH bands, the fitter uses bands={bands}")
+    if getattr(transfer, "kind", "matrix") == "vector":
+        warnings.warn("MoMo-PRT with vector transfer: the shading depends on the shape only through the "
+                      "driving coefficients (the cosine is folded into t); matrix transfer uses the normals "
+                      "of the current shape", stacklevel=3)
+    return None, transfer
+
+
+def _region_weight(model, image_regions: list[str] | None) -> torch.Tensor:
+    """``(V, 1)``: 1 on the vertices of ``image_regions`` (``None``: every vertex), else 0."""
+    if not image_regions:
+        return torch.ones(model.num_vertices, 1, dtype=model.dtype, device=model.device)
+    w = model.region_mask(image_regions).to(model.dtype)
+    if not bool(w.any()):
+        raise ValueError(f"image_regions {image_regions}: the regions select no vertex")
+    return w.reshape(-1, 1).clone()
+
+
 class Fitter(nn.Module):
     """The fitting state (coefficients, pose, light as ``nn.Parameter`` s) and objective.
 
@@ -253,21 +314,7 @@ class Fitter(nn.Module):
         coefficient_bound: float | None = None,
     ) -> None:
         super().__init__()
-        if shading not in SHADING_MODES:
-            raise ValueError(f"shading: expected one of {SHADING_MODES}, got {shading!r}")
-        if light_mode not in LIGHT_MODES:
-            raise ValueError(f"light_mode: expected one of {LIGHT_MODES}, got {light_mode!r}")
-        if expression_mode not in EXPRESSION_MODES:
-            raise ValueError(f"expression_mode: expected one of {EXPRESSION_MODES}, got {expression_mode!r}")
-        if not isinstance(camera, Camera):
-            raise TypeError(f"camera: expected a momoprt_torch.rendering.Camera, got {type(camera).__name__}")
-        if model.dtype not in (torch.float32, torch.float64):
-            # Adam's epsilon (1e-8) and the squared moments underflow in half precision: the first step is
-            # NaN.
-            raise TypeError(
-                f"model: fitting needs a float32 or float64 model, got {model.dtype}; "
-                "convert it with model.float()"
-            )
+        _check_modes(model, camera, shading, light_mode, expression_mode)
         b = check_number(batch_size, "batch_size", minimum=1, integer=True)
         if camera.batch_size not in (1, b):
             raise ShapeError(f"camera: expected 1 or {b} cameras, got {camera.batch_size}")
@@ -300,16 +347,9 @@ class Fitter(nn.Module):
         if self.full_prt.regions is not None and shading == "full_prt":
             # unknown names fail here, not at the first bake
             model.region_mask(list(self.full_prt.regions))
-
-        def count(n, total, what):
-            n = total if n is None else int(n)
-            if not 0 <= n <= total:
-                raise ValueError(f"{what}: expected 0..{total} components, got {n}")
-            return n
-
-        ks = count(num_shape, model.num_shape, "num_shape")
-        ke = count(num_expression, model.num_expression, "num_expression")
-        kc = count(num_color, model.num_color, "num_color")
+        ks = _component_count(num_shape, model.num_shape, "num_shape")
+        ke = _component_count(num_expression, model.num_expression, "num_expression")
+        kc = _component_count(num_color, model.num_color, "num_color")
         k = num_coeffs(self.bands)
         self.shape = nn.Parameter(torch.zeros(b, ks, dtype=dt, device=dev))
         self.expression = nn.Parameter(torch.zeros(b, ke, dtype=dt, device=dev))
@@ -327,40 +367,9 @@ class Fitter(nn.Module):
         )
         self._light_initialised = False
 
-        if shading == "momo_prt" and transfer is None:
-            raise ValueError(
-                "shading='momo_prt' needs transfer: a TransferRegression (or a fixed transfer tensor)"
-            )
-        if shading == "full_prt" and transfer is not None and not isinstance(transfer, torch.Tensor):
-            raise TypeError(
-                "shading='full_prt': transfer must be None (bake the current shape) or a fixed "
-                f"(B, V, K[, K]) tensor, got {type(transfer).__name__}"
-            )
-        self._fixed_transfer = None
-        if shading != "local" and isinstance(transfer, torch.Tensor):
-            t = transfer.to(device=dev, dtype=dt)
-            transfer_kind(t, model.num_vertices, k)
-            self._fixed_transfer = t
-        elif shading == "momo_prt":
-            if not callable(transfer):
-                raise TypeError(
-                    f"transfer: expected a TransferRegression or a tensor, got {type(transfer).__name__}"
-                )
-            if hasattr(transfer, "check_model"):
-                transfer.check_model(model)
-            if getattr(transfer, "bands", self.bands) != self.bands:
-                raise ValueError(
-                    f"transfer: has {transfer.bands} SH bands, the fitter uses bands={self.bands}"
-                )
-            if getattr(transfer, "kind", "matrix") == "vector":
-                warnings.warn(
-                    "MoMo-PRT with vector transfer: the shading depends on the shape only "
-                    "through the "
-                    "driving coefficients (the cosine is folded into t); matrix transfer uses the "
-                    "normals of the current shape",
-                    stacklevel=2,
-                )
-            self.regression = transfer
+        self._fixed_transfer, regression = _checked_transfer(transfer, shading, model, self.bands)
+        if regression is not None:
+            self.regression = regression
         self._bake_cache: tuple[torch.Tensor, torch.Tensor] | None = None
         self.bake_seconds = 0.0
         self.num_bakes = 0
@@ -368,13 +377,7 @@ class Fitter(nn.Module):
         lm = model.landmarks
         self.register_buffer("landmark_index", lm.clamp_min(0).clone())
         self.register_buffer("landmark_exists", (lm >= 0).clone())
-        if self.image_regions:
-            w = model.region_mask(self.image_regions).to(dt)
-            if not bool(w.any()):
-                raise ValueError(f"image_regions {self.image_regions}: the regions select no vertex")
-        else:
-            w = torch.ones(model.num_vertices, dtype=dt, device=dev)
-        self.register_buffer("region_weight", w.reshape(-1, 1).clone())
+        self.register_buffer("region_weight", _region_weight(model, self.image_regions))
         bg = torch.as_tensor(background, dtype=dt).reshape(-1)
         if bg.numel() not in (1, 3):
             raise ShapeError(f"background: expected a scalar or 3 values, got {tuple(bg.shape)}")

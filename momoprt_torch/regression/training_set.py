@@ -13,7 +13,7 @@ from __future__ import annotations
 import json
 import os
 import time
-from collections.abc import Iterator, Sequence
+from collections.abc import Iterator, Mapping, Sequence
 from typing import Any
 
 import torch
@@ -78,6 +78,72 @@ def split_holdout(
     return shards, [], max(2, round(1.0 / holdout_fraction))
 
 
+def _baked_layout(ts, settings: Mapping[str, Any], kind: str | None, model) -> tuple[int, str, str | None]:
+    """``(bands, kind, model_hash)`` of a training set, checked against the regression's ``kind`` and the
+    ``model`` (a model or its hash; ``None``: unchecked)."""
+    bake = settings.get("bake", {}) if isinstance(settings.get("bake"), dict) else {}
+    bands = getattr(ts, "bands", None) or _setting(settings, "bands") or bake.get("bands")
+    if bands is None:
+        raise ValueError("training set: its settings do not say how many SH bands were baked")
+    set_kind = getattr(ts, "kind", None) or _setting(settings, "kind") or bake.get("kind") or "vector"
+    if kind is not None and kind != set_kind:
+        raise ValueError(f"kind: the regression asks for {kind!r} transfer but the training set holds "
+                         f"{set_kind!r} transfer; bake with kind={kind} or change regression.kind")
+    if set_kind not in TRANSFER_KINDS:
+        raise ValueError(f"training set kind: expected one of {TRANSFER_KINDS}, got {set_kind!r}")
+    model_info = settings.get("model", {}) if isinstance(settings.get("model"), dict) else {}
+    model_hash = getattr(ts, "model_hash", None) or _setting(settings, "model_hash") or model_info.get("hash")
+    if model is not None and model_hash is not None:
+        other = model if isinstance(model, str) else model.model_hash()
+        if other != model_hash:
+            raise ModelMismatchError(f"training set was baked for model hash {model_hash}, but the given "
+                                     f"model has hash {other}; bake a training set for this model")
+    return int(bands), set_kind, model_hash
+
+
+def _baked_vertex_index(first: Mapping[str, Any], settings: Mapping[str, Any],
+                        nv: int) -> torch.Tensor | None:
+    """Which model vertices the rows are (the bake may cover a subset): the shards hold it."""
+    vertex_index = first.get("vertex_index")
+    if vertex_index is None:
+        vertex_index = _setting(settings, "vertex_index")
+    if vertex_index is None:
+        return None
+    vertex_index = torch.as_tensor(vertex_index, dtype=torch.int64)
+    if vertex_index.numel() != nv:
+        raise ShapeError(f"training set vertex_index: expected {nv} entries, got {vertex_index.numel()}")
+    return vertex_index
+
+
+class _HoldoutStream:
+    """``(theta, targets)`` batches of a training set's shards, one shard at a time, split into training
+    and validation rows by shard (the ids passed) or by sample index (``modulus``: every modulus-th
+    sample is held out)."""
+
+    def __init__(self, ts, first: Mapping[str, Any], coeffs, modulus: int, progress: bool):
+        self.ts, self.first, self.coeffs, self.modulus, self.progress = ts, first, coeffs, modulus, progress
+
+    def rows(self, shard: Mapping[str, Any], which: str) -> tuple[torch.Tensor, torch.Tensor] | None:
+        theta = theta_from_coefficients(shard["shape"], shard["expression"], self.coeffs)
+        targets = shard["transfer"].reshape(shard["transfer"].shape[0], -1)
+        if self.modulus:
+            index = shard.get("index")
+            index = torch.arange(theta.shape[0]) if index is None else torch.as_tensor(index).long()
+            held = (index % self.modulus) == (self.modulus - 1)
+            keep = held if which == "validation" else ~held
+            if not bool(keep.any()):
+                return None
+            theta, targets = theta[keep], targets[keep]
+        return theta, targets
+
+    def __call__(self, ids: list[int], which: str, desc: str) -> Iterator[tuple[torch.Tensor, torch.Tensor]]:
+        for i in tqdm(ids, desc=desc, disable=not self.progress, leave=False):
+            shard = self.first if i == 0 else self.ts.load_shard(i)
+            batch = self.rows(shard, which)
+            if batch is not None:
+                yield batch
+
+
 def fit_from_training_set(
     training_set: Any,
     params: Any = None,
@@ -126,26 +192,7 @@ def fit_from_training_set(
     num_shards = len(ts.shard_paths)
     if num_shards == 0:
         raise ValueError("training set has no shards")
-    bake = settings.get("bake", {}) if isinstance(settings.get("bake"), dict) else {}
-    bands = getattr(ts, "bands", None) or _setting(settings, "bands") or bake.get("bands")
-    if bands is None:
-        raise ValueError("training set: its settings do not say how many SH bands were baked")
-    bands = int(bands)
-    set_kind = getattr(ts, "kind", None) or _setting(settings, "kind") or bake.get("kind") or "vector"
-    if kind is not None and kind != set_kind:
-        raise ValueError(f"kind: the regression asks for {kind!r} transfer but the training set holds "
-                         f"{set_kind!r} transfer; bake with kind={kind} or change regression.kind")
-    kind = set_kind
-    if kind not in TRANSFER_KINDS:
-        raise ValueError(f"training set kind: expected one of {TRANSFER_KINDS}, got {kind!r}")
-    model_info = settings.get("model", {}) if isinstance(settings.get("model"), dict) else {}
-    model_hash = getattr(ts, "model_hash", None) or _setting(settings, "model_hash") or model_info.get("hash")
-    if model is not None and model_hash is not None:
-        other = model if isinstance(model, str) else model.model_hash()
-        if other != model_hash:
-            raise ModelMismatchError(f"training set was baked for model hash {model_hash}, but the "
-                                     "given model "
-                                     f"has hash {other}; bake a training set for this model")
+    bands, kind, model_hash = _baked_layout(ts, settings, kind, model)
     d = transfer_dim(bands, kind)
     first = ts.load_shard(0)
     nv = int(getattr(ts, "num_vertices", first["transfer"].shape[1]))
@@ -153,35 +200,9 @@ def fit_from_training_set(
         raise ShapeError(f"training set transfer: expected shape (N, {nv}, {d}) for {bands} bands {kind}, "
                          f"got {tuple(first['transfer'].shape)}")
     coeffs = parse_coefficients(params, first["shape"].shape[1], first["expression"].shape[1])
-    # Which model vertices the rows are (the bake may cover a subset): the shards hold it.
-    vertex_index = first.get("vertex_index")
-    if vertex_index is None:
-        vertex_index = _setting(settings, "vertex_index")
-    if vertex_index is not None:
-        vertex_index = torch.as_tensor(vertex_index, dtype=torch.int64)
-        if vertex_index.numel() != nv:
-            raise ShapeError(f"training set vertex_index: expected {nv} entries, got {vertex_index.numel()}")
+    vertex_index = _baked_vertex_index(first, settings, nv)
     train_ids, val_ids, modulus = split_holdout(num_shards, holdout_fraction, holdout_shards)
-
-    def rows(shard: dict, which: str) -> tuple[torch.Tensor, torch.Tensor] | None:
-        theta = theta_from_coefficients(shard["shape"], shard["expression"], coeffs)
-        targets = shard["transfer"].reshape(shard["transfer"].shape[0], -1)
-        if modulus:
-            index = shard.get("index")
-            index = torch.arange(theta.shape[0]) if index is None else torch.as_tensor(index).long()
-            held = (index % modulus) == (modulus - 1)
-            keep = held if which == "validation" else ~held
-            if not bool(keep.any()):
-                return None
-            theta, targets = theta[keep], targets[keep]
-        return theta, targets
-
-    def stream(ids: list[int], which: str, desc: str) -> Iterator[tuple[torch.Tensor, torch.Tensor]]:
-        for i in tqdm(ids, desc=desc, disable=not progress, leave=False):
-            shard = first if i == 0 else ts.load_shard(i)
-            batch = rows(shard, which)
-            if batch is not None:
-                yield batch
+    stream = _HoldoutStream(ts, first, coeffs, modulus, progress)
 
     has_val = bool(val_ids) or bool(modulus)
     val_ids_eff = val_ids if val_ids else (train_ids if modulus else [])
