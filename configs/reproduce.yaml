@@ -138,6 +138,20 @@ experiments:
     summary:
       "reconstruction (validation, before the chosen settings): MoMo-PRT shape RMS, mm": means.momo_prt.shape
       "reconstruction (validation, before the chosen settings): local shape RMS, mm": means.local.shape
+  reconstruction_forehead:
+    title: "Reconstruction, validation split, with the forehead in the image loss"
+    script: reconstruction
+    about: >-
+      The validation run with one change, a lead for issue #11: the face mask of the image loss, built from the
+      target's landmarks, reaches 0.3 x the brow-to-chin height above the brows (benchmark.forehead=0.3), so the
+      fit sees the forehead, which the shape error counts but the default mask (up to the brows) leaves out;
+      local and MoMo-PRT only. Validation only: the test split has not seen it.
+    overrides: [experiment=benchmark_ict, benchmark.forehead=0.3, "benchmark.methods=[local,momo_prt]",
+                "momo_prt.checkpoint={runs}/train_benchmark/momoprt.safetensors", progress=false]
+    quick: [experiment=benchmark_tiny, benchmark.loss_pixels=landmarks, benchmark.forehead=0.3,
+            momo_prt.checkpoint=null]
+    report: benchmark.md
+    figures: [shape_scatter.png, error_maps.png]
   reconstruction_test:
     title: "Reconstruction on independent targets: test split (final numbers)"
     script: reconstruction
