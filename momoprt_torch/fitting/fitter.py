@@ -182,6 +182,29 @@ def _stalled(totals: Sequence[float], schedule: Schedule, tolerance: float) -> b
 
 
 # --------------------------------------------------------------------------------------------- the module
+def _zero_padded(x: torch.Tensor, n: int) -> torch.Tensor:
+    """``(B, k)`` -> ``(B, n)``: the fitted leading components, zeros after them."""
+    return torch.cat([x, x.new_zeros(x.shape[0], n - x.shape[1])], 1)
+
+
+def _put_start(param: torch.Tensor, value, name: str) -> None:
+    """Copy a starting value into ``param``: with or without the batch dimension, coefficient vectors
+    zero-padded or truncated to the fitted components."""
+    v = torch.as_tensor(value, dtype=param.dtype, device=param.device)
+    if v.dim() == param.dim() - 1:
+        v = v.unsqueeze(0)
+    n = param.shape[-1]
+    if param.dim() == 2 and v.dim() == 2:
+        if v.shape[-1] < n:
+            v = torch.cat([v, v.new_zeros(v.shape[0], n - v.shape[-1])], -1)
+        v = v[:, :n]
+    try:
+        param.copy_(v.expand_as(param))
+    except RuntimeError as e:
+        raise ShapeError(f"{name}: expected shape {tuple(param.shape)} (or without the batch), "
+                         f"got {tuple(torch.as_tensor(value).shape)}") from e
+
+
 def _check_modes(model, camera, shading: str, light_mode: str, expression_mode: str) -> None:
     if shading not in SHADING_MODES:
         raise ValueError(f"shading: expected one of {SHADING_MODES}, got {shading!r}")
@@ -416,15 +439,10 @@ class Fitter(nn.Module):
     def full_coefficients(self) -> dict[str, torch.Tensor]:
         """Model-length ``shape``, ``expression``, ``color`` (unfitted components zero), detached."""
         m = self.model
-
-        def pad(x, n):
-            x = x.detach()
-            return torch.cat([x, x.new_zeros(x.shape[0], n - x.shape[1])], 1)
-
         return {
-            "shape": pad(self.shape, m.num_shape),
-            "expression": pad(self.expression_values(), m.num_expression),
-            "color": pad(self.color, m.num_color),
+            "shape": _zero_padded(self.shape.detach(), m.num_shape),
+            "expression": _zero_padded(self.expression_values().detach(), m.num_expression),
+            "color": _zero_padded(self.color.detach(), m.num_color),
         }
 
     def vertices(self) -> torch.Tensor:
@@ -456,24 +474,7 @@ class Fitter(nn.Module):
     ) -> Fitter:
         """Set starting values (``(B, K')`` or ``(K',)`` coefficients, longer ones truncated to the fitted
         components; ``(B, 3)`` / ``(3,)`` pose; ``(K, 3)`` / ``(B, K, 3)`` light). Returns ``self``."""
-
-        def put(param, value, name):
-            v = torch.as_tensor(value, dtype=param.dtype, device=param.device)
-            if v.dim() == param.dim() - 1:
-                v = v.unsqueeze(0)
-            n = param.shape[-1]
-            if param.dim() == 2 and v.dim() == 2:
-                if v.shape[-1] < n:
-                    v = torch.cat([v, v.new_zeros(v.shape[0], n - v.shape[-1])], -1)
-                v = v[:, :n]
-            try:
-                param.copy_(v.expand_as(param))
-            except RuntimeError as e:
-                raise ShapeError(
-                    f"{name}: expected shape {tuple(param.shape)} (or without the batch), "
-                    f"got {tuple(torch.as_tensor(value).shape)}"
-                ) from e
-
+        put = _put_start
         if shape is not None:
             put(self.shape, shape, "shape")
         if expression is not None:

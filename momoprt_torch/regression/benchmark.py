@@ -26,6 +26,7 @@ from __future__ import annotations
 import json
 import statistics
 from collections.abc import Callable, Sequence
+from functools import partial
 from pathlib import Path
 
 import torch
@@ -56,6 +57,20 @@ def bytes_moved(v: int, p: int, b: int, d: int, itemsize: int = 4) -> int:
     return (p + 1 + b) * v * d * itemsize
 
 
+def _gradient_step(reg, theta, light, normals) -> None:
+    theta.grad = None
+    reg.irradiance(theta, light, normals).sum().backward()
+
+
+def _optional_format(x, spec: str) -> str:
+    return "-" if x is None else format(x, spec)
+
+
+def _bandwidth(rows, op: str):
+    """Median GB/s of ``op`` over ``rows`` (``None`` without rows)."""
+    return statistics.median(r["bytes"] / r["seconds"][op] / 1e9 for r in rows) if rows else None
+
+
 def _benchmark_one(kind: str, v: int, p: int, b: int, bands: int, repeats: int, warmup: int, min_time: float,
                    gen: torch.Generator) -> dict:
     k = bands * bands
@@ -77,9 +92,7 @@ def _benchmark_one(kind: str, v: int, p: int, b: int, bands: int, repeats: int, 
     if kind == "matrix":
         normals = torch.nn.functional.normalize(torch.randn(b, v, 3, generator=gen), dim=-1)
 
-    def grad_step():
-        theta_g.grad = None
-        reg.irradiance(theta_g, light, normals).sum().backward()
+    grad_step = partial(_gradient_step, reg, theta_g, light, normals)
 
     fns = {
         "matmul": lambda: torch.matmul(theta_aug, base),
@@ -201,9 +214,7 @@ def benchmark_table(result: dict) -> str:
                        "median bandwidth below / above that size"), "",
                   ("| op | kind | B | configurations (large) | slope | slope, large | GB/s small | "
                   "GB/s large |"), "|---|---|---|---|---|---|---|---|"]
-
-        def fmt(x, spec):
-            return "-" if x is None else format(x, spec)
+        fmt = _optional_format
 
         for g in summ["growth"]:
             lines.append(f"| {g['op']} | {g['kind']} | {g['B']} | {g['n']} ({g['n_large']}) | "
@@ -235,9 +246,7 @@ def _growth(rows: list[dict], op: str, large_mb: float = 32.0) -> dict | None:
     large = [r for r in rows if r["bytes"] >= cut]
     small = [r for r in rows if r["bytes"] < cut]
 
-    def bw(rs):
-        return statistics.median(r["bytes"] / r["seconds"][op] / 1e9 for r in rs) if rs else None
-
+    bw = partial(_bandwidth, op=op)
     return {"op": op, "n": len(rows), "n_large": len(large),
             "loglog_slope": _loglog_slope([r["bytes"] for r in rows], [r["seconds"][op] for r in rows]),
             "loglog_slope_large": _loglog_slope([r["bytes"] for r in large],

@@ -69,39 +69,48 @@ def _transfer(model, kind: str, params: int, checkpoint: str | None):
     return reg
 
 
-def _fit_step(model, reg, light, camera, height, cull, shading="momo_prt"):
+class _FitStep:
     """One analysis-by-synthesis iteration: coefficients -> vertices -> normals -> transfer -> shading
     -> raster -> image -> loss -> backward (to shape, expression, colour, light and pose)."""
-    dt = model.dtype
-    shape = torch.zeros(1, model.num_shape, dtype=dt, requires_grad=True)
-    expr = torch.zeros(1, model.num_expression, dtype=dt, requires_grad=True)
-    color = torch.zeros(1, model.num_color, dtype=dt, requires_grad=True)
-    lt = light.clone().requires_grad_(True)
-    aa = torch.zeros(1, 3, dtype=dt, requires_grad=True)
-    tr = torch.zeros(1, 3, dtype=dt, requires_grad=True)
-    target = torch.rand(1, height, camera.width, 3, generator=torch.Generator().manual_seed(0), dtype=dt)
 
-    def forward():
-        v = model(shape, expr)
-        cam = camera.with_pose(aa, tr)
+    def __init__(self, model, reg, light, camera, height, cull, shading="momo_prt"):
+        dt = model.dtype
+        self.model, self.reg, self.camera, self.cull, self.shading = model, reg, camera, cull, shading
+        self.shape = torch.zeros(1, model.num_shape, dtype=dt, requires_grad=True)
+        self.expr = torch.zeros(1, model.num_expression, dtype=dt, requires_grad=True)
+        self.color = torch.zeros(1, model.num_color, dtype=dt, requires_grad=True)
+        self.light = light.clone().requires_grad_(True)
+        self.aa = torch.zeros(1, 3, dtype=dt, requires_grad=True)
+        self.tr = torch.zeros(1, 3, dtype=dt, requires_grad=True)
+        self.target = torch.rand(1, height, camera.width, 3, generator=torch.Generator().manual_seed(0),
+                                 dtype=dt)
+
+    def loss(self) -> torch.Tensor:
+        v = self.model(self.shape, self.expr)
+        cam = self.camera.with_pose(self.aa, self.tr)
         kw = {}
-        if shading != "local":
-            kw = {"transfer": reg, "theta": reg.theta_from_coefficients(shape, expr)}
-        out = render(v, model.faces, model.albedo(color), lt, cam, shading=shading, cull_backfaces=cull, **kw)
-        return ((out.image - target) ** 2).mean()
+        if self.shading != "local":
+            kw = {"transfer": self.reg, "theta": self.reg.theta_from_coefficients(self.shape, self.expr)}
+        out = render(v, self.model.faces, self.model.albedo(self.color), self.light, cam,
+                     shading=self.shading, cull_backfaces=self.cull, **kw)
+        return ((out.image - self.target) ** 2).mean()
 
-    def step():
-        loss = forward()
+    def step(self) -> torch.Tensor:
+        loss = self.loss()
         loss.backward()
-        for p in (shape, expr, color, lt, aa, tr):
+        for p in (self.shape, self.expr, self.color, self.light, self.aa, self.tr):
             p.grad = None
         return loss
 
-    def fwd():
+    def forward(self) -> torch.Tensor:
         with torch.no_grad():
-            return forward()
+            return self.loss()
 
-    return fwd, step
+
+def _fit_step(model, reg, light, camera, height, cull, shading="momo_prt"):
+    """``(forward, step)`` of a :class:`_FitStep`: the loss without gradients, and one iteration."""
+    fs = _FitStep(model, reg, light, camera, height, cull, shading)
+    return fs.forward, fs.step
 
 
 def run_benchmark(
@@ -201,6 +210,14 @@ def _goals(rows: list[dict]) -> dict:
     return {"ict_256": out}
 
 
+def _timing_cell(row: dict, key: str) -> str:
+    if key not in row:
+        return "-"
+    c = row[key]
+    s = f"{c['cpu_ms']:.1f} ({c['wall_ms']:.1f})"
+    return s + (f" {c['ratio_to_embree']:.2f}x" if "ratio_to_embree" in c else "")
+
+
 def markdown_report(results: dict) -> str:
     """The results as markdown tables (CPU ms, medians; x = ratio to embree on the same camera)."""
     intro = (f"Machine: {results['machine']}; medians of {results['repeats']} runs; CPU time "
@@ -217,13 +234,7 @@ def markdown_report(results: dict) -> str:
     lines += [header,
               "|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|"]
 
-    def cell(r, k):
-        if k not in r:
-            return "-"
-        c = r[k]
-        s = f"{c['cpu_ms']:.1f} ({c['wall_ms']:.1f})"
-        return s + (f" {c['ratio_to_embree']:.2f}x" if "ratio_to_embree" in c else "")
-
+    cell = _timing_cell
     for r in results["rows"]:
         lines.append(
             f"| {r['mesh']} ({r['faces']} tris) | {r['resolution']} | {r['threads']} | "
