@@ -22,7 +22,7 @@ defaults:
   - paths: default
   - model: ict
   - loss: default
-  - fit: default
+  - fit: default                  # schedule: default | fast (Schedule presets) | reconstruction
   - fitter/illumination: default   # momoprt_torch.fitting.IlluminationOptions (fitter.illumination.*)
   - fitter/full_prt: default       # momoprt_torch.fitting.FullPRTOptions (fitter.full_prt.*)
   - experiment: null

@@ -23,6 +23,11 @@ group                          dataclass
                                from the ``bake/`` group: ``- bake@momo_prt.train.bake: quick``)
 =============================  ==============================================================
 
+and the schedule presets as options of the ``fit`` group (:data:`PRESETS`): ``fit=default``
+(:meth:`~momoprt_torch.fitting.Schedule.default`) and ``fit=fast``
+(:meth:`~momoprt_torch.fitting.Schedule.fast`); a YAML schedule in ``configs/fit/`` extends one
+(``defaults: [default, _self_]``).
+
 Experiment schemas are named by import path, like a ``_target_``, so that the library imports no
 experiment code (they load when registered).
 
@@ -45,8 +50,9 @@ from hydra.core.config_store import ConfigStore
 from hydra.utils import get_object
 
 from .fitting.options import FullPRTOptions, IlluminationOptions
+from .fitting.schedule import Schedule
 
-__all__ = ["SCHEMAS", "register_configs", "schemas"]
+__all__ = ["PRESETS", "SCHEMAS", "register_configs", "schemas"]
 
 #: ``(group, dataclass or its import path)`` stored as option ``default`` of each group; a path to a
 #: ``{section: dataclass}`` mapping stores one group ``<group>/<section>`` per entry
@@ -59,6 +65,11 @@ SCHEMAS = (("fitter/illumination", IlluminationOptions), ("fitter/full_prt", Ful
            ("pathtracer/full_prt", "momoprt_torch.experiments.pathtracer.FullPRTSweepSettings"),
            ("pathtracer/timing", "momoprt_torch.experiments.pathtracer.FrameTimingSettings"),
            ("momo_prt/source", "momoprt_torch.experiments.training.TransferSource"))
+
+
+#: ``(group, option, factory)``: config group options whose values are the dataclass instance the factory
+#: returns (the library's presets, so that no YAML file repeats them)
+PRESETS = (("fit", "default", Schedule.default), ("fit", "fast", Schedule.fast))
 
 
 def schemas() -> list[tuple[str, type]]:
@@ -74,7 +85,9 @@ def schemas() -> list[tuple[str, type]]:
 
 
 def register_configs() -> None:
-    """Store :func:`schemas` in Hydra's ConfigStore (idempotent)."""
+    """Store :func:`schemas` and :data:`PRESETS` in Hydra's ConfigStore (idempotent)."""
     store = ConfigStore.instance()
     for group, node in schemas():
         store.store(group=group, name="default", node=node)
+    for group, name, factory in PRESETS:
+        store.store(group=group, name=name, node=factory())

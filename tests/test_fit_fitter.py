@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import math
+from dataclasses import replace
 from pathlib import Path
 
 import pytest
@@ -310,16 +311,28 @@ def test_bad_input(model, regression, scene):
         pose_from_landmarks(model.mean[:3], torch.zeros(3, 2), cam)
 
 
-def test_schedules_match_their_configs():
+def test_schedule_presets_are_the_fit_group_options():
+    """fit=default / fit=fast compose the library's presets (one home); a YAML schedule extends them."""
     from hydra import compose, initialize_config_dir
     from hydra.core.global_hydra import GlobalHydra
     from omegaconf import OmegaConf
 
+    from momoprt_torch.config_store import register_configs
+
+    register_configs()
     for name, preset in (("default", Schedule.default()), ("fast", Schedule.fast())):
         GlobalHydra.instance().clear()
-        with initialize_config_dir(config_dir=str(CONFIGS / "fit"), version_base="1.3"):
-            cfg = OmegaConf.to_container(compose(config_name=name), resolve=True)
-        assert Schedule.from_dict(cfg) == preset, name
+        with initialize_config_dir(config_dir=str(CONFIGS), version_base="1.3"):
+            cfg = compose(config_name="fit", overrides=[f"fit={name}", "fit.stages.1.iterations=7"])
+        got = Schedule.from_dict(OmegaConf.to_container(cfg.fit, resolve=True))
+        assert got == replace(preset, stages=[preset.stages[0], replace(preset.stages[1], iterations=7)])
+    GlobalHydra.instance().clear()
+    with initialize_config_dir(config_dir=str(CONFIGS), version_base="1.3"):
+        cfg = compose(config_name="fit", overrides=["fit=reconstruction"])
+        with pytest.raises(Exception, match="iterations"):
+            compose(config_name="fit", overrides=["fit.stages.0.iterations=many"])
+    recon = Schedule.from_dict(OmegaConf.to_container(cfg.fit, resolve=True))
+    assert [s.name for s in recon.stages] == ["photometric"] and recon.lr == Schedule.default().lr
     assert Schedule.coerce("fast") == Schedule.fast() and Schedule.coerce(None) == Schedule.default()
     with pytest.raises(ValueError, match="schedule"):
         Schedule.coerce("slowest")

@@ -1,6 +1,9 @@
 # The schedule of the Table 2 experiment: the fit starts at the known pose (paper Sec. 3.3: "properly
 # initialized at the right face pose to focus on actual face reconstruction"), which stays fixed, and
 # fits shape, expression and colour to the image with weak priors (the targets are model samples).
+# It extends fit=default: the schedule presets default and fast are momoprt_torch.fitting.Schedule.default()
+# / .fast(), stored as options of this group by momoprt_torch.config_store (their values, with what each
+# option means, in the Schedule and Stage docstrings; `python scripts/fit.py --cfg job` prints them).
 defaults:
   - default
   - _self_

@@ -1,5 +1,7 @@
 """Fitting schedules: :class:`Stage` s with their loss weights and parameter groups, run in order by
-:meth:`~momoprt_torch.fitting.Fitter.fit` (``configs/fit/*.yaml``).
+:meth:`~momoprt_torch.fitting.Fitter.fit`. The presets :meth:`Schedule.default` and
+:meth:`Schedule.fast` are also the ``fit=default`` / ``fit=fast`` config options
+(``momoprt_torch.config_store``); ``configs/fit/*.yaml`` extend them.
 
 Example:
     >>> s = Schedule.fast()
@@ -86,7 +88,7 @@ class Stage:
 
 @dataclass
 class Schedule:
-    """A staged fitting schedule (``configs/fit/*.yaml``).
+    """A staged fitting schedule (the ``fit`` config group).
 
     Attributes:
         stages: the :class:`Stage` s, run in order.
@@ -136,7 +138,7 @@ class Schedule:
 
     @classmethod
     def from_dict(cls, config: Mapping[str, Any]) -> Schedule:
-        """From a plain dict (a resolved ``configs/fit`` group)."""
+        """From a plain dict (a resolved ``fit`` config group)."""
         cfg = dict(config)
         cfg.pop("_target_", None)
         cfg["stages"] = [Stage(**dict(s)) for s in cfg.get("stages", [])]
@@ -148,13 +150,13 @@ class Schedule:
 
     @classmethod
     def default(cls) -> Schedule:
-        """Landmarks and pose (150 iterations), then all photometric terms (300); =
-        ``configs/fit/default``."""
+        """Landmarks and pose (150 iterations), then all photometric terms (300); the ``fit=default``
+        config option."""
         return cls.landmarks_then_photometric(150, 300)
 
     @classmethod
     def fast(cls) -> Schedule:
-        """A short schedule for previews and tests; = ``configs/fit/fast``."""
+        """A short schedule for previews and tests; the ``fit=fast`` config option."""
         return cls.landmarks_then_photometric(20, 30, lr_decay=0.3, window=10, min_iterations=10)
 
     @classmethod
