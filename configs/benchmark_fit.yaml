@@ -1,4 +1,4 @@
-# The real fitting step (momoprt_torch.experiments.fit_speed.benchmark_fit_step): the default photometric
+# The real fitting step (momoprt_torch.experiments.benchmark_fit.benchmark_fit_step): the default photometric
 # iteration timed as fit runs it, stage by stage, and the whole default fit, local beside MoMo-PRT, on a
 # 256 x 256 ICT-FaceKit target. The model, fitter options and schedule are those of fit.yaml (composed
 # below), so the benchmark times what users run.

@@ -8,7 +8,7 @@
 #   python scripts/table1.py momo_prt.checkpoint=outputs/train/<date>/momoprt.safetensors
 #   python scripts/table1.py model=synthetic model.resolution=16 render.width=32 repeats=2 full_prt.repeats=1   # smoke test
 # full_prt, ray_selection and momo_prt (with momo_prt.train): the dataclasses FullPRTSettings,
-# RaySelectionSettings and MomoPRTSettings of momoprt_torch.experiments.speed hold their options, defaults
+# RaySelectionSettings and MomoPRTSettings of momoprt_torch.experiments.table1 hold their options, defaults
 # and meanings (ConfigStore schemas table1/*; `python scripts/table1.py --cfg job` prints them).
 defaults:
   - table1/full_prt@full_prt: default           # the embree bake of every new sample

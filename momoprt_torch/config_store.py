@@ -12,12 +12,12 @@ group                          dataclass
 ``fitter/full_prt``            :class:`momoprt_torch.fitting.FullPRTOptions`
 ``pareto/<section>``           each section of :class:`momoprt_torch.experiments.pareto.ParetoSettings`
                                (``baseline``, ``training``, ...; ``- pareto/baseline@baseline: default``)
-``table1/full_prt``            :class:`momoprt_torch.experiments.speed.FullPRTSettings`
-``table1/ray_selection``       :class:`momoprt_torch.experiments.speed.RaySelectionSettings`
-``table1/momo_prt``            :class:`momoprt_torch.experiments.speed.MomoPRTSettings`
-``pathtracer/mitsuba``         :class:`momoprt_torch.experiments.pathtracer.MitsubaSettings`
-``pathtracer/full_prt``        :class:`momoprt_torch.experiments.pathtracer.FullPRTSweepSettings`
-``pathtracer/timing``          :class:`momoprt_torch.experiments.pathtracer.FrameTimingSettings`
+``table1/full_prt``            :class:`momoprt_torch.experiments.table1.FullPRTSettings`
+``table1/ray_selection``       :class:`momoprt_torch.experiments.table1.RaySelectionSettings`
+``table1/momo_prt``            :class:`momoprt_torch.experiments.table1.MomoPRTSettings`
+``mitsuba_compare/mitsuba``    :class:`momoprt_torch.experiments.mitsuba_compare.MitsubaSettings`
+``mitsuba_compare/full_prt``   :class:`momoprt_torch.experiments.mitsuba_compare.FullPRTSweepSettings`
+``mitsuba_compare/timing``     :class:`momoprt_torch.experiments.mitsuba_compare.FrameTimingSettings`
 ``momo_prt/source``            :class:`momoprt_torch.experiments.training.TransferSource` (a checkpoint or
                                in-process training; ``- momo_prt/source@momo_prt: default``, its bakes
                                from the ``bake/`` group: ``- bake@momo_prt.train.bake: quick``)
@@ -58,12 +58,12 @@ __all__ = ["PRESETS", "SCHEMAS", "register_configs", "schemas"]
 #: ``{section: dataclass}`` mapping stores one group ``<group>/<section>`` per entry
 SCHEMAS = (("fitter/illumination", IlluminationOptions), ("fitter/full_prt", FullPRTOptions),
            ("pareto", "momoprt_torch.experiments.pareto.SECTIONS"),
-           ("table1/full_prt", "momoprt_torch.experiments.speed.FullPRTSettings"),
-           ("table1/ray_selection", "momoprt_torch.experiments.speed.RaySelectionSettings"),
-           ("table1/momo_prt", "momoprt_torch.experiments.speed.MomoPRTSettings"),
-           ("pathtracer/mitsuba", "momoprt_torch.experiments.pathtracer.MitsubaSettings"),
-           ("pathtracer/full_prt", "momoprt_torch.experiments.pathtracer.FullPRTSweepSettings"),
-           ("pathtracer/timing", "momoprt_torch.experiments.pathtracer.FrameTimingSettings"),
+           ("table1/full_prt", "momoprt_torch.experiments.table1.FullPRTSettings"),
+           ("table1/ray_selection", "momoprt_torch.experiments.table1.RaySelectionSettings"),
+           ("table1/momo_prt", "momoprt_torch.experiments.table1.MomoPRTSettings"),
+           ("mitsuba_compare/mitsuba", "momoprt_torch.experiments.mitsuba_compare.MitsubaSettings"),
+           ("mitsuba_compare/full_prt", "momoprt_torch.experiments.mitsuba_compare.FullPRTSweepSettings"),
+           ("mitsuba_compare/timing", "momoprt_torch.experiments.mitsuba_compare.FrameTimingSettings"),
            ("momo_prt/source", "momoprt_torch.experiments.training.TransferSource"))
 
 

@@ -11,7 +11,7 @@ from hydra.core.hydra_config import HydraConfig
 from omegaconf import DictConfig, OmegaConf
 
 from momoprt_torch.config_store import register_configs
-from momoprt_torch.experiments.fit_speed import benchmark_fit_step, stand_in_regression
+from momoprt_torch.experiments.benchmark_fit import benchmark_fit_step, stand_in_regression
 from momoprt_torch.transfer import TransferRegression
 
 register_configs()  # the typed fitter settings its config composes (fitter/illumination, ...)

@@ -17,7 +17,7 @@ from omegaconf import DictConfig, OmegaConf
 
 from momoprt_torch.checks import name_list
 from momoprt_torch.config_store import register_configs
-from momoprt_torch.experiments.pathtracer import run_mitsuba_comparison
+from momoprt_torch.experiments.mitsuba_compare import run_mitsuba_comparison
 from momoprt_torch.timing import torch_threads
 
 log = logging.getLogger("mitsuba_compare")
@@ -49,7 +49,7 @@ def run(cfg: DictConfig) -> dict:
         )
 
 
-@hydra.main(config_path="../configs", config_name="mitsuba", version_base="1.3")
+@hydra.main(config_path="../configs", config_name="mitsuba_compare", version_base="1.3")
 def main(cfg: DictConfig) -> dict:
     metrics = run(cfg)
     log.info("MoMo-PRT error %.3f %% in %.1f ms per frame; Mitsuba at equal error: %s spp, %s s (%sx, %s)",

@@ -20,7 +20,7 @@ from omegaconf import DictConfig, OmegaConf
 
 from momoprt_torch.checks import name_list
 from momoprt_torch.config_store import register_configs
-from momoprt_torch.experiments.speed import run_table1
+from momoprt_torch.experiments.table1 import run_table1
 from momoprt_torch.timing import torch_threads
 
 log = logging.getLogger("table1")

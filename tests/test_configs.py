@@ -134,7 +134,7 @@ def test_scripts_register_the_typed_settings_their_config_composes():
             "mitsuba_compare.py"} <= users
 
 
-@pytest.mark.parametrize("name", ["fit", "reconstruction", "albedo", "mitsuba"])
+@pytest.mark.parametrize("name", ["fit", "reconstruction", "albedo", "mitsuba_compare"])
 def test_in_process_training_is_one_typed_node_with_the_bake_group(name):
     """momo_prt.train is TransferTraining (one home for its defaults) and its bakes come from the bake/ group,
     so a bake preset or a single option can be chosen from the command line and a misspelt key fails."""

@@ -1,5 +1,5 @@
 """Mitsuba 3 backend (momoprt_torch.rendering.mitsuba) and the path-tracer comparison
-(experiments.pathtracer).
+(experiments.mitsuba_compare).
 
 Mitsuba is optional: everything that renders is skipped (with the reason) when mitsuba or a recent LLVM is
 missing. Monte Carlo checks compare against the noise measured from two independent renders, so they are
@@ -20,7 +20,7 @@ import pytest
 import torch
 
 from momoprt_torch.checks import ShapeError
-from momoprt_torch.experiments.pathtracer import interpolate_loglog
+from momoprt_torch.experiments.mitsuba_compare import interpolate_loglog
 from momoprt_torch.metrics import masked_rms
 from momoprt_torch.rendering import Camera, face_camera, look_at, render
 from momoprt_torch.rendering import mitsuba as mb
@@ -446,9 +446,9 @@ def test_presets_compose():
     from hydra import compose, initialize_config_dir
 
     with initialize_config_dir(config_dir=str(ROOT / "configs"), version_base="1.3"):
-        base = compose("mitsuba")
-        syn = compose("mitsuba", overrides=["experiment=mitsuba_synthetic"])
-        ict = compose("mitsuba", overrides=["experiment=mitsuba_ict", "mitsuba.threads=2"])
+        base = compose("mitsuba_compare")
+        syn = compose("mitsuba_compare", overrides=["experiment=mitsuba_synthetic"])
+        ict = compose("mitsuba_compare", overrides=["experiment=mitsuba_ict", "mitsuba.threads=2"])
     assert base.threads == 1 and base.mitsuba.threads == 1 and base.light.name == "lobe"
     assert base.model.name_or_path == "ict" and syn.model.name_or_path == "synthetic"
     assert syn.mitsuba.reference_spp == 4096 and list(syn.mitsuba.spp) == [1, 4, 16, 64, 256, 1024]

@@ -26,7 +26,7 @@ PRESETS = sorted(p.stem for p in (CONFIGS / "experiment").glob("*.yaml"))
 # preset name prefix -> primary config, when the preset has no "# primary: <name>" line
 PREFIX_PRIMARY = [("fig3_", "train"), ("sweep_fit", "fit"), ("sweep_", "train"), ("astronaut", "fit"),
                   ("table1_", "table1"), ("same_renderer_", "reconstruction"),
-                  ("benchmark_", "reconstruction"), ("pareto_", "pareto"), ("mitsuba_", "mitsuba")]
+                  ("benchmark_", "reconstruction"), ("pareto_", "pareto"), ("mitsuba_", "mitsuba_compare")]
 TINY_TRAIN = ["model=synthetic", "model.resolution=24", "dataset.k=1", "dataset.shard_size=4",
               "bake.num_rays=16",
               "evaluation.per_distance=1", "evaluation.distances=[1,2]", "evaluation.num_rays=16",

@@ -12,7 +12,7 @@ face:
   num_shape: 3
   num_expression: 3
 momo_prt:
-  train:                 # what differs from momo_prt/source (mitsuba.yaml)
+  train:                 # what differs from momo_prt/source (mitsuba_compare.yaml)
     params: null
     dataset: {random_shape: 10, random_expression: 10}
     evaluation: {per_distance: 1, other_sigma: 0.0}

@@ -105,7 +105,7 @@ __all__ = ["EXPRESSION_MODES", "LIGHT_MODES", "STEP_STAGES", "Fitter", "fit"]
 log = logging.getLogger(__name__)
 
 #: Labels of the stages of one fitting iteration (``torch.profiler`` ranges; no cost when no profiler runs),
-#: in order: what :func:`momoprt_torch.experiments.fit_speed.benchmark_fit_step` reports.
+#: in order: what :func:`momoprt_torch.experiments.benchmark_fit.benchmark_fit_step` reports.
 STEP_STAGES = {name: f"fit/{name}" for name in (
     "model", "normals", "transfer", "rasterize", "light", "shading", "antialias", "loss", "backward",
     "optimizer")}

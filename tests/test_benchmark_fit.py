@@ -1,5 +1,6 @@
-"""The real fitting-step benchmark (momoprt_torch.experiments.fit_speed) on a tiny head: every stage label of
-the fitter is seen by the profiler, the step schedule runs exactly its iterations, the report is written."""
+"""The real fitting-step benchmark (momoprt_torch.experiments.benchmark_fit) on a tiny head: every stage
+label of the fitter is seen by the profiler, the step schedule runs exactly its iterations, the report is
+written."""
 
 from __future__ import annotations
 
@@ -8,7 +9,7 @@ import json
 import pytest
 
 from momoprt_torch import load_model
-from momoprt_torch.experiments.fit_speed import benchmark_fit_step, stand_in_regression, step_schedule
+from momoprt_torch.experiments.benchmark_fit import benchmark_fit_step, stand_in_regression, step_schedule
 from momoprt_torch.fitting import Schedule
 from momoprt_torch.fitting.fitter import STEP_STAGES
 

@@ -11,15 +11,15 @@
 #   python scripts/mitsuba_compare.py mitsuba.threads=2 width=128 mitsuba.reference_spp=1024
 #   python scripts/mitsuba_compare.py light.name=side negative=clamp   # the side preset, clamped at 0
 # full_prt, mitsuba and timing: the dataclasses FullPRTSweepSettings, MitsubaSettings and FrameTimingSettings
-# of momoprt_torch.experiments.pathtracer hold their options, defaults and meanings (ConfigStore schemas
-# pathtracer/*; `python scripts/mitsuba_compare.py --cfg job` prints them).
+# of momoprt_torch.experiments.mitsuba_compare hold their options, defaults and meanings (ConfigStore schemas
+# mitsuba_compare/*; `python scripts/mitsuba_compare.py --cfg job` prints them).
 defaults:
   - momo_prt/source@momo_prt: default       # momo_prt.checkpoint, or momo_prt.train (in-process training)
   - bake@momo_prt.train.bake: quick
   - camera: frontal                         # momoprt_torch.rendering.face_camera options (target: the face)
-  - pathtracer/full_prt@full_prt: default   # a bake of the exact shape per frame, at several ray counts
-  - pathtracer/mitsuba@mitsuba: default     # spp, reference_spp, threads, variant, env map, sampling
-  - pathtracer/timing@timing: default       # repeats, budget_s, clock
+  - mitsuba_compare/full_prt@full_prt: default   # a bake of the exact shape per frame, at several ray counts
+  - mitsuba_compare/mitsuba@mitsuba: default     # spp, reference_spp, threads, variant, env map, sampling
+  - mitsuba_compare/timing@timing: default       # repeats, budget_s, clock
   - _self_
   - hydra: default
   - paths: default
@@ -37,7 +37,7 @@ light:
   name: lobe
   bands: ${bands}
 negative: error       # error | clamp (SH side shaded with the projection of the clamped map) | allow
-face:                 # momoprt_torch.experiments.pathtracer.face_coefficients
+face:                 # momoprt_torch.experiments.mitsuba_compare.face_coefficients
   seed: 0
   sigma: 1.0          # 0 = the mean face
   num_shape: null     # only the first n shape / expression components (null = all)

@@ -23,7 +23,7 @@ and their ratio holds up. Full PRT (seconds per sample) is timed the same way ov
 
 Example:
     >>> from momoprt_torch import load_model
-    >>> from momoprt_torch.experiments.speed import select_ray_count
+    >>> from momoprt_torch.experiments.table1 import select_ray_count
     >>> select_ray_count({64: 0.02, 128: 0.009, 256: 0.006})["num_rays"]
     128
 """

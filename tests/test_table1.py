@@ -12,7 +12,7 @@ import torch
 import trimesh
 
 from momoprt_torch import load_model
-from momoprt_torch.experiments.speed import (
+from momoprt_torch.experiments.table1 import (
     STAGES,
     SampleRenderer,
     ray_count_errors,
