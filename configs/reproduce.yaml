@@ -152,6 +152,19 @@ experiments:
             momo_prt.checkpoint=null]
     report: benchmark.md
     figures: [shape_scatter.png, error_maps.png]
+  reconstruction_longer:
+    title: "Reconstruction, validation split, a photometric stage twice as long"
+    script: reconstruction
+    about: >-
+      The validation run with one change, a lead for issue #11: 600 photometric iterations instead of 300 (the
+      step size decays over the longer stage), because half of the MoMo-PRT fits of the validation runs stop
+      at the 300-iteration cap rather than by the early-stopping test; local and MoMo-PRT only. Validation
+      only: the test split has not seen it.
+    overrides: [experiment=benchmark_ict, fit.stages.1.iterations=600, "benchmark.methods=[local,momo_prt]",
+                "momo_prt.checkpoint={runs}/train_benchmark/momoprt.safetensors", progress=false]
+    quick: [experiment=benchmark_tiny, fit.stages.1.iterations=120, momo_prt.checkpoint=null]
+    report: benchmark.md
+    figures: [shape_scatter.png]
   reconstruction_test:
     title: "Reconstruction on independent targets: test split (final numbers)"
     script: reconstruction
