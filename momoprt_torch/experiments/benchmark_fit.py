@@ -160,44 +160,10 @@ def benchmark_fit_step(
             options["pixel_mask"] = landmark_face_mask(tgt["landmarks"], None, int(width), int(width))
         n = int(warmup) + int(iterations)
         rows: dict[str, dict] = {}
-        for shading in shadings:  # a short warm-up fit first, so that neither mode pays the first-call costs
-
-            run = functools.partial(_fit_target, tgt, model, transfer, shading, step_schedule(n, schedule),
-                                    options)
-            # the timed runs' own warm-up iterations follow; no need for all n here
-            _fit_target(tgt, model, transfer, shading, step_schedule(max(int(warmup), 1), schedule), options)
-            c0 = time.process_time()
-            res = run()
-            cpu = (time.process_time() - c0) / n
-            seconds = res.history["seconds"][int(warmup) :]
-            t0 = time.perf_counter()
-            stages = _profiled_stages(run, n)
-            profiled = (time.perf_counter() - t0) / n
-            plain = statistics.median(seconds)
-            # the profiler slows every op, so its stage times are turned into shares of the labelled total
-            # and scaled to the plain run's CPU time per iteration
-            labelled = sum(stages.values()) or 1.0
-            estimate = {k: 1e3 * cpu * v / labelled for k, v in stages.items()}
-            rows[shading] = {
-                "iteration_ms": 1e3 * plain,
-                "iteration_cpu_ms": 1e3 * cpu,
-                "stages_ms": estimate,
-                "iteration_ms_quartiles": [1e3 * q for q in statistics.quantiles(seconds, n=4)]
-                if len(seconds) > 1
-                else [1e3 * plain] * 3,
-                "stages_cpu_ms": stages,
-                "profiler_overhead": profiled / max(plain, 1e-12),
-            }
+        for shading in shadings:
+            rows[shading] = _time_iterations(tgt, model, transfer, shading, schedule, options, n, int(warmup))
             if whole_fit:
-                t0, c0 = time.perf_counter(), time.process_time()
-                with peak_memory() as mem:
-                    full = _fit_target(tgt, model, transfer, shading, schedule, options)
-                rows[shading].update(
-                    fit_seconds=time.perf_counter() - t0,
-                    fit_cpu_seconds=time.process_time() - c0,
-                    fit_iterations=len(full.history["seconds"]),
-                    fit_memory_mb=mem.increase_mb,
-                )
+                rows[shading].update(_time_whole_fit(tgt, model, transfer, shading, schedule, options))
             if int(batch) > 1:
                 rows[shading]["batch"] = batch_throughput(
                     model, transfer, shading, int(batch), int(width), n, int(warmup), schedule, options, seed
@@ -245,6 +211,44 @@ def benchmark_fit_step(
     (out / "metrics.json").write_text(json.dumps(metrics, indent=1, default=str))
     (out / "fit_speed.md").write_text(fit_speed_markdown(metrics))
     return metrics
+
+
+def _time_iterations(tgt, model, transfer, shading: str, schedule, options, n: int, warmup: int) -> dict:
+    """Per photometric iteration of ``n`` (the first ``warmup`` not counted): the median wall time, the CPU
+    time, and the profiler's stage breakdown scaled to that CPU time. A short warm-up fit first, so that
+    neither mode pays the first-call costs."""
+    run = functools.partial(_fit_target, tgt, model, transfer, shading, step_schedule(n, schedule), options)
+    # the timed runs' own warm-up iterations follow; no need for all n here
+    _fit_target(tgt, model, transfer, shading, step_schedule(max(warmup, 1), schedule), options)
+    c0 = time.process_time()
+    res = run()
+    cpu = (time.process_time() - c0) / n
+    seconds = res.history["seconds"][warmup:]
+    t0 = time.perf_counter()
+    stages = _profiled_stages(run, n)
+    profiled = (time.perf_counter() - t0) / n
+    plain = statistics.median(seconds)
+    # the profiler slows every op, so its stage times are turned into shares of the labelled total and
+    # scaled to the plain run's CPU time per iteration
+    labelled = sum(stages.values()) or 1.0
+    return {
+        "iteration_ms": 1e3 * plain,
+        "iteration_cpu_ms": 1e3 * cpu,
+        "stages_ms": {k: 1e3 * cpu * v / labelled for k, v in stages.items()},
+        "iteration_ms_quartiles": ([1e3 * q for q in statistics.quantiles(seconds, n=4)]
+                                   if len(seconds) > 1 else [1e3 * plain] * 3),
+        "stages_cpu_ms": stages,
+        "profiler_overhead": profiled / max(plain, 1e-12),
+    }
+
+
+def _time_whole_fit(tgt, model, transfer, shading: str, schedule, options) -> dict:
+    """The whole default fit: wall and CPU seconds, iterations, and the memory it added."""
+    t0, c0 = time.perf_counter(), time.process_time()
+    with peak_memory() as mem:
+        full = _fit_target(tgt, model, transfer, shading, schedule, options)
+    return {"fit_seconds": time.perf_counter() - t0, "fit_cpu_seconds": time.process_time() - c0,
+            "fit_iterations": len(full.history["seconds"]), "fit_memory_mb": mem.increase_mb}
 
 
 def batch_throughput(model, transfer, shading: str, batch: int, width: int, iterations: int, warmup: int,
