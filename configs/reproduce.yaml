@@ -165,6 +165,19 @@ experiments:
     quick: [experiment=benchmark_tiny, fit.stages.1.iterations=120, momo_prt.checkpoint=null]
     report: benchmark.md
     figures: [shape_scatter.png]
+  reconstruction_pyramid:
+    title: "Reconstruction, validation split, a coarse-to-fine image loss"
+    script: reconstruction
+    about: >-
+      The validation run with one change, a lead for issue #11: the image loss summed over a three-level image
+      pyramid (loss.image.levels=3: 128, 64 and 32 px, equal weights), so that coarse shading differences
+      pull on the shape before the pixel-level ones; local and MoMo-PRT only. Validation only: the test split
+      has not seen it.
+    overrides: [experiment=benchmark_ict, loss.image.levels=3, "benchmark.methods=[local,momo_prt]",
+                "momo_prt.checkpoint={runs}/train_benchmark/momoprt.safetensors", progress=false]
+    quick: [experiment=benchmark_tiny, loss.image.levels=2, momo_prt.checkpoint=null]
+    report: benchmark.md
+    figures: [shape_scatter.png]
   reconstruction_test:
     title: "Reconstruction on independent targets: test split (final numbers)"
     script: reconstruction

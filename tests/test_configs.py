@@ -14,8 +14,14 @@ SKIP_GROUPS = {"hydra", "paths"}
 
 
 def _groups():
-    return {d.name: sorted(p.stem for p in d.glob("*.yaml")) for d in CONFIGS.iterdir()
-            if d.is_dir() and d.name not in SKIP_GROUPS}
+    """Every option of every config group: the YAML files and the library presets of the ConfigStore."""
+    from momoprt_torch.config_store import PRESETS
+
+    groups = {d.name: {p.stem for p in d.glob("*.yaml")} for d in CONFIGS.iterdir()
+              if d.is_dir() and d.name not in SKIP_GROUPS}
+    for group, name, _ in PRESETS:
+        groups.setdefault(group, set()).add(name)
+    return {g: sorted(opts) for g, opts in groups.items()}
 
 
 def _compose(name, overrides=()):
