@@ -1061,9 +1061,8 @@ def fit_target(model, camera, target: Mapping[str, Any], out_dir: str | Path, *,
                            "yaw": truth["pose"]["yaw_degrees"]}
 
     fits = _FitStore(out_dir, settings_hashes)
-    cached, store = fits.cached, fits.store
-    if (m := cached("mean_shape")) is None:
-        m = store("mean_shape", *evaluate_fit(model, None, target, face_mask_v))
+    if (m := fits.cached("mean_shape")) is None:
+        m = fits.store("mean_shape", *evaluate_fit(model, None, target, face_mask_v))
     row["mean_shape"] = m
     if truth_bake_rays and "momo_prt" in methods:
         path = out_dir / "transfer_at_truth.json"
@@ -1071,16 +1070,16 @@ def fit_target(model, camera, target: Mapping[str, Any], out_dir: str | Path, *,
             path.write_text(json.dumps(transfer_error_at_truth(model, target, camera, transfer,
                                                                truth_bake_rays)))
         row["transfer_at_truth"] = json.loads(path.read_text())
-    if (m := cached("landmarks")) is None:
+    if (m := fits.cached("landmarks")) is None:
         res = fit_landmarks_only(model, camera, target, lm_schedule, loss, fitter)
         metrics, err = evaluate_fit(model, res, target, face_mask_v, photometric=False)
         metrics["init"] = _init_to_json(result_init(res))
-        m = store("landmarks", metrics, err)
+        m = fits.store("landmarks", metrics, err)
     row["landmarks"] = m
     init = _init_from_json(m["init"], model.dtype)
     lm_seconds, lm_cpu = m["seconds"], m["cpu_seconds"]
     for method in methods:
-        if (m := cached(method)) is None:
+        if (m := fits.cached(method)) is None:
             res = fit_photometric(model, camera, target, method, init, photo_schedule, loss, fitter, transfer,
                                   pixel_mask)
             metrics, err = evaluate_fit(model, res, target, face_mask_v)
@@ -1089,7 +1088,7 @@ def fit_target(model, camera, target: Mapping[str, Any], out_dir: str | Path, *,
             metrics["bakes"] = int(res.timings.get("bakes", 0))
             if save_images:
                 write_image(out_dir / f"{method}.png", res.image[0])
-            m = store(method, metrics, err)
+            m = fits.store(method, metrics, err)
             log.info("%s %s: shape %.3f mm (landmarks %.3f), image %.4f", target["name"], method, m["shape"],
                      row["landmarks"]["shape"], m["image"])
         row[method] = m
@@ -1367,7 +1366,6 @@ def fit_settings_hashes(schedule, loss, fitter: Mapping[str, Any], transfer_info
     with only a new MoMo-PRT regression keeps all but its MoMo-PRT fits).
 
     ``extra``: further settings of the photometric fits (loss pixels, albedo basis, resolution, ...)."""
-    digest = _digest
     fitter = _hashed_fitter(fitter)
     lm_schedule, _ = split_schedule(schedule, loss)
     losses = {"loss": repr(loss) + json.dumps(getattr(loss, "weights", {}), sort_keys=True),
@@ -1375,12 +1373,12 @@ def fit_settings_hashes(schedule, loss, fitter: Mapping[str, Any], transfer_info
               "landmark_loss": [getattr(getattr(loss, "landmarks", None), k,
                                         None) for k in ("robust", "scale")]}
     lm_fitter = {k: v for k, v in dict(fitter).items() if k not in RENDER_OPTIONS}
-    hashes = {"mean_shape": "mean_shape", "landmarks": digest({"schedule": asdict(lm_schedule), **losses,
+    hashes = {"mean_shape": "mean_shape", "landmarks": _digest({"schedule": asdict(lm_schedule), **losses,
                                                                 "fitter": lm_fitter})}
     photo = {"schedule": asdict(schedule), **losses, "fitter": dict(fitter), "extra": dict(extra or {})}
     transfer = {k: transfer_info.get(k) for k in ("coefficients", "kind", "fingerprint")}
     for m in methods:
-        hashes[m] = digest({**photo, "method": m, **({"transfer": transfer} if m == "momo_prt" else {})})
+        hashes[m] = _digest({**photo, "method": m, **({"transfer": transfer} if m == "momo_prt" else {})})
     return hashes
 
 

@@ -195,9 +195,7 @@ def _put_start(param: torch.Tensor, value, name: str) -> None:
         v = v.unsqueeze(0)
     n = param.shape[-1]
     if param.dim() == 2 and v.dim() == 2:
-        if v.shape[-1] < n:
-            v = torch.cat([v, v.new_zeros(v.shape[0], n - v.shape[-1])], -1)
-        v = v[:, :n]
+        v = _zero_padded(v, n) if v.shape[-1] < n else v[:, :n]
     try:
         param.copy_(v.expand_as(param))
     except RuntimeError as e:
@@ -474,9 +472,8 @@ class Fitter(nn.Module):
     ) -> Fitter:
         """Set starting values (``(B, K')`` or ``(K',)`` coefficients, longer ones truncated to the fitted
         components; ``(B, 3)`` / ``(3,)`` pose; ``(K, 3)`` / ``(B, K, 3)`` light). Returns ``self``."""
-        put = _put_start
         if shape is not None:
-            put(self.shape, shape, "shape")
+            _put_start(self.shape, shape, "shape")
         if expression is not None:
             rng = self.model.expression_range
             e = torch.as_tensor(expression, dtype=self.expression.dtype)
@@ -485,18 +482,18 @@ class Fitter(nn.Module):
                 e = e.clamp(lo, hi)
                 if self.expression_mode == "sigmoid":
                     e = _logit((e - lo) / (hi - lo))
-            put(self.expression, e, "expression")
+            _put_start(self.expression, e, "expression")
         if color is not None:
-            put(self.color, color, "color")
+            _put_start(self.color, color, "color")
         if axis_angle is not None:
-            put(self.rotation, axis_angle, "axis_angle")
+            _put_start(self.rotation, axis_angle, "axis_angle")
         if translation is not None:
-            put(self.translation, translation, "translation")
+            _put_start(self.translation, translation, "translation")
         if light is not None:
-            put(self.light, light, "light")
+            _put_start(self.light, light, "light")
             self._light_initialised = True
         if focal_scale is not None:
-            put(
+            _put_start(
                 self.log_focal,
                 torch.log(torch.as_tensor(focal_scale, dtype=self.log_focal.dtype)).reshape(-1, 1),
                 "focal_scale",
