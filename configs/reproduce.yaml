@@ -113,7 +113,8 @@ experiments:
       Mitsuba path-traced ICT-FaceKit targets (every identity mode N(0,1), 1-4 blendshapes, whole head, random
       albedo and light, yaw +-20 / pitch +-10 degrees), fitted from the image, 68 noisy landmarks and the
       intrinsics with estimated pose: landmarks only, then local, MoMo-PRT and full PRT (re-baked) from that fit.
-      Seeds 1000-1009.
+      Seeds 1000-1009. The landmark stage's shape prior is 0.02 (near the MAP weight for 1 px landmark noise),
+      chosen here over the former 0.5 (the next section).
     overrides: [experiment=benchmark_ict, "momo_prt.checkpoint={runs}/train_benchmark/momoprt.safetensors",
                 progress=false]
     quick: [experiment=benchmark_tiny, momo_prt.checkpoint=null]
@@ -122,14 +123,32 @@ experiments:
     summary:
       "reconstruction (validation): MoMo-PRT shape RMS, mm": means.momo_prt.shape
       "reconstruction (validation): local shape RMS, mm": means.local.shape
+      "reconstruction (validation): landmarks-only shape RMS, mm": means.landmarks.shape
+  reconstruction_strong_prior:
+    title: "Reconstruction, validation split, the landmark stage's former shape prior"
+    script: reconstruction
+    about: >-
+      The validation run with the landmark stage's shape prior at its former 0.5 (fit.stages.0.weights.shape),
+      25 x the MAP weight for 1 px landmark noise: the landmark fit shrinks large true coefficients, and every
+      photometric fit starts from it. Steps 4-6 of docs/reconstruction.md (the leads below) change this run.
+    overrides: [experiment=benchmark_ict, fit.stages.0.weights.shape=0.5,
+                "momo_prt.checkpoint={runs}/train_benchmark/momoprt.safetensors", progress=false]
+    quick: [experiment=benchmark_tiny, momo_prt.checkpoint=null]
+    report: benchmark.md
+    figures: [shape_scatter.png, error_maps.png]
+    summary:
+      "reconstruction (validation, landmark prior 0.5): MoMo-PRT shape RMS, mm": means.momo_prt.shape
+      "reconstruction (validation, landmark prior 0.5): landmarks-only shape RMS, mm": means.landmarks.shape
   reconstruction_ablation:
     title: "Reconstruction, validation split, before the chosen settings"
     script: reconstruction
     about: >-
       The validation run again, one change back: no silhouette antialiasing and the image loss on the fit's own
       face region instead of a mask from the target's landmarks (the settings before the validation study),
-      local and MoMo-PRT only. Compared with the validation run above it shows what the chosen settings gave.
-    overrides: [experiment=benchmark_ict, fitter.antialias=false, benchmark.loss_pixels=model,
+      local and MoMo-PRT only. Compared with the former validation run above (landmark prior 0.5) it shows what
+      the chosen settings gave.
+    overrides: [experiment=benchmark_ict, fit.stages.0.weights.shape=0.5,
+                fitter.antialias=false, benchmark.loss_pixels=model,
                 "benchmark.methods=[local,momo_prt]",
                 "momo_prt.checkpoint={runs}/train_benchmark/momoprt.safetensors", progress=false]
     quick: [experiment=benchmark_tiny, momo_prt.checkpoint=null]
@@ -142,11 +161,12 @@ experiments:
     title: "Reconstruction, validation split, with the forehead in the image loss"
     script: reconstruction
     about: >-
-      The validation run with one change, a lead for issue #11: the face mask of the image loss, built from the
+      The former validation run (landmark prior 0.5) with one change, a lead for issue #11: the face mask of the image loss, built from the
       target's landmarks, reaches 0.3 x the brow-to-chin height above the brows (benchmark.forehead=0.3), so the
       fit sees the forehead, which the shape error counts but the default mask (up to the brows) leaves out;
       local and MoMo-PRT only. Validation only: the test split has not seen it.
-    overrides: [experiment=benchmark_ict, benchmark.forehead=0.3, "benchmark.methods=[local,momo_prt]",
+    overrides: [experiment=benchmark_ict, fit.stages.0.weights.shape=0.5,
+                benchmark.forehead=0.3, "benchmark.methods=[local,momo_prt]",
                 "momo_prt.checkpoint={runs}/train_benchmark/momoprt.safetensors", progress=false]
     quick: [experiment=benchmark_tiny, benchmark.loss_pixels=landmarks, benchmark.forehead=0.3,
             momo_prt.checkpoint=null]
@@ -156,11 +176,12 @@ experiments:
     title: "Reconstruction, validation split, a photometric stage twice as long"
     script: reconstruction
     about: >-
-      The validation run with one change, a lead for issue #11: 600 photometric iterations instead of 300 (the
+      The former validation run (landmark prior 0.5) with one change, a lead for issue #11: 600 photometric iterations instead of 300 (the
       step size decays over the longer stage), because half of the MoMo-PRT fits of the validation runs stop
       at the 300-iteration cap rather than by the early-stopping test; local and MoMo-PRT only. Validation
       only: the test split has not seen it.
-    overrides: [experiment=benchmark_ict, fit.stages.1.iterations=600, "benchmark.methods=[local,momo_prt]",
+    overrides: [experiment=benchmark_ict, fit.stages.0.weights.shape=0.5,
+                fit.stages.1.iterations=600, "benchmark.methods=[local,momo_prt]",
                 "momo_prt.checkpoint={runs}/train_benchmark/momoprt.safetensors", progress=false]
     quick: [experiment=benchmark_tiny, fit.stages.1.iterations=120, momo_prt.checkpoint=null]
     report: benchmark.md
@@ -169,11 +190,12 @@ experiments:
     title: "Reconstruction, validation split, a coarse-to-fine image loss"
     script: reconstruction
     about: >-
-      The validation run with one change, a lead for issue #11: the image loss summed over a three-level image
+      The former validation run (landmark prior 0.5) with one change, a lead for issue #11: the image loss summed over a three-level image
       pyramid (loss.image.levels=3: 128, 64 and 32 px, equal weights), so that coarse shading differences
       pull on the shape before the pixel-level ones; local and MoMo-PRT only. Validation only: the test split
       has not seen it.
-    overrides: [experiment=benchmark_ict, loss.image.levels=3, "benchmark.methods=[local,momo_prt]",
+    overrides: [experiment=benchmark_ict, fit.stages.0.weights.shape=0.5,
+                loss.image.levels=3, "benchmark.methods=[local,momo_prt]",
                 "momo_prt.checkpoint={runs}/train_benchmark/momoprt.safetensors", progress=false]
     quick: [experiment=benchmark_tiny, loss.image.levels=2, momo_prt.checkpoint=null]
     report: benchmark.md

@@ -18,6 +18,7 @@ fit:
     - name: landmarks
       iterations: 150
       optimise: [rotation, translation, shape, expression]
+      # detected landmarks are off by pixels, not 1 px: the shape keeps the strong prior (default: 0.02)
       weights: {image: 0.0, landmarks: 1.0, shape: 0.5, expression: 0.5, color: 0.0}
     - name: photometric
       iterations: 300

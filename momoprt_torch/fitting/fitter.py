@@ -9,7 +9,7 @@ by gradient descent (Adam) or L-BFGS through the differentiable renderer:
 
 **Stages.** A :class:`Schedule` is a list of :class:`Stage` s, each with its own loss weights and set
 of optimised parameter groups (:data:`PARAMETER_GROUPS`). The default first aligns the pose (and shape
-and expression, under a strong prior) to the 2D landmarks without rendering at all, then switches the
+and expression, under Gaussian priors) to the 2D landmarks without rendering at all, then switches the
 photometric term on and fits everything. Adam step sizes are per group (in the group's units:
 standard deviations, radians, millimetres) and decay exponentially within each stage. A stage stops
 early when its loss has improved by less than ``tolerance`` (relative) over the last ``window``

@@ -161,16 +161,21 @@ class Schedule:
 
     @classmethod
     def landmarks_then_photometric(cls, landmarks: int, photometric: int, **options) -> Schedule:
-        """The two stages of the presets: pose (with shape and expression under a strong prior) from the
-        landmarks alone for ``landmarks`` iterations, then ``photometric`` iterations of everything against
-        the image at half step size, the landmarks kept as a weak anchor; ``options``: other fields."""
+        """The two stages of the presets: pose, shape and expression from the landmarks alone for
+        ``landmarks`` iterations, then ``photometric`` iterations of everything against the image at half
+        step size, the landmarks kept as a weak anchor; ``options``: other fields.
+
+        The landmark stage's shape prior (0.02 against the mean squared landmark distance) is near the MAP
+        weight ``sigma^2 / L`` for ``sigma`` = 1 px noise on ``L`` = 68 landmarks; the former 0.5 shrank
+        large true coefficients (docs/reconstruction.md, step 7). Expressions keep a strong prior (0.5):
+        a face shows a few blendshapes, not all of them a little."""
         return cls(
             stages=[
                 Stage(
                     "landmarks",
                     landmarks,
                     ("rotation", "translation", "shape", "expression"),
-                    {"image": 0.0, "landmarks": 1.0, "shape": 0.5, "expression": 0.5, "color": 0.0},
+                    {"image": 0.0, "landmarks": 1.0, "shape": 0.02, "expression": 0.5, "color": 0.0},
                 ),
                 Stage(
                     "photometric",
