@@ -200,6 +200,20 @@ experiments:
     quick: [experiment=benchmark_tiny, loss.image.levels=2, momo_prt.checkpoint=null]
     report: benchmark.md
     figures: [shape_scatter.png]
+  reconstruction_anchor:
+    title: "Reconstruction, validation split, a stronger landmark anchor in the photometric stage"
+    script: reconstruction
+    about: >-
+      The validation run with one change, a lead for issue #11: the landmarks weigh 1e-2 instead of 1e-4 in the
+      photometric stage (fit.stages.1.weights.landmarks), so the image term can move the shape only where the
+      landmarks agree; the photometric stage of the validation run adds little shape to the landmark fit with
+      MoMo-PRT and makes local's worse. Local and MoMo-PRT only. Validation only: the test split has not seen
+      it.
+    overrides: [experiment=benchmark_ict, fit.stages.1.weights.landmarks=1e-2, "benchmark.methods=[local,momo_prt]",
+                "momo_prt.checkpoint={runs}/train_benchmark/momoprt.safetensors", progress=false]
+    quick: [experiment=benchmark_tiny, fit.stages.1.weights.landmarks=1e-2, momo_prt.checkpoint=null]
+    report: benchmark.md
+    figures: [shape_scatter.png]
   reconstruction_test:
     title: "Reconstruction on independent targets: test split (final numbers)"
     script: reconstruction
