@@ -214,6 +214,33 @@ experiments:
     quick: [experiment=benchmark_tiny, fit.stages.1.weights.landmarks=1e-2, momo_prt.checkpoint=null]
     report: benchmark.md
     figures: [shape_scatter.png]
+  reconstruction_weak_prior:
+    title: "Reconstruction, validation split, a weaker shape prior in the photometric stage"
+    script: reconstruction
+    about: >-
+      The validation run with one change, a lead for issue #11: the photometric stage's shape prior at 5e-6
+      instead of 5e-5 (fit.stages.1.weights.shape), so that the image can move the shape further from its
+      landmark start (a 10 x stronger prior made MoMo-PRT's first fits worse). Local and MoMo-PRT only.
+      Validation only: the test split has not seen it.
+    overrides: [experiment=benchmark_ict, fit.stages.1.weights.shape=5e-6, "benchmark.methods=[local,momo_prt]",
+                "momo_prt.checkpoint={runs}/train_benchmark/momoprt.safetensors", progress=false]
+    quick: [experiment=benchmark_tiny, fit.stages.1.weights.shape=5e-6, momo_prt.checkpoint=null]
+    report: benchmark.md
+    figures: [shape_scatter.png]
+  reconstruction_expression_prior:
+    title: "Reconstruction, validation split, a strong expression prior in the photometric stage"
+    script: reconstruction
+    about: >-
+      The validation run with one change, a lead for issue #11: the photometric stage's expression prior at
+      5e-3 instead of 5e-5 (fit.stages.1.weights.expression), so that blendshapes (the targets show 1-4) cannot
+      explain shading the identity shape or the shadows should. Local and MoMo-PRT only. Validation only: the
+      test split has not seen it.
+    overrides: [experiment=benchmark_ict, fit.stages.1.weights.expression=5e-3,
+                "benchmark.methods=[local,momo_prt]",
+                "momo_prt.checkpoint={runs}/train_benchmark/momoprt.safetensors", progress=false]
+    quick: [experiment=benchmark_tiny, fit.stages.1.weights.expression=5e-3, momo_prt.checkpoint=null]
+    report: benchmark.md
+    figures: [shape_scatter.png]
   reconstruction_test:
     title: "Reconstruction on independent targets: test split (final numbers)"
     script: reconstruction
