@@ -241,6 +241,20 @@ experiments:
     quick: [experiment=benchmark_tiny, fit.stages.1.weights.expression=5e-3, momo_prt.checkpoint=null]
     report: benchmark.md
     figures: [shape_scatter.png]
+  reconstruction_photometric_priors:
+    title: "Reconstruction, validation split, both photometric-stage priors changed"
+    script: reconstruction
+    about: >-
+      The two photometric-stage leads above together (fit.stages.1.weights.shape=5e-6,
+      fit.stages.1.weights.expression=5e-3), a candidate for the defaults (issue #11). Local and MoMo-PRT only.
+      Validation only: the test split has not seen it.
+    overrides: [experiment=benchmark_ict, fit.stages.1.weights.shape=5e-6, fit.stages.1.weights.expression=5e-3,
+                "benchmark.methods=[local,momo_prt]",
+                "momo_prt.checkpoint={runs}/train_benchmark/momoprt.safetensors", progress=false]
+    quick: [experiment=benchmark_tiny, fit.stages.1.weights.shape=5e-6, fit.stages.1.weights.expression=5e-3,
+            momo_prt.checkpoint=null]
+    report: benchmark.md
+    figures: [shape_scatter.png]
   reconstruction_test:
     title: "Reconstruction on independent targets: test split (final numbers)"
     script: reconstruction
