@@ -247,3 +247,49 @@ def test_tiny_benchmark_protocol_resumes_and_refuses_bad_targets(tmp_path, mi):
     with pytest.raises(R.TargetError, match=r"seed_000001/landmarks\.json: missing"):
         script.run(_tiny_cfg(tmp_path, "broken"))
     assert not (tmp_path / "broken" / "fits").exists()
+
+
+def _landmark_fit_errors(model, schedule, seeds):
+    """Face-region shape RMS (mm) of landmarks-only fits of benchmark-drawn faces (every identity mode
+    N(0, 1), 1-4 blendshapes, random pose) from their 68 projected landmarks + N(0, 1 px) noise."""
+    from momoprt_torch.fitting import fit
+
+    settings = R.TargetSettings()
+    face = model.region_mask(["face"]).cpu()
+    errors = []
+    for seed in seeds:
+        gen = torch.Generator().manual_seed(seed)
+        coeffs, _ = R.sample_coefficients(model, gen, settings)
+        pose = R.sample_pose(gen, settings)
+        dt = model.dtype
+        with torch.no_grad():
+            verts = model(coeffs["shape"][None].to(dt), coeffs["expression"][None].to(dt))[0]
+        cam = R.benchmark_camera(model, settings)
+        posed = cam.with_pose(torch.tensor(pose["axis_angle"], dtype=dt),
+                              torch.tensor(pose["translation"], dtype=dt))
+        lms = posed.project_points(verts[model.landmarks.clamp_min(0)][None])[0]
+        lms = lms + torch.randn(lms.shape, generator=gen, dtype=lms.dtype)
+        res = fit(None, model, cam, lms, model.landmarks >= 0, shading="local", schedule=schedule,
+                  init_pose="landmarks", progress=False)
+        errors.append(float(R.aligned_vertex_errors(res.vertices[0], verts, face).square().mean().sqrt()))
+    return torch.tensor(errors)
+
+
+def test_default_landmark_prior_recovers_shape_better_than_the_former_strong_prior():
+    """The landmark stage's shape prior 0.02 (near the MAP weight for 1 px noise on 68 landmarks) against
+    the former 0.5 on the embedded ICT-FaceKit: measured mean errors 4.09 vs 4.65 mm over seeds 0-5 (ratio
+    0.88), the default lower in 5 of 6; bounds: ratio <= 0.93, lower in >= 4."""
+    from dataclasses import replace
+
+    from momoprt_torch import load_model
+    from momoprt_torch.fitting import Schedule
+
+    model = load_model("ict")
+    default, _ = R.split_schedule(Schedule.default())
+    stage = default.stages[0]
+    assert stage.weights["shape"] == 0.02
+    strong = replace(default, stages=[replace(stage, weights={**stage.weights, "shape": 0.5})])
+    seeds = range(6)
+    new, old = _landmark_fit_errors(model, default, seeds), _landmark_fit_errors(model, strong, seeds)
+    assert float(new.mean() / old.mean()) <= 0.93, (new, old)
+    assert int((new < old).sum()) >= 4, (new, old)
