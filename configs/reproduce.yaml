@@ -112,9 +112,9 @@ experiments:
     about: >-
       Mitsuba path-traced ICT-FaceKit targets (every identity mode N(0,1), 1-4 blendshapes, whole head, random
       albedo and light, yaw +-20 / pitch +-10 degrees), fitted from the image, 68 noisy landmarks and the
-      intrinsics with estimated pose: landmarks only, then local, MoMo-PRT and full PRT (re-baked) from that fit.
-      Seeds 1000-1009. The landmark stage's shape prior is 0.02 (near the MAP weight for 1 px landmark noise),
-      chosen here over the former 0.5 (the next section).
+      intrinsics with estimated pose: landmarks only, then local, MoMo-PRT and full PRT (re-baked) from that
+      fit. Seeds 1000-1009. The landmark stage's shape prior is 0.02 (near the MAP weight for 1 px landmark
+      noise), chosen here over the former 0.5 (the next section).
     overrides: [experiment=benchmark_ict, "momo_prt.checkpoint={runs}/train_benchmark/momoprt.safetensors",
                 progress=false]
     quick: [experiment=benchmark_tiny, momo_prt.checkpoint=null]
@@ -143,10 +143,10 @@ experiments:
     title: "Reconstruction, validation split, before the chosen settings"
     script: reconstruction
     about: >-
-      The validation run again, one change back: no silhouette antialiasing and the image loss on the fit's own
-      face region instead of a mask from the target's landmarks (the settings before the validation study),
-      local and MoMo-PRT only. Compared with the former validation run above (landmark prior 0.5) it shows what
-      the chosen settings gave.
+      The validation run again, one change back: no silhouette antialiasing and the image loss on the fit's
+      own face region instead of a mask from the target's landmarks (the settings before the validation
+      study), local and MoMo-PRT only. Compared with the former validation run above (landmark prior 0.5) it
+      shows what the chosen settings gave.
     overrides: [experiment=benchmark_ict, fit.stages.0.weights.shape=0.5,
                 fitter.antialias=false, benchmark.loss_pixels=model,
                 "benchmark.methods=[local,momo_prt]",
@@ -161,10 +161,11 @@ experiments:
     title: "Reconstruction, validation split, with the forehead in the image loss"
     script: reconstruction
     about: >-
-      The former validation run (landmark prior 0.5) with one change, a lead for issue #11: the face mask of the image loss, built from the
-      target's landmarks, reaches 0.3 x the brow-to-chin height above the brows (benchmark.forehead=0.3), so the
-      fit sees the forehead, which the shape error counts but the default mask (up to the brows) leaves out;
-      local and MoMo-PRT only. Validation only: the test split has not seen it.
+      The former validation run (landmark prior 0.5) with one change, a lead for issue #11: the face mask of
+      the image loss, built from the target's landmarks, reaches 0.3 x the brow-to-chin height above the brows
+      (benchmark.forehead=0.3), so the fit sees the forehead, which the shape error counts but the default
+      mask (up to the brows) leaves out; local and MoMo-PRT only. Validation only: the test split has not seen
+      it.
     overrides: [experiment=benchmark_ict, fit.stages.0.weights.shape=0.5,
                 benchmark.forehead=0.3, "benchmark.methods=[local,momo_prt]",
                 "momo_prt.checkpoint={runs}/train_benchmark/momoprt.safetensors", progress=false]
@@ -176,10 +177,10 @@ experiments:
     title: "Reconstruction, validation split, a photometric stage twice as long"
     script: reconstruction
     about: >-
-      The former validation run (landmark prior 0.5) with one change, a lead for issue #11: 600 photometric iterations instead of 300 (the
-      step size decays over the longer stage), because half of the MoMo-PRT fits of the validation runs stop
-      at the 300-iteration cap rather than by the early-stopping test; local and MoMo-PRT only. Validation
-      only: the test split has not seen it.
+      The former validation run (landmark prior 0.5) with one change, a lead for issue #11: 600 photometric
+      iterations instead of 300 (the step size decays over the longer stage), because half of the MoMo-PRT
+      fits of the validation runs stop at the 300-iteration cap rather than by the early-stopping test; local
+      and MoMo-PRT only. Validation only: the test split has not seen it.
     overrides: [experiment=benchmark_ict, fit.stages.0.weights.shape=0.5,
                 fit.stages.1.iterations=600, "benchmark.methods=[local,momo_prt]",
                 "momo_prt.checkpoint={runs}/train_benchmark/momoprt.safetensors", progress=false]
@@ -190,10 +191,10 @@ experiments:
     title: "Reconstruction, validation split, a coarse-to-fine image loss"
     script: reconstruction
     about: >-
-      The former validation run (landmark prior 0.5) with one change, a lead for issue #11: the image loss summed over a three-level image
-      pyramid (loss.image.levels=3: 128, 64 and 32 px, equal weights), so that coarse shading differences
-      pull on the shape before the pixel-level ones; local and MoMo-PRT only. Validation only: the test split
-      has not seen it.
+      The former validation run (landmark prior 0.5) with one change, a lead for issue #11: the image loss
+      summed over a three-level image pyramid (loss.image.levels=3: 128, 64 and 32 px, equal weights), so that
+      coarse shading differences pull on the shape before the pixel-level ones; local and MoMo-PRT only.
+      Validation only: the test split has not seen it.
     overrides: [experiment=benchmark_ict, fit.stages.0.weights.shape=0.5,
                 loss.image.levels=3, "benchmark.methods=[local,momo_prt]",
                 "momo_prt.checkpoint={runs}/train_benchmark/momoprt.safetensors", progress=false]
@@ -204,12 +205,13 @@ experiments:
     title: "Reconstruction, validation split, a stronger landmark anchor in the photometric stage"
     script: reconstruction
     about: >-
-      The validation run with one change, a lead for issue #11: the landmarks weigh 1e-2 instead of 1e-4 in the
-      photometric stage (fit.stages.1.weights.landmarks), so the image term can move the shape only where the
-      landmarks agree; the photometric stage of the validation run adds little shape to the landmark fit with
-      MoMo-PRT and makes local's worse. Local and MoMo-PRT only. Validation only: the test split has not seen
-      it.
-    overrides: [experiment=benchmark_ict, fit.stages.1.weights.landmarks=1e-2, "benchmark.methods=[local,momo_prt]",
+      The validation run with one change, a lead for issue #11: the landmarks weigh 1e-2 instead of 1e-4 in
+      the photometric stage (fit.stages.1.weights.landmarks), so the image term can move the shape only where
+      the landmarks agree; the photometric stage of the validation run adds little shape to the landmark fit
+      with MoMo-PRT and makes local's worse. Local and MoMo-PRT only. Validation only: the test split has not
+      seen it.
+    overrides: [experiment=benchmark_ict, fit.stages.1.weights.landmarks=1e-2,
+                "benchmark.methods=[local,momo_prt]",
                 "momo_prt.checkpoint={runs}/train_benchmark/momoprt.safetensors", progress=false]
     quick: [experiment=benchmark_tiny, fit.stages.1.weights.landmarks=1e-2, momo_prt.checkpoint=null]
     report: benchmark.md
@@ -222,7 +224,8 @@ experiments:
       instead of 5e-5 (fit.stages.1.weights.shape), so that the image can move the shape further from its
       landmark start (a 10 x stronger prior made MoMo-PRT's first fits worse). Local and MoMo-PRT only.
       Validation only: the test split has not seen it.
-    overrides: [experiment=benchmark_ict, fit.stages.1.weights.shape=5e-6, "benchmark.methods=[local,momo_prt]",
+    overrides: [experiment=benchmark_ict, fit.stages.1.weights.shape=5e-6,
+                "benchmark.methods=[local,momo_prt]",
                 "momo_prt.checkpoint={runs}/train_benchmark/momoprt.safetensors", progress=false]
     quick: [experiment=benchmark_tiny, fit.stages.1.weights.shape=5e-6, momo_prt.checkpoint=null]
     report: benchmark.md
@@ -232,9 +235,9 @@ experiments:
     script: reconstruction
     about: >-
       The validation run with one change, a lead for issue #11: the photometric stage's expression prior at
-      5e-3 instead of 5e-5 (fit.stages.1.weights.expression), so that blendshapes (the targets show 1-4) cannot
-      explain shading the identity shape or the shadows should. Local and MoMo-PRT only. Validation only: the
-      test split has not seen it.
+      5e-3 instead of 5e-5 (fit.stages.1.weights.expression), so that blendshapes (the targets show 1-4)
+      cannot explain shading the identity shape or the shadows should. Local and MoMo-PRT only. Validation
+      only: the test split has not seen it.
     overrides: [experiment=benchmark_ict, fit.stages.1.weights.expression=5e-3,
                 "benchmark.methods=[local,momo_prt]",
                 "momo_prt.checkpoint={runs}/train_benchmark/momoprt.safetensors", progress=false]
@@ -246,9 +249,10 @@ experiments:
     script: reconstruction
     about: >-
       The two photometric-stage leads above together (fit.stages.1.weights.shape=5e-6,
-      fit.stages.1.weights.expression=5e-3), a candidate for the defaults (issue #11). Local and MoMo-PRT only.
-      Validation only: the test split has not seen it.
-    overrides: [experiment=benchmark_ict, fit.stages.1.weights.shape=5e-6, fit.stages.1.weights.expression=5e-3,
+      fit.stages.1.weights.expression=5e-3), a candidate for the defaults (issue #11). Local and MoMo-PRT
+      only. Validation only: the test split has not seen it.
+    overrides: [experiment=benchmark_ict, fit.stages.1.weights.shape=5e-6,
+                fit.stages.1.weights.expression=5e-3,
                 "benchmark.methods=[local,momo_prt]",
                 "momo_prt.checkpoint={runs}/train_benchmark/momoprt.safetensors", progress=false]
     quick: [experiment=benchmark_tiny, fit.stages.1.weights.shape=5e-6, fit.stages.1.weights.expression=5e-3,
