@@ -114,7 +114,8 @@ experiments:
       albedo and light, yaw +-20 / pitch +-10 degrees), fitted from the image, 68 noisy landmarks and the
       intrinsics with estimated pose: landmarks only, then local, MoMo-PRT and full PRT (re-baked) from that
       fit. Seeds 1000-1009. The landmark stage's shape prior is 0.02 (near the MAP weight for 1 px landmark
-      noise), chosen here over the former 0.5 (the next section).
+      noise), chosen here over the former 0.5 (the next section); the photometric stage's expression prior is
+      5e-3, chosen here over the former 5e-5 (the leads below).
     overrides: [experiment=benchmark_ict, "momo_prt.checkpoint={runs}/train_benchmark/momoprt.safetensors",
                 progress=false]
     quick: [experiment=benchmark_tiny, momo_prt.checkpoint=null]
@@ -128,10 +129,12 @@ experiments:
     title: "Reconstruction, validation split, the landmark stage's former shape prior"
     script: reconstruction
     about: >-
-      The validation run with the landmark stage's shape prior at its former 0.5 (fit.stages.0.weights.shape),
+      The validation run with the former defaults: the photometric stage's expression prior at 5e-5 and the
+      landmark stage's shape prior at 0.5 (fit.stages.0.weights.shape),
       25 x the MAP weight for 1 px landmark noise: the landmark fit shrinks large true coefficients, and every
       photometric fit starts from it. Steps 4-6 of docs/reconstruction.md (the leads below) change this run.
-    overrides: [experiment=benchmark_ict, fit.stages.0.weights.shape=0.5,
+    overrides: [experiment=benchmark_ict, fit.stages.1.weights.expression=5e-5,
+                fit.stages.0.weights.shape=0.5,
                 "momo_prt.checkpoint={runs}/train_benchmark/momoprt.safetensors", progress=false]
     quick: [experiment=benchmark_tiny, momo_prt.checkpoint=null]
     report: benchmark.md
@@ -147,7 +150,8 @@ experiments:
       own face region instead of a mask from the target's landmarks (the settings before the validation
       study), local and MoMo-PRT only. Compared with the former validation run above (landmark prior 0.5) it
       shows what the chosen settings gave.
-    overrides: [experiment=benchmark_ict, fit.stages.0.weights.shape=0.5,
+    overrides: [experiment=benchmark_ict, fit.stages.1.weights.expression=5e-5,
+                fit.stages.0.weights.shape=0.5,
                 fitter.antialias=false, benchmark.loss_pixels=model,
                 "benchmark.methods=[local,momo_prt]",
                 "momo_prt.checkpoint={runs}/train_benchmark/momoprt.safetensors", progress=false]
@@ -166,7 +170,8 @@ experiments:
       (benchmark.forehead=0.3), so the fit sees the forehead, which the shape error counts but the default
       mask (up to the brows) leaves out; local and MoMo-PRT only. Validation only: the test split has not seen
       it.
-    overrides: [experiment=benchmark_ict, fit.stages.0.weights.shape=0.5,
+    overrides: [experiment=benchmark_ict, fit.stages.1.weights.expression=5e-5,
+                fit.stages.0.weights.shape=0.5,
                 benchmark.forehead=0.3, "benchmark.methods=[local,momo_prt]",
                 "momo_prt.checkpoint={runs}/train_benchmark/momoprt.safetensors", progress=false]
     quick: [experiment=benchmark_tiny, benchmark.loss_pixels=landmarks, benchmark.forehead=0.3,
@@ -181,7 +186,8 @@ experiments:
       iterations instead of 300 (the step size decays over the longer stage), because half of the MoMo-PRT
       fits of the validation runs stop at the 300-iteration cap rather than by the early-stopping test; local
       and MoMo-PRT only. Validation only: the test split has not seen it.
-    overrides: [experiment=benchmark_ict, fit.stages.0.weights.shape=0.5,
+    overrides: [experiment=benchmark_ict, fit.stages.1.weights.expression=5e-5,
+                fit.stages.0.weights.shape=0.5,
                 fit.stages.1.iterations=600, "benchmark.methods=[local,momo_prt]",
                 "momo_prt.checkpoint={runs}/train_benchmark/momoprt.safetensors", progress=false]
     quick: [experiment=benchmark_tiny, fit.stages.1.iterations=120, momo_prt.checkpoint=null]
@@ -195,7 +201,8 @@ experiments:
       summed over a three-level image pyramid (loss.image.levels=3: 128, 64 and 32 px, equal weights), so that
       coarse shading differences pull on the shape before the pixel-level ones; local and MoMo-PRT only.
       Validation only: the test split has not seen it.
-    overrides: [experiment=benchmark_ict, fit.stages.0.weights.shape=0.5,
+    overrides: [experiment=benchmark_ict, fit.stages.1.weights.expression=5e-5,
+                fit.stages.0.weights.shape=0.5,
                 loss.image.levels=3, "benchmark.methods=[local,momo_prt]",
                 "momo_prt.checkpoint={runs}/train_benchmark/momoprt.safetensors", progress=false]
     quick: [experiment=benchmark_tiny, loss.image.levels=2, momo_prt.checkpoint=null]
@@ -205,12 +212,14 @@ experiments:
     title: "Reconstruction, validation split, a stronger landmark anchor in the photometric stage"
     script: reconstruction
     about: >-
-      The validation run with one change, a lead for issue #11: the landmarks weigh 1e-2 instead of 1e-4 in
+      The validation run with the former photometric expression prior (5e-5) and one change, a lead for issue
+      #11: the landmarks weigh 1e-2 instead of 1e-4 in
       the photometric stage (fit.stages.1.weights.landmarks), so the image term can move the shape only where
       the landmarks agree; the photometric stage of the validation run adds little shape to the landmark fit
       with MoMo-PRT and makes local's worse. Local and MoMo-PRT only. Validation only: the test split has not
       seen it.
-    overrides: [experiment=benchmark_ict, fit.stages.1.weights.landmarks=1e-2,
+    overrides: [experiment=benchmark_ict, fit.stages.1.weights.expression=5e-5,
+                fit.stages.1.weights.landmarks=1e-2,
                 "benchmark.methods=[local,momo_prt]",
                 "momo_prt.checkpoint={runs}/train_benchmark/momoprt.safetensors", progress=false]
     quick: [experiment=benchmark_tiny, fit.stages.1.weights.landmarks=1e-2, momo_prt.checkpoint=null]
@@ -220,11 +229,13 @@ experiments:
     title: "Reconstruction, validation split, a weaker shape prior in the photometric stage"
     script: reconstruction
     about: >-
-      The validation run with one change, a lead for issue #11: the photometric stage's shape prior at 5e-6
+      The validation run with the former photometric expression prior (5e-5) and one change, a lead for issue
+      #11: the photometric stage's shape prior at 5e-6
       instead of 5e-5 (fit.stages.1.weights.shape), so that the image can move the shape further from its
       landmark start (a 10 x stronger prior made MoMo-PRT's first fits worse). Local and MoMo-PRT only.
       Validation only: the test split has not seen it.
-    overrides: [experiment=benchmark_ict, fit.stages.1.weights.shape=5e-6,
+    overrides: [experiment=benchmark_ict, fit.stages.1.weights.expression=5e-5,
+                fit.stages.1.weights.shape=5e-6,
                 "benchmark.methods=[local,momo_prt]",
                 "momo_prt.checkpoint={runs}/train_benchmark/momoprt.safetensors", progress=false]
     quick: [experiment=benchmark_tiny, fit.stages.1.weights.shape=5e-6, momo_prt.checkpoint=null]
@@ -234,10 +245,11 @@ experiments:
     title: "Reconstruction, validation split, a strong expression prior in the photometric stage"
     script: reconstruction
     about: >-
-      The validation run with one change, a lead for issue #11: the photometric stage's expression prior at
-      5e-3 instead of 5e-5 (fit.stages.1.weights.expression), so that blendshapes (the targets show 1-4)
-      cannot explain shading the identity shape or the shadows should. Local and MoMo-PRT only. Validation
-      only: the test split has not seen it.
+      The validation run before the current default, with one change, a lead for issue #11: the photometric
+      stage's expression prior at 5e-3 instead of 5e-5 (fit.stages.1.weights.expression), so that
+      blendshapes (the targets show 1-4) cannot explain shading the identity shape or the shadows should. Local and MoMo-PRT only. It gave the
+      lowest MoMo-PRT shape error of the leads and became the default (the validation run above has the same
+      local and MoMo-PRT fits).
     overrides: [experiment=benchmark_ict, fit.stages.1.weights.expression=5e-3,
                 "benchmark.methods=[local,momo_prt]",
                 "momo_prt.checkpoint={runs}/train_benchmark/momoprt.safetensors", progress=false]
@@ -249,8 +261,9 @@ experiments:
     script: reconstruction
     about: >-
       The two photometric-stage leads above together (fit.stages.1.weights.shape=5e-6,
-      fit.stages.1.weights.expression=5e-3), a candidate for the defaults (issue #11). Local and MoMo-PRT
-      only. Validation only: the test split has not seen it.
+      fit.stages.1.weights.expression=5e-3), a candidate for the defaults (issue #11): the expression prior
+      alone gave the lower MoMo-PRT shape error and became the default. Local and MoMo-PRT only. Validation
+      only: the test split has not seen it.
     overrides: [experiment=benchmark_ict, fit.stages.1.weights.shape=5e-6,
                 fit.stages.1.weights.expression=5e-3,
                 "benchmark.methods=[local,momo_prt]",

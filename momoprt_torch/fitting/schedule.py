@@ -167,8 +167,10 @@ class Schedule:
 
         The landmark stage's shape prior (0.02 against the mean squared landmark distance) is near the MAP
         weight ``sigma^2 / L`` for ``sigma`` = 1 px noise on ``L`` = 68 landmarks; the former 0.5 shrank
-        large true coefficients (docs/reconstruction.md, step 7). Expressions keep a strong prior (0.5):
-        a face shows a few blendshapes, not all of them a little."""
+        large true coefficients (docs/reconstruction.md, step 7). Expressions keep a strong prior (0.5
+        here, 5e-3 in the photometric stage, 100 x the other photometric priors): a face shows a few
+        blendshapes, not all of them a little, and free blendshape weights explain shading that the identity
+        shape and the shadows should (step 12)."""
         return cls(
             stages=[
                 Stage(
@@ -181,7 +183,7 @@ class Schedule:
                     "photometric",
                     photometric,
                     ("rotation", "translation", "shape", "expression", "color", "light"),
-                    {"image": 1.0, "landmarks": 1e-4, "shape": 5e-5, "expression": 5e-5, "color": 5e-5},
+                    {"image": 1.0, "landmarks": 1e-4, "shape": 5e-5, "expression": 5e-3, "color": 5e-5},
                     lr_scale=0.5,
                 ),
             ],
