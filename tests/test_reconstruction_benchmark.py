@@ -238,6 +238,12 @@ def test_tiny_benchmark_protocol_resumes_and_refuses_bad_targets(tmp_path, mi):
     stamps = [p.stat().st_mtime_ns for p in fits]
     again = script.run(_tiny_cfg(tmp_path))
     assert [p.stat().st_mtime_ns for p in fits] == stamps and again["means"] == means
+    # ... and says so, with the fitting time of the run that made the fits (landmarks + 3 methods, 3 targets)
+    made = metrics["timings"]["fitting"]
+    read = json.loads((tmp_path / "run" / "metrics.json").read_text())["timings"]["fitting"]
+    assert (made["fits"], made["made"], made["read"]) == (12, 12, 0)
+    assert (read["made"], read["read"]) == (0, 12) and read["wall_minutes"] == made["wall_minutes"] > 0
+    assert "0 made by this run and 12 read" in (tmp_path / "run" / "benchmark.md").read_text()
     # other fit settings in the same run dir are refused instead of mixed in
     with pytest.raises(R.TargetError, match="other fit settings"):
         script.run(_tiny_cfg(tmp_path, "run", "fitter.per_pixel=false"))

@@ -1019,6 +1019,7 @@ class _FitStore:
 
     def __init__(self, out_dir: Path, settings_hashes: Mapping[str, str] | None):
         self.out_dir, self.hashes = out_dir, dict(settings_hashes or {})
+        self.read: list[str] = []  # fits found on disk (made by an earlier or a sharded run)
 
     def cached(self, name: str) -> dict | None:
         """The stored metrics of fit ``name``, or ``None``; a fit made with other settings is an error."""
@@ -1029,6 +1030,7 @@ class _FitStore:
         if data.get("settings_hash") != self.hashes.get(name, ""):
             raise TargetError(f"{path}: written with other fit settings ({data.get('settings_hash')} != "
                               f"{self.hashes.get(name, '')}); use a new run directory or delete it")
+        self.read.append(name)
         return data
 
     def store(self, name: str, metrics: Mapping[str, Any], errors: torch.Tensor) -> dict:
@@ -1049,7 +1051,8 @@ def fit_target(model, camera, target: Mapping[str, Any], out_dir: str | Path, *,
     ``<method>_errors.npy``) and methods already there (with the same ``settings_hashes[method]``, see
     :func:`fit_settings_hashes`) are not refitted.
 
-    Returns ``{"target": name, <method>: metrics, ...}`` plus the target's light hardness / albedo kind."""
+    Returns ``{"target": name, <method>: metrics, ...}`` plus the target's light hardness / albedo kind and
+    ``fits_read``, the fits found on disk instead of made."""
     out_dir = Path(out_dir)
     out_dir.mkdir(parents=True, exist_ok=True)
     lm_schedule, photo_schedule = split_schedule(schedule, loss)
@@ -1092,6 +1095,7 @@ def fit_target(model, camera, target: Mapping[str, Any], out_dir: str | Path, *,
             log.info("%s %s: shape %.3f mm (landmarks %.3f), image %.4f", target["name"], method, m["shape"],
                      row["landmarks"]["shape"], m["image"])
         row[method] = m
+    row["fits_read"] = fits.read
     return row
 
 
@@ -1456,6 +1460,7 @@ def run_benchmark(
                                truth_bake_rays=bench.truth_bake_rays))
     summary = summarise_benchmark(rows, bench.methods, bench.alpha)
     table = benchmark_table(summary, bench.methods)
+    fitting = fit_time_totals(rows, ("landmarks", *bench.methods))
     noise = [t["truth"]["render"]["noise_rms"] for t in loaded]
     plots = _benchmark_figures(model, rows, summary, bench.methods, face_v, output_dir, reference_errors)
     metrics = {
@@ -1469,12 +1474,12 @@ def run_benchmark(
         "noise": {"max": float(max(noise)), "median": float(sorted(noise)[len(noise) // 2]),
                   "below_max_noise": bool(max(noise) < targets.max_noise)},
         **summary, "table": table, "plots": plots, "machine": machine_info(),
-        "timings": {"total_s": time.perf_counter() - t_start},
+        "timings": {"total_s": time.perf_counter() - t_start, "fitting": fitting},
     }
     (output_dir / "per_target.json").write_text(json.dumps(rows, indent=1))
     (output_dir / "metrics.json").write_text(json.dumps(metrics, indent=2, default=str))
     (output_dir / "benchmark.md").write_text(_benchmark_report(model, targets, bench, summary, table, noise,
-                                                               len(rows)))
+                                                               len(rows), fitting))
     return metrics
 
 
@@ -1521,8 +1526,27 @@ def _benchmark_figures(model, rows, summary, methods, face_v, output_dir: Path, 
             "error_maps": str(plot_error_maps(model, maps, face_v, output_dir / "error_maps.png"))}
 
 
+def fit_time_totals(rows: Sequence[Mapping], methods: Sequence[str]) -> dict:
+    """How the fits of ``rows`` (from :func:`fit_target`) came about: how many were made by this run and how
+    many were read from its folder (made by an earlier or a sharded run), and the wall and CPU minutes of all
+    of them summed (each fit's own time, the landmark stage counted once), so that a summary run that
+    refits nothing still reports what the fitting cost.
+
+    Example:
+        >>> rows = [{"landmarks": {"seconds": 6.0, "cpu_seconds": 5.0}, "local": {"seconds": 54.0,
+        ...          "cpu_seconds": 49.0}, "fits_read": ["landmarks"]}]
+        >>> fit_time_totals(rows, ["landmarks", "local", "momo_prt"])
+        {'fits': 2, 'made': 1, 'read': 1, 'wall_minutes': 1.0, 'cpu_minutes': 0.9}
+    """
+    fits = [(r[m], m in r.get("fits_read", ())) for r in rows for m in methods if m in r]
+    read = sum(was_read for _, was_read in fits)
+    return {"fits": len(fits), "made": len(fits) - read, "read": read,
+            "wall_minutes": round(sum(f["seconds"] for f, _ in fits) / 60, 2),
+            "cpu_minutes": round(sum(f["cpu_seconds"] for f, _ in fits) / 60, 2)}
+
+
 def _benchmark_report(model, targets: TargetSettings, bench: BenchmarkSettings, summary, table: str,
-                      noise: Sequence[float], count: int) -> str:
+                      noise: Sequence[float], count: int, fitting: Mapping[str, Any]) -> str:
     """``benchmark.md``: the protocol, the tables and the goals."""
     protocol = (f"Mitsuba targets ({targets.spp} spp, noise max {max(noise):.4f} of white), "
                 f"{targets.width} px, "
@@ -1531,7 +1555,11 @@ def _benchmark_report(model, targets: TargetSettings, bench: BenchmarkSettings, 
                 "face pixels "
                 "(linear); light: sphere under light x mean face albedo. Times: medians per fit (landmark "
                 "stage included).")
+    made = (f"Fits: {fitting['fits']}, {fitting['made']} made by this run and {fitting['read']} read from "
+            f"its folder (made by an earlier or a sharded run); all of them took "
+            f"{fitting['wall_minutes']:.1f} min wall and {fitting['cpu_minutes']:.1f} min CPU, summed "
+            "over the fits.")
     report = [f"# Reconstruction benchmark ({bench.split}, {count} targets): {model.name}", "", protocol,
-              "", table, "", f"Goals: {summary['goals']}", "",
+              "", made, "", table, "", f"Goals: {summary['goals']}", "",
               "![shape scatter](shape_scatter.png)", "", "![error maps](error_maps.png)", ""]
     return "\n".join(report)
