@@ -272,6 +272,36 @@ experiments:
             momo_prt.checkpoint=null]
     report: benchmark.md
     figures: [shape_scatter.png]
+  reconstruction_smooth_albedo:
+    title: "Reconstruction, validation split, a smooth albedo basis in the fits"
+    script: reconstruction
+    about: >-
+      The validation run with one change, a lead for issue #11: the fits get a smooth albedo basis on the face
+      (benchmark.fit_albedo: quadratic polynomials of the position per channel, a unit coefficient changing
+      the albedo by 10 % RMS), because half of the targets have a smoothly varying skin albedo that the
+      embedded model's albedo cannot express, so the image term would explain it by shape. Local and MoMo-PRT
+      only. Validation only: the test split has not seen it.
+    overrides: [experiment=benchmark_ict, "benchmark.fit_albedo={degree:2,std:0.1,regions:[face]}",
+                "benchmark.methods=[local,momo_prt]",
+                "momo_prt.checkpoint={runs}/train_benchmark/momoprt.safetensors", progress=false]
+    quick: [experiment=benchmark_tiny, "benchmark.fit_albedo={degree:1,std:0.1,regions:[face]}",
+            momo_prt.checkpoint=null]
+    report: benchmark.md
+    figures: [shape_scatter.png]
+  reconstruction_stronger_expression_prior:
+    title: "Reconstruction, validation split, a 10 x stronger photometric expression prior"
+    script: reconstruction
+    about: >-
+      The validation run with one change, a lead for issue #11: the photometric stage's expression prior at
+      5e-2 instead of the default 5e-3 (fit.stages.1.weights.expression), the next point on the axis that
+      gave the default (100 x the former 5e-5). Local and MoMo-PRT only. Validation only: the test split has
+      not seen it.
+    overrides: [experiment=benchmark_ict, fit.stages.1.weights.expression=5e-2,
+                "benchmark.methods=[local,momo_prt]",
+                "momo_prt.checkpoint={runs}/train_benchmark/momoprt.safetensors", progress=false]
+    quick: [experiment=benchmark_tiny, fit.stages.1.weights.expression=5e-2, momo_prt.checkpoint=null]
+    report: benchmark.md
+    figures: [shape_scatter.png]
   reconstruction_test:
     title: "Reconstruction on independent targets: test split (final numbers)"
     script: reconstruction
