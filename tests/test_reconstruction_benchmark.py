@@ -244,6 +244,17 @@ def test_tiny_benchmark_protocol_resumes_and_refuses_bad_targets(tmp_path, mi):
     assert (made["fits"], made["made"], made["read"]) == (12, 12, 0)
     assert (read["made"], read["read"]) == (0, 12) and read["wall_minutes"] == made["wall_minutes"] > 0
     assert "0 made by this run and 12 read" in (tmp_path / "run" / "benchmark.md").read_text()
+    # a run with a smooth albedo basis keeps the landmark fits of a run without one (they fit no colour)
+    for fit_json in (tmp_path / "run" / "fits").glob("*/landmarks.json"):
+        dest = tmp_path / "albedo" / "fits" / fit_json.parent.name
+        dest.mkdir(parents=True)
+        for name in ("landmarks.json", "landmarks_errors.npy"):
+            (dest / name).write_bytes((fit_json.parent / name).read_bytes())
+    albedo = script.run(_tiny_cfg(tmp_path, "albedo", "benchmark.methods=[local]",
+                                  "benchmark.fit_albedo={degree:1,std:0.1,regions:[face]}"))
+    fitting = json.loads((tmp_path / "albedo" / "metrics.json").read_text())["timings"]["fitting"]
+    assert (fitting["made"], fitting["read"]) == (3, 3), fitting
+    assert albedo["means"]["landmarks"] == means["landmarks"]
     # other fit settings in the same run dir are refused instead of mixed in
     with pytest.raises(R.TargetError, match="other fit settings"):
         script.run(_tiny_cfg(tmp_path, "run", "fitter.per_pixel=false"))
