@@ -113,9 +113,9 @@ experiments:
       Mitsuba path-traced ICT-FaceKit targets (every identity mode N(0,1), 1-4 blendshapes, whole head, random
       albedo and light, yaw +-20 / pitch +-10 degrees), fitted from the image, 68 noisy landmarks and the
       intrinsics with estimated pose: landmarks only, then local, MoMo-PRT and full PRT (re-baked) from that
-      fit. Seeds 1000-1009. The landmark stage's shape prior is 0.02 (near the MAP weight for 1 px landmark
-      noise), chosen here over the former 0.5 (the next section); the photometric stage's expression prior is
-      5e-3, chosen here over the former 5e-5 (the leads below).
+      fit. Seeds 1000-1009. Chosen here (docs/reconstruction.md): the landmark stage's shape prior 0.02 (near
+      the MAP weight for 1 px landmark noise) over the former 0.5, the photometric stage's expression prior
+      5e-3 over the former 5e-5, and a smooth albedo basis in the fits (benchmark.fit_albedo) over none.
     overrides: [experiment=benchmark_ict, "momo_prt.checkpoint={runs}/train_benchmark/momoprt.safetensors",
                 progress=false]
     quick: [experiment=benchmark_tiny, momo_prt.checkpoint=null]
@@ -133,7 +133,7 @@ experiments:
       landmark stage's shape prior at 0.5 (fit.stages.0.weights.shape),
       25 x the MAP weight for 1 px landmark noise: the landmark fit shrinks large true coefficients, and every
       photometric fit starts from it. Steps 4-6 of docs/reconstruction.md (the leads below) change this run.
-    overrides: [experiment=benchmark_ict, fit.stages.1.weights.expression=5e-5,
+    overrides: [experiment=benchmark_ict, benchmark.fit_albedo=null, fit.stages.1.weights.expression=5e-5,
                 fit.stages.0.weights.shape=0.5,
                 "momo_prt.checkpoint={runs}/train_benchmark/momoprt.safetensors", progress=false]
     quick: [experiment=benchmark_tiny, momo_prt.checkpoint=null]
@@ -150,7 +150,7 @@ experiments:
       own face region instead of a mask from the target's landmarks (the settings before the validation
       study), local and MoMo-PRT only. Compared with the former validation run above (landmark prior 0.5) it
       shows what the chosen settings gave.
-    overrides: [experiment=benchmark_ict, fit.stages.1.weights.expression=5e-5,
+    overrides: [experiment=benchmark_ict, benchmark.fit_albedo=null, fit.stages.1.weights.expression=5e-5,
                 fit.stages.0.weights.shape=0.5,
                 fitter.antialias=false, benchmark.loss_pixels=model,
                 "benchmark.methods=[local,momo_prt]",
@@ -170,7 +170,7 @@ experiments:
       (benchmark.forehead=0.3), so the fit sees the forehead, which the shape error counts but the default
       mask (up to the brows) leaves out; local and MoMo-PRT only. Validation only: the test split has not seen
       it.
-    overrides: [experiment=benchmark_ict, fit.stages.1.weights.expression=5e-5,
+    overrides: [experiment=benchmark_ict, benchmark.fit_albedo=null, fit.stages.1.weights.expression=5e-5,
                 fit.stages.0.weights.shape=0.5,
                 benchmark.forehead=0.3, "benchmark.methods=[local,momo_prt]",
                 "momo_prt.checkpoint={runs}/train_benchmark/momoprt.safetensors", progress=false]
@@ -186,7 +186,7 @@ experiments:
       iterations instead of 300 (the step size decays over the longer stage), because half of the MoMo-PRT
       fits of the validation runs stop at the 300-iteration cap rather than by the early-stopping test; local
       and MoMo-PRT only. Validation only: the test split has not seen it.
-    overrides: [experiment=benchmark_ict, fit.stages.1.weights.expression=5e-5,
+    overrides: [experiment=benchmark_ict, benchmark.fit_albedo=null, fit.stages.1.weights.expression=5e-5,
                 fit.stages.0.weights.shape=0.5,
                 fit.stages.1.iterations=600, "benchmark.methods=[local,momo_prt]",
                 "momo_prt.checkpoint={runs}/train_benchmark/momoprt.safetensors", progress=false]
@@ -201,7 +201,7 @@ experiments:
       summed over a three-level image pyramid (loss.image.levels=3: 128, 64 and 32 px, equal weights), so that
       coarse shading differences pull on the shape before the pixel-level ones; local and MoMo-PRT only.
       Validation only: the test split has not seen it.
-    overrides: [experiment=benchmark_ict, fit.stages.1.weights.expression=5e-5,
+    overrides: [experiment=benchmark_ict, benchmark.fit_albedo=null, fit.stages.1.weights.expression=5e-5,
                 fit.stages.0.weights.shape=0.5,
                 loss.image.levels=3, "benchmark.methods=[local,momo_prt]",
                 "momo_prt.checkpoint={runs}/train_benchmark/momoprt.safetensors", progress=false]
@@ -218,7 +218,7 @@ experiments:
       the landmarks agree; the photometric stage of the validation run adds little shape to the landmark fit
       with MoMo-PRT and makes local's worse. Local and MoMo-PRT only. Validation only: the test split has not
       seen it.
-    overrides: [experiment=benchmark_ict, fit.stages.1.weights.expression=5e-5,
+    overrides: [experiment=benchmark_ict, benchmark.fit_albedo=null, fit.stages.1.weights.expression=5e-5,
                 fit.stages.1.weights.landmarks=1e-2,
                 "benchmark.methods=[local,momo_prt]",
                 "momo_prt.checkpoint={runs}/train_benchmark/momoprt.safetensors", progress=false]
@@ -234,7 +234,7 @@ experiments:
       instead of 5e-5 (fit.stages.1.weights.shape), so that the image can move the shape further from its
       landmark start (a 10 x stronger prior made MoMo-PRT's first fits worse). Local and MoMo-PRT only.
       Validation only: the test split has not seen it.
-    overrides: [experiment=benchmark_ict, fit.stages.1.weights.expression=5e-5,
+    overrides: [experiment=benchmark_ict, benchmark.fit_albedo=null, fit.stages.1.weights.expression=5e-5,
                 fit.stages.1.weights.shape=5e-6,
                 "benchmark.methods=[local,momo_prt]",
                 "momo_prt.checkpoint={runs}/train_benchmark/momoprt.safetensors", progress=false]
@@ -245,17 +245,19 @@ experiments:
     title: "Reconstruction, validation split, a strong expression prior in the photometric stage"
     script: reconstruction
     about: >-
-      The validation run before the current default, with one change, a lead for issue #11: the photometric
-      stage's expression prior at 5e-3 instead of 5e-5 (fit.stages.1.weights.expression), so that
-      blendshapes (the targets show 1-4) cannot explain shading the identity shape or the shadows should. Local and MoMo-PRT only. It gave the
-      lowest MoMo-PRT shape error of the leads and became the default (the validation run above has the same
-      local and MoMo-PRT fits).
-    overrides: [experiment=benchmark_ict, fit.stages.1.weights.expression=5e-3,
-                "benchmark.methods=[local,momo_prt]",
+      The former validation run (step 7 of docs/reconstruction.md) with one change, a lead for issue #11: the
+      photometric stage's expression prior at 5e-3 instead of 5e-5 (fit.stages.1.weights.expression), so
+      that blendshapes (the targets show 1-4) cannot explain shading the identity shape or the shadows
+      should. It gave the lowest MoMo-PRT shape error of the leads of its time and became the default (step
+      12, with full PRT), the fits without an albedo basis (benchmark.fit_albedo=null).
+    overrides: [experiment=benchmark_ict, benchmark.fit_albedo=null, fit.stages.1.weights.expression=5e-3,
                 "momo_prt.checkpoint={runs}/train_benchmark/momoprt.safetensors", progress=false]
     quick: [experiment=benchmark_tiny, fit.stages.1.weights.expression=5e-3, momo_prt.checkpoint=null]
     report: benchmark.md
-    figures: [shape_scatter.png]
+    figures: [shape_scatter.png, error_maps.png]
+    summary:
+      "reconstruction (validation, no albedo basis): MoMo-PRT shape RMS, mm": means.momo_prt.shape
+      "reconstruction (validation, no albedo basis): local shape RMS, mm": means.local.shape
   reconstruction_photometric_priors:
     title: "Reconstruction, validation split, both photometric-stage priors changed"
     script: reconstruction
@@ -264,7 +266,7 @@ experiments:
       fit.stages.1.weights.expression=5e-3), a candidate for the defaults (issue #11): the expression prior
       alone gave the lower MoMo-PRT shape error and became the default. Local and MoMo-PRT only. Validation
       only: the test split has not seen it.
-    overrides: [experiment=benchmark_ict, fit.stages.1.weights.shape=5e-6,
+    overrides: [experiment=benchmark_ict, benchmark.fit_albedo=null, fit.stages.1.weights.shape=5e-6,
                 fit.stages.1.weights.expression=5e-3,
                 "benchmark.methods=[local,momo_prt]",
                 "momo_prt.checkpoint={runs}/train_benchmark/momoprt.safetensors", progress=false]
@@ -276,11 +278,12 @@ experiments:
     title: "Reconstruction, validation split, a smooth albedo basis in the fits"
     script: reconstruction
     about: >-
-      The validation run with one change, a lead for issue #11: the fits get a smooth albedo basis on the face
-      (benchmark.fit_albedo: quadratic polynomials of the position per channel, a unit coefficient changing
-      the albedo by 10 % RMS), because half of the targets have a smoothly varying skin albedo that the
-      embedded model's albedo cannot express, so the image term would explain it by shape. Local and MoMo-PRT
-      only. Validation only: the test split has not seen it.
+      Step 12's validation run with one change, a lead for issue #11: the fits get a smooth albedo basis on
+      the face (benchmark.fit_albedo: quadratic polynomials of the position per channel, a unit coefficient
+      changing the albedo by 10 % RMS), because half of the targets have a smoothly varying skin albedo that
+      the embedded model's albedo cannot express, so the image term would explain it by shape. Local and
+      MoMo-PRT only. It lowered MoMo-PRT's shape error and became the default (step 13: the validation run
+      above has the same local and MoMo-PRT fits).
     overrides: [experiment=benchmark_ict, "benchmark.fit_albedo={degree:2,std:0.1,regions:[face]}",
                 "benchmark.methods=[local,momo_prt]",
                 "momo_prt.checkpoint={runs}/train_benchmark/momoprt.safetensors", progress=false]
@@ -292,11 +295,11 @@ experiments:
     title: "Reconstruction, validation split, a 10 x stronger photometric expression prior"
     script: reconstruction
     about: >-
-      The validation run with one change, a lead for issue #11: the photometric stage's expression prior at
-      5e-2 instead of the default 5e-3 (fit.stages.1.weights.expression), the next point on the axis that
-      gave the default (100 x the former 5e-5). Local and MoMo-PRT only. Validation only: the test split has
-      not seen it.
-    overrides: [experiment=benchmark_ict, fit.stages.1.weights.expression=5e-2,
+      Step 12's validation run with one change, a lead for issue #11: the photometric stage's expression
+      prior at 5e-2 instead of 5e-3 (fit.stages.1.weights.expression), the next point on the axis that gave
+      step 12 (100 x the former 5e-5); no albedo basis (benchmark.fit_albedo=null). Local and MoMo-PRT only.
+      Not kept; the test split has not seen it.
+    overrides: [experiment=benchmark_ict, benchmark.fit_albedo=null, fit.stages.1.weights.expression=5e-2,
                 "benchmark.methods=[local,momo_prt]",
                 "momo_prt.checkpoint={runs}/train_benchmark/momoprt.safetensors", progress=false]
     quick: [experiment=benchmark_tiny, fit.stages.1.weights.expression=5e-2, momo_prt.checkpoint=null]
@@ -320,6 +323,38 @@ experiments:
       "reconstruction (test): MoMo-PRT vs local shape, one-sided Wilcoxon p": tests.momo_prt_vs_local:shape.p_less
       "reconstruction (test): MoMo-PRT vs local shape, relative change of the means (goal -0.15)": tests.momo_prt_vs_local:shape.relative_change_of_means
       "reconstruction (test): MoMo-PRT shape / mean-shape baseline (goal 0.55)": goals.momo_prt_shape_relative_to_mean_shape
+  reconstruction_test_no_albedo:
+    title: "Reconstruction, test split, without the albedo basis"
+    script: reconstruction
+    about: >-
+      The test split's second run, with the settings of step 12 of docs/reconstruction.md (no albedo basis in
+      the fits, benchmark.fit_albedo=null), kept because the test split was run with them before step 13
+      added the basis; nothing was chosen on it.
+    overrides: [experiment=benchmark_ict, benchmark.fit_albedo=null, benchmark.split=test,
+                "momo_prt.checkpoint={runs}/train_benchmark/momoprt.safetensors", progress=false]
+    quick: [experiment=benchmark_tiny, benchmark.split=test, momo_prt.checkpoint=null]
+    report: benchmark.md
+    figures: [shape_scatter.png, error_maps.png]
+    summary:
+      "reconstruction (test, no albedo basis): MoMo-PRT shape RMS, mm": means.momo_prt.shape
+      "reconstruction (test, no albedo basis): local shape RMS, mm": means.local.shape
+      "reconstruction (test, no albedo basis): MoMo-PRT vs local shape, relative change of the means": tests.momo_prt_vs_local:shape.relative_change_of_means
+  reconstruction_test_former:
+    title: "Reconstruction, test split, the former photometric expression prior"
+    script: reconstruction
+    about: >-
+      The test split's first run, with the settings of step 7 of docs/reconstruction.md (the photometric
+      stage's expression prior at its former 5e-5, no albedo basis), kept because the test split was run with
+      them before steps 12 and 13 changed them; nothing was chosen on it.
+    overrides: [experiment=benchmark_ict, benchmark.fit_albedo=null, benchmark.split=test,
+                fit.stages.1.weights.expression=5e-5,
+                "momo_prt.checkpoint={runs}/train_benchmark/momoprt.safetensors", progress=false]
+    quick: [experiment=benchmark_tiny, benchmark.split=test, momo_prt.checkpoint=null]
+    report: benchmark.md
+    figures: [shape_scatter.png]
+    summary:
+      "reconstruction (test, former expression prior): MoMo-PRT shape RMS, mm": means.momo_prt.shape
+      "reconstruction (test, former expression prior): local shape RMS, mm": means.local.shape
   same_renderer_ict:
     title: "Same-renderer Table 2 (favourable protocol, for reference only)"
     script: reconstruction

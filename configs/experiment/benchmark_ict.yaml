@@ -1,9 +1,11 @@
 # @package _global_
 # primary: reconstruction
 # The independent reconstruction benchmark on ICT-FaceKit (issue #11) with the settings chosen on the
-# validation split (see docs/results.md, "Reconstruction on independent targets"): antialiased silhouettes
-# and the image loss on a face mask from the target's landmarks, against the model's own face region without
-# antialiasing (both runs' commands and numbers are in docs/results.md).
+# validation split (docs/reconstruction.md; the runs' commands and numbers are in docs/results.md):
+# antialiased silhouettes and the image loss on a face mask from the target's landmarks (against the model's
+# own face region without antialiasing), and a smooth albedo basis on the face (quadratic polynomials of the
+# position per channel, 10 % RMS per unit coefficient), since half of the targets have a smoothly varying
+# skin albedo that the embedded model's albedo cannot express (against none: benchmark.fit_albedo=null).
 #
 #   python scripts/reconstruction.py experiment=benchmark_ict momo_prt.checkpoint=<all-component checkpoint>
 #   python scripts/reconstruction.py experiment=benchmark_ict benchmark.split=test ...   # final numbers only
@@ -18,3 +20,4 @@ fitter:
 benchmark:
   loss_pixels: landmarks
   full_prt_targets: 10
+  fit_albedo: {degree: 2, std: 0.1, regions: [face]}
