@@ -142,6 +142,18 @@ experiments:
     summary:
       "reconstruction (validation, landmark prior 0.5): MoMo-PRT shape RMS, mm": means.momo_prt.shape
       "reconstruction (validation, landmark prior 0.5): landmarks-only shape RMS, mm": means.landmarks.shape
+  reconstruction_landmark_prior:
+    title: "Reconstruction, validation split, the landmark stage's weak shape prior"
+    script: reconstruction
+    about: >-
+      Step 7 of docs/reconstruction.md: the former validation run (the section above) with the landmark
+      stage's shape prior at 0.02 instead of 0.5, near the MAP weight for 1 px landmark noise on 68 landmarks;
+      kept. The photometric stage's expression prior at its former 5e-5, no albedo basis.
+    overrides: [experiment=benchmark_ict, benchmark.fit_albedo=null, fit.stages.1.weights.expression=5e-5,
+                "momo_prt.checkpoint={runs}/train_benchmark/momoprt.safetensors", progress=false]
+    quick: [experiment=benchmark_tiny, momo_prt.checkpoint=null]
+    report: benchmark.md
+    figures: [shape_scatter.png, error_maps.png]
   reconstruction_ablation:
     title: "Reconstruction, validation split, before the chosen settings"
     script: reconstruction
