@@ -136,7 +136,7 @@ experiments:
     overrides: [experiment=benchmark_ict, benchmark.fit_albedo=null, fit.stages.1.weights.expression=5e-5,
                 fit.stages.0.weights.shape=0.5,
                 "momo_prt.checkpoint={runs}/train_benchmark/momoprt.safetensors", progress=false]
-    quick: [experiment=benchmark_tiny, momo_prt.checkpoint=null]
+    quick: [experiment=benchmark_tiny, benchmark.num_targets=1, momo_prt.checkpoint=null]
     report: benchmark.md
     figures: [shape_scatter.png, error_maps.png]
     summary:
@@ -151,7 +151,7 @@ experiments:
       kept. The photometric stage's expression prior at its former 5e-5, no albedo basis.
     overrides: [experiment=benchmark_ict, benchmark.fit_albedo=null, fit.stages.1.weights.expression=5e-5,
                 "momo_prt.checkpoint={runs}/train_benchmark/momoprt.safetensors", progress=false]
-    quick: [experiment=benchmark_tiny, momo_prt.checkpoint=null]
+    quick: [experiment=benchmark_tiny, benchmark.num_targets=1, momo_prt.checkpoint=null]
     report: benchmark.md
     figures: [shape_scatter.png, error_maps.png]
   reconstruction_ablation:
@@ -167,7 +167,7 @@ experiments:
                 fitter.antialias=false, benchmark.loss_pixels=model,
                 "benchmark.methods=[local,momo_prt]",
                 "momo_prt.checkpoint={runs}/train_benchmark/momoprt.safetensors", progress=false]
-    quick: [experiment=benchmark_tiny, momo_prt.checkpoint=null]
+    quick: [experiment=benchmark_tiny, benchmark.num_targets=1, momo_prt.checkpoint=null]
     report: benchmark.md
     figures: [shape_scatter.png]
     summary:
@@ -186,7 +186,8 @@ experiments:
                 fit.stages.0.weights.shape=0.5,
                 benchmark.forehead=0.3, "benchmark.methods=[local,momo_prt]",
                 "momo_prt.checkpoint={runs}/train_benchmark/momoprt.safetensors", progress=false]
-    quick: [experiment=benchmark_tiny, benchmark.loss_pixels=landmarks, benchmark.forehead=0.3,
+    quick: [experiment=benchmark_tiny, benchmark.num_targets=1,
+            benchmark.loss_pixels=landmarks, benchmark.forehead=0.3,
             momo_prt.checkpoint=null]
     report: benchmark.md
     figures: [shape_scatter.png, error_maps.png]
@@ -202,7 +203,8 @@ experiments:
                 fit.stages.0.weights.shape=0.5,
                 fit.stages.1.iterations=600, "benchmark.methods=[local,momo_prt]",
                 "momo_prt.checkpoint={runs}/train_benchmark/momoprt.safetensors", progress=false]
-    quick: [experiment=benchmark_tiny, fit.stages.1.iterations=120, momo_prt.checkpoint=null]
+    quick: [experiment=benchmark_tiny, benchmark.num_targets=1,
+            fit.stages.1.iterations=120, momo_prt.checkpoint=null]
     report: benchmark.md
     figures: [shape_scatter.png]
   reconstruction_pyramid:
@@ -217,7 +219,7 @@ experiments:
                 fit.stages.0.weights.shape=0.5,
                 loss.image.levels=3, "benchmark.methods=[local,momo_prt]",
                 "momo_prt.checkpoint={runs}/train_benchmark/momoprt.safetensors", progress=false]
-    quick: [experiment=benchmark_tiny, loss.image.levels=2, momo_prt.checkpoint=null]
+    quick: [experiment=benchmark_tiny, benchmark.num_targets=1, loss.image.levels=2, momo_prt.checkpoint=null]
     report: benchmark.md
     figures: [shape_scatter.png]
   reconstruction_anchor:
@@ -234,7 +236,8 @@ experiments:
                 fit.stages.1.weights.landmarks=1e-2,
                 "benchmark.methods=[local,momo_prt]",
                 "momo_prt.checkpoint={runs}/train_benchmark/momoprt.safetensors", progress=false]
-    quick: [experiment=benchmark_tiny, fit.stages.1.weights.landmarks=1e-2, momo_prt.checkpoint=null]
+    quick: [experiment=benchmark_tiny, benchmark.num_targets=1,
+            fit.stages.1.weights.landmarks=1e-2, momo_prt.checkpoint=null]
     report: benchmark.md
     figures: [shape_scatter.png]
   reconstruction_weak_prior:
@@ -250,7 +253,8 @@ experiments:
                 fit.stages.1.weights.shape=5e-6,
                 "benchmark.methods=[local,momo_prt]",
                 "momo_prt.checkpoint={runs}/train_benchmark/momoprt.safetensors", progress=false]
-    quick: [experiment=benchmark_tiny, fit.stages.1.weights.shape=5e-6, momo_prt.checkpoint=null]
+    quick: [experiment=benchmark_tiny, benchmark.num_targets=1,
+            fit.stages.1.weights.shape=5e-6, momo_prt.checkpoint=null]
     report: benchmark.md
     figures: [shape_scatter.png]
   reconstruction_expression_prior:
@@ -264,7 +268,8 @@ experiments:
       12, with full PRT), the fits without an albedo basis (benchmark.fit_albedo=null).
     overrides: [experiment=benchmark_ict, benchmark.fit_albedo=null, fit.stages.1.weights.expression=5e-3,
                 "momo_prt.checkpoint={runs}/train_benchmark/momoprt.safetensors", progress=false]
-    quick: [experiment=benchmark_tiny, fit.stages.1.weights.expression=5e-3, momo_prt.checkpoint=null]
+    quick: [experiment=benchmark_tiny, benchmark.num_targets=1,
+            fit.stages.1.weights.expression=5e-3, momo_prt.checkpoint=null]
     report: benchmark.md
     figures: [shape_scatter.png, error_maps.png]
     summary:
@@ -282,7 +287,8 @@ experiments:
                 fit.stages.1.weights.expression=5e-3,
                 "benchmark.methods=[local,momo_prt]",
                 "momo_prt.checkpoint={runs}/train_benchmark/momoprt.safetensors", progress=false]
-    quick: [experiment=benchmark_tiny, fit.stages.1.weights.shape=5e-6, fit.stages.1.weights.expression=5e-3,
+    quick: [experiment=benchmark_tiny, benchmark.num_targets=1,
+            fit.stages.1.weights.shape=5e-6, fit.stages.1.weights.expression=5e-3,
             momo_prt.checkpoint=null]
     report: benchmark.md
     figures: [shape_scatter.png]
@@ -299,7 +305,8 @@ experiments:
     overrides: [experiment=benchmark_ict, "benchmark.fit_albedo={degree:2,std:0.1,regions:[face]}",
                 "benchmark.methods=[local,momo_prt]",
                 "momo_prt.checkpoint={runs}/train_benchmark/momoprt.safetensors", progress=false]
-    quick: [experiment=benchmark_tiny, "benchmark.fit_albedo={degree:1,std:0.1,regions:[face]}",
+    quick: [experiment=benchmark_tiny, benchmark.num_targets=1,
+            "benchmark.fit_albedo={degree:1,std:0.1,regions:[face]}",
             momo_prt.checkpoint=null]
     report: benchmark.md
     figures: [shape_scatter.png]
@@ -314,7 +321,8 @@ experiments:
     overrides: [experiment=benchmark_ict, benchmark.fit_albedo=null, fit.stages.1.weights.expression=5e-2,
                 "benchmark.methods=[local,momo_prt]",
                 "momo_prt.checkpoint={runs}/train_benchmark/momoprt.safetensors", progress=false]
-    quick: [experiment=benchmark_tiny, fit.stages.1.weights.expression=5e-2, momo_prt.checkpoint=null]
+    quick: [experiment=benchmark_tiny, benchmark.num_targets=1,
+            fit.stages.1.weights.expression=5e-2, momo_prt.checkpoint=null]
     report: benchmark.md
     figures: [shape_scatter.png]
   reconstruction_test:
@@ -344,7 +352,8 @@ experiments:
       added the basis; nothing was chosen on it.
     overrides: [experiment=benchmark_ict, benchmark.fit_albedo=null, benchmark.split=test,
                 "momo_prt.checkpoint={runs}/train_benchmark/momoprt.safetensors", progress=false]
-    quick: [experiment=benchmark_tiny, benchmark.split=test, momo_prt.checkpoint=null]
+    quick: [experiment=benchmark_tiny, benchmark.num_targets=1,
+            benchmark.split=test, momo_prt.checkpoint=null]
     report: benchmark.md
     figures: [shape_scatter.png, error_maps.png]
     summary:
@@ -361,7 +370,8 @@ experiments:
     overrides: [experiment=benchmark_ict, benchmark.fit_albedo=null, benchmark.split=test,
                 fit.stages.1.weights.expression=5e-5,
                 "momo_prt.checkpoint={runs}/train_benchmark/momoprt.safetensors", progress=false]
-    quick: [experiment=benchmark_tiny, benchmark.split=test, momo_prt.checkpoint=null]
+    quick: [experiment=benchmark_tiny, benchmark.num_targets=1,
+            benchmark.split=test, momo_prt.checkpoint=null]
     report: benchmark.md
     figures: [shape_scatter.png]
     summary:
