@@ -175,6 +175,23 @@ def test_fit_optimised_light_and_lbfgs(model, scene):
         assert img[-1] < img[0] and _finite_history(res), kw
 
 
+def test_a_stage_optimizer_overrides_the_schedules(model, scene):
+    """``Stage.optimizer`` picks the stage's optimiser: an L-BFGS stage inside an Adam schedule is exactly
+    the same fit as that stage in an L-BFGS schedule, and not Adam's."""
+    target = render(scene["vertices"], model.faces, scene["albedo"], side_light(3), scene["camera"]).image
+    sched = tiny_schedule(3, 3)
+    photometric = replace(sched.stages[-1], optimizer="lbfgs")
+    own = replace(sched, stages=[photometric])
+    whole = replace(sched, stages=[sched.stages[-1]], optimizer="lbfgs")
+    adam = replace(sched, stages=[sched.stages[-1]])
+    res = {k: fit(target, model, scene["camera"], scene["landmarks"], schedule=s, progress=False)
+           for k, s in (("own", own), ("whole", whole), ("adam", adam))}
+    assert torch.equal(res["own"].shape, res["whole"].shape)
+    assert not torch.allclose(res["own"].shape, res["adam"].shape)
+    with pytest.raises(ValueError, match=r"stage 'p': optimizer: expected one of"):
+        Stage("p", optimizer="sgd")
+
+
 def test_fit_recovers_a_shape_better_than_the_mean(model, scene):
     """A local-model target is explained exactly at the truth: the fitted face is much closer to it than
     the mean face the fit starts from (a tiny image constrains the 24 shape components only loosely)."""

@@ -3,12 +3,14 @@
 from __future__ import annotations
 
 import json
+from dataclasses import replace
 from pathlib import Path
 
 import pytest
 import torch
 
 from momoprt_torch.experiments import reconstruction as R
+from momoprt_torch.fitting import FitLoss, Schedule
 from momoprt_torch.fitting.landmarks import landmark_face_mask
 from momoprt_torch.rendering import mitsuba as mb
 
@@ -130,6 +132,23 @@ def test_target_folder_errors_name_the_file(tmp_path):
     (folder / "face_mask.png").unlink()
     with pytest.raises(R.TargetError, match=r"face_mask\.png: missing"):
         R.load_target(folder)
+
+
+def test_fit_settings_hashes_are_those_of_earlier_runs():
+    """Cached fits are found by these hashes, so a field added to the settings later (a stage's own
+    ``optimizer``) must leave them as they were at its default: the values pinned here are those of the
+    code before it (commit 397faca)."""
+    h = R.fit_settings_hashes(Schedule.default(), FitLoss(), {"antialias": True},
+                              {"coefficients": ["shape_0"], "kind": "matrix", "fingerprint": "x"},
+                              ["local", "momo_prt"], {"loss_pixels": "landmarks"})
+    assert h == {"mean_shape": "mean_shape", "landmarks": "e6620f27c9b3", "local": "014a38476c6d",
+                 "momo_prt": "da6ceb57d586"}
+    lbfgs = Schedule.default()
+    lbfgs.stages[1] = replace(lbfgs.stages[1], optimizer="lbfgs")
+    h2 = R.fit_settings_hashes(lbfgs, FitLoss(), {"antialias": True},
+                               {"coefficients": ["shape_0"], "kind": "matrix", "fingerprint": "x"},
+                               ["local", "momo_prt"], {"loss_pixels": "landmarks"})
+    assert h2["landmarks"] == h["landmarks"] and h2["local"] != h["local"]
 
 
 def test_settings_validation():

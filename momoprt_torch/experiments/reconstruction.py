@@ -1359,6 +1359,15 @@ def _hashed_fitter(fitter: Mapping[str, Any]) -> dict:
     return out
 
 
+def _hashed_schedule(schedule) -> dict:
+    """``asdict(schedule)`` without stage fields that joined later and are at their default (a stage's own
+    ``optimizer``), so that runs made before them resume."""
+    out = asdict(schedule)
+    out["stages"] = [{k: v for k, v in st.items() if not (k == "optimizer" and v is None)}
+                     for st in out["stages"]]
+    return out
+
+
 def _digest(obj) -> str:
     return hashlib.sha256(json.dumps(obj, sort_keys=True, default=str).encode()).hexdigest()[:12]
 
@@ -1377,9 +1386,10 @@ def fit_settings_hashes(schedule, loss, fitter: Mapping[str, Any], transfer_info
               "landmark_loss": [getattr(getattr(loss, "landmarks", None), k,
                                         None) for k in ("robust", "scale")]}
     lm_fitter = {k: v for k, v in dict(fitter).items() if k not in RENDER_OPTIONS}
-    hashes = {"mean_shape": "mean_shape", "landmarks": _digest({"schedule": asdict(lm_schedule), **losses,
-                                                                "fitter": lm_fitter})}
-    photo = {"schedule": asdict(schedule), **losses, "fitter": dict(fitter), "extra": dict(extra or {})}
+    landmarks = {"schedule": _hashed_schedule(lm_schedule), **losses, "fitter": lm_fitter}
+    hashes = {"mean_shape": "mean_shape", "landmarks": _digest(landmarks)}
+    photo = {"schedule": _hashed_schedule(schedule), **losses, "fitter": dict(fitter),
+             "extra": dict(extra or {})}
     transfer = {k: transfer_info.get(k) for k in ("coefficients", "kind", "fingerprint")}
     for m in methods:
         hashes[m] = _digest({**photo, "method": m, **({"transfer": transfer} if m == "momo_prt" else {})})

@@ -162,7 +162,7 @@ def _skip_reason(stage: Stage, params: list, has_data_term: bool) -> str | None:
 
 def _optimizer(schedule: Schedule, stage: Stage, params: list[tuple[str, nn.Parameter]]):
     """The stage's optimiser and, for Adam, its exponential step-size decay (``None`` for L-BFGS)."""
-    if schedule.optimizer == "lbfgs":
+    if (stage.optimizer or schedule.optimizer) == "lbfgs":
         return torch.optim.LBFGS([p for _, p in params], **dict(schedule.lbfgs)), None
     opt = torch.optim.Adam(
         [{"params": [p], "lr": schedule.lr[g] * stage.lr_scale, "name": g} for g, p in params]

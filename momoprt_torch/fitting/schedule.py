@@ -51,6 +51,8 @@ class Stage:
         weights: :class:`FitLoss` weight overrides for this stage (e.g. ``{"image": 0}``).
         lr_scale: multiplies every step size of the schedule.
         tolerance: early stopping threshold (``None``: the schedule's).
+        optimizer: ``"adam"`` or ``"lbfgs"`` for this stage (``None``: the schedule's), e.g. Adam for the
+            landmark stage from a rough pose and L-BFGS for the photometric stage near the optimum.
     """
 
     name: str = "stage"
@@ -59,8 +61,12 @@ class Stage:
     weights: dict[str, float] = field(default_factory=dict)
     lr_scale: float = 1.0
     tolerance: float | None = None
+    optimizer: str | None = None
 
     def __post_init__(self) -> None:
+        if self.optimizer is not None and self.optimizer not in OPTIMIZERS:
+            raise ValueError(f"stage {self.name!r}: optimizer: expected one of {OPTIMIZERS} or None, got "
+                             f"{self.optimizer!r}")
         self.optimise = tuple(self.optimise)
         unknown = set(self.optimise) - set(PARAMETER_GROUPS)
         if unknown:
@@ -92,7 +98,7 @@ class Schedule:
 
     Attributes:
         stages: the :class:`Stage` s, run in order.
-        optimizer: ``"adam"`` or ``"lbfgs"``.
+        optimizer: ``"adam"`` or ``"lbfgs"`` (a stage's own ``optimizer`` takes precedence).
         lr: Adam step size per parameter group (missing groups use :data:`DEFAULT_LR`).
         lr_decay: step size at the end of a stage relative to its start (exponential decay; 1 = constant).
         tolerance: early stopping: a stage ends when the best loss of the last ``window`` iterations
