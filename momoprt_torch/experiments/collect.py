@@ -210,6 +210,34 @@ class CollectedRuns:
 
 
 # ------------------------------------------------------------------------------------------------ parsing
+def _flatten_into(out: dict[str, Any], prefix: str, v: Any, sep: str, max_list: int) -> None:
+    """Add the flattened keys of ``v`` under ``prefix`` to ``out`` (see :func:`flatten_metrics`)."""
+    if isinstance(v, Mapping):
+        if not v:
+            out[prefix or "value"] = "{}"
+        for k, x in v.items():
+            _flatten_into(out, f"{prefix}{sep}{k}" if prefix else str(k), x, sep, max_list)
+    elif isinstance(v, (list, tuple)):
+        key = prefix or "value"
+        if not v:
+            out[key] = "[]"
+        elif len(v) <= max_list:
+            for i, x in enumerate(v):
+                _flatten_into(out, f"{key}{sep}{i}", x, sep, max_list)
+        elif all(_is_number(x) for x in v):
+            finite = [float(x) for x in v if math.isfinite(float(x))]
+            out[f"{key}{sep}len"] = len(v)
+            out[f"{key}{sep}mean"] = math.fsum(finite) / len(finite) if finite else math.nan
+            out[f"{key}{sep}min"] = min(finite) if finite else math.nan
+            out[f"{key}{sep}max"] = max(finite) if finite else math.nan
+        else:
+            out[f"{key}{sep}len"] = len(v)
+    elif v is None or isinstance(v, (bool, int, float)):
+        out[prefix or "value"] = v
+    else:
+        out[prefix or "value"] = str(v)
+
+
 def flatten_metrics(obj: Any, *, max_list: int = 16, sep: str = ".") -> dict[str, Any]:
     """Flatten nested metrics to ``{dotted.key: value}``.
 
@@ -223,34 +251,7 @@ def flatten_metrics(obj: Any, *, max_list: int = 16, sep: str = ".") -> dict[str
         {'a.b': 1.5, 'a.c.0': 1, 'a.c.1': 2, 'name': 'x'}
     """
     out: dict[str, Any] = {}
-
-    def rec(prefix: str, v: Any) -> None:
-        if isinstance(v, Mapping):
-            if not v:
-                out[prefix or "value"] = "{}"
-            for k, x in v.items():
-                rec(f"{prefix}{sep}{k}" if prefix else str(k), x)
-        elif isinstance(v, (list, tuple)):
-            key = prefix or "value"
-            if not v:
-                out[key] = "[]"
-            elif len(v) <= max_list:
-                for i, x in enumerate(v):
-                    rec(f"{key}{sep}{i}", x)
-            elif all(_is_number(x) for x in v):
-                finite = [float(x) for x in v if math.isfinite(float(x))]
-                out[f"{key}{sep}len"] = len(v)
-                out[f"{key}{sep}mean"] = math.fsum(finite) / len(finite) if finite else math.nan
-                out[f"{key}{sep}min"] = min(finite) if finite else math.nan
-                out[f"{key}{sep}max"] = max(finite) if finite else math.nan
-            else:
-                out[f"{key}{sep}len"] = len(v)
-        elif v is None or isinstance(v, (bool, int, float)):
-            out[prefix or "value"] = v
-        else:
-            out[prefix or "value"] = str(v)
-
-    rec("", obj)
+    _flatten_into(out, "", obj, sep, max_list)
     return out
 
 

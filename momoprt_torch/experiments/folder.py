@@ -185,6 +185,21 @@ def _groups(items: Sequence[dict], batch_size: int) -> list[list[int]]:
     return out
 
 
+def _fit_group(items: Sequence[dict], idx: list[int], out: list, model, shading: str, camera, transfer,
+               opts: Mapping[str, Any]) -> None:
+    """Fit the equal-sized items ``idx`` in one batch; ``out[i] = (result, seconds)`` for each."""
+    t0 = time.perf_counter()
+    h, w = items[idx[0]]["image"].shape[:2]
+    cam = photo_camera(model, w, h, camera)
+    img = torch.stack([items[i]["image"] for i in idx])
+    lms = torch.stack([items[i]["landmarks"] for i in idx])
+    vis = torch.stack([items[i]["visible"].bool() for i in idx])
+    res = fit(img, model, cam, lms, vis, shading=shading, transfer=transfer, **opts)
+    secs = (time.perf_counter() - t0) / len(idx)
+    for k, i in enumerate(idx):
+        out[i] = (split_result(res, k) if len(idx) > 1 else res, secs)
+
+
 def fit_items(items: Sequence[dict], model, shading: str, *, batch_size: int = 4,
               camera: Mapping | None = None, transfer=None, fit_options: Mapping[str, Any] | None = None,
               progress=None) -> list[tuple[Any, float] | Exception]:
@@ -196,22 +211,9 @@ def fit_items(items: Sequence[dict], model, shading: str, *, batch_size: int = 4
     """
     opts = dict(fit_options or {})
     out: list[Any] = [None] * len(items)
-
-    def run(idx: list[int]) -> None:
-        t0 = time.perf_counter()
-        h, w = items[idx[0]]["image"].shape[:2]
-        cam = photo_camera(model, w, h, camera)
-        img = torch.stack([items[i]["image"] for i in idx])
-        lms = torch.stack([items[i]["landmarks"] for i in idx])
-        vis = torch.stack([items[i]["visible"].bool() for i in idx])
-        res = fit(img, model, cam, lms, vis, shading=shading, transfer=transfer, **opts)
-        secs = (time.perf_counter() - t0) / len(idx)
-        for k, i in enumerate(idx):
-            out[i] = (split_result(res, k) if len(idx) > 1 else res, secs)
-
     for idx in _groups(items, max(1, int(batch_size))):
         try:
-            run(idx)
+            _fit_group(items, idx, out, model, shading, camera, transfer, opts)
         except Exception as e:  # noqa: BLE001
             if len(idx) == 1:
                 log.warning("%s (%s): fit failed: %s", items[idx[0]]["name"], shading, e)
@@ -220,7 +222,7 @@ def fit_items(items: Sequence[dict], model, shading: str, *, batch_size: int = 4
             log.warning("batch of %d failed (%s); fitting its images one by one", len(idx), e)
             for i in idx:
                 try:
-                    run([i])
+                    _fit_group(items, [i], out, model, shading, camera, transfer, opts)
                 except Exception as e1:  # noqa: BLE001
                     log.warning("%s (%s): fit failed: %s", items[i]["name"], shading, e1)
                     out[i] = e1

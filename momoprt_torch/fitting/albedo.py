@@ -63,6 +63,15 @@ def mirror_vertices(vertices: torch.Tensor, max_distance: float = 2.0) -> torch.
 
 
 @torch.no_grad()
+def _solve_albedo(data: list, rhs: list, smooth, prior_weights: np.ndarray, prior: np.ndarray) -> np.ndarray:
+    """Per channel ``(D_c + S + diag(w)) a_c = r_c + w * prior_c``: the regularised albedo ``(V, 3)``."""
+    out = np.empty(prior.shape)
+    for c in range(3):
+        a = (data[c] + smooth + sp.diags(prior_weights)).tocsc()
+        out[:, c] = spla.spsolve(a, rhs[c] + prior_weights * prior[:, c])
+    return out
+
+
 def delit_albedo(
     image: torch.Tensor,
     vertices: torch.Tensor,
@@ -147,16 +156,8 @@ def delit_albedo(
         prior_np = prior.detach().cpu().double().numpy().copy()
     reg_s = float(smoothness) * scale * lap
 
-    def solve(pri: np.ndarray, r: np.ndarray) -> np.ndarray:
-        out = np.empty((nv, 3))
-        pw = float(prior_weight) * scale * r
-        for c in range(3):
-            a = (data[c] + reg_s + sp.diags(pw)).tocsc()
-            out[:, c] = spla.spsolve(a, rhs[c] + pw * pri[:, c])
-        return out
-
     r = np.ones(nv)
-    albedo = solve(prior_np, r)
+    albedo = _solve_albedo(data, rhs, reg_s, float(prior_weight) * scale * r, prior_np)
     if mirror is not None:
         check_shape(mirror, (nv,), "mirror")
         m = mirror.cpu().numpy()
@@ -167,7 +168,7 @@ def delit_albedo(
         if fill.any():
             prior_np[fill] = albedo[m[fill]]
             r = 1.0 + (float(mirror_weight) / float(prior_weight)) * gain * fill
-            albedo = solve(prior_np, r)
+            albedo = _solve_albedo(data, rhs, reg_s, float(prior_weight) * scale * r, prior_np)
     return {"albedo": torch.from_numpy(albedo).to(dt).clamp_min(0.0),
             "confidence": torch.from_numpy(conf).to(dt),
             "prior": torch.from_numpy(prior_np).to(dt), "pixels": torch.tensor(npx)}

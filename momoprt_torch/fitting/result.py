@@ -45,6 +45,10 @@ class FitStep:
     landmarks_valid: torch.Tensor
 
 
+def _as_list(x: torch.Tensor) -> list:
+    return x.detach().cpu().double().tolist()
+
+
 @dataclass
 class FitResult:
     """What :func:`fit` returns (tensors detached, on the fitter's device).
@@ -131,26 +135,22 @@ class FitResult:
 
     def to_dict(self) -> dict[str, Any]:
         """JSON-serialisable parameters, settings and timings (no images or meshes)."""
-
-        def lst(x):
-            return x.detach().cpu().double().tolist()
-
         return {
             "shading": self.shading,
             "light_mode": self.light_mode,
             "optimizer": self.optimizer,
             "coefficients": {
-                "shape": lst(self.shape),
-                "expression": lst(self.expression),
-                "color": lst(self.color),
+                "shape": _as_list(self.shape),
+                "expression": _as_list(self.expression),
+                "color": _as_list(self.color),
             },
-            "pose": {"axis_angle": lst(self.axis_angle), "translation": lst(self.translation)},
-            "light": lst(self.light),
+            "pose": {"axis_angle": _as_list(self.axis_angle), "translation": _as_list(self.translation)},
+            "light": _as_list(self.light),
             "camera": {
-                "focal": lst(self.camera.focal),
-                "principal": lst(self.camera.principal),
-                "rotation": lst(self.camera.rotation),
-                "translation": lst(self.camera.translation),
+                "focal": _as_list(self.camera.focal),
+                "principal": _as_list(self.camera.principal),
+                "rotation": _as_list(self.camera.rotation),
+                "translation": _as_list(self.camera.translation),
                 "width": self.camera.width,
                 "height": self.camera.height,
                 "orthographic": self.camera.orthographic,

@@ -258,11 +258,12 @@ def _h5_string(ds) -> str:
     raise ValueError(f"{ds.name}: expected a string, got {arr.dtype} array of shape {arr.shape}")
 
 
-def _statismo_version(f) -> tuple[int | None, int | None]:
-    def read(name):
-        return int(np.asarray(f[name][()]).reshape(-1)[0]) if name in f else None
+def _read_int(f, name: str) -> int | None:
+    return int(np.asarray(f[name][()]).reshape(-1)[0]) if name in f else None
 
-    return read("version/majorVersion"), read("version/minorVersion")
+
+def _statismo_version(f) -> tuple[int | None, int | None]:
+    return _read_int(f, "version/majorVersion"), _read_int(f, "version/minorVersion")
 
 
 def _read_statismo_part(f, part: str, n: int | None, k: int | None, path: Path):

@@ -171,6 +171,17 @@ def _polygons(mesh) -> tuple[np.ndarray, np.ndarray]:
     return out, out_uv
 
 
+def _stack_deltas(files: list[Path], neutral: np.ndarray, what: str, cache_dir: Path | None):
+    """The quantised deltas of the OBJ files ``files`` from ``neutral`` (all with its vertex count)."""
+    out = np.empty((len(files), neutral.shape[0], 3), np.float32)
+    for k, f in enumerate(files):
+        v = read_obj_vertices(f, cache_dir)
+        if v.shape != neutral.shape:
+            raise ValueError(f"{f}: expected {neutral.shape[0]} vertices like {_NEUTRAL}, got {v.shape[0]}")
+        out[k] = v
+    return quantize_deltas(out, neutral, what)
+
+
 def _read_obj_folder(folder: Path, vertex_indices: dict, identities=None, expressions=None,
                      cache_dir: Path | None = None) -> ICTGeometry:
     neutral_mesh = read_obj(folder / _NEUTRAL, cache_dir)
@@ -181,25 +192,16 @@ def _read_obj_folder(folder: Path, vertex_indices: dict, identities=None, expres
     ids = sorted(found_ids) if identities is None else list(identities)
     exprs = _canonical_expressions(others, vertex_indices) if expressions is None else list(expressions)
 
-    def stack(files: list[Path], what: str) -> np.ndarray:
-        out = np.empty((len(files), neutral.shape[0], 3), np.float32)
-        for k, f in enumerate(files):
-            v = read_obj_vertices(f, cache_dir)
-            if v.shape != neutral.shape:
-                raise ValueError(f"{f}: expected {neutral.shape[0]} vertices like {_NEUTRAL}, got "
-                                 f"{v.shape[0]}")
-            out[k] = v
-        return quantize_deltas(out, neutral, what)
-
     return ICTGeometry(
         neutral=neutral,
         polygons=polygons,
         uv=neutral_mesh.texcoords,
         polygon_uv=polygon_uv,
         identity_names=tuple(f"identity{i:03d}" for i in ids),
-        identity=stack([found_ids[i] for i in ids], f"{folder}: identity"),
+        identity=_stack_deltas([found_ids[i] for i in ids], neutral, f"{folder}: identity", cache_dir),
         expression_names=tuple(exprs),
-        expression=stack([folder / f"{n}.obj" for n in exprs], f"{folder}: expression"),
+        expression=_stack_deltas([folder / f"{n}.obj" for n in exprs], neutral, f"{folder}: expression",
+                                 cache_dir),
         vertex_indices=vertex_indices,
     )
 

@@ -41,6 +41,14 @@ def linear_combination(mean: torch.Tensor, basis: torch.Tensor, coeffs: torch.Te
     return out.reshape(coeffs.shape[0], v, 3)
 
 
+def _draw_normal(batch: int, n: int, total: int, sigma: float, dtype: torch.dtype, generator) -> torch.Tensor:
+    """``(batch, total)``: the first ``n`` columns N(0, sigma^2) (drawn in float64), the rest zero."""
+    out = torch.zeros(batch, total, dtype=dtype)
+    if n:
+        out[:, :n] = torch.randn(batch, n, generator=generator, dtype=torch.float64).to(dtype) * sigma
+    return out
+
+
 class MorphableModel(nn.Module):
     """A linear 3D morphable face model (shape, expression and albedo PCA).
 
@@ -243,21 +251,14 @@ class MorphableModel(nn.Module):
         ke = self.num_expression if num_expression is None else num_expression
         kc = self.num_color if num_color is None else num_color
         dt, dev = self.dtype, self.device
-
-        def draw(n: int, total: int) -> torch.Tensor:
-            out = torch.zeros(batch, total, dtype=dt)
-            if n:
-                out[:, :n] = torch.randn(batch, n, generator=generator, dtype=torch.float64).to(dt) * sigma
-            return out
-
-        expr = draw(ke, self.num_expression)
+        expr = _draw_normal(batch, ke, self.num_expression, sigma, dt, generator)
         if self.expression_range is not None:
             lo, hi = self.expression_range
             expr = (expr.abs() * 0.5).clamp(lo, hi)
         return {
-            "shape": draw(ks, self.num_shape).to(dev),
+            "shape": _draw_normal(batch, ks, self.num_shape, sigma, dt, generator).to(dev),
             "expression": expr.to(dev),
-            "color": draw(kc, self.num_color).to(dev),
+            "color": _draw_normal(batch, kc, self.num_color, sigma, dt, generator).to(dev),
         }
 
     # ------------------------------------------------------------------ regions and subsets

@@ -439,14 +439,7 @@ def bake_transfer(
             results = (f.result() for f in futures)
         else:
             scene = trace.build_scene(verts_np, faces_np, bool(robust))
-
-            def run(args):
-                p = trace.trace_chunk(scene, args[0], args[1], offset_used, local_np, basis_np,
-                                      MAX_RAYS_PER_BLOCK,
-                                       timing)
-                return trace.finish_chunk(p, args[1], args[2], bands, kind, num_rays, quadrature, lambert)
-
-            results = (run(args) for args in per_chunk)
+            results = (trace.bake_chunk(scene, *args, *shared, timing) for args in per_chunk)
         row = 0
         with tqdm(total=m, desc=f"bake {kind} ({num_rays} rays)", unit="vtx", disable=not progress,
                   leave=False, dynamic_ncols=True) as bar, trace.single_threaded_blas():

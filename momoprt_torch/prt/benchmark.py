@@ -74,17 +74,19 @@ def throughput(vertices, faces, normals, index, *, bands: int, kind: str, num_ra
             "rays": int(index.numel()) * num_rays, "repeats": rows, "median": med}
 
 
+def _cpu_ticks() -> tuple[int, int]:
+    """Idle (idle + iowait) and total CPU ticks of the machine so far, from ``/proc/stat``."""
+    with open("/proc/stat") as f:
+        vals = [int(x) for x in f.readline().split()[1:]]
+    return vals[3] + vals[4], sum(vals)
+
+
 def idle_fraction(seconds: float = 1.0) -> float:
     """Fraction of CPU time the whole machine spent idle over ``seconds`` (Linux ``/proc/stat``)."""
-    def snap():
-        with open("/proc/stat") as f:
-            vals = [int(x) for x in f.readline().split()[1:]]
-        return vals[3] + vals[4], sum(vals)
-
     try:
-        i0, t0 = snap()
+        i0, t0 = _cpu_ticks()
         time.sleep(seconds)
-        i1, t1 = snap()
+        i1, t1 = _cpu_ticks()
     except OSError:
         return math.nan
     return (i1 - i0) / max(1, t1 - t0)

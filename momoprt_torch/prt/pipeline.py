@@ -6,6 +6,7 @@ write that dict under ``cfg.paths.output_dir``.
 
 from __future__ import annotations
 
+import functools
 import logging
 import os
 import time
@@ -68,6 +69,14 @@ def _bake_kwargs(cfg) -> dict:
     return kw
 
 
+def _record_shard(events: dict[str, list], event: str, **info) -> None:
+    """The bake callback of :func:`bake_from_config`: which shards were baked and which skipped."""
+    if event == "shard_done":
+        events["baked"].append(info["shard"])
+    elif event == "shard_skipped":
+        events["skipped"].append(info["shard"])
+
+
 def bake_from_config(cfg) -> dict:
     """Bake (this job's share of) a training set as configured; verify it when complete.
 
@@ -83,17 +92,12 @@ def bake_from_config(cfg) -> dict:
         if cfg.get("out_dir")
         else training_set_dir(resolve_path(cfg.paths.cache_dir), model, settings)
     )
-    events = {"baked": [], "skipped": []}
-
-    def on_event(event: str, **info) -> None:
-        if event == "shard_done":
-            events["baked"].append(info["shard"])
-        elif event == "shard_skipped":
-            events["skipped"].append(info["shard"])
+    events: dict[str, list] = {"baked": [], "skipped": []}
 
     ts = bake_training_set(model, out, vertex_mask=mask, workers=int(cfg.workers),
                            worker_index=int(cfg.worker.index), worker_count=int(cfg.worker.count),
-                           progress=bool(cfg.progress), callback=on_event, **kw)
+                           progress=bool(cfg.progress), callback=functools.partial(_record_shard, events),
+                           **kw)
     metrics = {
         "out_dir": str(out), "model": model.name, "model_hash": model.model_hash(),
         "settings_hash": settings_hash(settings), "num_samples": ts.num_samples, "num_shards": ts.num_shards,

@@ -186,6 +186,12 @@ def ping(_: int) -> int:
     return os.getpid()
 
 
+def _exit_when_orphaned(parent_pid: int, interval: float) -> None:
+    while os.getppid() == parent_pid:
+        time.sleep(interval)
+    os._exit(1)
+
+
 def watch_parent(parent_pid: int, interval: float = 0.2) -> None:
     """Worker initializer: exit when the parent process is gone (even SIGKILLed, which runs no cleanup).
 
@@ -193,14 +199,10 @@ def watch_parent(parent_pid: int, interval: float = 0.2) -> None:
     would live on as an orphan; a daemon thread polls the parent id instead (portable, and unlike
     ``PR_SET_PDEATHSIG`` not tied to the thread that started the pool).
     """
-    def watch() -> None:
-        while os.getppid() == parent_pid:
-            time.sleep(interval)
-        os._exit(1)
-
     if os.getppid() != parent_pid:
         os._exit(1)
-    threading.Thread(target=watch, name="bake-parent-watch", daemon=True).start()
+    threading.Thread(target=_exit_when_orphaned, args=(parent_pid, interval), name="bake-parent-watch",
+                     daemon=True).start()
 
 
 # ---------------------------------------------------------------- SH bookkeeping (numpy, torch-free)
@@ -285,7 +287,8 @@ def finish_chunk(p: np.ndarray, rotations: np.ndarray, normals: np.ndarray, band
 
 
 def bake_chunk(scene, positions, rotations, normals, offset, local_dirs, basis, max_rays, bands, kind,
-               num_rays, quadrature, lambert):
-    """Trace and finish one chunk: ``(transfer (C, K) or (C, K, K) float32, ao (C,) float32)``."""
-    p = trace_chunk(scene, positions, rotations, offset, local_dirs, basis, max_rays)
+               num_rays, quadrature, lambert, timing: dict | None = None):
+    """Trace and finish one chunk: ``(transfer (C, K) or (C, K, K) float32, ao (C,) float32)``; ``timing``
+    as in :func:`trace_chunk`."""
+    p = trace_chunk(scene, positions, rotations, offset, local_dirs, basis, max_rays, timing)
     return finish_chunk(p, rotations, normals, bands, kind, num_rays, quadrature, lambert)

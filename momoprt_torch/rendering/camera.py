@@ -42,6 +42,21 @@ def _as_tensor(x, batch: int | None, shape: tuple[int, ...], name: str, dtype, d
     return t
 
 
+def _as_vector(x, name: str, dtype, device) -> torch.Tensor:
+    """A scalar or ``(B,)`` camera parameter as a ``(B,)`` tensor of ``dtype``."""
+    t = torch.as_tensor(x, dtype=dtype, device=device) if not isinstance(x, torch.Tensor) else x.to(dtype)
+    if t.dim() == 0:
+        t = t.reshape(1)
+    check_shape(t, (None,), name)
+    return t
+
+
+def _expand_batch(x: torch.Tensor, n: int, name: str) -> torch.Tensor:
+    if x.shape[0] not in (1, n):
+        raise ShapeError(f"{name}: expected batch size 1 or {n}, got {tuple(x.shape)}")
+    return x.expand(n, *x.shape[1:])
+
+
 @dataclass(frozen=True)
 class Camera:
     """A batch of ``B`` cameras sharing one image size.
@@ -144,36 +159,19 @@ class Camera:
         cx = width / 2.0 if cx is None else cx
         cy = height / 2.0 if cy is None else cy
 
-        def vec(x, name):
-            t = (
-                torch.as_tensor(x, dtype=dtype, device=device)
-                if not isinstance(x, torch.Tensor)
-                else x.to(dtype)
-            )
-            if t.dim() == 0:
-                t = t.reshape(1)
-            check_shape(t, (None,), name)
-            return t
-
-        f = [vec(fx, "fx"), vec(fy, "fy")]
-        c = [vec(cx, "cx"), vec(cy, "cy")]
+        f = [_as_vector(fx, "fx", dtype, device), _as_vector(fy, "fy", dtype, device)]
+        c = [_as_vector(cx, "cx", dtype, device), _as_vector(cy, "cy", dtype, device)]
         rot = torch.eye(3, dtype=dtype, device=device) if rotation is None else rotation
         tr = torch.zeros(3, dtype=dtype, device=device) if translation is None else translation
         rot = _as_tensor(rot, None, (3, 3), "rotation", dtype, device).to(dtype)
         tr = _as_tensor(tr, None, (3,), "translation", dtype, device).to(dtype)
         n = max([batch or 1, *(x.shape[0] for x in (*f, *c, rot, tr))])
-
-        def bc(x, name):
-            if x.shape[0] not in (1, n):
-                raise ShapeError(f"{name}: expected batch size 1 or {n}, got {tuple(x.shape)}")
-            return x.expand(n, *x.shape[1:])
-
-        focal = torch.stack([bc(f[0], "fx"), bc(f[1], "fy")], -1)
-        principal = torch.stack([bc(c[0], "cx"), bc(c[1], "cy")], -1)
+        focal = torch.stack([_expand_batch(f[0], n, "fx"), _expand_batch(f[1], n, "fy")], -1)
+        principal = torch.stack([_expand_batch(c[0], n, "cx"), _expand_batch(c[1], n, "cy")], -1)
         if near is None:
             near = 0.0 if orthographic else 1.0
-        return cls(focal, principal, bc(rot, "rotation"), bc(tr, "translation"), int(width), int(height),
-                   bool(orthographic), float(near))
+        return cls(focal, principal, _expand_batch(rot, n, "rotation"), _expand_batch(tr, n, "translation"),
+                   int(width), int(height), bool(orthographic), float(near))
 
     # ------------------------------------------------------------------ properties
     @property

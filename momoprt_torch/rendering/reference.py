@@ -21,6 +21,12 @@ __all__ = ["rasterize_reference"]
 _MAX_PAIRS = 50_000_000
 
 
+def _near_crossing(a: torch.Tensor, b: torch.Tensor, near: float) -> torch.Tensor:
+    """The point of each segment ``a -> b`` (``(..., 3)``) at ``z = near``."""
+    dz = torch.where(b[..., 2] != a[..., 2], b[..., 2] - a[..., 2], torch.ones_like(a[..., 2]))
+    return a + ((near - a[..., 2]) / dz).unsqueeze(-1) * (b - a)
+
+
 def _clip_near(p: torch.Tensor, near: float) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
     """Clip ``(B, F, 3, 3)`` camera-space triangles to ``z >= near``.
 
@@ -31,18 +37,13 @@ def _clip_near(p: torch.Tensor, near: float) -> tuple[torch.Tensor, torch.Tensor
     inside = z >= near
     count = inside.sum(-1)
 
-    def lerp(a, b):
-        t = ((near - a[..., 2]) / torch.where(b[..., 2] != a[..., 2], b[..., 2] - a[..., 2],
-                                              torch.ones_like(a[..., 2])))
-        return a + t.unsqueeze(-1) * (b - a)
-
     # Rotate corners so that the lone vertex (the only one in front, or the only one behind) is corner 0:
     # rotation keeps the winding.
     lone = torch.where(count == 1, inside.to(torch.int64).argmax(-1), (~inside).to(torch.int64).argmax(-1))
     order = (lone.unsqueeze(-1) + torch.arange(3, device=p.device)) % 3
     q = torch.gather(p, 2, order.unsqueeze(-1).expand(bsz, nf, 3, 3))
     a, b, c = q[:, :, 0], q[:, :, 1], q[:, :, 2]
-    ab, ca = lerp(a, b), lerp(c, a)
+    ab, ca = _near_crossing(a, b, near), _near_crossing(c, a, near)
     # one vertex in front: (a, ab, ca); two in front (a behind): (ab, b, c) and (ab, c, ca)
     one = torch.stack([a, ab, ca], 2)
     two_1 = torch.stack([ab, b, c], 2)
@@ -162,19 +163,11 @@ def rasterize_reference(
     e1 = tri[:, 1] - tri[:, 0]
     e2 = tri[:, 2] - tri[:, 0]
     # Solve origin + t * direction = p0 + b1 e1 + b2 e2 by Cramer's rule.
-    m = torch.stack([direction, -e1, -e2], -1)  # columns
+    cols = [direction, -e1, -e2]
     rhs = tri[:, 0] - origin
-    det = torch.linalg.det(m)
+    det = torch.linalg.det(torch.stack(cols, -1))
     det = torch.where(det != 0, det, torch.ones_like(det))
-
-    def replace_col(k):
-        cols = [direction, -e1, -e2]
-        cols[k] = rhs
-        return torch.linalg.det(torch.stack(cols, -1))
-
-    t = replace_col(0) / det
-    b1 = replace_col(1) / det
-    b2 = replace_col(2) / det
+    t, b1, b2 = (torch.linalg.det(torch.stack(cols[:k] + [rhs] + cols[k + 1:], -1)) / det for k in range(3))
     bary_p = torch.stack([1 - b1 - b2, b1, b2], -1)
     depth_p = origin[:, 2] + t * direction[:, 2]
     return Fragments(tri_id, pix, bary_p, fid, bidx, faces.index_select(0, fid), depth_p)
