@@ -323,26 +323,36 @@ def test_random_scenes_of_every_size_match_reference():
         assert torch.allclose(a.bary[~diff], b.bary[~diff], atol=1e-6), seed
 
 
-def test_interpolate_pixels_matches_explicit_gather_with_gradients():
-    """The fused embedding_bag path against the obvious per-corner gather, batched, float64, gradients to
-    the attributes and (through the barycentrics) to the vertices."""
+@pytest.mark.parametrize("channels", [5, 81])
+@pytest.mark.parametrize("narrow", [True, False])
+def test_interpolate_pixels_matches_explicit_gather_with_gradients(channels, narrow, monkeypatch):
+    """Both backward paths of the fused embedding_bag (its own, and the scatter-add one for narrow
+    attributes) against the obvious per-corner gather, batched and shared, float64, gradients to the
+    attributes and (through the barycentrics) to the vertices."""
     from momoprt_torch import load_model
-    from momoprt_torch.rendering import face_camera, interpolate_pixels
+    from momoprt_torch.rendering import face_camera, interpolate_pixels, interpolation
 
+    monkeypatch.setattr(interpolation, "NARROW_CHANNELS", 1000 if narrow else 0)
     model = load_model("synthetic", resolution=16, dtype=torch.float64)
     gen = torch.Generator().manual_seed(0)
     verts = model(0.5 * torch.randn(2, model.num_shape, generator=gen, dtype=torch.float64),
                   torch.zeros(2, model.num_expression, dtype=torch.float64)).requires_grad_(True)
     frags = rasterize(verts, model.faces,
                       face_camera(24, distance=600.0, field_of_view_mm=260.0, dtype=torch.float64))
-    attrs = torch.randn(2, verts.shape[1], 5, generator=gen, dtype=torch.float64, requires_grad=True)
-    out = interpolate_pixels(attrs, frags)
-    flat, pv = attrs.reshape(-1, 5), frags.pixel_vertices + (frags.pixel_batch * verts.shape[1])[:, None]
-    ref = sum(flat[pv[:, i]] * frags.pixel_bary[:, i : i + 1] for i in range(3))
-    assert out.shape == (frags.pixel_index.numel(), 5)
-    torch.testing.assert_close(out, ref)
-    w = torch.randn_like(out)
-    g = torch.autograd.grad((out * w).sum(), (attrs, verts), retain_graph=True)
-    g_ref = torch.autograd.grad((ref * w).sum(), (attrs, verts))
-    for a, b in zip(g, g_ref):
-        torch.testing.assert_close(a, b)
+    for attrs in (torch.randn(2, verts.shape[1], channels, generator=gen, dtype=torch.float64),
+                  torch.randn(verts.shape[1], channels, generator=gen, dtype=torch.float64)):
+        attrs.requires_grad_(True)
+        out = interpolate_pixels(attrs, frags)
+        if attrs.dim() == 3:
+            flat = attrs.reshape(-1, channels)
+            pv = frags.pixel_vertices + (frags.pixel_batch * verts.shape[1])[:, None]
+        else:
+            flat, pv = attrs, frags.pixel_vertices
+        ref = sum(flat[pv[:, i]] * frags.pixel_bary[:, i : i + 1] for i in range(3))
+        assert out.shape == (frags.pixel_index.numel(), channels)
+        torch.testing.assert_close(out, ref)
+        w = torch.randn_like(out)
+        g = torch.autograd.grad((out * w).sum(), (attrs, verts), retain_graph=True)
+        g_ref = torch.autograd.grad((ref * w).sum(), (attrs, verts), retain_graph=True)
+        for a, b in zip(g, g_ref):
+            torch.testing.assert_close(a, b)

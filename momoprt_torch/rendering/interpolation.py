@@ -48,7 +48,37 @@ def interpolate_pixels(attributes: torch.Tensor, fragments: Fragments) -> torch.
     index = pv if offs is None else pv + offs[:, None]
     # One fused gather-and-weight kernel: ~9x faster forward (1.2x with backward) than three index_selects
     # at 30k pixels x 27 channels (the per-pixel 9x9 PRT shading); no double backward, which nothing needs.
+    # Its backward is slow for narrow attributes (it sorts the indices): a scatter-add is several times
+    # faster for 3 channels and still faster for the 27 of the 9x9 PRT shading; for the 81 of a transfer
+    # matrix embedding_bag's own wins (measured side by side on the default fit's iteration).
+    if flat.shape[-1] <= NARROW_CHANNELS and torch.is_grad_enabled() and (flat.requires_grad or
+                                                                         bary.requires_grad):
+        return _NarrowInterpolate.apply(flat, index, bary)
     return F.embedding_bag(index, flat, per_sample_weights=bary, mode="sum")
+
+
+#: attribute widths up to which :func:`interpolate_pixels` backpropagates by scatter-add
+NARROW_CHANNELS = 32
+
+
+class _NarrowInterpolate(torch.autograd.Function):
+    """``embedding_bag`` forward; backward by ``index_add_`` (attributes) and a batched dot (weights)."""
+
+    @staticmethod
+    def forward(ctx, flat: torch.Tensor, index: torch.Tensor, bary: torch.Tensor) -> torch.Tensor:
+        ctx.save_for_backward(flat, index, bary)
+        return F.embedding_bag(index, flat, per_sample_weights=bary, mode="sum")
+
+    @staticmethod
+    def backward(ctx, grad: torch.Tensor):
+        flat, index, bary = ctx.saved_tensors
+        grad_flat = grad_bary = None
+        if ctx.needs_input_grad[0]:
+            weighted = (bary.unsqueeze(-1) * grad.unsqueeze(1)).reshape(-1, grad.shape[-1])
+            grad_flat = flat.new_zeros(flat.shape).index_add_(0, index.reshape(-1), weighted)
+        if ctx.needs_input_grad[2]:
+            grad_bary = torch.bmm(flat[index], grad.unsqueeze(-1)).squeeze(-1)
+        return grad_flat, None, grad_bary
 
 
 def scatter_pixels(values: torch.Tensor, fragments: Fragments,
