@@ -77,7 +77,8 @@ class _NarrowInterpolate(torch.autograd.Function):
             weighted = (bary.unsqueeze(-1) * grad.unsqueeze(1)).reshape(-1, grad.shape[-1])
             grad_flat = flat.new_zeros(flat.shape).index_add_(0, index.reshape(-1), weighted)
         if ctx.needs_input_grad[2]:
-            grad_bary = torch.bmm(flat[index], grad.unsqueeze(-1)).squeeze(-1)
+            corners = flat.index_select(0, index.reshape(-1)).view(*index.shape, flat.shape[-1])
+            grad_bary = torch.bmm(corners, grad.unsqueeze(-1)).squeeze(-1)
         return grad_flat, None, grad_bary
 
 
