@@ -325,6 +325,34 @@ experiments:
             fit.stages.1.weights.expression=5e-2, momo_prt.checkpoint=null]
     report: benchmark.md
     figures: [shape_scatter.png]
+  reconstruction_longer_albedo:
+    title: "Reconstruction, validation split, a photometric stage twice as long with the albedo basis"
+    script: reconstruction
+    about: >-
+      The validation run (step 13 of docs/reconstruction.md, the smooth albedo basis) with one change, a lead
+      for issue #11: 600 photometric iterations instead of 300 (fit.stages.1.iterations; the step size decays
+      over the longer stage), because 7 of its 10 fits of each model stop at the 300-iteration cap. Local and
+      MoMo-PRT only. Not kept; the test split has not seen it.
+    overrides: [experiment=benchmark_ict, fit.stages.1.iterations=600, "benchmark.methods=[local,momo_prt]",
+                "momo_prt.checkpoint={runs}/train_benchmark/momoprt.safetensors", progress=false]
+    quick: [experiment=benchmark_tiny, benchmark.num_targets=1,
+            fit.stages.1.iterations=120, momo_prt.checkpoint=null]
+    report: benchmark.md
+    figures: [shape_scatter.png]
+  reconstruction_l2_image:
+    title: "Reconstruction, validation split, an L2 image loss"
+    script: reconstruction
+    about: >-
+      The validation run (step 13) with one change, a lead for issue #11: the image loss in L2
+      (loss.image.robust=l2) instead of Charbonnier at scale 0.01, which is L1-like at the fits' residuals
+      (about 0.03 linear): the targets' noise is path-tracing noise below 0.5 % of white, for which L2 is
+      the maximum-likelihood loss, and the closed-form light is an L2 solve. Local and MoMo-PRT only. The
+      test split has not seen it.
+    overrides: [experiment=benchmark_ict, loss.image.robust=l2, "benchmark.methods=[local,momo_prt]",
+                "momo_prt.checkpoint={runs}/train_benchmark/momoprt.safetensors", progress=false]
+    quick: [experiment=benchmark_tiny, benchmark.num_targets=1, loss.image.robust=l2, momo_prt.checkpoint=null]
+    report: benchmark.md
+    figures: [shape_scatter.png]
   reconstruction_test:
     title: "Reconstruction on independent targets: test split (final numbers)"
     script: reconstruction
