@@ -474,6 +474,47 @@ def _row_metrics(rows, equal_full: Mapping[str, Any], interp_top: Mapping[str, A
     return metrics
 
 
+def _face_and_camera(model, face: Mapping | None, width: int, camera: Mapping | None):
+    """The comparison's face (:func:`face_coefficients`), its vertices, albedo and normals, and the camera
+    framing it."""
+    coeffs = face_coefficients(model, **dict(face or {}))
+    with torch.no_grad():
+        verts = model(coeffs["shape"], coeffs["expression"])[0].to(_DTYPE)
+        albedo = model.albedo(coeffs["color"], clamp=True)[0].to(_DTYPE)
+        normals = model.vertex_normals(verts[None])[0]
+    cam = framing_camera(verts, int(width),
+                         **{"distance": 600.0, "field_of_view_mm": 260.0, **dict(camera or {})})
+    return coeffs, verts, albedo, normals, cam
+
+
+def _headline_metrics(model, width: int, light_name: str, negative: str, neg: Mapping,
+                      mcfg: MitsubaSettings, region_px: torch.Tensor, rows: Sequence[dict],
+                      measured: Mapping[str, float], jit: Mapping, reg, reg_info: Mapping, equal: Mapping,
+                      vs_full: Mapping) -> dict[str, Any]:
+    """The flat ``metrics.json`` of :func:`run_mitsuba_comparison`, before the per-row metrics;
+    ``measured``: the reference's time and noise, the mask agreement and the scene and first-frame times,
+    under their metric names."""
+    momo = next(r for r in rows if r["method"] == "momo_prt")
+    local = next(r for r in rows if r["method"] == "local")
+    return {
+        "model": model.name, "model_hash": model.model_hash(), "width": int(width), "light": light_name,
+        "negative_mode": negative, "light_negative_fraction": neg["fraction"],
+        "mitsuba_version": _machine().get("mitsuba"), "mitsuba_threads": mcfg.threads,
+        "pixel_sampling": mcfg.pixel_sampling, "reference_spp": int(mcfg.reference_spp),
+        **measured, "region_pixels": int(region_px.sum()),
+        "mitsuba_jit_compile_s": jit["compile_s"], "mitsuba_jit_codegen_s": jit["codegen_s"],
+        "mitsuba_kernels_compiled": jit["compiled"],
+        "mitsuba_kernels_cached": jit["cache_hits"],
+        "error_local": local["error_true"], "error_momo_prt": momo["error_true"],
+        "time_local_s": local["time_s"], "time_momo_prt_s": momo["time_s"],
+        "momo_prt_trained": bool(reg_info.get("trained")), "momo_prt_kind": reg.kind,
+        "equal_error_mitsuba_spp": equal["spp"], "equal_error_mitsuba_time_s": equal["time_s"],
+        "equal_error_how": equal["how"], "equal_error_speedup": equal["speedup"],
+        "momo_prt_vs_full_prt": vs_full.get("momo_prt"), "local_vs_full_prt": vs_full.get("local"),
+        "full_prt_reference": vs_full.get("reference"),
+    }
+
+
 def run_mitsuba_comparison(
     model,
     output_dir: str | Path,
@@ -539,22 +580,14 @@ def run_mitsuba_comparison(
     t_all = time.perf_counter()
     mb.import_mitsuba(str(mcfg.variant), threads=mcfg.threads)
 
-    # the face, camera, light
-    coeffs = face_coefficients(model, **dict(face or {}))
-    with torch.no_grad():
-        verts = model(coeffs["shape"], coeffs["expression"])[0].to(_DTYPE)
-        albedo = model.albedo(coeffs["color"], clamp=True)[0].to(_DTYPE)
-        normals = model.vertex_normals(verts[None])[0]
+    coeffs, verts, albedo, normals, cam = _face_and_camera(model, face, width, camera)
     faces = model.faces
-    cam = framing_camera(verts, int(width),
-                         **{"distance": 600.0, "field_of_view_mm": 260.0, **dict(camera or {})})
     light = (mb.lobe_light(bands=3, dtype=torch.float64) if light is None else light).to(torch.float64)
     bands = math.isqrt(light.shape[0])
     neg = mb.negative_radiance(light)
     light_sh = mb.clamped_light(light) if negative == "clamp" and neg["fraction"] > 0 else light
-    vertex_index = model.region_indices(None if regions is None else list(regions)).cpu()
     vmask = torch.zeros(model.num_vertices, dtype=torch.bool)
-    vmask[vertex_index] = True
+    vmask[model.region_indices(None if regions is None else list(regions)).cpu()] = True
     inside = vmask[faces].all(1)  # triangles of the region
 
     reg, reg_info = ensure_transfer(model, checkpoint, out, cache_dir, train, progress=progress)
@@ -602,26 +635,10 @@ def run_mitsuba_comparison(
 
     _write_csv(out / "pathtracer.csv", rows)
     momo = next(r for r in rows if r["method"] == "momo_prt")
-    local = next(r for r in rows if r["method"] == "local")
-    metrics: dict[str, Any] = {
-        "model": model.name, "model_hash": model.model_hash(), "width": int(width), "light": light_name,
-        "negative_mode": negative, "light_negative_fraction": neg["fraction"],
-        "mitsuba_version": _machine().get("mitsuba"), "mitsuba_threads": mcfg.threads,
-        "pixel_sampling": mcfg.pixel_sampling, "reference_spp": int(mcfg.reference_spp),
-        "reference_seconds": reference_s,
-        "reference_noise": noise, "region_pixels": int(region_px.sum()), "mask_agreement": mask_agreement,
+    metrics = _headline_metrics(model, width, light_name, negative, neg, mcfg, region_px, rows, {
+        "reference_seconds": reference_s, "reference_noise": noise, "mask_agreement": mask_agreement,
         "scene_build_s": scene_build_s, "mitsuba_first_frame_s": first_frame_s,
-        "mitsuba_second_frame_s": second_frame_s, "mitsuba_jit_compile_s": jit["compile_s"],
-        "mitsuba_jit_codegen_s": jit["codegen_s"], "mitsuba_kernels_compiled": jit["compiled"],
-        "mitsuba_kernels_cached": jit["cache_hits"],
-        "error_local": local["error_true"], "error_momo_prt": momo["error_true"],
-        "time_local_s": local["time_s"], "time_momo_prt_s": momo["time_s"],
-        "momo_prt_trained": bool(reg_info.get("trained")), "momo_prt_kind": reg.kind,
-        "equal_error_mitsuba_spp": equal["spp"], "equal_error_mitsuba_time_s": equal["time_s"],
-        "equal_error_how": equal["how"], "equal_error_speedup": equal["speedup"],
-        "momo_prt_vs_full_prt": vs_full.get("momo_prt"), "local_vs_full_prt": vs_full.get("local"),
-        "full_prt_reference": vs_full.get("reference"),
-    }
+        "mitsuba_second_frame_s": second_frame_s}, jit, reg, reg_info, equal, vs_full)
     metrics.update(_row_metrics(rows, equal_full, interp_top, interp))
     metrics["total_seconds"] = time.perf_counter() - t_all
     metrics = {k: (None if isinstance(v, float) and not math.isfinite(v) else v) for k, v in metrics.items()}
