@@ -831,12 +831,10 @@ def _order(methods: Mapping[str, Any]) -> list[str]:
     return full + rest
 
 
-def table1_markdown(metrics: Mapping[str, Any]) -> str:
-    """Markdown of a :func:`run_table1` result: the timing table with the stage breakdown, the ray-count
-    selection, the goals and the machine."""
+def _timing_lines(metrics: Mapping[str, Any]) -> list[str]:
+    """The timing table of :func:`table1_markdown` with its stage breakdown and notes."""
     methods = metrics["methods"]
     paper = metrics["paper"]["speedup"]
-    sel = metrics["ray_selection"]["selection"]
     n_def = metrics["settings"]["full_prt"]["default_rays"]
     lines = [
         (f"# Table 1: time to draw and render a model sample ({metrics['mesh/name']}, "
@@ -884,7 +882,13 @@ def table1_markdown(metrics: Mapping[str, Any]) -> str:
                    "render of the same transfer kind at the selected ray count (local: against matrix "
                    "full PRT)."),
               ""]
-    lines += ["## Ratios and goals", ""]
+    return lines
+
+
+def _ratio_lines(metrics: Mapping[str, Any]) -> list[str]:
+    """The ratios and goals section of :func:`table1_markdown`."""
+    methods, paper = metrics["methods"], metrics["paper"]["speedup"]
+    lines = ["## Ratios and goals", ""]
     for kind in ("matrix", "vector"):
         name = f"momo_prt_{kind}"
         if name not in methods:
@@ -904,7 +908,13 @@ def table1_markdown(metrics: Mapping[str, Any]) -> str:
     lines += [(f"- Paper (Table 1): MoMo-PRT {paper['momo_prt']:g}x, local {paper['local']:g}x faster "
                "than full "
                f"PRT (local {paper['local'] / paper['momo_prt']:.2f}x faster than MoMo-PRT).")]
-    lines += ["", "## Full-PRT ray count", ""]
+    return lines
+
+
+def _ray_count_lines(metrics: Mapping[str, Any]) -> list[str]:
+    """The full-PRT ray-count section of :func:`table1_markdown`."""
+    sel = metrics["ray_selection"]["selection"]
+    lines = ["", "## Full-PRT ray count", ""]
     sweep = metrics["ray_selection"].get("sweep")
     if sweep:
         lines += [
@@ -925,8 +935,13 @@ def table1_markdown(metrics: Mapping[str, Any]) -> str:
                   + f"{100 * sel['tolerance']:g} %)."]
     else:
         lines.append(f"Given: {sel['num_rays']} rays (not measured in this run).")
+    return lines
+
+
+def _machine_lines(metrics: Mapping[str, Any]) -> list[str]:
+    """The machine section of :func:`table1_markdown`."""
     ms, me = metrics["machine"]["start"], metrics["machine"]["end"]
-    lines += ["", "## Machine", "",
+    return ["", "## Machine", "",
               (f"torch {ms['torch']}, {ms['torch_threads']} torch thread(s) for local and MoMo-PRT, "
                "full PRT on "
                f"{metrics['full_prt/workers']} process(es); {ms['cpu_count']} cores; load average (1 min) "
@@ -935,6 +950,13 @@ def table1_markdown(metrics: Mapping[str, Any]) -> str:
                "timed round-robin (same faces, in turn); the machine was shared with other jobs, so "
                "the ratios "
                "are what holds up, not the absolute times.")]
+
+
+def table1_markdown(metrics: Mapping[str, Any]) -> str:
+    """Markdown of a :func:`run_table1` result: the timing table with the stage breakdown, the ray-count
+    selection, the goals and the machine."""
+    lines = (_timing_lines(metrics) + _ratio_lines(metrics) + _ray_count_lines(metrics)
+             + _machine_lines(metrics))
     return "\n".join(lines) + "\n"
 
 
