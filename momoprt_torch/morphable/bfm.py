@@ -322,6 +322,58 @@ def _read_statismo_part(f, part: str, n: int | None, k: int | None, path: Path):
     return m, b, noise, ds.shape[1]
 
 
+def _read_statismo_faces(f, n: int, path: Path) -> torch.Tensor:
+    """The ``(T, 3)`` triangles of ``shape/representer/cells``, checked against ``n`` vertices."""
+    if "shape/representer/points" in f:
+        pts = f["shape/representer/points"]
+        if pts.shape != (3, n):
+            raise ValueError(f"{path}: shape/representer/points: expected shape (3, {n}), got {pts.shape}")
+    cells = np.asarray(f["shape/representer/cells"][()])
+    if cells.ndim != 2 or cells.shape[0] != 3:
+        raise ValueError(
+            f"{path}: shape/representer/cells: expected shape (3, T) (0-based triangles), got {cells.shape}"
+        )
+    faces = torch.from_numpy(cells.T.astype(np.int64))
+    if faces.numel() and (int(faces.min()) < 0 or int(faces.max()) >= n):
+        raise ValueError(
+            f"{path}: shape/representer/cells: expected 0-based indices in [0, {n}), "
+            f"got [{int(faces.min())}, {int(faces.max())}]"
+        )
+    return faces
+
+
+def _statismo_landmarks(lm_json: str | None, shape_mean: torch.Tensor, max_distance: float, path: Path):
+    """``(iBUG-68 indices (68,), {name: vertex}, dropped names)`` from ``metadata/landmarks/json``: each
+    named point's nearest vertex, unless it is farther than ``max_distance`` mm from the mesh."""
+    lms = torch.full((NUM_LANDMARKS,), -1, dtype=torch.int64)
+    named: dict[str, int] = {}
+    dropped: list[str] = []
+    if lm_json is None:
+        return lms, named, dropped
+    try:
+        entries = json.loads(lm_json)
+        pts = torch.tensor([e["coordinates"] for e in entries], dtype=torch.float64).reshape(-1, 3)
+        names = [str(e["id"]) for e in entries]
+    except (ValueError, KeyError, TypeError) as exc:
+        raise ValueError(
+            f"{path}: metadata/landmarks/json: expected a JSON list of "
+            f"{{'id': name, 'coordinates': [x, y, z]}} ({exc})"
+        ) from exc
+    if names:
+        idx, dist = _nearest_vertices(pts, shape_mean)
+        for name, i, d in zip(names, idx.tolist(), dist.tolist()):
+            if d > max_distance:
+                dropped.append(name)
+                continue
+            named[name] = i
+            if name in BFM_TO_IBUG68:
+                lms[BFM_TO_IBUG68[name]] = i
+    if dropped:
+        logger.info("%s: landmarks farther than %.1f mm from the mesh dropped: %s", path, max_distance,
+                    dropped)
+    return lms, named, dropped
+
+
 def load_bfm2017(
     path: str | os.PathLike,
     landmarks=None,
@@ -378,24 +430,7 @@ def load_bfm2017(
             f, "shape", None, num_shape, path
         )
         n = shape_mean.shape[0]
-        if "shape/representer/points" in f:
-            pts = f["shape/representer/points"]
-            if pts.shape != (3, n):
-                raise ValueError(
-                    f"{path}: shape/representer/points: expected shape (3, {n}), got {pts.shape}"
-                )
-        cells = np.asarray(f["shape/representer/cells"][()])
-        if cells.ndim != 2 or cells.shape[0] != 3:
-            raise ValueError(
-                f"{path}: shape/representer/cells: expected shape (3, T) (0-based triangles), "
-                f"got {cells.shape}"
-            )
-        faces = torch.from_numpy(cells.T.astype(np.int64))
-        if faces.numel() and (int(faces.min()) < 0 or int(faces.max()) >= n):
-            raise ValueError(
-                f"{path}: shape/representer/cells: expected 0-based indices in [0, {n}), "
-                f"got [{int(faces.min())}, {int(faces.max())}]"
-            )
+        faces = _read_statismo_faces(f, n, path)
 
         parts_found = ["shape"]
         expr_mean = torch.zeros(n, 3, dtype=torch.float64)
@@ -426,35 +461,7 @@ def load_bfm2017(
     faces, flipped = orient_outward(mean, faces, winding)
     albedo_mean, albedo_basis = _albedo(color, n, linear_color)
 
-    lms = torch.full((NUM_LANDMARKS,), -1, dtype=torch.int64)
-    named: dict[str, int] = {}
-    dropped: list[str] = []
-    if lm_json is not None:
-        try:
-            entries = json.loads(lm_json)
-            pts = torch.tensor([e["coordinates"] for e in entries], dtype=torch.float64).reshape(-1, 3)
-            names = [str(e["id"]) for e in entries]
-        except (ValueError, KeyError, TypeError) as exc:
-            raise ValueError(
-                f"{path}: metadata/landmarks/json: expected a JSON list of "
-                f"{{'id': name, 'coordinates': [x, y, z]}} ({exc})"
-            ) from exc
-        if names:
-            idx, dist = _nearest_vertices(pts, shape_mean)
-            for name, i, d in zip(names, idx.tolist(), dist.tolist()):
-                if d > landmark_max_distance:
-                    dropped.append(name)
-                    continue
-                named[name] = i
-                if name in BFM_TO_IBUG68:
-                    lms[BFM_TO_IBUG68[name]] = i
-        if dropped:
-            logger.info(
-                "%s: landmarks farther than %.1f mm from the mesh dropped: %s",
-                path,
-                landmark_max_distance,
-                dropped,
-            )
+    lms, named, dropped = _statismo_landmarks(lm_json, shape_mean, landmark_max_distance, path)
     if landmarks is not None:
         lms = _read_landmark_indices(landmarks, n)
 
@@ -519,6 +526,48 @@ def _column(x: np.ndarray, name: str, path: Path) -> np.ndarray:
     if x.ndim == 1:
         return x
     raise ValueError(f"{path}: {name}: expected a column vector (n, 1), got shape {x.shape}")
+
+
+def _bfm2009_triangles(tl, n: int, path: Path) -> torch.Tensor:
+    """``tl`` (1-based ``(T, 3)``) as 0-based int64 triangles, checked against ``n`` vertices."""
+    tl = np.asarray(tl)
+    if tl.ndim != 2 or tl.shape[1] != 3:
+        raise ValueError(f"{path}: tl: expected shape (T, 3) (1-based triangles), got {tl.shape}")
+    if not np.all(np.equal(np.mod(tl, 1), 0)):
+        raise ValueError(f"{path}: tl: expected integer vertex indices")
+    tl = tl.astype(np.int64) - 1
+    if tl.size and (tl.min() < 0 or tl.max() >= n):
+        raise ValueError(
+            f"{path}: tl: expected 1-based indices in [1, {n}], got [{tl.min() + 1}, {tl.max() + 1}]"
+        )
+    return torch.from_numpy(tl)
+
+
+def _bfm2009_color(d: dict, n: int, num_color: int | None, path: Path):
+    """The colour PCA ``(mean, basis)`` in [0, 1] from ``texMU``/``texPC``/``texEV`` (``None`` if absent)."""
+    if not all(x in d for x in ("texMU", "texPC", "texEV")):
+        return None
+    tmu = _column(d["texMU"], "texMU", path).astype(np.float64) / 255.0
+    tpc = np.asarray(d["texPC"])
+    tev = _column(d["texEV"], "texEV", path).astype(np.float64) / 255.0
+    kc = _limit(num_color, tpc.shape[1] if tpc.ndim == 2 else 0, "num_color")
+    if tev.size < kc:
+        raise ValueError(f"{path}: texEV: expected {tpc.shape[1]} standard deviations, got {tev.size}")
+    return _pca_part(tmu, tpc[:, :kc] if tpc.ndim == 2 else tpc, tev[:kc], n,
+                     (f"{path}: texMU", f"{path}: texPC", f"{path}: texEV"))
+
+
+def _bfm2009_regions(segbin, n: int, path: Path) -> dict[str, torch.Tensor]:
+    """The four ``segbin`` segments (nose, eyes, mouth, rest) as vertex masks; either orientation."""
+    seg = np.asarray(segbin)
+    if seg.shape == (len(BFM2009_SEGMENTS), n) and n != len(BFM2009_SEGMENTS):
+        seg = seg.T
+    if seg.shape != (n, len(BFM2009_SEGMENTS)):
+        raise ValueError(
+            f"{path}: segbin: expected shape ({n}, {len(BFM2009_SEGMENTS)}) (nose, eyes, mouth, rest), "
+            f"got {seg.shape}"
+        )
+    return {name: torch.from_numpy(seg[:, i] != 0) for i, name in enumerate(BFM2009_SEGMENTS)}
 
 
 def load_bfm2009(
@@ -586,46 +635,10 @@ def load_bfm2009(
         (f"{path}: shapeMU", f"{path}: shapePC", f"{path}: shapeEV"),
     )
 
-    tl = np.asarray(d["tl"])
-    if tl.ndim != 2 or tl.shape[1] != 3:
-        raise ValueError(f"{path}: tl: expected shape (T, 3) (1-based triangles), got {tl.shape}")
-    if not np.all(np.equal(np.mod(tl, 1), 0)):
-        raise ValueError(f"{path}: tl: expected integer vertex indices")
-    tl = tl.astype(np.int64) - 1
-    if tl.size and (tl.min() < 0 or tl.max() >= n):
-        raise ValueError(
-            f"{path}: tl: expected 1-based indices in [1, {n}], got [{tl.min() + 1}, {tl.max() + 1}]"
-        )
-    faces, flipped = orient_outward(mean, torch.from_numpy(tl), winding)
-
-    color = None
-    if all(x in d for x in ("texMU", "texPC", "texEV")):
-        tmu = _column(d["texMU"], "texMU", path).astype(np.float64) / 255.0
-        tpc = np.asarray(d["texPC"])
-        tev = _column(d["texEV"], "texEV", path).astype(np.float64) / 255.0
-        kc = _limit(num_color, tpc.shape[1] if tpc.ndim == 2 else 0, "num_color")
-        if tev.size < kc:
-            raise ValueError(f"{path}: texEV: expected {tpc.shape[1]} standard deviations, got {tev.size}")
-        color = _pca_part(
-            tmu,
-            tpc[:, :kc] if tpc.ndim == 2 else tpc,
-            tev[:kc],
-            n,
-            (f"{path}: texMU", f"{path}: texPC", f"{path}: texEV"),
-        )
+    faces, flipped = orient_outward(mean, _bfm2009_triangles(d["tl"], n, path), winding)
+    color = _bfm2009_color(d, n, num_color, path)
     albedo_mean, albedo_basis = _albedo(color, n, linear_color)
-
-    regions: dict[str, torch.Tensor] = {}
-    if "segbin" in d:
-        seg = np.asarray(d["segbin"])
-        if seg.shape == (len(BFM2009_SEGMENTS), n) and n != len(BFM2009_SEGMENTS):
-            seg = seg.T
-        if seg.shape != (n, len(BFM2009_SEGMENTS)):
-            raise ValueError(
-                f"{path}: segbin: expected shape ({n}, {len(BFM2009_SEGMENTS)}) (nose, eyes, mouth, rest), "
-                f"got {seg.shape}"
-            )
-        regions = {name: torch.from_numpy(seg[:, i] != 0) for i, name in enumerate(BFM2009_SEGMENTS)}
+    regions = _bfm2009_regions(d["segbin"], n, path) if "segbin" in d else {}
 
     lms = (
         _read_landmark_indices(landmarks, n)
