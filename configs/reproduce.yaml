@@ -346,11 +346,25 @@ experiments:
       The validation run (step 13) with one change, a lead for issue #11: the image loss in L2
       (loss.image.robust=l2) instead of Charbonnier at scale 0.01, which is L1-like at the fits' residuals
       (about 0.03 linear): the targets' noise is path-tracing noise below 0.5 % of white, for which L2 is
-      the maximum-likelihood loss, and the closed-form light is an L2 solve. Local and MoMo-PRT only. The
-      test split has not seen it.
+      the maximum-likelihood loss, and the closed-form light is an L2 solve. Local and MoMo-PRT only. Not
+      kept; the test split has not seen it.
     overrides: [experiment=benchmark_ict, loss.image.robust=l2, "benchmark.methods=[local,momo_prt]",
                 "momo_prt.checkpoint={runs}/train_benchmark/momoprt.safetensors", progress=false]
     quick: [experiment=benchmark_tiny, benchmark.num_targets=1, loss.image.robust=l2, momo_prt.checkpoint=null]
+    report: benchmark.md
+    figures: [shape_scatter.png]
+  reconstruction_sharper_loss:
+    title: "Reconstruction, validation split, a sharper robust image loss"
+    script: reconstruction
+    about: >-
+      The validation run (step 13) with one change, a lead for issue #11 after the L2 loss above made both
+      fits worse: the Charbonnier image loss at scale 0.003 instead of 0.01 (loss.image.scale), closer to L1,
+      so that residuals the models cannot explain (eyes, teeth, the mouth interior, unmodelled albedo) weigh
+      less. Local and MoMo-PRT only. Not kept; the test split has not seen it.
+    overrides: [experiment=benchmark_ict, loss.image.scale=0.003, "benchmark.methods=[local,momo_prt]",
+                "momo_prt.checkpoint={runs}/train_benchmark/momoprt.safetensors", progress=false]
+    quick: [experiment=benchmark_tiny, benchmark.num_targets=1, loss.image.scale=0.003,
+            momo_prt.checkpoint=null]
     report: benchmark.md
     figures: [shape_scatter.png]
   reconstruction_test:
