@@ -11,7 +11,7 @@ from __future__ import annotations
 import logging
 import math
 import time
-from collections.abc import Callable, Sequence
+from collections.abc import Callable, Mapping, Sequence
 from pathlib import Path
 from typing import Any
 
@@ -68,6 +68,82 @@ def save_comparison_figure(
     return path
 
 
+def _posed_face(model, coefficients: Mapping[str, torch.Tensor], pose: Mapping | None,
+                camera: Mapping | None, width: int, height: int | None):
+    """Vertices, albedo and normals (each ``(1, V, 3)``) of the comparison's face, and the camera framing
+    it in the given model-to-world pose (rotated about the shape's centre, so the face stays in view)."""
+    dtype = model.dtype
+    with torch.no_grad():
+        vertices = model(coefficients.get("shape"), coefficients.get("expression"))[:1]
+        albedo = model.albedo(coefficients.get("color"), clamp=True)[:1]
+        normals = model.vertex_normals(vertices)
+    cam = framing_camera(vertices[0], width, height, **dict(camera or {}))
+    pose = dict(pose or {})
+    aa = torch.as_tensor(pose.get("axis_angle", (0.0, 0.0, 0.0)), dtype=dtype).reshape(1, 3)
+    tr = torch.as_tensor(pose.get("translation", (0.0, 0.0, 0.0)), dtype=dtype).reshape(1, 3)
+    if bool((aa != 0).any()) or bool((tr != 0).any()):
+        centre = (vertices[0].amin(0) + vertices[0].amax(0)) / 2
+        r, _ = pose_matrix(aa, tr)
+        cam = cam.with_pose(aa, (tr[0] + centre - r[0] @ centre).unsqueeze(0))
+    return vertices, albedo, normals, cam
+
+
+def _mode_transfer(mode: str, model, coefficients: Mapping[str, torch.Tensor], vertices, normals, light,
+                   momo_prt_checkpoint: str | None, full_prt: Mapping | None, bake_fn: Callable | None):
+    """``(transfer or None, {"transfer_vertices", "seconds"})`` of one shading mode, or why it is
+    skipped (a message)."""
+    dtype = model.dtype
+    if mode == "local":
+        return None, {}
+    if mode == "momo_prt":
+        if not momo_prt_checkpoint:
+            return "no momo_prt checkpoint given (momo_prt.checkpoint=...)"
+        t0 = time.perf_counter()
+        reg = TransferRegression.load(momo_prt_checkpoint, model=model)
+        shape = coefficients.get("shape")
+        shape = shape if shape is not None else torch.zeros(1, 0, dtype=dtype)
+        with torch.no_grad():
+            t = reg(reg.theta_from_coefficients(shape, coefficients.get("expression")))
+        return t, {"transfer_vertices": reg.vertex_index, "seconds": time.perf_counter() - t0}
+    fn = bake_fn
+    if fn is None:
+        try:  # lazy on purpose: full PRT is skipped (logged) if the bake is unavailable (bake_fn)
+            from ..prt import bake_transfer as fn
+        except (ImportError, AttributeError) as exc:
+            return f"momoprt_torch.prt.bake_transfer unavailable ({exc})"
+    t0 = time.perf_counter()
+    res = fn(vertices[0], model.faces, normals[0], bands=math.isqrt(light.shape[-2]), **dict(full_prt or {}))
+    t = res.transfer if hasattr(res, "transfer") else res
+    return t.to(dtype), {"transfer_vertices": getattr(res, "vertex_index", None),
+                         "seconds": time.perf_counter() - t0}
+
+
+#: the pairs compared, in order; the first present is the figure's difference (the paper's Fig. 2 (d):
+#: MoMo-PRT against full PRT)
+_PAIRS = (("momo_prt", "full_prt"), ("local", "full_prt"), ("local", "momo_prt"))
+
+
+def _differences(images: Mapping[str, torch.Tensor], srgb: Mapping[str, torch.Tensor], mask, metrics: dict):
+    """Add ``<a>_vs_<b>`` metrics for every pair of :data:`_PAIRS` rendered; return the first pair's
+    difference-norm image and label (``None, ""`` without a pair)."""
+    diff, label = None, ""
+    for a, b in _PAIRS:
+        if a in images and b in images:
+            d = difference_norm(srgb[a], srgb[b])
+            m = mask if mask is not None else torch.ones_like(d, dtype=torch.bool)
+            # RMS on the linear images, like every other error of the package; the difference norms are
+            # of the displayed (sRGB) images, as the paper's Fig. 2 (d) shows them
+            rms = masked_rms(images[a], images[b], m) if bool(m.any()) else 0.0
+            metrics[f"{a}_vs_{b}"] = {
+                "rms_relative": rms,  # RGB RMS over the face, linear, relative to white = 1
+                "mean_norm": float(d[m].mean()) if bool(m.any()) else 0.0,
+                "max_norm": float(d.max()),
+            }
+            if diff is None:
+                diff, label = d, f"{a} - {b}"
+    return diff, label
+
+
 def render_shading_comparison(
     model,
     light: torch.Tensor,
@@ -115,21 +191,7 @@ def render_shading_comparison(
     out_dir.mkdir(parents=True, exist_ok=True)
     coefficients = dict(coefficients or {})
     dtype = model.dtype
-    with torch.no_grad():
-        shape = coefficients.get("shape")
-        expression = coefficients.get("expression")
-        vertices = model(shape, expression)[:1]
-        albedo = model.albedo(coefficients.get("color"), clamp=True)[:1]
-        normals = model.vertex_normals(vertices)
-    cam = framing_camera(vertices[0], width, height, **dict(camera or {}))
-    pose = dict(pose or {})
-    aa = torch.as_tensor(pose.get("axis_angle", (0.0, 0.0, 0.0)), dtype=dtype).reshape(1, 3)
-    tr = torch.as_tensor(pose.get("translation", (0.0, 0.0, 0.0)), dtype=dtype).reshape(1, 3)
-    if bool((aa != 0).any()) or bool((tr != 0).any()):
-        # rotate about the shape's centre so that the pose keeps the face in view
-        centre = (vertices[0].amin(0) + vertices[0].amax(0)) / 2
-        r, _ = pose_matrix(aa, tr)
-        cam = cam.with_pose(aa, (tr[0] + centre - r[0] @ centre).unsqueeze(0))
+    vertices, albedo, normals, cam = _posed_face(model, coefficients, pose, camera, width, height)
     bg = float(background) if isinstance(background, (int, float)) else torch.as_tensor(background,
                                                                                         dtype=dtype)
     settings = {"per_pixel": per_pixel, "antialias": antialias, "cull_backfaces": cull_backfaces,
@@ -139,43 +201,15 @@ def render_shading_comparison(
     metrics: dict[str, Any] = {"modes": {}, "skipped": {}, "files": [], "width": width,
                                "height": height or width}
     for mode in modes:
-        if mode == "local":
-            transfers[mode] = (None, {})
-        elif mode == "momo_prt":
-            if not momo_prt_checkpoint:
-                msg = "no momo_prt checkpoint given (momo_prt.checkpoint=...)"
-                logger.info("skipping momo_prt: %s", msg)
-                metrics["skipped"][mode] = msg
-                continue
-
-            t0 = time.perf_counter()
-            reg = TransferRegression.load(momo_prt_checkpoint, model=model)
-            with torch.no_grad():
-                t = reg(
-                    reg.theta_from_coefficients(
-                        shape if shape is not None else torch.zeros(1, 0, dtype=dtype), expression
-                    )
-                )
-            transfers[mode] = (t,
-                               {"transfer_vertices": reg.vertex_index, "seconds": time.perf_counter() - t0})
-        elif mode == "full_prt":
-            fn = bake_fn
-            if fn is None:
-                try:  # lazy on purpose: full PRT is skipped (logged) if the bake is unavailable (bake_fn)
-                    from ..prt import bake_transfer as fn
-                except (ImportError, AttributeError) as exc:
-                    msg = f"momoprt_torch.prt.bake_transfer unavailable ({exc})"
-                    logger.info("skipping full_prt: %s", msg)
-                    metrics["skipped"][mode] = msg
-                    continue
-            t0 = time.perf_counter()
-            res = fn(vertices[0], model.faces, normals[0], bands=math.isqrt(light.shape[-2]),
-                     **dict(full_prt or {}))
-            t = res.transfer if hasattr(res, "transfer") else res
-            index = getattr(res, "vertex_index", None)
-            transfers[mode] = (t.to(dtype), {"transfer_vertices": index, "seconds": time.perf_counter() - t0})
-        else:
+        if mode not in ("local", "momo_prt", "full_prt"):
             raise ValueError(f"modes: unknown shading mode {mode!r}; expected local, momo_prt or full_prt")
+        got = _mode_transfer(mode, model, coefficients, vertices, normals, light, momo_prt_checkpoint,
+                             full_prt, bake_fn)
+        if isinstance(got, str):
+            logger.info("skipping %s: %s", mode, got)
+            metrics["skipped"][mode] = got
+        else:
+            transfers[mode] = got
 
     images: dict[str, torch.Tensor] = {}
     mask = None
@@ -196,25 +230,7 @@ def render_shading_comparison(
     if srgb:
         side = torch.cat(list(srgb.values()), dim=1)
         metrics["files"].append(str(write_image(out_dir / "side_by_side.png", side, linear=False)))
-    # the paper's Fig. 2 (d): MoMo-PRT against full PRT; otherwise whatever pair is there
-    pair = next(((a, b) for a, b in (("momo_prt", "full_prt"), ("local", "full_prt"), ("local", "momo_prt"))
-                 if a in images and b in images), None)
-    diff = None
-    label = ""
-    for a, b in (("momo_prt", "full_prt"), ("local", "full_prt"), ("local", "momo_prt")):
-        if a in images and b in images:
-            d = difference_norm(srgb[a], srgb[b])
-            m = mask if mask is not None else torch.ones_like(d, dtype=torch.bool)
-            # RMS on the linear images, like every other error of the package; the difference norms are
-            # of the displayed (sRGB) images, as the paper's Fig. 2 (d) shows them
-            rms = masked_rms(images[a], images[b], m) if bool(m.any()) else 0.0
-            metrics[f"{a}_vs_{b}"] = {
-                "rms_relative": rms,  # RGB RMS over the face, linear, relative to white = 1
-                "mean_norm": float(d[m].mean()) if bool(m.any()) else 0.0,
-                "max_norm": float(d.max()),
-            }
-            if (a, b) == pair:
-                diff, label = d, f"{a} - {b}"
+    diff, label = _differences(images, srgb, mask, metrics)
     if diff is not None:
         metrics["files"].append(str(write_image(out_dir / "difference.exr", diff.unsqueeze(-1))))
     fig = save_comparison_figure(srgb, diff, label, out_dir / "comparison.png", mask)
