@@ -338,6 +338,40 @@ def _geometry(path, identities, expressions, cache_dir) -> tuple[ICTGeometry, li
     return geom, [found_ids.index(i) for i in id_list], [names.index(n) for n in expr_list], source
 
 
+def _ict_landmarks(info: dict, nv: int) -> torch.Tensor:
+    """The iBUG-68 vertex indices of ``vertex_indices.json`` (all -1 when it has none)."""
+    lm = info.get("idx_to_landmark_verts")
+    if lm is None:
+        return torch.full((NUM_LANDMARKS,), -1, dtype=torch.int64)
+    lm = torch.as_tensor(lm, dtype=torch.int64)
+    if lm.shape != (NUM_LANDMARKS,) or int(lm.max()) >= nv or int(lm.min()) < 0:
+        raise ValueError(
+            f"vertex_indices.json: idx_to_landmark_verts: expected {NUM_LANDMARKS} vertex indices "
+            f"in [0, {nv})"
+        )
+    return lm
+
+
+def _ict_regions(info: dict, nv: int) -> dict[str, torch.Tensor]:
+    """Vertex masks: ICT's region table (for its own vertex count) and the ``fitting`` / ``rigid`` sets of
+    ``vertex_indices.json``."""
+    masks: dict[str, torch.Tensor] = {}
+    if nv == ICT_NUM_VERTICES:
+        for name, (a, b) in ICT_REGIONS.items():
+            m = torch.zeros(nv, dtype=torch.bool)
+            m[a : b + 1] = True
+            masks[name] = m
+    for name, key in (("fitting", "idx_to_fitting_verts"), ("rigid", "idx_to_rigid_verts")):
+        if key in info:
+            idx = torch.as_tensor(info[key], dtype=torch.int64)
+            if idx.numel() and (int(idx.max()) >= nv or int(idx.min()) < 0):
+                raise ValueError(f"vertex_indices.json: {key}: vertex indices outside [0, {nv})")
+            m = torch.zeros(nv, dtype=torch.bool)
+            m[idx] = True
+            masks[name] = m
+    return masks
+
+
 def load_ict_facekit(
     path: str | os.PathLike | None = None,
     regions: str | Sequence[str] | None = "default",
@@ -408,24 +442,9 @@ def load_ict_facekit(
     geom, id_idx, expr_idx, source = _geometry(path, identities, expressions, cache_dir)
     info = geom.vertex_indices
     nv = geom.num_vertices
-    landmarks = torch.full((NUM_LANDMARKS,), -1, dtype=torch.int64)
-    lm = info.get("idx_to_landmark_verts")
-    if lm is not None:
-        lm = torch.as_tensor(lm, dtype=torch.int64)
-        if lm.shape != (NUM_LANDMARKS,) or int(lm.max()) >= nv or int(lm.min()) < 0:
-            raise ValueError(
-                f"vertex_indices.json: idx_to_landmark_verts: expected {NUM_LANDMARKS} vertex indices "
-                f"in [0, {nv})"
-            )
-        landmarks = lm
-
-    region_masks: dict[str, torch.Tensor] = {}
-    if nv == ICT_NUM_VERTICES:
-        for name, (a, b) in ICT_REGIONS.items():
-            m = torch.zeros(nv, dtype=torch.bool)
-            m[a : b + 1] = True
-            region_masks[name] = m
-    else:
+    landmarks = _ict_landmarks(info, nv)
+    region_masks = _ict_regions(info, nv)
+    if nv != ICT_NUM_VERTICES:
         warnings.warn(
             f"{source['source']}: {nv} vertices, not ICT-FaceKit's {ICT_NUM_VERTICES}; the region "
             "table does not "
@@ -434,14 +453,6 @@ def load_ict_facekit(
         )
         if keep is not None and regions == "default":
             keep = None
-    for name, key in (("fitting", "idx_to_fitting_verts"), ("rigid", "idx_to_rigid_verts")):
-        if key in info:
-            idx = torch.as_tensor(info[key], dtype=torch.int64)
-            if idx.numel() and (int(idx.max()) >= nv or int(idx.min()) < 0):
-                raise ValueError(f"vertex_indices.json: {key}: vertex indices outside [0, {nv})")
-            m = torch.zeros(nv, dtype=torch.bool)
-            m[idx] = True
-            region_masks[name] = m
     if keep is not None:
         absent = [r for r in keep if r not in region_masks]
         if absent:
