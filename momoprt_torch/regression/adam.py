@@ -59,6 +59,36 @@ def evaluate_regression(
     return regression_metrics(sse, s2.sum(), centred, n, m)
 
 
+@torch.no_grad()
+def _standardise(module, theta: torch.Tensor, targets: torch.Tensor, reset: bool):
+    """Standardise theta and the targets with the first batch (so that ``lr`` is a fraction of the target
+    spread per step) and re-express the module's weights in those units (zeroed with ``reset``); returns
+    ``(mu, sd, y_mu, y_sd)``."""
+    mu = theta.mean(0)
+    sd = theta.std(0) if theta.shape[0] > 1 else torch.ones_like(mu)
+    sd = torch.where(sd > 1e-8 * (1 + mu.abs()), sd, torch.ones_like(sd))
+    # Per-output target scale: every output has its own weights, so this changes the optimisation path
+    # only, not the minimiser. Near-constant outputs get a floor.
+    y_mu = targets.mean(0).view_as(module.offset)
+    y_sd = (targets - y_mu.reshape(1, -1)).square().mean(0).sqrt().view_as(module.offset)
+    spread = float(y_sd.square().mean().sqrt())
+    y_sd = y_sd.clamp_min(1e-3 * spread if spread > 0 else 1.0)
+    if reset:
+        module.basis.zero_()
+    else:  # T0' = (T0 + W mu - y_mu) / y_sd,  W' = W sd / y_sd
+        module.offset.add_(torch.einsum("pvd,p->vd", module.weight, mu)).sub_(y_mu).div_(y_sd)
+        module.weight.mul_(sd.view(-1, 1, 1)).div_(y_sd)
+    return mu, sd, y_mu, y_sd
+
+
+@torch.no_grad()
+def _unstandardise(module, mu, sd, y_mu, y_sd) -> None:
+    """Undo :func:`_standardise` on the weights: ``T = y_mu + y_sd (T0' + W' (theta - mu) / sd)``
+    ``== (y_mu + y_sd (T0' - W' mu / sd)) + (y_sd W' / sd) theta``."""
+    module.weight.mul_(y_sd).div_(sd.view(-1, 1, 1))
+    module.offset.mul_(y_sd).add_(y_mu).sub_(torch.einsum("pvd,p->vd", module.weight, mu))
+
+
 def fit_adam(
     module: TransferRegression,
     batches: Callable[[], Batches],
@@ -115,25 +145,7 @@ def fit_adam(
                 theta = theta.to(device=dev, dtype=dt)
                 targets = targets.to(device=dev, dtype=dt)
                 if mu is None:
-                    # Standardise theta and the targets with the first batch (so that ``lr`` is a fraction of
-                    # the target spread per step) and re-express the current weights accordingly.
-                    mu = theta.mean(0)
-                    sd = theta.std(0) if theta.shape[0] > 1 else torch.ones_like(mu)
-                    sd = torch.where(sd > 1e-8 * (1 + mu.abs()), sd, torch.ones_like(sd))
-                    # Per-output target scale: every output has its own weights, so this changes the
-                    # optimisation path only, not the minimiser. Near-constant outputs get a floor.
-                    y_mu = targets.mean(0).view_as(module.offset)
-                    y_sd = (targets - y_mu.reshape(1, -1)).square().mean(0).sqrt().view_as(module.offset)
-                    spread = float(y_sd.square().mean().sqrt())
-                    floor = 1e-3 * spread if spread > 0 else 1.0
-                    y_sd = y_sd.clamp_min(floor)
-                    with torch.no_grad():
-                        if reset:
-                            module.basis.zero_()
-                        else:  # T0' = (T0 + W mu - y_mu) / y_sd,  W' = W sd / y_sd
-                            module.offset.add_(torch.einsum("pvd,p->vd", module.weight,
-                                                            mu)).sub_(y_mu).div_(y_sd)
-                            module.weight.mul_(sd.view(-1, 1, 1)).div_(y_sd)
+                    mu, sd, y_mu, y_sd = _standardise(module, theta, targets, reset)
                     opt = torch.optim.Adam(module.parameters(), lr=lr, weight_decay=weight_decay)
                 order = torch.randperm(theta.shape[0], generator=gen).to(dev)
                 for s in range(0, theta.shape[0], batch_size):
@@ -160,11 +172,7 @@ def fit_adam(
                 raise FloatingPointError(f"fit_adam: training diverged at epoch {epoch} (lr={lr} too large?)")
     finally:
         if mu is not None:
-            with torch.no_grad():
-                # T = y_mu + y_sd (T0' + W' (theta - mu) / sd) == (y_mu + y_sd (T0' - W' mu / sd)) + (y_sd W'
-                # / sd) theta
-                module.weight.mul_(y_sd).div_(sd.view(-1, 1, 1))
-                module.offset.mul_(y_sd).add_(y_mu).sub_(torch.einsum("pvd,p->vd", module.weight, mu))
+            _unstandardise(module, mu, sd, y_mu, y_sd)
         module.requires_grad_(was_trainable)
     t_train = time.perf_counter()
     report = {
