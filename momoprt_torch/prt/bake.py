@@ -295,6 +295,51 @@ def sh_rotations_np(rotations: np.ndarray, bands: int) -> np.ndarray:
     return trace.sh_rotations_np(rotations, bands, q, yw)
 
 
+def _checked_counts(num_rays, seed, chunk_size) -> tuple[int, int]:
+    """``(num_rays, chunk_size)`` as ints after checking them and ``seed`` (``chunk_size`` ``None``: as many
+    vertices as fill a ray block)."""
+    if not isinstance(num_rays, (int, np.integer)) or isinstance(num_rays, bool) or num_rays < 1:
+        raise ValueError(f"num_rays: expected a positive int, got {num_rays!r}")
+    num_rays = int(num_rays)
+    if not isinstance(seed, (int, np.integer)) or isinstance(seed, bool) or seed < 0:
+        raise ValueError(f"seed: expected a non-negative int, got {seed!r}")
+    if chunk_size is None:
+        chunk_size = max(1, MAX_RAYS_PER_BLOCK // num_rays)
+    if not isinstance(chunk_size, (int, np.integer)) or chunk_size < 1:
+        raise ValueError(f"chunk_size: expected a positive int, got {chunk_size!r}")
+    return num_rays, int(chunk_size)
+
+
+def _unit_normals_np(normals: torch.Tensor) -> np.ndarray:
+    """Given normals ``(V, 3)`` as unit float64 vectors; zero or non-finite ones are an error."""
+    nrm_np = normals.detach().cpu().to(torch.float64).numpy()
+    _check_finite_np(nrm_np, "normals")
+    length = np.sqrt((nrm_np * nrm_np).sum(-1))
+    bad = length < 1e-12
+    if bad.any():
+        raise ValueError(f"normals: expected non-zero vectors, found {int(bad.sum())} zero normals "
+                         f"(first at vertex {int(np.flatnonzero(bad)[0])})")
+    return nrm_np / length[:, None]
+
+
+def _ray_offset(offset, offset_scale: float, pos_np: np.ndarray, faces_np: np.ndarray,
+                index: torch.Tensor) -> tuple[float, float | None]:
+    """``(offset used, offset_scale or None)``: the given ``offset``, else ``offset_scale`` times the scene's
+    diagonal."""
+    if offset is not None:
+        offset = float(offset)
+        if not (math.isfinite(offset) and offset >= 0):
+            raise ValueError(f"offset: expected a finite non-negative number, got {offset!r}")
+        return offset, None
+    if not (math.isfinite(offset_scale) and offset_scale >= 0):
+        raise ValueError(f"offset_scale: expected a finite non-negative number, got {offset_scale!r}")
+    # The scene's scale is that of its triangles (else the baked vertices): one stray unreferenced vertex far
+    # away must not move every ray origin.
+    used = np.unique(faces_np) if faces_np.size else index.numpy()
+    diag = float(np.linalg.norm(pos_np[used].max(0) - pos_np[used].min(0))) if used.size else 0.0
+    return offset_scale * (diag if diag > 0 else 1.0), offset_scale
+
+
 def bake_transfer(
     vertices: torch.Tensor,
     faces: torch.Tensor,
@@ -366,44 +411,14 @@ def bake_transfer(
     if kind not in KINDS:
         raise ValueError(f"kind: expected one of {KINDS}, got {kind!r}")
     k = num_coeffs(bands)
-    if not isinstance(num_rays, (int, np.integer)) or isinstance(num_rays, bool) or num_rays < 1:
-        raise ValueError(f"num_rays: expected a positive int, got {num_rays!r}")
-    num_rays = int(num_rays)
-    if not isinstance(seed, (int, np.integer)) or isinstance(seed, bool) or seed < 0:
-        raise ValueError(f"seed: expected a non-negative int, got {seed!r}")
-    if chunk_size is None:
-        chunk_size = max(1, MAX_RAYS_PER_BLOCK // num_rays)
-    if not isinstance(chunk_size, (int, np.integer)) or chunk_size < 1:
-        raise ValueError(f"chunk_size: expected a positive int, got {chunk_size!r}")
-    chunk_size = int(chunk_size)
-
+    num_rays, chunk_size = _checked_counts(num_rays, seed, chunk_size)
     if normals is None:
         nrm_np = vertex_normals_np(pos_np, faces_np)
     else:
         check_shape(normals, ("V", 3), "normals", sizes)
-        nrm_np = normals.detach().cpu().to(torch.float64).numpy()
-        _check_finite_np(nrm_np, "normals")
-        length = np.sqrt((nrm_np * nrm_np).sum(-1))
-        bad = length < 1e-12
-        if bad.any():
-            raise ValueError(f"normals: expected non-zero vectors, found {int(bad.sum())} zero normals "
-                             f"(first at vertex {int(np.flatnonzero(bad)[0])})")
-        nrm_np = nrm_np / length[:, None]
-
+        nrm_np = _unit_normals_np(normals)
     index = vertex_mask_indices(vertex_mask, nv)
-    if offset is None:
-        if not (math.isfinite(offset_scale) and offset_scale >= 0):
-            raise ValueError(f"offset_scale: expected a finite non-negative number, got {offset_scale!r}")
-        # The scene's scale is that of its triangles (else the baked vertices): one stray unreferenced
-        # vertex far away must not move every ray origin.
-        used = np.unique(faces_np) if faces_np.size else index.numpy()
-        diag = float(np.linalg.norm(pos_np[used].max(0) - pos_np[used].min(0))) if used.size else 0.0
-        offset_used = offset_scale * (diag if diag > 0 else 1.0)
-    else:
-        offset = float(offset)
-        if not (math.isfinite(offset) and offset >= 0):
-            raise ValueError(f"offset: expected a finite non-negative number, got {offset!r}")
-        offset_used, offset_scale = offset, None
+    offset_used, offset_scale = _ray_offset(offset, offset_scale, pos_np, faces_np, index)
 
     m = index.numel()
     settings = BakeSettings(bands=bands, kind=kind, num_rays=num_rays, seed=int(seed), offset=offset_used,
