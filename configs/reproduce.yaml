@@ -367,6 +367,34 @@ experiments:
             momo_prt.checkpoint=null]
     report: benchmark.md
     figures: [shape_scatter.png]
+  reconstruction_photometric_step:
+    title: "Reconstruction, validation split, twice the photometric step size"
+    script: reconstruction
+    about: >-
+      The validation run (step 13) with one change, a lead for issue #11: the photometric stage at the
+      schedule's full Adam step sizes (fit.stages.1.lr_scale=1.0 instead of 0.5), since 7 of its 10 fits of
+      each model stop at the 300-iteration cap. Local and MoMo-PRT only. Not kept; the test split has not
+      seen it.
+    overrides: [experiment=benchmark_ict, fit.stages.1.lr_scale=1.0, "benchmark.methods=[local,momo_prt]",
+                "momo_prt.checkpoint={runs}/train_benchmark/momoprt.safetensors", progress=false]
+    quick: [experiment=benchmark_tiny, benchmark.num_targets=1, fit.stages.1.lr_scale=1.0,
+            momo_prt.checkpoint=null]
+    report: benchmark.md
+    figures: [shape_scatter.png]
+  reconstruction_photometric_small_step:
+    title: "Reconstruction, validation split, half the photometric step size"
+    script: reconstruction
+    about: >-
+      The validation run (step 13) with one change, a lead for issue #11 after twice the step size made the
+      fits worse: the photometric stage at a quarter of the schedule's Adam step sizes
+      (fit.stages.1.lr_scale=0.25 instead of 0.5), a smoother descent from the landmark fit. Local and
+      MoMo-PRT only. The test split has not seen it.
+    overrides: [experiment=benchmark_ict, fit.stages.1.lr_scale=0.25, "benchmark.methods=[local,momo_prt]",
+                "momo_prt.checkpoint={runs}/train_benchmark/momoprt.safetensors", progress=false]
+    quick: [experiment=benchmark_tiny, benchmark.num_targets=1, fit.stages.1.lr_scale=0.25,
+            momo_prt.checkpoint=null]
+    report: benchmark.md
+    figures: [shape_scatter.png]
   reconstruction_test:
     title: "Reconstruction on independent targets: test split (final numbers)"
     script: reconstruction
