@@ -24,7 +24,7 @@ at most ``illumination.max_pixels`` evenly strided pixels per image (27 unknowns
 a face's pixels). On a noise-free rendering it returns the true light. The solve is differentiable
 (``illumination.differentiable``, default on), so the image loss sees the light that is optimal for
 the current geometry and albedo (variable projection); off, the light is treated as a constant per
-step (exact for an L2 loss by the envelope theorem, about 30 % cheaper per step with matrix transfer).
+step (exact for an L2 loss by the envelope theorem; it saves the solve's backward, most with matrix transfer).
 In closed-form mode the light's regularisation is the solver's Gaussian prior
 (``illumination.prior_weight``, ``.prior_std``), not the ``light`` terms of the loss.
 ``light_mode="optimise"`` makes the light an ``nn.Parameter`` instead, initialised once in closed form

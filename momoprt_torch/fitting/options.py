@@ -38,7 +38,8 @@ class IlluminationOptions:
         prior_std: per-band prior standard deviations (``None``: ``(10, 2, 1)``), or one value.
         saturation: pixels with a channel at or above this are dropped from the solve (``None``: keep all).
         differentiable: backpropagate through the solve (variable projection); off, the light is a
-            constant per step (exact for an L2 loss, about 30 % cheaper with matrix transfer).
+            constant per step (exact for an L2 loss; it saves the solve's backward, most with matrix
+            transfer).
         max_pixels: rows per image of the solve, evenly strided (``None``: every face pixel); at least the
             number of light coefficients (checked by the fitter, which knows the bands).
     """
