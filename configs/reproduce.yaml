@@ -395,6 +395,36 @@ experiments:
             momo_prt.checkpoint=null]
     report: benchmark.md
     figures: [shape_scatter.png]
+  reconstruction_constant_light:
+    title: "Reconstruction, validation split, the closed-form light as a constant per step"
+    script: reconstruction
+    about: >-
+      The validation run (step 13) with one change, a speed knob of issue #16 checked for issue #11: the
+      closed-form light solved without autograd (fitter.illumination.differentiable=false), so the image
+      loss's gradient ignores how the light follows the shape (exact for an L2 loss only); it saves the
+      solve's backward. Local and MoMo-PRT only. Not kept: it costs shape; the test split has not seen it.
+    overrides: [experiment=benchmark_ict, fitter.illumination.differentiable=false,
+                "benchmark.methods=[local,momo_prt]",
+                "momo_prt.checkpoint={runs}/train_benchmark/momoprt.safetensors", progress=false]
+    quick: [experiment=benchmark_tiny, benchmark.num_targets=1, fitter.illumination.differentiable=false,
+            momo_prt.checkpoint=null]
+    report: benchmark.md
+    figures: [shape_scatter.png]
+  reconstruction_albedo_degree3:
+    title: "Reconstruction, validation split, a cubic albedo basis"
+    script: reconstruction
+    about: >-
+      The validation run (step 13) with one change, a lead for issue #11: the fits' smooth albedo basis of
+      degree 3 instead of 2 (benchmark.fit_albedo.degree; 60 colour coefficients instead of 27), since the
+      targets' albedo fields have wavelengths down to 60 mm, finer than a quadratic over the face. Local
+      and MoMo-PRT only. The test split has not seen it.
+    overrides: [experiment=benchmark_ict, "benchmark.fit_albedo={degree:3,std:0.1,regions:[face]}",
+                "benchmark.methods=[local,momo_prt]",
+                "momo_prt.checkpoint={runs}/train_benchmark/momoprt.safetensors", progress=false]
+    quick: [experiment=benchmark_tiny, benchmark.num_targets=1,
+            "benchmark.fit_albedo={degree:3,std:0.1,regions:[face]}", momo_prt.checkpoint=null]
+    report: benchmark.md
+    figures: [shape_scatter.png]
   reconstruction_test:
     title: "Reconstruction on independent targets: test split (final numbers)"
     script: reconstruction
