@@ -72,14 +72,26 @@ class _NarrowInterpolate(torch.autograd.Function):
     @staticmethod
     def backward(ctx, grad: torch.Tensor):
         flat, index, bary = ctx.saved_tensors
-        grad_flat = grad_bary = None
-        if ctx.needs_input_grad[0]:
-            weighted = (bary.unsqueeze(-1) * grad.unsqueeze(1)).reshape(-1, grad.shape[-1])
-            grad_flat = flat.new_zeros(flat.shape).index_add_(0, index.reshape(-1), weighted)
-        if ctx.needs_input_grad[2]:
-            corners = flat.index_select(0, index.reshape(-1)).view(*index.shape, flat.shape[-1])
-            grad_bary = torch.bmm(corners, grad.unsqueeze(-1)).squeeze(-1)
+        want_flat, want_bary = ctx.needs_input_grad[0], ctx.needs_input_grad[2]
+        grad_flat = flat.new_zeros(flat.shape) if want_flat else None
+        grad_bary = bary.new_empty(bary.shape) if want_bary else None
+        c = flat.shape[-1]
+        # pixel chunks bound the (pixels, 3, C) temporaries, whose fresh pages cost more than the arithmetic
+        # in a batch of fits (measured side by side: a batch of 8 MoMo-PRT fits' iteration ~10 % faster)
+        step = max(1, _CHUNK_ELEMENTS // (3 * c))
+        for s in range(0, index.shape[0], step):
+            idx, g = index[s:s + step], grad[s:s + step]
+            if want_flat:
+                weighted = (bary[s:s + step].unsqueeze(-1) * g.unsqueeze(1)).reshape(-1, c)
+                grad_flat.index_add_(0, idx.reshape(-1), weighted)
+            if want_bary:
+                corners = flat.index_select(0, idx.reshape(-1)).view(*idx.shape, c)
+                grad_bary[s:s + step] = torch.bmm(corners, g.unsqueeze(-1)).squeeze(-1)
         return grad_flat, None, grad_bary
+
+
+#: elements of the (pixels, 3, C) temporaries of one chunk of :class:`_NarrowInterpolate`'s backward
+_CHUNK_ELEMENTS = 1 << 20
 
 
 def scatter_pixels(values: torch.Tensor, fragments: Fragments,
