@@ -176,6 +176,30 @@ def saturation_weights(
     return ok.to(observed.dtype)
 
 
+def _observation_weights(weights: torch.Tensor | None, n: int, device) -> torch.Tensor:
+    """Float64 weights broadcastable to ``(..., N, 3)``: ``(..., N)`` per pixel or ``(..., N, 3)`` per
+    channel, non-negative (``None``: one)."""
+    if weights is None:
+        return torch.ones((), dtype=torch.float64, device=device)
+    per_channel = weights.dim() >= 2 and tuple(weights.shape[-2:]) == (n, 3)
+    check_tensor(weights, ("...", "N", 3) if per_channel else ("...", "N"), "weights", {"N": n}, finite=False)
+    if bool((weights < 0).any()):
+        raise ValueError("weights: expected non-negative values")
+    return weights.to(torch.float64) if per_channel else weights.to(torch.float64).unsqueeze(-1)
+
+
+def _explain_non_finite(inputs: dict, out_dtype: torch.dtype) -> None:
+    """Raise for a non-finite light: naming the first non-finite input, else the overflow of ``out_dtype``
+    (inputs are checked only then, since a scan of a large transfer costs more than the solve)."""
+    for name, x in inputs.items():
+        if x is not None:
+            check_finite(x, name)
+    raise ValueError(
+        "estimate_illumination: the light is not finite although every input is; the values "
+        f"overflow {out_dtype} (rescale the input)"
+    )
+
+
 def estimate_illumination(
     observed: torch.Tensor,
     albedo: torch.Tensor,
@@ -252,16 +276,7 @@ def estimate_illumination(
 
     obs = observed.to(f64)
     a = albedo.to(f64) / math.pi  # per-channel scale of the rows
-    if weights is None:
-        w = torch.ones((), dtype=f64, device=obs.device)
-    else:
-        per_channel = weights.dim() >= 2 and tuple(weights.shape[-2:]) == (sizes["N"], 3)
-        check_tensor(
-            weights, ("...", "N", 3) if per_channel else ("...", "N"), "weights", dict(sizes), finite=False
-        )
-        if bool((weights < 0).any()):
-            raise ValueError("weights: expected non-negative values")
-        w = weights.to(f64) if per_channel else weights.to(f64).unsqueeze(-1)
+    w = _observation_weights(weights, sizes["N"], obs.device)
     # Normal equations per channel c: G_c = sum_i w_ic a_ic^2 r_i r_i^T, b_c = sum_i w_ic a_ic L_ic r_i.
     wa = w * a  # (..., N, 3)
     coef_g = (wa * a).movedim(-1, -2).unsqueeze(-1)  # (..., 3, N, 1)
@@ -290,20 +305,8 @@ def estimate_illumination(
     light = torch.linalg.solve(system, rhs.unsqueeze(-1)).squeeze(-1)  # (..., 3, K)
     light = light.movedim(-1, -2).to(out_dtype)
     if not bool(torch.isfinite(light).all()):
-        for name, x in (
-            ("observed", observed),
-            ("albedo", albedo),
-            ("transfer", transfer),
-            ("normals", normals),
-            ("weights", weights),
-            ("prior", prior),
-        ):
-            if x is not None:
-                check_finite(x, name)
-        raise ValueError(
-            "estimate_illumination: the light is not finite although every input is; the values "
-            f"overflow {out_dtype} (rescale the input)"
-        )
+        _explain_non_finite({"observed": observed, "albedo": albedo, "transfer": transfer, "normals": normals,
+                             "weights": weights, "prior": prior}, out_dtype)
     return light
 
 

@@ -248,7 +248,13 @@ def fit_from_training_set(
         "model_hash": model_hash,
     })
     report.setdefault("time_s", {})["fit_total"] = time.perf_counter() - t_start
-    module.metadata["training"] = {
+    module.metadata["training"] = _training_metadata(method, coeffs, report, settings, ts)
+    return module, report
+
+
+def _training_metadata(method: str, coeffs, report: dict, settings: dict, ts) -> dict:
+    """What a checkpoint records of its training (``metadata["training"]``)."""
+    return {
         "method": method,
         "coefficients": coefficient_names(coeffs),
         "ridge": report.get("ridge"),
@@ -262,7 +268,6 @@ def fit_from_training_set(
         "bake_settings": json.loads(json.dumps(settings, default=str)),
         "training_set": str(getattr(ts, "path", getattr(ts, "root", ""))),
     }
-    return module, report
 
 
 def training_batches(training_set, coefficients: Sequence[tuple[str, int]], samples: range | None = None,
