@@ -324,15 +324,17 @@ def test_random_scenes_of_every_size_match_reference():
 
 
 @pytest.mark.parametrize("channels", [5, 81])
-@pytest.mark.parametrize("narrow", [True, False])
-def test_interpolate_pixels_matches_explicit_gather_with_gradients(channels, narrow, monkeypatch):
+@pytest.mark.parametrize("path", ["embedding_bag", "one chunk", "many chunks"])
+def test_interpolate_pixels_matches_explicit_gather_with_gradients(channels, path, monkeypatch):
     """Both backward paths of the fused embedding_bag (its own, and the scatter-add one for narrow
-    attributes) against the obvious per-corner gather, batched and shared, float64, gradients to the
-    attributes and (through the barycentrics) to the vertices."""
+    attributes, in one pixel chunk or in many) against the obvious per-corner gather, batched and shared,
+    float64, gradients to the attributes and (through the barycentrics) to the vertices."""
     from momoprt_torch import load_model
     from momoprt_torch.rendering import face_camera, interpolate_pixels, interpolation
 
-    monkeypatch.setattr(interpolation, "NARROW_CHANNELS", 1000 if narrow else 0)
+    monkeypatch.setattr(interpolation, "NARROW_CHANNELS", 0 if path == "embedding_bag" else 1000)
+    if path == "many chunks":  # 7 pixels per chunk: chunk boundaries everywhere, a ragged last one
+        monkeypatch.setattr(interpolation, "_CHUNK_ELEMENTS", 7 * 3 * channels)
     model = load_model("synthetic", resolution=16, dtype=torch.float64)
     gen = torch.Generator().manual_seed(0)
     verts = model(0.5 * torch.randn(2, model.num_shape, generator=gen, dtype=torch.float64),

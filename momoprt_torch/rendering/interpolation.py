@@ -10,6 +10,11 @@ from .rasterizer import Fragments
 
 __all__ = ["interpolate", "interpolate_pixels", "scatter_pixels"]
 
+#: attribute widths up to which :func:`interpolate_pixels` backpropagates by scatter-add
+NARROW_CHANNELS = 32
+#: elements of the (pixels, 3, C) temporaries of one chunk of :class:`_NarrowInterpolate`'s backward
+_CHUNK_ELEMENTS = 1 << 20
+
 
 def interpolate_pixels(attributes: torch.Tensor, fragments: Fragments) -> torch.Tensor:
     """Interpolate vertex attributes at the covered pixels only: ``(P, C)``.
@@ -57,10 +62,6 @@ def interpolate_pixels(attributes: torch.Tensor, fragments: Fragments) -> torch.
     return F.embedding_bag(index, flat, per_sample_weights=bary, mode="sum")
 
 
-#: attribute widths up to which :func:`interpolate_pixels` backpropagates by scatter-add
-NARROW_CHANNELS = 32
-
-
 class _NarrowInterpolate(torch.autograd.Function):
     """``embedding_bag`` forward; backward by ``index_add_`` (attributes) and a batched dot (weights)."""
 
@@ -88,10 +89,6 @@ class _NarrowInterpolate(torch.autograd.Function):
                 corners = flat.index_select(0, idx.reshape(-1)).view(*idx.shape, c)
                 grad_bary[s:s + step] = torch.bmm(corners, g.unsqueeze(-1)).squeeze(-1)
         return grad_flat, None, grad_bary
-
-
-#: elements of the (pixels, 3, C) temporaries of one chunk of :class:`_NarrowInterpolate`'s backward
-_CHUNK_ELEMENTS = 1 << 20
 
 
 def scatter_pixels(values: torch.Tensor, fragments: Fragments,
