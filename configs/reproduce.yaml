@@ -425,6 +425,23 @@ experiments:
             "benchmark.fit_albedo={degree:3,std:0.1,regions:[face]}", momo_prt.checkpoint=null]
     report: benchmark.md
     figures: [shape_scatter.png]
+  reconstruction_lbfgs:
+    title: "Reconstruction, validation split, an L-BFGS photometric stage"
+    script: reconstruction
+    about: >-
+      The validation run (step 13) with one change, the optimiser knob of issues #11 and #16: the
+      photometric stage run by L-BFGS (fit.stages.1.optimizer=lbfgs; up to 4 evaluations per step, strong
+      Wolfe line search) for 100 steps instead of Adam for 300, the landmark stage still Adam, since steps
+      14a and 14d showed the fits ending where Adam's descent takes them. Local and MoMo-PRT only; its fit
+      times are the knob's speed, its shape and image errors the knob's cost. Not kept; the test split has
+      not seen it.
+    overrides: [experiment=benchmark_ict, fit.stages.1.optimizer=lbfgs, fit.stages.1.iterations=100,
+                "benchmark.methods=[local,momo_prt]",
+                "momo_prt.checkpoint={runs}/train_benchmark/momoprt.safetensors", progress=false]
+    quick: [experiment=benchmark_tiny, benchmark.num_targets=1, fit.stages.1.optimizer=lbfgs,
+            fit.stages.1.iterations=20, momo_prt.checkpoint=null]
+    report: benchmark.md
+    figures: [shape_scatter.png]
   reconstruction_test:
     title: "Reconstruction on independent targets: test split (final numbers)"
     script: reconstruction
