@@ -15,6 +15,7 @@ Example:
 from __future__ import annotations
 
 import contextlib
+import gc
 import math
 import os
 import platform
@@ -26,8 +27,9 @@ from dataclasses import asdict, dataclass, field
 
 import torch
 
-__all__ = ["CLOCKS", "MemoryPeak", "TimingStats", "machine_info", "peak_memory", "process_cpu_seconds",
-           "resident_bytes", "time_call", "time_once", "time_round_robin", "torch_threads"]
+__all__ = ["CLOCKS", "MemoryPeak", "TimingStats", "gc_paused", "machine_info", "peak_memory",
+           "process_cpu_seconds", "resident_bytes", "time_call", "time_once", "time_round_robin",
+           "torch_threads"]
 
 #: ``wall``: elapsed time (what a user waits); ``cpu``: CPU time of this process (all its threads), far
 #: less sensitive to other jobs on the machine but blind to work done in child processes.
@@ -106,6 +108,21 @@ def time_call(fn: Callable[[], object], repeats: int = 15, warmup: int = 2) -> d
     return {"wall": TimingStats.from_samples(wall, "wall"), "cpu": TimingStats.from_samples(cpu, "cpu")}
 
 
+@contextlib.contextmanager
+def gc_paused() -> Iterator[None]:
+    """Collect once, then keep Python's cyclic garbage collector off inside the block (as :mod:`timeit`
+    does): a collection pass lands on whichever call allocates at the wrong moment, often outside the
+    code being timed, and a few ms of it skews a median of few samples. Restores the previous state."""
+    was_enabled = gc.isenabled()
+    gc.collect()
+    gc.disable()
+    try:
+        yield
+    finally:
+        if was_enabled:
+            gc.enable()
+
+
 def time_round_robin(
     fns: Mapping[str, Callable[[], object]],
     repeats: int = 15,
@@ -114,7 +131,8 @@ def time_round_robin(
     max_repeats: int = 400,
     clock: str = "wall",
 ) -> dict[str, TimingStats]:
-    """Median time per call of several functions, run in turn each round.
+    """Median time per call of several functions, run in turn each round (the garbage collector paused, see
+    :func:`gc_paused`).
 
     Args:
         fns: name -> zero-argument callable.
@@ -145,11 +163,12 @@ def time_round_robin(
     if min_time > 0 and per_round > 0:
         repeats = int(min(max_repeats, max(repeats, min_time * len(fns) / per_round)))
     samples: dict[str, list[float]] = {k: [] for k in fns}
-    for _ in range(repeats):
-        for k, f in fns.items():
-            t = now()
-            f()
-            samples[k].append(now() - t)
+    with gc_paused():
+        for _ in range(repeats):
+            for k, f in fns.items():
+                t = now()
+                f()
+                samples[k].append(now() - t)
     return {k: TimingStats.from_samples(v, clock) for k, v in samples.items()}
 
 

@@ -106,6 +106,18 @@ def _random_regression(model, kind, index, seed=0):
     return reg
 
 
+def test_stage_coverage_pairs_each_call_with_its_own_total(tiny):
+    r = SampleRenderer(tiny, framing_camera(tiny.mean, 24), side_light(3), "local", seed=0)
+    r.stage_seconds = {name: [1e-3, 2e-3, 3e-3] for name in STAGES}  # stage sums 5, 10, 15 ms
+    # per call 5/10, 10/10, 15/20 -> median 0.75; the sum of per-stage medians over the median total is 1.0
+    assert r.stage_coverage([0.010, 0.010, 0.020]) == pytest.approx(0.75)
+    assert r.stage_coverage([0.020, 0.020]) == pytest.approx(0.625)  # the last two calls
+    with pytest.raises(ValueError, match="expected 1..3 totals"):
+        r.stage_coverage([0.01] * 4)
+    with pytest.raises(ValueError, match="got 0"):
+        r.stage_coverage([])
+
+
 @pytest.mark.parametrize("per_pixel", [True, False])
 def test_sample_renderer_equals_render(tiny, per_pixel):
     cam = framing_camera(tiny.mean, 40)
@@ -190,17 +202,20 @@ def test_run_table1_tiny(tiny, tmp_path):
     ckpt = reg.save(tmp_path / "vector.safetensors")
     # 96 px: big enough that per-call bookkeeping outside the five stages is negligible (at 32 px it was up
     # to 26 % of a ~1 ms local sample), so the stage sums can be held to the total
+    # 5 rounds (3 for full PRT): a median of 2 is a mean, and one stall skewed it to 0.79 on CI
     m = run_table1(tiny, tmp_path / "run", cache_dir=tmp_path / "cache", regions=["face"],
-                   **{**_TINY, "width": 96, "momo_prt": {**_TINY["momo_prt"], "checkpoint": str(ckpt)}})
+                   **{**_TINY, "width": 96, "repeats": 5, "full_prt": {**_TINY["full_prt"], "repeats": 3},
+                      "momo_prt": {**_TINY["momo_prt"], "checkpoint": str(ckpt)}})
     names = ["local", "momo_prt_vector", "momo_prt_matrix", "full_prt", "full_prt_32rays"]
     for n in names:
         assert m[f"time_ms/{n}"] > 0 and math.isfinite(m[f"time_ms/{n}"])
         assert m[f"speedup/{n}"] > 0 and math.isfinite(m[f"speedup_32rays/{n}"])
         stages = m["methods"][n]["stages_ms"]
         assert set(stages) == set(STAGES) and all(x >= 0 for x in stages.values())
-        # Table 1's stages add up to the whole sample: measured 0.97-1.02 of the median total at 96 px
-        # (medians of the stages need not add exactly); 20 % is the issue's bound
-        assert 0.8 < sum(stages.values()) / m[f"time_ms/{n}"] < 1.2, (n, stages, m[f"time_ms/{n}"])
+        # Table 1's stages add up to the whole sample, paired per call: measured 0.985-0.994 at 96 px on a
+        # quiet machine; 0.92-1.00 with two busy-loop processes on the 2 cores, where the sum of per-stage
+        # medians fell to 0.74 (the check that failed on CI); 20 % is the issue's bound
+        assert 0.8 < m["methods"][n]["stage_coverage"] <= 1.0, (n, stages, m["methods"][n])
     # speedups are ratios of the medians (not t/t of one timing): recompute them from the stored medians
     for n in names:
         assert m[f"speedup/{n}"] == pytest.approx(m["time_ms/full_prt"] / m[f"time_ms/{n}"], rel=1e-9)
@@ -221,7 +236,7 @@ def test_run_table1_tiny(tiny, tmp_path):
     assert m["time_ms_cpu/full_prt"] > 0 and all(m[f"speedup_cpu/{n}"] > 0 for n in names[:3])
     assert m["momo_prt"]["regressions"]["vector"]["trained"] is False
     assert m["momo_prt"]["regressions"]["matrix"]["trained"] is True
-    assert m["methods"]["local"]["time_ms"]["repeats"] == 2
+    assert m["methods"]["local"]["time_ms"]["repeats"] == 5
     out = tmp_path / "run"
     for f in ("table1.json", "table1.md", "table1.png", "renders.png", "renders/momo_prt_matrix.png",
               "renders/full_prt_vector.png"):

@@ -1,3 +1,4 @@
+import gc
 import math
 import subprocess
 import sys
@@ -5,7 +6,7 @@ import time
 
 import pytest
 
-from momoprt_torch.timing import TimingStats, time_once, time_round_robin
+from momoprt_torch.timing import TimingStats, gc_paused, time_once, time_round_robin
 
 
 def test_round_robin_orders_and_warms_up():
@@ -24,6 +25,23 @@ def test_round_robin_orders_and_warms_up():
     assert stats["slow"].repeats == 5 and len(stats["slow"].samples) == 5
     assert stats["slow"].median >= 0.004 > stats["fast"].median
     assert stats["slow"].q1 <= stats["slow"].median <= stats["slow"].q3
+
+
+def test_timed_rounds_run_with_the_garbage_collector_paused_and_restore_it():
+    seen = []
+    stats = time_round_robin({"f": lambda: seen.append(gc.isenabled())}, repeats=3, warmup=1)
+    # the warm-up round runs as the caller left it; the timed rounds with collection off
+    assert seen == [True, False, False, False] and stats["f"].repeats == 3 and gc.isenabled()
+    gc.disable()
+    try:
+        with gc_paused():
+            assert not gc.isenabled()
+        assert not gc.isenabled()  # a caller's disabled collector stays disabled
+    finally:
+        gc.enable()
+    with pytest.raises(RuntimeError), gc_paused():
+        raise RuntimeError("inside")
+    assert gc.isenabled()  # restored on error too
 
 
 def test_min_time_adds_rounds_up_to_cap():

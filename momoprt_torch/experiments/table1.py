@@ -433,6 +433,20 @@ class SampleRenderer:
                      "transfer": transfer}
         return RenderOutput(image=image, mask=frags.mask, fragments=frags, pixel_irradiance=e)
 
+    def stage_coverage(self, totals: Sequence[float]) -> float:
+        """Median over the last ``len(totals)`` calls of the stages' sum over each call's own total (wall
+        seconds, timed outside, in call order): how much of a sample the stages account for. Paired per call,
+        so a stall hits both sides; the sum of per-stage medians is no such check, because under load each
+        stage's median stays clean while nearly every total catches a stall somewhere."""
+        import statistics
+
+        n = len(totals)
+        if n == 0 or any(len(v) < n for v in self.stage_seconds.values()):
+            raise ValueError(f"stage_coverage: expected 1..{min(map(len, self.stage_seconds.values()))} "
+                             f"totals (one per recorded call), got {n}")
+        sums = [sum(v) for v in zip(*(vals[-n:] for vals in self.stage_seconds.values()))]
+        return statistics.median(s / t for s, t in zip(sums, totals) if t > 0)
+
     def stage_medians(self, last: int | None = None) -> dict[str, float]:
         """Median seconds per stage over the last ``last`` calls (all calls by default)."""
         import statistics
@@ -591,6 +605,7 @@ def _time_methods(renderers: Mapping[str, SampleRenderer], full: Mapping[str, Sa
         r.reset()
     fast = time_round_robin(renderers, **rounds, clock="wall")
     stages = {name: r.stage_medians(fast[name].repeats) for name, r in renderers.items()}
+    coverage = {name: r.stage_coverage(fast[name].samples) for name, r in renderers.items()}
     fast_cpu = None
     if cpu_clock:
         for r in renderers.values():
@@ -602,9 +617,11 @@ def _time_methods(renderers: Mapping[str, SampleRenderer], full: Mapping[str, Sa
         r.reset()
     slow = time_round_robin(full, repeats=int(fp.repeats), warmup=int(fp.warmup), clock="wall")
     stages.update({name: r.stage_medians(slow[name].repeats) for name, r in full.items()})
+    coverage.update({name: r.stage_coverage(slow[name].samples) for name, r in full.items()})
     full_cpu = {name: TimingStats.from_samples(r.cpu_seconds[-slow[name].repeats:], "cpu")
                 for name, r in full.items()}
-    return {"fast": fast, "fast_cpu": fast_cpu, "slow": slow, "full_cpu": full_cpu, "stages": stages}
+    return {"fast": fast, "fast_cpu": fast_cpu, "slow": slow, "full_cpu": full_cpu, "stages": stages,
+            "stage_coverage": coverage}
 
 
 def _headline_metrics(t: Mapping[str, Any], kinds: Sequence[str], n_def: int, n_sel: int,
@@ -646,7 +663,7 @@ def _method_details(t: Mapping[str, Any], metrics: Mapping[str, Any], full: Mapp
     methods = {}
     for name, s in {**fast, **t["slow"]}.items():
         m = {"time_ms": _stats_ms(s), "stages_ms": {k: 1e3 * v for k, v in t["stages"][name].items()},
-             "speedup": metrics[f"speedup/{name}"]}
+             "stage_coverage": t["stage_coverage"][name], "speedup": metrics[f"speedup/{name}"]}
         if name in fast:
             m["method"] = "local" if name == "local" else "momo_prt"
             if fast_cpu is not None:
@@ -881,6 +898,10 @@ def _timing_lines(metrics: Mapping[str, Any]) -> list[str]:
                    "the full-PRT "
                    "render of the same transfer kind at the selected ray count (local: against matrix "
                    "full PRT)."),
+              "",
+              "Stages' share of each sample (median per call, the rest is bookkeeping): "
+              + ", ".join(f"{_label(n, methods[n])} {100 * methods[n]['stage_coverage']:.1f} %"
+                          for n in _order(methods)) + ".",
               ""]
     return lines
 
