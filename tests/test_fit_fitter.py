@@ -25,6 +25,7 @@ from momoprt_torch.prt import bake_training_set, bake_transfer
 from momoprt_torch.regression import fit_from_training_set
 from momoprt_torch.rendering import render
 from momoprt_torch.sh import side_light
+from momoprt_torch.transfer import TransferRegression
 
 CONFIGS = Path(__file__).resolve().parents[1] / "configs"
 SIZE = 32
@@ -99,6 +100,50 @@ def test_closed_form_light_recovers_the_true_light_exactly(model, regression, sc
     assert torch.allclose(step.light[0], light, atol=2e-4, rtol=1e-4)
     assert torch.allclose(step.image, target, atol=1e-4)
     assert float(step.terms["image"]) < 1e-5
+
+
+@pytest.mark.filterwarnings("ignore:MoMo-PRT with vector transfer")
+@pytest.mark.parametrize("kind", ["matrix", "vector"])
+def test_light_and_shading_from_transfer_rows_equal_the_expanded_transfer(model, regression, scene, kind):
+    """The fit shades and solves the light from the regression's own rows (the unshadowed rest never
+    materialised): the same light, radiance and shape gradients as the transfer expanded to every vertex."""
+    from momoprt_torch.mesh import vertex_normals
+    from momoprt_torch.rendering import interpolate_pixels, rasterize, shade_fragments
+    from momoprt_torch.rendering.renderer import expand_transfer
+
+    reg = regression
+    if kind == "vector":  # the matrix regression's first row: a real vector transfer of the same rows
+        reg = TransferRegression(reg.num_vertices, 3, "vector", coefficients=reg.coefficients,
+                                 vertex_index=reg.vertex_index)
+        with torch.no_grad():
+            reg.basis.copy_(regression.basis.view(*regression.basis.shape[:2], 9, 9)[:, :, 0])
+    c = scene["coefficients"]
+    target = render(scene["vertices"], model.faces, scene["albedo"], side_light(3), scene["camera"],
+                    cull_backfaces=True).image  # a local target: the light solve has residuals to fit
+    fitter = Fitter(model, scene["camera"], shading="momo_prt", transfer=reg,
+                    illumination={"prior_weight": 1e-3, "saturation": None}).initialise(**c)
+    t, index = fitter.transfer_rows()
+    assert index is not None and 0 < index.numel() < model.num_vertices
+    verts = fitter.vertices()
+    normals = vertex_normals(verts, model.faces)
+    frags = rasterize(verts, model.faces, fitter.camera(), cull_backfaces=True)
+    pw = interpolate_pixels(fitter.region_weight, frags)[:, 0].clamp(0.0, 1.0)
+    albedo = fitter.albedo()
+    full = expand_transfer(t, index, normals)
+    outs = []
+    for tt, ii in ((t, index), (full, None)):
+        light = fitter.closed_form_light(frags, normals, albedo, tt, target, pw, ii)
+        radiance, _ = shade_fragments(frags, normals, albedo, light, tt, True, transfer_vertices=ii)
+        g = torch.autograd.grad(radiance.square().sum() + light.square().sum(), fitter.shape,
+                                retain_graph=True)[0]
+        outs.append((light, radiance, g))
+    (l_rows, r_rows, g_rows), (l_full, r_full, g_full) = outs
+    torch.testing.assert_close(l_rows, l_full, rtol=1e-5, atol=1e-6)
+    torch.testing.assert_close(r_rows, r_full, rtol=1e-5, atol=1e-6)
+    torch.testing.assert_close(g_rows, g_full, rtol=1e-4, atol=1e-4 * float(g_full.abs().max()))
+    assert float(g_full.abs().max()) > 0
+    # and the public transfer() still gives every vertex
+    assert torch.equal(fitter.transfer(normals), full)
 
 
 def test_closed_form_light_ignores_saturated_pixels(model, scene):

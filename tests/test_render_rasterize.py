@@ -358,3 +358,39 @@ def test_interpolate_pixels_matches_explicit_gather_with_gradients(channels, pat
         g_ref = torch.autograd.grad((ref * w).sum(), (attrs, verts), retain_graph=True)
         for a, b in zip(g, g_ref):
             torch.testing.assert_close(a, b)
+
+
+@pytest.mark.parametrize("channels", [3, 81])
+def test_interpolate_rows_equals_a_zero_filled_full_attribute(channels):
+    """Rows of a vertex subset read through the vertex -> row map give the same pixels and gradients as
+    the same rows scattered into a zero (B, V, C) tensor; batched and shared rows, float64."""
+    from momoprt_torch import load_model
+    from momoprt_torch.checks import ShapeError
+    from momoprt_torch.rendering import face_camera, interpolate_pixels, interpolate_rows
+
+    model = load_model("synthetic", resolution=16, dtype=torch.float64)
+    gen = torch.Generator().manual_seed(1)
+    verts = model(0.5 * torch.randn(2, model.num_shape, generator=gen, dtype=torch.float64),
+                  torch.zeros(2, model.num_expression, dtype=torch.float64)).requires_grad_(True)
+    frags = rasterize(verts, model.faces,
+                      face_camera(24, distance=600.0, field_of_view_mm=260.0, dtype=torch.float64))
+    nv = verts.shape[1]
+    index = torch.nonzero(model.region_mask(["face"])).squeeze(1)
+    # a subset that leaves some covered pixels with no row, some with all three, some mixed
+    touched = torch.isin(frags.pixel_vertices, index).sum(1)
+    assert {0, 1, 3} <= set(touched.tolist()) or {0, 2, 3} <= set(touched.tolist())
+    for shape in ((2, index.numel(), channels), (index.numel(), channels)):
+        rows = torch.randn(*shape, generator=gen, dtype=torch.float64, requires_grad=True)
+        out = interpolate_rows(rows, index, nv, frags)
+        full = rows.new_zeros(*shape[:-2], nv, channels).index_copy(-2, index, rows)
+        ref = interpolate_pixels(full, frags)
+        torch.testing.assert_close(out, ref)
+        w = torch.randn_like(out)
+        g = torch.autograd.grad((out * w).sum(), (rows, verts), retain_graph=True)
+        g_ref = torch.autograd.grad((ref * w).sum(), (rows, verts), retain_graph=True)
+        for a, b in zip(g, g_ref):
+            torch.testing.assert_close(a, b)
+    with pytest.raises(ShapeError, match="S = index.numel"):
+        interpolate_rows(torch.zeros(3, 2), index, nv, frags)
+    with pytest.raises(ShapeError, match=r"vertex ids in \[0, 5\)"):
+        interpolate_rows(torch.zeros(index.numel(), 2), index, 5, frags)

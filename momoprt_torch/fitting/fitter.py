@@ -85,6 +85,7 @@ from ..rendering import (
     antialias,
     edge_neighbours,
     interpolate_pixels,
+    interpolate_rows,
     rasterize,
     scatter_pixels,
     shade_fragments,
@@ -569,40 +570,53 @@ class Fitter(nn.Module):
 
     def transfer(self, normals: torch.Tensor) -> torch.Tensor | None:
         """The transfer of the current state for all vertices (``None`` for local shading)."""
+        t, index = self.transfer_rows()
+        if t is None or index is None:
+            return t
+        return expand_transfer(t.to(normals.dtype), index, normals)
+
+    def transfer_rows(self) -> tuple[torch.Tensor | None, torch.Tensor | None]:
+        """The transfer of the current state on the vertices it covers: ``(t, index)`` with ``t`` of shape
+        ``(1, S, K[, K])`` or ``(S, K[, K])`` and ``index`` the ``(S,)`` vertex ids of its rows, the others
+        unshadowed; ``index`` is ``None`` when ``t`` covers every vertex, ``t`` is ``None`` for local
+        shading. What :meth:`forward` shades with: the unshadowed rest costs no transfer rows."""
         if self.shading == "local":
-            return None
+            return None, None
         if self._fixed_transfer is not None:
-            return self._fixed_transfer
+            return self._fixed_transfer, None
         if self.shading == "momo_prt":
             reg = self.regression
-            theta = reg.theta_from_coefficients(self.shape, self.expression_values())
-            t = reg(theta)
+            t = reg(reg.theta_from_coefficients(self.shape, self.expression_values()))
             index = getattr(reg, "vertex_index", None)
             if index is not None and reg.num_vertices != self.model.num_vertices:
-                t = expand_transfer(t.to(normals.dtype), index, normals)
-            return t.to(normals.dtype)
+                return t, index
+            return t, None
         if self._bake_cache is None:
             self.rebake()
         t, index = self._bake_cache
-        if index.numel() != self.model.num_vertices:
-            return expand_transfer(t, index, normals)
-        return t
+        return t, (index if index.numel() != self.model.num_vertices else None)
 
     # ------------------------------------------------------------------ light
-    def closed_form_light(self, fragments, normals, albedo, transfer, target, pixel_weight) -> torch.Tensor:
+    def closed_form_light(self, fragments, normals, albedo, transfer, target, pixel_weight,
+                          transfer_vertices: torch.Tensor | None = None) -> torch.Tensor:
         """Shadow-aware least-squares light ``(B, K, 3)`` from the covered pixels (Eq. 8-9).
+
+        ``transfer`` covers every vertex, or, with ``transfer_vertices``, those vertices only (the others
+        unshadowed, as :meth:`transfer_rows` gives it).
 
         With ``illumination.differentiable`` False the solve runs without autograd. For the L2
         objective the solved light is a minimiser, so its derivative does not change the gradient
         (envelope theorem); with a robust image loss it is an approximation that saves most of the
         backward cost of the per-pixel rows.
         """
+        args = (fragments, normals, albedo, transfer, target, pixel_weight, transfer_vertices)
         if not self.illumination.differentiable:
             with torch.no_grad():
-                return self._closed_form_light(fragments, normals, albedo, transfer, target, pixel_weight)
-        return self._closed_form_light(fragments, normals, albedo, transfer, target, pixel_weight)
+                return self._closed_form_light(*args)
+        return self._closed_form_light(*args)
 
-    def _closed_form_light(self, fragments, normals, albedo, transfer, target, pixel_weight) -> torch.Tensor:
+    def _closed_form_light(self, fragments, normals, albedo, transfer, target, pixel_weight,
+                           transfer_vertices) -> torch.Tensor:
         bsz = fragments.triangle_id.shape[0]
         k = num_coeffs(self.bands)
         opts = self.illumination
@@ -633,11 +647,15 @@ class Fitter(nn.Module):
         obs, w = obs_all[sel_all], w_all[sel_all]
         alb = interpolate_pixels(albedo, sub)
         normals_px = None
+        rows_of = None if transfer is None else (normals.shape[1] if transfer_vertices is None
+                                                 else transfer_vertices.numel())
         if transfer is None:
             kind, rows = "local", None
             normals_px = safe_normalize(interpolate_pixels(normals, sub))
-        elif transfer_kind(transfer, normals.shape[1], k) == "vector":
+        elif transfer_kind(transfer, rows_of, k) == "vector":
             kind = "vector"
+            if transfer_vertices is not None:
+                transfer = expand_transfer(transfer, transfer_vertices, normals)
             t = transfer if transfer.dim() == 3 else transfer.unsqueeze(0)
             rows = interpolate_pixels(t, sub)
         else:
@@ -645,10 +663,17 @@ class Fitter(nn.Module):
             # contracted here in the working dtype so that only (N, K) rows reach the float64 solve.
             kind = "vector"
             t = transfer if transfer.dim() == 4 else transfer.unsqueeze(0)
-            tp = interpolate_pixels(t.reshape(t.shape[0], t.shape[1], k * k), sub).view(-1, k, k)
             n_p = safe_normalize(interpolate_pixels(normals, sub))
-            lobe = unshadowed_transfer(n_p.to(tp.dtype), self.bands, "vector")
-            rows = (lobe.unsqueeze(-2) @ tp).squeeze(-2)
+            lobe = unshadowed_transfer(n_p.to(t.dtype), self.bands, "vector")
+            if transfer_vertices is None:
+                tp = interpolate_pixels(t.reshape(t.shape[0], t.shape[1], k * k), sub).view(-1, k, k)
+                rows = (lobe.unsqueeze(-2) @ tp).squeeze(-2)
+            else:
+                # T = I off the covered rows: lobe + lobe (T - I)_p, the residual read from the rows
+                # themselves (a zero row for uncovered vertices), never a (V, K, K) tensor
+                resid = (t - torch.eye(k, dtype=t.dtype, device=t.device)).flatten(-2)
+                rp = interpolate_rows(resid, transfer_vertices, normals.shape[1], sub).view(-1, k, k)
+                rows = lobe + (lobe.unsqueeze(-2) @ rp).squeeze(-2)
         lights = []
         start = 0
         for b in range(bsz):
@@ -743,7 +768,9 @@ class Fitter(nn.Module):
             with record_function(STEP_STAGES["normals"]):
                 normals = vertex_normals(verts, faces)
             with record_function(STEP_STAGES["transfer"]):
-                transfer = self.transfer(normals)
+                transfer, transfer_index = self.transfer_rows()
+                if transfer is not None:
+                    transfer = transfer.to(normals.dtype)
             with record_function(STEP_STAGES["rasterize"]):
                 frags = rasterize(verts, faces, cam, cull_backfaces=self.cull_backfaces)
                 # Barycentrics can be a hair outside [0, 1] at edges: clamp the soft region weight.
@@ -755,12 +782,14 @@ class Fitter(nn.Module):
                     pw = pw * pm.reshape(-1).index_select(0, frags.pixel_index)
             with record_function(STEP_STAGES["light"]):
                 if self.light_mode == "closed_form" and target is not None:
-                    light = self.closed_form_light(frags, normals, albedo, transfer, target, pw)
+                    light = self.closed_form_light(frags, normals, albedo, transfer, target, pw,
+                                                   transfer_index)
                 else:
                     light = self.light
             with record_function(STEP_STAGES["shading"]):
                 radiance, _ = shade_fragments(
-                    frags, normals, albedo.expand(bsz, -1, -1), light, transfer, self.per_pixel
+                    frags, normals, albedo.expand(bsz, -1, -1), light, transfer, self.per_pixel,
+                    transfer_vertices=transfer_index,
                 )
                 image = scatter_pixels(radiance, frags, self.background)
             if self.antialias:

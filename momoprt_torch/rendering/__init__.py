@@ -15,7 +15,7 @@ The pipeline is ``camera -> rasterize -> interpolate -> shade -> (antialias) -> 
 
 from .antialias import antialias, edge_neighbours
 from .camera import Camera, apply_pose, face_camera, framing_camera, look_at, pose_matrix
-from .interpolation import interpolate, interpolate_pixels, scatter_pixels
+from .interpolation import interpolate, interpolate_pixels, interpolate_rows, scatter_pixels
 from .path_tracing import BACKENDS, PathTracedScene, backend_available, path_traced_scene
 from .rasterizer import SUBPIXEL_BITS, Fragments, pixel_barycentrics, rasterize, rasterize_triangle_ids
 from .reference import rasterize_reference
@@ -50,6 +50,7 @@ __all__ = [
     "framing_camera",
     "interpolate",
     "interpolate_pixels",
+    "interpolate_rows",
     "irradiance_from_transferred",
     "lambertian",
     "local_irradiance",

@@ -2,13 +2,15 @@
 
 from __future__ import annotations
 
+from dataclasses import replace
+
 import torch
 import torch.nn.functional as F
 
 from ..checks import ShapeError, check_tensor
 from .rasterizer import Fragments
 
-__all__ = ["interpolate", "interpolate_pixels", "scatter_pixels"]
+__all__ = ["interpolate", "interpolate_pixels", "interpolate_rows", "scatter_pixels"]
 
 #: attribute widths up to which :func:`interpolate_pixels` backpropagates by scatter-add
 NARROW_CHANNELS = 32
@@ -60,6 +62,46 @@ def interpolate_pixels(attributes: torch.Tensor, fragments: Fragments) -> torch.
                                                                          bary.requires_grad):
         return _NarrowInterpolate.apply(flat, index, bary)
     return F.embedding_bag(index, flat, per_sample_weights=bary, mode="sum")
+
+
+def interpolate_rows(rows: torch.Tensor, index: torch.Tensor, num_vertices: int,
+                     fragments: Fragments) -> torch.Tensor:
+    """Interpolate an attribute given on some vertices only, zero on the others: ``(P, C)``.
+
+    The same numbers as scattering ``rows`` into a zero ``(B, V, C)`` tensor and calling
+    :func:`interpolate_pixels`, without the ``V``-row tensor: the pixels read the rows through a vertex ->
+    row map, uncovered vertices an appended zero row. What a transfer of one region (``T - I`` on its
+    rows, 81 channels for 9x9 matrices) costs at the pixels, whatever the size of the rest of the mesh.
+
+    Args:
+        rows: ``(B, S, C)`` or ``(S, C)`` values of the vertices ``index``.
+        index: ``(S,)`` distinct int64 vertex ids in ``[0, num_vertices)``.
+        num_vertices: ``V``, the mesh's vertex count.
+        fragments: from :func:`~momoprt_torch.rendering.rasterize` of that mesh.
+
+    Returns:
+        ``(P, C)`` in the order of ``fragments.pixel_index``; differentiable with respect to ``rows`` and
+        the barycentrics.
+
+    Example:
+        >>> from momoprt_torch.rendering import face_camera, rasterize
+        >>> v = torch.tensor([[[-50.0, -50, 0], [50, -50, 0], [0, 50, 0]]])
+        >>> frags = rasterize(v, torch.tensor([[0, 1, 2]]), face_camera(16, distance=600.0))
+        >>> x = interpolate_rows(torch.ones(1, 1), torch.tensor([2]), 3, frags)
+        >>> bool(torch.allclose(x, interpolate_pixels(torch.tensor([[0.0], [0.0], [1.0]]), frags)))
+        True
+    """
+    s = rows.shape[-2]
+    if rows.dim() not in (2, 3) or index.dim() != 1 or index.numel() != s:
+        raise ShapeError(f"rows: expected shape (B, S, C) or (S, C) with S = index.numel() = "
+                         f"{index.numel()}, got {tuple(rows.shape)} for index {tuple(index.shape)}")
+    if s and (int(index.min()) < 0 or int(index.max()) >= int(num_vertices)):
+        raise ShapeError(f"index: expected vertex ids in [0, {int(num_vertices)}), got range "
+                         f"[{int(index.min())}, {int(index.max())}]")
+    row_of = torch.full((int(num_vertices),), s, dtype=torch.long, device=index.device)
+    row_of[index] = torch.arange(s, device=index.device)
+    padded = torch.cat([rows, rows.new_zeros(*rows.shape[:-2], 1, rows.shape[-1])], dim=-2)
+    return interpolate_pixels(padded, replace(fragments, pixel_vertices=row_of[fragments.pixel_vertices]))
 
 
 class _NarrowInterpolate(torch.autograd.Function):

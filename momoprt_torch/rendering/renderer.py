@@ -16,7 +16,7 @@ from ..radiance import cosine_lobe
 from .antialias import antialias as antialias_image
 from .antialias import edge_neighbours
 from .camera import Camera
-from .interpolation import interpolate_pixels, scatter_pixels
+from .interpolation import interpolate_pixels, interpolate_rows, scatter_pixels
 from .rasterizer import DEFAULT_CHUNK_SIZE, Fragments, rasterize
 from .shading import (
     SHADING_MODES,
@@ -147,14 +147,13 @@ def _pixel_shadow_residual(fragments: Fragments, normals: torch.Tensor, light: t
     residual = tl - lt[:, None]  # (B, S, K, 3): the shadow, zero where unoccluded
     sub = fragments.select(touched)
     if per_pixel:
-        full = normals.new_zeros(bsz, nv, k * 3).index_copy(1, index, residual.reshape(bsz, -1, k * 3))
-        r = interpolate_pixels(full, sub).view(-1, k, 3)
+        r = interpolate_rows(residual.reshape(bsz, -1, k * 3), index, nv, sub).view(-1, k, 3)
         shadow = torch.bmm(lobe.index_select(0, touched).unsqueeze(1), r).squeeze(1)
     else:  # the shadow term at the vertices (their own normals), interpolated like a colour
         n_rows = normals.index_select(1, index)
         lobe_v = cosine_lobe(n_rows, bands)  # (B, S, K)
         shadow_v = (lobe_v.unsqueeze(-2) @ residual).squeeze(-2)  # (B, S, 3)
-        shadow = interpolate_pixels(normals.new_zeros(bsz, nv, 3).index_copy(1, index, shadow_v), sub)
+        shadow = interpolate_rows(shadow_v, index, nv, sub)
     return e.index_add(0, touched, shadow)
 
 
