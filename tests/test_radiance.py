@@ -9,6 +9,7 @@ from momoprt_torch.radiance import (
     transfer_dim,
     transfer_irradiance,
     unshadowed_transfer,
+    vecmat,
 )
 
 
@@ -64,3 +65,25 @@ def test_kind_is_inferred_and_the_lobe_is_the_unshadowed_transfer():
     torch.testing.assert_close(transfer_irradiance(eye, light, normals=n), sh.irradiance(n, light))
     # light and normals follow the transfer's dtype
     torch.testing.assert_close(transfer_irradiance(lobe, light.float()), sh.irradiance(n, light))
+
+
+def test_vecmat_matches_matmul_in_values_and_gradients_with_broadcasting():
+    """The custom backward against autograd's own through matmul (float64 gradcheck and a comparison),
+    a lobe shared across a batch of matrices, and a clear error on mismatched K."""
+    g = torch.Generator().manual_seed(0)
+    v = torch.randn(5, 9, dtype=torch.float64, generator=g, requires_grad=True)
+    m = torch.randn(2, 5, 9, 3, dtype=torch.float64, generator=g, requires_grad=True)
+    assert torch.autograd.gradcheck(vecmat, (v, m))
+    out = vecmat(v, m)
+    ref = (v.unsqueeze(-2) @ m).squeeze(-2)
+    assert out.shape == (2, 5, 3)
+    torch.testing.assert_close(out, ref)
+    w = torch.randn_like(out)
+    grads = torch.autograd.grad((out * w).sum(), (v, m))
+    for a, b in zip(grads, torch.autograd.grad((ref * w).sum(), (v, m))):
+        torch.testing.assert_close(a, b)
+    # only one side needing a gradient works too (the lobe of fixed normals, a learnt transfer)
+    (gm,) = torch.autograd.grad(vecmat(v.detach(), m).sum(), (m,))
+    torch.testing.assert_close(gm, v.detach().unsqueeze(-1).expand(2, 5, 9, 3))
+    with pytest.raises(ShapeError, match="same K"):
+        vecmat(torch.zeros(5, 4), torch.zeros(5, 9, 3))

@@ -80,6 +80,7 @@ from tqdm.auto import tqdm
 from ..checks import ShapeError, check_number, check_shape, check_tensor
 from ..mesh import safe_normalize, vertex_normals
 from ..prt import bake_transfer
+from ..radiance import vecmat
 from ..rendering import (
     Camera,
     antialias,
@@ -667,13 +668,13 @@ class Fitter(nn.Module):
             lobe = unshadowed_transfer(n_p.to(t.dtype), self.bands, "vector")
             if transfer_vertices is None:
                 tp = interpolate_pixels(t.reshape(t.shape[0], t.shape[1], k * k), sub).view(-1, k, k)
-                rows = (lobe.unsqueeze(-2) @ tp).squeeze(-2)
+                rows = vecmat(lobe, tp)
             else:
                 # T = I off the covered rows: lobe + lobe (T - I)_p, the residual read from the rows
                 # themselves (a zero row for uncovered vertices), never a (V, K, K) tensor
                 resid = (t - torch.eye(k, dtype=t.dtype, device=t.device)).flatten(-2)
                 rp = interpolate_rows(resid, transfer_vertices, normals.shape[1], sub).view(-1, k, k)
-                rows = lobe + (lobe.unsqueeze(-2) @ rp).squeeze(-2)
+                rows = lobe + vecmat(lobe, rp)
         lights = []
         start = 0
         for b in range(bsz):

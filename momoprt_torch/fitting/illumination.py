@@ -35,7 +35,7 @@ import torch
 from torch import nn
 
 from ..checks import ShapeError, check_finite, check_tensor
-from ..radiance import unshadowed_transfer
+from ..radiance import unshadowed_transfer, vecmat
 from ..sh import bands_from_coeffs, num_coeffs
 
 __all__ = [
@@ -139,7 +139,7 @@ def illumination_rows(
     check_tensor(normals, ("...", transfer.shape[-3], 3), "normals", finite=False)
     # The cosine lobe A_l Y(n) is the unshadowed vector transfer; contracting it with T_i gives the row.
     lobe = unshadowed_transfer(normals.to(transfer.dtype), b, "vector")
-    return (lobe.unsqueeze(-2) @ transfer).squeeze(-2)
+    return vecmat(lobe, transfer)
 
 
 def saturation_weights(

@@ -12,7 +12,7 @@ from torch import nn
 from ..checks import ShapeError, check_finite, check_tensor, check_unit_vectors
 from ..io import linear_to_srgb
 from ..mesh import check_faces, safe_normalize, vertex_normals
-from ..radiance import cosine_lobe
+from ..radiance import cosine_lobe, vecmat
 from .antialias import antialias as antialias_image
 from .antialias import edge_neighbours
 from .camera import Camera
@@ -148,7 +148,7 @@ def _pixel_shadow_residual(fragments: Fragments, normals: torch.Tensor, light: t
     sub = fragments.select(touched)
     if per_pixel:
         r = interpolate_rows(residual.reshape(bsz, -1, k * 3), index, nv, sub).view(-1, k, 3)
-        shadow = torch.bmm(lobe.index_select(0, touched).unsqueeze(1), r).squeeze(1)
+        shadow = vecmat(lobe.index_select(0, touched), r)
     else:  # the shadow term at the vertices (their own normals), interpolated like a colour
         n_rows = normals.index_select(1, index)
         lobe_v = cosine_lobe(n_rows, bands)  # (B, S, K)

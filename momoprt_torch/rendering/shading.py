@@ -22,7 +22,7 @@ from typing import Union
 import torch
 
 from ..checks import ShapeError, check_tensor
-from ..radiance import cosine_lobe, unshadowed_transfer
+from ..radiance import cosine_lobe, unshadowed_transfer, vecmat
 from ..sh import bands_from_coeffs
 
 __all__ = [
@@ -101,14 +101,7 @@ def transferred_light(transfer: torch.Tensor, light: torch.Tensor) -> torch.Tens
 
 def irradiance_from_transferred(normals: torch.Tensor, tl: torch.Tensor) -> torch.Tensor:
     """``E = sum_j A_l(j) Y_j(n) (T l)_j`` for normals ``(..., 3)`` and ``T l`` ``(..., K, 3)``."""
-    bands = bands_from_coeffs(tl.shape[-2])
-    y = cosine_lobe(normals, bands)
-    # a batched (1, K) @ (K, 3) per point: about 2x faster than broadcasting (..., K, 3) and summing
-    lead = torch.broadcast_shapes(y.shape[:-1], tl.shape[:-2])
-    k = y.shape[-1]
-    out = torch.bmm(y.expand(*lead, k).reshape(-1, 1, k),
-                    tl.expand(*lead, *tl.shape[-2:]).reshape(-1, k, tl.shape[-1]))
-    return out.view(*lead, tl.shape[-1])
+    return vecmat(cosine_lobe(normals, bands_from_coeffs(tl.shape[-2])), tl)
 
 
 def vertex_irradiance(
