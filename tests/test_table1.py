@@ -298,9 +298,11 @@ def test_table1_script(tmp_path):
     assert metrics["full_prt/workers"] == 2 and metrics["mesh/vertices"] == load_model("synthetic",
                                                                                        resolution=16).num_vertices
     assert metrics["speedup/momo_prt_matrix"] > 0 and metrics["time_ms/full_prt"] > 0
-    # the bake ran in the two workers: their CPU time is counted (this process alone would see ~0)
+    # the bake ran in the two workers: their CPU time is counted (this process alone would see ~0). CPU
+    # over the transfer stage's wall time: measured 3.4 on a quiet machine, 0.53-1.5 with the suite and
+    # two or three busy loops on the 2 cores (load stretches the wall side only), hence 0.1
     cpu = metrics["methods"]["full_prt"]["cpu_time_ms"]["median"]
-    assert cpu > 0.2 * metrics["methods"]["full_prt"]["stages_ms"]["transfer"]
+    assert cpu > 0.1 * metrics["methods"]["full_prt"]["stages_ms"]["transfer"]
     assert (out / "table1.png").exists() and (out / "table1.md").exists()
 
 

@@ -600,15 +600,8 @@ def run_mitsuba_comparison(
     scene_build_s = time.perf_counter() - t0
     frames = _Frames(model, coeffs, albedo, cam, light_sh.to(_DTYPE), bands, vmask, reg, scene, mcfg, pcfg)
 
-    # masks: our rasterizer vs Mitsuba's primary hits (the camera cross-check)
-    with torch.no_grad():
-        base = render(verts, faces, albedo, frames.light, cam, normals=normals)
-    mi_mask = scene.coverage()
-    mask_agreement = float((base.mask[0] == mi_mask).float().mean())
-    tri = base.fragments.triangle_id[0]
-    region_px = (tri >= 0) & inside[tri.clamp_min(0)] & mi_mask
-    if not bool(region_px.any()):
-        raise ValueError(f"regions {regions}: no pixel of the region is visible from the camera")
+    mask_agreement, tri, region_px = _region_pixels(verts, faces, albedo, frames.light, cam, normals, scene,
+                                                    inside, regions)
 
     first_frame_s, second_frame_s, jit = _mitsuba_startup(scene, frames, mcfg, tcfg)
 
@@ -642,20 +635,38 @@ def run_mitsuba_comparison(
     metrics.update(_row_metrics(rows, equal_full, interp_top, interp))
     metrics["total_seconds"] = time.perf_counter() - t_all
     metrics = {k: (None if isinstance(v, float) and not math.isfinite(v) else v) for k, v in metrics.items()}
-    details = {"metrics": metrics, "rows": rows, "equal_error": equal, "equal_error_full_prt": equal_full,
-               "full_prt_vs_gt": interp, "momo_prt": {k: v for k, v in reg_info.items() if k != "report"},
-               "light": light.tolist(), "light_sh_ours": light_sh.tolist(), "negative_radiance": neg,
-               "settings": {"mitsuba": asdict(mcfg), "full_prt": asdict(pcfg), "timing": asdict(tcfg),
-                            "face": dict(face or {}), "camera": dict(camera or {}),
-                            "regions": list(regions) if regions else None},
-               "machine": _machine()}
-    (out / "pathtracer.json").write_text(json.dumps(details, indent=1, default=_json_default))
-    (out / "metrics.json").write_text(json.dumps(metrics, indent=1, default=_json_default))
-    (out / "pathtracer.md").write_text(_markdown(details))
+    _write_results(out, metrics, {
+        "metrics": metrics, "rows": rows, "equal_error": equal, "equal_error_full_prt": equal_full,
+        "full_prt_vs_gt": interp, "momo_prt": {k: v for k, v in reg_info.items() if k != "report"},
+        "light": light.tolist(), "light_sh_ours": light_sh.tolist(), "negative_radiance": neg,
+        "settings": {"mitsuba": asdict(mcfg), "full_prt": asdict(pcfg), "timing": asdict(tcfg),
+                     "face": dict(face or {}), "camera": dict(camera or {}),
+                     "regions": list(regions) if regions else None},
+        "machine": _machine()})
     log.info("MoMo-PRT %.3f %% in %.1f ms; Mitsuba needs %.0f spp (%s) = %.2f s for that: %.0fx",
              100 * momo["error_true"], 1e3 * momo["time_s"], equal["spp"], equal["how"], equal["time_s"],
              equal["speedup"])
     return metrics
+
+
+def _region_pixels(verts, faces, albedo, light, cam, normals, scene, inside: torch.Tensor, regions):
+    """Our rasterizer's mask against Mitsuba's primary hits (the camera cross-check): the fraction of
+    agreeing pixels, our ``(H, W)`` triangle ids and the region's pixels both renderers see."""
+    with torch.no_grad():
+        base = render(verts, faces, albedo, light, cam, normals=normals)
+    mi_mask = scene.coverage()
+    agreement = float((base.mask[0] == mi_mask).float().mean())
+    tri = base.fragments.triangle_id[0]
+    region_px = (tri >= 0) & inside[tri.clamp_min(0)] & mi_mask
+    if not bool(region_px.any()):
+        raise ValueError(f"regions {regions}: no pixel of the region is visible from the camera")
+    return agreement, tri, region_px
+
+
+def _write_results(out: Path, metrics: dict, details: dict) -> None:
+    (out / "pathtracer.json").write_text(json.dumps(details, indent=1, default=_json_default))
+    (out / "metrics.json").write_text(json.dumps(metrics, indent=1, default=_json_default))
+    (out / "pathtracer.md").write_text(_markdown(details))
 
 
 def _first_frame(scene, vertices, normals, seed: int, ms_kwargs: dict):

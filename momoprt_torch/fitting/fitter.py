@@ -256,6 +256,20 @@ def _checked_transfer(transfer, shading: str, model, bands: int):
     return None, transfer
 
 
+def _light_pixels(weight: torch.Tensor, pixel_batch: torch.Tensor, batch_size: int,
+                  max_pixels: int | None) -> list[torch.Tensor]:
+    """Per image, the positions of the covered pixels that count (``weight > 0``), at most ``max_pixels``
+    of them, evenly strided (deterministic): 27 unknowns need far fewer than the ~10^4-10^5 pixels of a
+    face."""
+    keep = []
+    for b in range(batch_size):
+        idx = torch.nonzero((weight > 0) & (pixel_batch == b)).squeeze(1)
+        if max_pixels is not None and idx.numel() > int(max_pixels):
+            idx = idx[torch.linspace(0, idx.numel() - 1, int(max_pixels), device=idx.device).round().long()]
+        keep.append(idx)
+    return keep
+
+
 def _region_weight(model, image_regions: list[str] | None) -> torch.Tensor:
     """``(V, 1)``: 1 on the vertices of ``image_regions`` (``None``: every vertex), else 0."""
     if not image_regions:
@@ -618,69 +632,22 @@ class Fitter(nn.Module):
 
     def _closed_form_light(self, fragments, normals, albedo, transfer, target, pixel_weight,
                            transfer_vertices) -> torch.Tensor:
-        bsz = fragments.triangle_id.shape[0]
-        k = num_coeffs(self.bands)
         opts = self.illumination
         obs_all = target.reshape(-1, 3).index_select(0, fragments.pixel_index)
         w_all = pixel_weight
         if opts.saturation is not None:
             w_all = w_all * saturation_weights(obs_all, high=float(opts.saturation))
-        # Rows only for the pixels that count, and at most max_pixels of them per image (evenly strided,
-        # deterministic): 27 unknowns need far fewer than the ~10^4-10^5 pixels of a face.
-        max_px = opts.max_pixels
-        keep = []
-        pb = fragments.pixel_batch
-        for b in range(bsz):
-            idx = torch.nonzero((w_all > 0) & (pb == b)).squeeze(1)
-            if max_px is not None and idx.numel() > int(max_px):
-                idx = idx[torch.linspace(0, idx.numel() - 1, int(max_px), device=idx.device).round().long()]
-            keep.append(idx)
+        keep = _light_pixels(w_all, fragments.pixel_batch, fragments.triangle_id.shape[0], opts.max_pixels)
         sel_all = torch.cat(keep)
-        sub = replace(
-            fragments,
-            pixel_index=fragments.pixel_index[sel_all],
-            pixel_bary=fragments.pixel_bary[sel_all],
-            pixel_faces=fragments.pixel_faces[sel_all],
-            pixel_batch=pb[sel_all],
-            pixel_vertices=fragments.pixel_vertices[sel_all],
-            pixel_depth=fragments.pixel_depth[sel_all],
-        )
+        sub = fragments.select(sel_all)
         obs, w = obs_all[sel_all], w_all[sel_all]
         alb = interpolate_pixels(albedo, sub)
-        normals_px = None
-        rows_of = None if transfer is None else (normals.shape[1] if transfer_vertices is None
-                                                 else transfer_vertices.numel())
-        if transfer is None:
-            kind, rows = "local", None
-            normals_px = safe_normalize(interpolate_pixels(normals, sub))
-        elif transfer_kind(transfer, rows_of, k) == "vector":
-            kind = "vector"
-            if transfer_vertices is not None:
-                transfer = expand_transfer(transfer, transfer_vertices, normals)
-            t = transfer if transfer.dim() == 3 else transfer.unsqueeze(0)
-            rows = interpolate_pixels(t, sub)
-        else:
-            # Matrix rows (A_l Y(n_p))^T T_p with T_p and n_p interpolated exactly as the shader does;
-            # contracted here in the working dtype so that only (N, K) rows reach the float64 solve.
-            kind = "vector"
-            t = transfer if transfer.dim() == 4 else transfer.unsqueeze(0)
-            n_p = safe_normalize(interpolate_pixels(normals, sub))
-            lobe = unshadowed_transfer(n_p.to(t.dtype), self.bands, "vector")
-            if transfer_vertices is None:
-                tp = interpolate_pixels(t.reshape(t.shape[0], t.shape[1], k * k), sub).view(-1, k, k)
-                rows = vecmat(lobe, tp)
-            else:
-                # T = I off the covered rows: lobe + lobe (T - I)_p, the residual read from the rows
-                # themselves (a zero row for uncovered vertices), never a (V, K, K) tensor
-                resid = (t - torch.eye(k, dtype=t.dtype, device=t.device)).flatten(-2)
-                rp = interpolate_rows(resid, transfer_vertices, normals.shape[1], sub).view(-1, k, k)
-                rows = lobe + vecmat(lobe, rp)
+        kind, rows, normals_px = self._light_rows(sub, normals, transfer, transfer_vertices)
         lights = []
         start = 0
-        for b in range(bsz):
-            n = keep[b].numel()
-            sl = slice(start, start + n)
-            start += n
+        for b, idx in enumerate(keep):
+            sl = slice(start, start + idx.numel())
+            start += idx.numel()
             prior = self.light[b].detach() if self._light_initialised else None
             lights.append(
                 estimate_illumination(
@@ -698,6 +665,32 @@ class Fitter(nn.Module):
             )
         return torch.stack(lights)
 
+    def _light_rows(self, sub, normals, transfer, transfer_vertices):
+        """``(kind, rows, normals)`` of :func:`estimate_illumination` at the solve's pixels ``sub``: the
+        interpolated normals for local shading, else the vector rows ``(N, K)`` as the shader forms them."""
+        k = num_coeffs(self.bands)
+        if transfer is None:
+            return "local", None, safe_normalize(interpolate_pixels(normals, sub))
+        rows_of = normals.shape[1] if transfer_vertices is None else transfer_vertices.numel()
+        if transfer_kind(transfer, rows_of, k) == "vector":
+            if transfer_vertices is not None:
+                transfer = expand_transfer(transfer, transfer_vertices, normals)
+            t = transfer if transfer.dim() == 3 else transfer.unsqueeze(0)
+            return "vector", interpolate_pixels(t, sub), None
+        # Matrix rows (A_l Y(n_p))^T T_p with T_p and n_p interpolated exactly as the shader does;
+        # contracted here in the working dtype so that only (N, K) rows reach the float64 solve.
+        t = transfer if transfer.dim() == 4 else transfer.unsqueeze(0)
+        lobe = unshadowed_transfer(safe_normalize(interpolate_pixels(normals, sub)).to(t.dtype), self.bands,
+                                   "vector")
+        if transfer_vertices is None:
+            tp = interpolate_pixels(t.reshape(t.shape[0], t.shape[1], k * k), sub).view(-1, k, k)
+            return "vector", vecmat(lobe, tp), None
+        # T = I off the covered rows: lobe + lobe (T - I)_p, the residual read from the rows themselves (a
+        # zero row for uncovered vertices), never a (V, K, K) tensor
+        resid = (t - torch.eye(k, dtype=t.dtype, device=t.device)).flatten(-2)
+        rp = interpolate_rows(resid, transfer_vertices, normals.shape[1], sub).view(-1, k, k)
+        return "vector", lobe + vecmat(lobe, rp), None
+
     # ------------------------------------------------------------------ objective
     def project_landmarks(self, vertices: torch.Tensor, camera: Camera) -> tuple[torch.Tensor, torch.Tensor]:
         """``(B, 68, 2)`` projected landmarks and ``(B, 68)`` validity (on the model, in front of the
@@ -711,6 +704,42 @@ class Fitter(nn.Module):
         zs = torch.where(z > near, z, torch.full_like(z, near)) if not camera.orthographic else z
         uv = camera.project(torch.cat([pc[..., :2], zs], -1))
         return uv, front & self.landmark_exists
+
+    def _render(self, verts, cam, albedo, target, pixel_mask):
+        """One rendering of the current state: ``(image, mask, pixel weight image, light)``, the light
+        solved in closed form from ``target`` (when given and ``light_mode`` says so)."""
+        bsz = verts.shape[0]
+        faces = self.model.faces
+        with record_function(STEP_STAGES["normals"]):
+            normals = vertex_normals(verts, faces)
+        with record_function(STEP_STAGES["transfer"]):
+            transfer, transfer_index = self.transfer_rows()
+            if transfer is not None:
+                transfer = transfer.to(normals.dtype)
+        with record_function(STEP_STAGES["rasterize"]):
+            frags = rasterize(verts, faces, cam, cull_backfaces=self.cull_backfaces)
+            # Barycentrics can be a hair outside [0, 1] at edges: clamp the soft region weight.
+            pw = interpolate_pixels(self.region_weight, frags)[:, 0].clamp(0.0, 1.0)
+            pm = None
+            if pixel_mask is not None:
+                pm = (pixel_mask if pixel_mask.dim() == 3 else pixel_mask.unsqueeze(0)).to(verts.dtype)
+                check_tensor(pm, (None, cam.height, cam.width), "pixel_mask")
+                pm = pm.expand(bsz, -1, -1)
+                pw = pw * pm.reshape(-1).index_select(0, frags.pixel_index)
+        with record_function(STEP_STAGES["light"]):
+            if self.light_mode == "closed_form" and target is not None:
+                light = self.closed_form_light(frags, normals, albedo, transfer, target, pw, transfer_index)
+            else:
+                light = self.light
+        with record_function(STEP_STAGES["shading"]):
+            radiance, _ = shade_fragments(frags, normals, albedo.expand(bsz, -1, -1), light, transfer,
+                                          self.per_pixel, transfer_vertices=transfer_index)
+            image = scatter_pixels(radiance, frags, self.background)
+        if self.antialias:
+            with record_function(STEP_STAGES["antialias"]):
+                image = antialias(image, frags, verts, faces, cam, self.neighbours)
+        weight_img = pm if pm is not None else scatter_pixels(pw.unsqueeze(-1), frags, 0.0)[..., 0]
+        return image, frags.mask, weight_img, light
 
     def forward(
         self,
@@ -765,41 +794,7 @@ class Fitter(nn.Module):
         with record_function(STEP_STAGES["model"]):
             albedo = self.albedo()
         if do_render:
-            faces = self.model.faces
-            with record_function(STEP_STAGES["normals"]):
-                normals = vertex_normals(verts, faces)
-            with record_function(STEP_STAGES["transfer"]):
-                transfer, transfer_index = self.transfer_rows()
-                if transfer is not None:
-                    transfer = transfer.to(normals.dtype)
-            with record_function(STEP_STAGES["rasterize"]):
-                frags = rasterize(verts, faces, cam, cull_backfaces=self.cull_backfaces)
-                # Barycentrics can be a hair outside [0, 1] at edges: clamp the soft region weight.
-                pw = interpolate_pixels(self.region_weight, frags)[:, 0].clamp(0.0, 1.0)
-                if pixel_mask is not None:
-                    pm = (pixel_mask if pixel_mask.dim() == 3 else pixel_mask.unsqueeze(0)).to(verts.dtype)
-                    check_tensor(pm, (None, cam.height, cam.width), "pixel_mask")
-                    pm = pm.expand(bsz, -1, -1)
-                    pw = pw * pm.reshape(-1).index_select(0, frags.pixel_index)
-            with record_function(STEP_STAGES["light"]):
-                if self.light_mode == "closed_form" and target is not None:
-                    light = self.closed_form_light(frags, normals, albedo, transfer, target, pw,
-                                                   transfer_index)
-                else:
-                    light = self.light
-            with record_function(STEP_STAGES["shading"]):
-                radiance, _ = shade_fragments(
-                    frags, normals, albedo.expand(bsz, -1, -1), light, transfer, self.per_pixel,
-                    transfer_vertices=transfer_index,
-                )
-                image = scatter_pixels(radiance, frags, self.background)
-            if self.antialias:
-                with record_function(STEP_STAGES["antialias"]):
-                    image = antialias(image, frags, verts, faces, cam, self.neighbours)
-            mask = frags.mask
-            pixel_weight_img = (
-                pm if pixel_mask is not None else scatter_pixels(pw.unsqueeze(-1), frags, 0.0)[..., 0]
-            )
+            image, mask, pixel_weight_img, light = self._render(verts, cam, albedo, target, pixel_mask)
         elif self.light_mode == "optimise":
             light = self.light
         coeffs = {"shape": self.shape, "expression": self.expression_values(), "color": self.color}

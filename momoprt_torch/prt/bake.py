@@ -340,6 +340,23 @@ def _ray_offset(offset, offset_scale: float, pos_np: np.ndarray, faces_np: np.nd
     return offset_scale * (diag if diag > 0 else 1.0), offset_scale
 
 
+def _checked_mesh_np(vertices: torch.Tensor, faces, normals: torch.Tensor | None):
+    """Validated float64 positions ``(V, 3)``, int64 faces ``(F, 3)`` and unit normals ``(V, 3)`` (the
+    area-weighted vertex normals when ``normals`` is None) as numpy arrays, with clear errors first."""
+    sizes = check_shape(vertices, ("V", 3), "vertices")
+    if not vertices.is_floating_point():
+        raise TypeError(f"vertices: expected a floating point tensor, got dtype {vertices.dtype}")
+    pos_np = vertices.detach().cpu().to(torch.float64).numpy()
+    _check_finite_np(pos_np, "vertices")
+    faces = torch.as_tensor(faces)
+    check_faces(faces, sizes["V"])
+    faces_np = faces.detach().cpu().numpy().astype(np.int64)
+    if normals is None:
+        return pos_np, faces_np, vertex_normals_np(pos_np, faces_np)
+    check_shape(normals, ("V", 3), "normals", sizes)
+    return pos_np, faces_np, _unit_normals_np(normals)
+
+
 def bake_transfer(
     vertices: torch.Tensor,
     faces: torch.Tensor,
@@ -399,25 +416,12 @@ def bake_transfer(
     t_start = time.perf_counter()
     # Bookkeeping runs in float64 numpy: single-threaded (processes are the parallelism; small
     # multi-threaded torch kernels stall on a busy machine) and reproducible bit for bit.
-    sizes = check_shape(vertices, ("V", 3), "vertices")
-    nv = sizes["V"]
-    if not vertices.is_floating_point():
-        raise TypeError(f"vertices: expected a floating point tensor, got dtype {vertices.dtype}")
-    pos_np = vertices.detach().cpu().to(torch.float64).numpy()
-    _check_finite_np(pos_np, "vertices")
-    faces = torch.as_tensor(faces)
-    check_faces(faces, nv)
-    faces_np = faces.detach().cpu().numpy().astype(np.int64)
+    pos_np, faces_np, nrm_np = _checked_mesh_np(vertices, faces, normals)
     if kind not in KINDS:
         raise ValueError(f"kind: expected one of {KINDS}, got {kind!r}")
     k = num_coeffs(bands)
     num_rays, chunk_size = _checked_counts(num_rays, seed, chunk_size)
-    if normals is None:
-        nrm_np = vertex_normals_np(pos_np, faces_np)
-    else:
-        check_shape(normals, ("V", 3), "normals", sizes)
-        nrm_np = _unit_normals_np(normals)
-    index = vertex_mask_indices(vertex_mask, nv)
+    index = vertex_mask_indices(vertex_mask, pos_np.shape[0])
     offset_used, offset_scale = _ray_offset(offset, offset_scale, pos_np, faces_np, index)
 
     m = index.numel()

@@ -747,6 +747,30 @@ def _shard_status(path: Path, settings: dict, shard: int) -> str:
     return f"corrupt: {problem}"
 
 
+def _shards_to_bake(out: Path, settings: dict, shards: list[int], callback) -> list[int]:
+    """Which of ``shards`` still need baking: missing or corrupt ones (with a warning), not the finished;
+    stale temporary files of an interrupted write are removed first."""
+    todo = []
+    for i in shards:
+        for stale in glob.glob(str(out / f".{shard_name(i)}.tmp.*")):
+            logger.info("removing stale temporary file %s", stale)
+            try:
+                os.remove(stale)
+            except OSError as err:  # e.g. a read-only cache: a finished set is still usable
+                warnings.warn(f"{stale}: cannot remove this stale temporary file ({err.strerror}); "
+                              "ignoring it", stacklevel=3)
+        status = _shard_status(out / shard_name(i), settings, i)
+        if status == "done":
+            logger.info("shard %d already baked, skipping", i)
+            if callback is not None:
+                callback("shard_skipped", shard=i, path=str(out / shard_name(i)))
+            continue
+        if status.startswith("corrupt"):
+            warnings.warn(f"{out / shard_name(i)}: {status[9:]}; baking it again", stacklevel=3)
+        todo.append(i)
+    return todo
+
+
 def bake_training_set(
     model,
     out_dir: str | os.PathLike,
@@ -806,24 +830,7 @@ def bake_training_set(
     _check_or_write_manifest(out, settings)
 
     mine = [i for i in range(settings["num_shards"]) if i % worker_count == worker_index]
-    todo = []
-    for i in mine:
-        for stale in glob.glob(str(out / f".{shard_name(i)}.tmp.*")):
-            logger.info("removing stale temporary file %s", stale)
-            try:
-                os.remove(stale)
-            except OSError as err:  # e.g. a read-only cache: a finished set is still usable
-                warnings.warn(f"{stale}: cannot remove this stale temporary file ({err.strerror}); "
-                              "ignoring it", stacklevel=2)
-        status = _shard_status(out / shard_name(i), settings, i)
-        if status == "done":
-            logger.info("shard %d already baked, skipping", i)
-            if callback is not None:
-                callback("shard_skipped", shard=i, path=str(out / shard_name(i)))
-            continue
-        if status.startswith("corrupt"):
-            warnings.warn(f"{out / shard_name(i)}: {status[9:]}; baking it again", stacklevel=2)
-        todo.append(i)
+    todo = _shards_to_bake(out, settings, mine, callback)
 
     if todo and not os.access(out, os.W_OK | os.X_OK, **_EFFECTIVE_IDS):
         raise TrainingSetError(f"{out}: shards {_ranges(todo)} of {settings['num_shards']} are missing "

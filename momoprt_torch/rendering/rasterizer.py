@@ -223,6 +223,30 @@ def _max3(a, b, c):
 
 
 @torch.no_grad()
+def _snapped_vertices(vertices_camera: torch.Tensor, cam: Camera):
+    """Project and snap per vertex: flat ``(B*V,)`` columns ``x, y`` (pixels), ``z`` and whether the
+    vertex is usable (in front of the near plane, inside the exact range). Snapped coordinates are
+    multiples of 2^-8 below 2^15 in magnitude, so float32 holds them, and their differences, exactly.
+    Per-vertex and per-triangle data are 1-D columns: gathers and elementwise ops on them are much faster
+    than on rows of 3 or 4."""
+    vf = vertices_camera.detach().to(torch.float32)
+    focal = cam.focal.detach().to(torch.float32)
+    principal = cam.principal.detach().to(torch.float32)
+    z = vf[..., 2]
+    if not cam.orthographic:
+        inv = torch.where(z > 0, z, torch.ones_like(z)).reciprocal()
+        sx = vf[..., 0] * inv * focal[:, 0:1] + principal[:, 0:1]
+        sy = vf[..., 1] * inv * focal[:, 1:2] + principal[:, 1:2]
+    else:
+        sx = vf[..., 0] * focal[:, 0:1] + principal[:, 0:1]
+        sy = vf[..., 1] * focal[:, 1:2] + principal[:, 1:2]
+    sx = torch.round(sx * _SNAP).div_(_SNAP).view(-1)
+    sy = torch.round(sy * _SNAP).div_(_SNAP).view(-1)
+    zv = z.reshape(-1)
+    okv = (sx.abs() <= _EXACT_RANGE) & (sy.abs() <= _EXACT_RANGE) & (zv >= float(cam.near))
+    return sx, sy, zv, okv
+
+
 def rasterize_triangle_ids(
     vertices_camera: torch.Tensor,
     faces: torch.Tensor,
@@ -260,25 +284,7 @@ def rasterize_triangle_ids(
     if nf == 0 or nv == 0:
         return torch.full((bsz, h, w), -1, dtype=torch.int64, device=dev)
 
-    # Project and snap per vertex. Snapped coordinates are multiples of 2^-8 below 2^15 in magnitude,
-    # so float32 holds them, and their differences, exactly. Per-vertex and per-triangle data are 1-D
-    # columns: gathers and elementwise ops on them are much faster than on rows of 3 or 4.
-    v = vertices_camera.detach()
-    vf = v.to(torch.float32)
-    focal = cam.focal.detach().to(torch.float32)
-    principal = cam.principal.detach().to(torch.float32)
-    z = vf[..., 2]
-    if perspective:
-        inv = torch.where(z > 0, z, torch.ones_like(z)).reciprocal()
-        sx = vf[..., 0] * inv * focal[:, 0:1] + principal[:, 0:1]
-        sy = vf[..., 1] * inv * focal[:, 1:2] + principal[:, 1:2]
-    else:
-        sx = vf[..., 0] * focal[:, 0:1] + principal[:, 0:1]
-        sy = vf[..., 1] * focal[:, 1:2] + principal[:, 1:2]
-    sx = torch.round(sx * _SNAP).div_(_SNAP).view(-1)
-    sy = torch.round(sy * _SNAP).div_(_SNAP).view(-1)
-    zv = z.reshape(-1)
-    okv = (sx.abs() <= _EXACT_RANGE) & (sy.abs() <= _EXACT_RANGE) & (zv >= near)
+    sx, sy, zv, okv = _snapped_vertices(vertices_camera, cam)
     offset = (torch.arange(bsz, device=dev) * nv).view(-1, 1)
     vids = [(faces[:, i].view(1, -1) + offset).view(-1) for i in range(3)]
     U = [sx.index_select(0, i) for i in vids]
@@ -320,9 +326,10 @@ def rasterize_triangle_ids(
         zmax = _max3(*[zv.index_select(0, i) for i in vids])
         clip &= zmax >= near
         if bool(clip.any()):
-            _rasterize_clipped(zbuf, v.to(torch.float64), faces, clip.view(bsz, nf), cam,
-                               cam.focal.detach().to(torch.float64), cam.principal.detach().to(torch.float64),
-                               cull_backfaces, chunk_size)
+            f64 = torch.float64
+            _rasterize_clipped(zbuf, vertices_camera.detach().to(f64), faces, clip.view(bsz, nf), cam,
+                               cam.focal.detach().to(f64), cam.principal.detach().to(f64), cull_backfaces,
+                               chunk_size)
 
     tid = zbuf & 0xFFFFFFFF
     return torch.where(zbuf < 0, tid, torch.full_like(tid, -1)).view(bsz, h, w)

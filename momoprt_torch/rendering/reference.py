@@ -87,21 +87,34 @@ def rasterize_reference(
     if bsz * h * w * 2 * max(nf, 1) > _MAX_PAIRS:
         raise ShapeError(f"rasterize_reference: {bsz}x{h}x{w} pixels x {nf} faces is too large for the "
                          "dense reference")
-    near = float(cam.near)
-    p = v_cam.detach().to(torch.float64)[:, faces]  # (B, F, 3, 3)
-    tris, src, valid = _clip_near(p, near)
+    tris, src, valid = _clip_near(v_cam.detach().to(torch.float64)[:, faces], float(cam.near))  # (B, T, 3, 3)
+    scr, invz = _screen(tris, cam, snap)
+    tri_id = _nearest_triangle(scr, invz, src, valid, cam, nf, cull_backfaces)
+    pix, fid, bidx, bary_p, depth_p = _ray_barycentrics(v_cam, faces, cam, tri_id)
+    return Fragments(tri_id, pix, bary_p, fid, bidx, faces.index_select(0, fid), depth_p)
+
+
+def _screen(tris: torch.Tensor, cam: Camera, snap: bool) -> tuple[torch.Tensor, torch.Tensor]:
+    """Camera-space triangles ``(B, T, 3, 3)`` -> pixel coordinates ``(B, T, 3, 2)`` (snapped to the
+    rasterizer's subpixel grid when ``snap``) and the per-corner ``1/z`` (``z``, orthographic)."""
     f = cam.focal.detach().to(torch.float64)[:, None, None, :]
     c = cam.principal.detach().to(torch.float64)[:, None, None, :]
     if cam.orthographic:
-        scr = tris[..., :2] * f + c
-        invz = tris[..., 2]
+        scr, invz = tris[..., :2] * f + c, tris[..., 2]
     else:
         zt = torch.where(tris[..., 2] > 0, tris[..., 2], torch.ones_like(tris[..., 2]))
-        scr = tris[..., :2] / zt.unsqueeze(-1) * f + c
-        invz = 1.0 / zt
+        scr, invz = tris[..., :2] / zt.unsqueeze(-1) * f + c, 1.0 / zt
     if snap:
         s = float(2**SUBPIXEL_BITS)
         scr = torch.round(scr * s) / s
+    return scr, invz
+
+
+def _nearest_triangle(scr: torch.Tensor, invz: torch.Tensor, src: torch.Tensor, valid: torch.Tensor,
+                      cam: Camera, nf: int, cull_backfaces: bool) -> torch.Tensor:
+    """Every pixel against every (clipped) triangle: the top-left rule for coverage, the nearest depth,
+    then the smallest source face among exact ties. ``(B, H, W)`` face ids, -1 for background."""
+    bsz, h, w, near = scr.shape[0], cam.height, cam.width, float(cam.near)
     X, Y = scr[..., 0], scr[..., 1]  # (B, T, 3)
     area2 = (X[..., 1] - X[..., 0]) * (Y[..., 2] - Y[..., 0]) - (Y[..., 1] - Y[..., 0]) * (
         X[..., 2] - X[..., 0]
@@ -110,7 +123,6 @@ def rasterize_reference(
     if cull_backfaces:
         valid = valid & (area2 < 0)
     sgn = torch.sign(area2)
-
     vv, uu = torch.meshgrid(torch.arange(h, dtype=torch.float64), torch.arange(w, dtype=torch.float64),
                             indexing="ij")
     px = (uu.reshape(1, -1, 1) + 0.5).to(X.device)
@@ -133,14 +145,17 @@ def rasterize_reference(
     covered &= depth >= near
     big = torch.tensor(float("inf"), dtype=torch.float64, device=X.device)
     dmat = torch.where(covered, depth, big)
-    # nearest, then the smallest source face among exact depth ties
     best = dmat.amin(-1, keepdim=True)
     cand = covered & (dmat == best)
     src_b = src.view(1, 1, -1).expand_as(cand)
     face = torch.where(cand, src_b, torch.full_like(src_b, nf)).amin(-1)
-    tri_id = torch.where(face < nf, face, torch.full_like(face, -1)).reshape(bsz, h, w)
+    return torch.where(face < nf, face, torch.full_like(face, -1)).reshape(bsz, h, w)
 
-    # Barycentrics of the winning original triangle: intersect the pixel ray with its plane.
+
+def _ray_barycentrics(v_cam: torch.Tensor, faces: torch.Tensor, cam: Camera, tri_id: torch.Tensor):
+    """Barycentrics of the winning original triangle, by intersecting each covered pixel's ray with its
+    plane (differentiable in the vertices): ``(pixel_index, face, batch, bary, depth)``."""
+    h, w = cam.height, cam.width
     flat = tri_id.reshape(-1)
     pix = (flat >= 0).nonzero().squeeze(1)
     fid = flat[pix]
@@ -170,4 +185,4 @@ def rasterize_reference(
     t, b1, b2 = (torch.linalg.det(torch.stack(cols[:k] + [rhs] + cols[k + 1:], -1)) / det for k in range(3))
     bary_p = torch.stack([1 - b1 - b2, b1, b2], -1)
     depth_p = origin[:, 2] + t * direction[:, 2]
-    return Fragments(tri_id, pix, bary_p, fid, bidx, faces.index_select(0, fid), depth_p)
+    return pix, fid, bidx, bary_p, depth_p
