@@ -79,6 +79,7 @@ benchmark:
   fit_albedo: null           # smooth albedo basis of the fits: {degree: 2, std: 0.1, regions: [face]} | null
   fit_width: null            # fit at this resolution (a divisor of targets.width; targets box-filtered down)
   truth_bake_rays: 512       # full-PRT bake of each true shape: MoMo-PRT / local error at the truth (0: off)
+  transfer_rank: null        # MoMo-PRT fits with the regression compressed to this rank (null = as loaded)
   face_regions: [face]
   alpha: 0.05
   save_images: true

@@ -410,6 +410,21 @@ experiments:
             momo_prt.checkpoint=null]
     report: benchmark.md
     figures: [shape_scatter.png]
+  reconstruction_transfer_rank32:
+    title: "Reconstruction, validation split, MoMo-PRT with a rank-32 regression"
+    script: reconstruction
+    about: >-
+      The validation run (step 13) with one change, a speed knob of issue #16 checked for issue #11: MoMo-PRT
+      fits with the all-component regression (157 drivers, a 482 MB basis streamed twice per iteration)
+      compressed to 32 shared transfer modes (benchmark.transfer_rank=32); its transfer error at the true
+      shape is recomputed. The local fits are those of step 13 (same settings). The test split has not
+      seen it.
+    overrides: [experiment=benchmark_ict, benchmark.transfer_rank=32, "benchmark.methods=[local,momo_prt]",
+                "momo_prt.checkpoint={runs}/train_benchmark/momoprt.safetensors", progress=false]
+    quick: [experiment=benchmark_tiny, benchmark.num_targets=1, benchmark.transfer_rank=1,
+            momo_prt.checkpoint=null]
+    report: benchmark.md
+    figures: [shape_scatter.png]
   reconstruction_albedo_degree3:
     title: "Reconstruction, validation split, a cubic albedo basis"
     script: reconstruction

@@ -274,6 +274,25 @@ def test_tiny_benchmark_protocol_resumes_and_refuses_bad_targets(tmp_path, mi):
     fitting = json.loads((tmp_path / "albedo" / "metrics.json").read_text())["timings"]["fitting"]
     assert (fitting["made"], fitting["read"]) == (3, 3), fitting
     assert albedo["means"]["landmarks"] == means["landmarks"]
+    # a compressed regression (benchmark.transfer_rank) refits MoMo-PRT alone and recomputes the transfer
+    # error at the truth, which is cached with the regression's fingerprint
+    for target_dir in (tmp_path / "run" / "fits").iterdir():
+        dest = tmp_path / "rank" / "fits" / target_dir.name
+        dest.mkdir(parents=True)
+        for name in ("mean_shape.json", "mean_shape_errors.npy", "landmarks.json", "landmarks_errors.npy",
+                     "transfer_at_truth.json"):
+            (dest / name).write_bytes((target_dir / name).read_bytes())
+    ranked = script.run(_tiny_cfg(tmp_path, "rank", "benchmark.methods=[momo_prt]",
+                                  "benchmark.transfer_rank=1"))
+    rank_metrics = json.loads((tmp_path / "rank" / "metrics.json").read_text())
+    assert (rank_metrics["timings"]["fitting"]["made"], rank_metrics["timings"]["fitting"]["read"]) == (3, 3)
+    assert rank_metrics["transfer"]["rank"] == 1
+    assert rank_metrics["transfer"]["fingerprint"] != metrics["transfer"]["fingerprint"]
+    assert ranked["transfer_at_truth"]["momo_prt"] != out["transfer_at_truth"]["momo_prt"]
+    saved = json.loads(next((tmp_path / "rank" / "fits").glob("*/transfer_at_truth.json")).read_text())
+    assert saved["fingerprint"] == rank_metrics["transfer"]["fingerprint"]
+    with pytest.raises(ValueError, match="transfer_rank"):
+        R.BenchmarkSettings(transfer_rank=0)
     # other fit settings in the same run dir are refused instead of mixed in
     with pytest.raises(R.TargetError, match="other fit settings"):
         script.run(_tiny_cfg(tmp_path, "run", "fitter.per_pixel=false"))

@@ -44,7 +44,7 @@ import torch.nn.functional as F
 from kornia.geometry.conversions import rotation_matrix_to_axis_angle
 from tqdm.auto import tqdm
 
-from ..checks import check_tensor
+from ..checks import check_number, check_tensor
 from ..fitting import FullPRTOptions, Schedule, default_camera, fit
 from ..fitting.landmarks import landmark_face_mask, read_landmarks, write_landmarks_json
 from ..io import read_image, write_image
@@ -527,6 +527,9 @@ class BenchmarkSettings:
             ``None``: the targets' own).
         truth_bake_rays: rays of a full-PRT bake of each true shape, against which the MoMo-PRT and local
             renderings of the truth are compared (:func:`transfer_error_at_truth`; 0: skipped).
+        transfer_rank: fit MoMo-PRT with the regression compressed to this many shared transfer modes
+            (:meth:`~momoprt_torch.TransferRegression.compress`; an all-component regression streams its
+            whole basis twice per iteration, a rank-``R`` one ``R + 1`` modes); ``None``: as loaded.
         fit_albedo: ``{"degree", "std", "regions"}`` of a smooth albedo basis the fits get
             (:func:`~momoprt_torch.morphable.albedo.with_smooth_albedo`; the targets vary smoothly), or
             ``None``.
@@ -549,6 +552,7 @@ class BenchmarkSettings:
     fit_albedo: dict | None = None
     fit_width: int | None = None
     truth_bake_rays: int = 512
+    transfer_rank: int | None = None
     face_regions: tuple[str, ...] = ("face",)
     alpha: float = 0.05
     save_images: bool = True
@@ -565,6 +569,8 @@ class BenchmarkSettings:
         bad = [m for m in self.methods if m not in FIT_METHODS]
         if bad:
             raise ValueError(f"methods: unknown {bad}; expected names from {FIT_METHODS}")
+        if self.transfer_rank is not None:
+            check_number(self.transfer_rank, "transfer_rank", minimum=1, integer=True)
         ranges = sorted((int(v["seed"]), int(v["seed"]) + int(v["count"]), k) for k, v in self.splits.items())
         for (a0, a1, a), (b0, b1, b) in itertools.pairwise(ranges):
             if b0 < a1:
@@ -1042,14 +1048,32 @@ class _FitStore:
         return metrics
 
 
+def _cached_transfer_at_truth(path: Path, transfer_id: str | None, model, target, camera, transfer,
+                              rays: int) -> dict:
+    """:func:`transfer_error_at_truth`, cached in ``path`` with the regression's fingerprint: a file made with
+    another regression is recomputed (files from before the fingerprint was stored are read as they are)."""
+    if path.is_file():
+        data = json.loads(path.read_text())
+        if data.get("fingerprint", transfer_id) == transfer_id:
+            return data
+        log.info("%s: made with another regression (%s); recomputing", path, data.get("fingerprint"))
+    data = {**transfer_error_at_truth(model, target, camera, transfer, rays), "fingerprint": transfer_id}
+    tmp = path.with_name(f".{path.name}.tmp")
+    tmp.write_text(json.dumps(data))
+    tmp.replace(path)
+    return data
+
+
 def fit_target(model, camera, target: Mapping[str, Any], out_dir: str | Path, *, methods: Sequence[str],
                transfer=None, schedule=None, loss=None, fitter=None, face_mask_v: torch.Tensor,
                settings_hashes: Mapping[str, str] | None = None, save_images: bool = True,
-               pixel_mask: torch.Tensor | None = None, truth_bake_rays: int = 0) -> dict:
+               pixel_mask: torch.Tensor | None = None, truth_bake_rays: int = 0,
+               transfer_id: str | None = None) -> dict:
     """All fits of one target (mean shape, landmarks only, then each photometric method from the landmark
     fit), resumable: each method's metrics go to ``out_dir/<method>.json`` (per-vertex errors to
     ``<method>_errors.npy``) and methods already there (with the same ``settings_hashes[method]``, see
-    :func:`fit_settings_hashes`) are not refitted.
+    :func:`fit_settings_hashes`) are not refitted. ``transfer_id`` (the regression's
+    :func:`transfer_fingerprint`) keys the cached transfer error at the truth.
 
     Returns ``{"target": name, <method>: metrics, ...}`` plus the target's light hardness / albedo kind and
     ``fits_read``, the fits found on disk instead of made."""
@@ -1068,11 +1092,8 @@ def fit_target(model, camera, target: Mapping[str, Any], out_dir: str | Path, *,
         m = fits.store("mean_shape", *evaluate_fit(model, None, target, face_mask_v))
     row["mean_shape"] = m
     if truth_bake_rays and "momo_prt" in methods:
-        path = out_dir / "transfer_at_truth.json"
-        if not path.is_file():
-            path.write_text(json.dumps(transfer_error_at_truth(model, target, camera, transfer,
-                                                               truth_bake_rays)))
-        row["transfer_at_truth"] = json.loads(path.read_text())
+        row["transfer_at_truth"] = _cached_transfer_at_truth(out_dir / "transfer_at_truth.json", transfer_id,
+                                                             model, target, camera, transfer, truth_bake_rays)
     if (m := fits.cached("landmarks")) is None:
         res = fit_landmarks_only(model, camera, target, lm_schedule, loss, fitter)
         metrics, err = evaluate_fit(model, res, target, face_mask_v, photometric=False)
@@ -1467,7 +1488,8 @@ def run_benchmark(
                                loss=loss, fitter=fitter, face_mask_v=face_v, settings_hashes=shash,
                                save_images=bench.save_images,
                                pixel_mask=loss_pixel_mask(tgt, bench.loss_pixels, bench.forehead),
-                               truth_bake_rays=bench.truth_bake_rays))
+                               truth_bake_rays=bench.truth_bake_rays,
+                               transfer_id=transfer_info.get("fingerprint")))
     summary = summarise_benchmark(rows, bench.methods, bench.alpha)
     table = benchmark_table(summary, bench.methods)
     fitting = fit_time_totals(rows, ("landmarks", *bench.methods))
@@ -1505,6 +1527,9 @@ def _benchmark_transfer(model, bench: BenchmarkSettings, output_dir: Path, cache
         transfer, info = ensure_transfer(model, checkpoint, output_dir, cache_dir, train, bench.progress)
     else:
         info = {"given": True}
+    if bench.transfer_rank is not None:
+        transfer = transfer.compress(int(bench.transfer_rank))
+        info["rank"] = int(bench.transfer_rank)
     info.update(coefficients=len(getattr(transfer, "coefficient_names", []) or []),
                 kind=getattr(transfer, "kind", None), fingerprint=transfer_fingerprint(transfer))
     return transfer, info
