@@ -116,7 +116,7 @@ experiments:
       fit. Seeds 1000-1009. Chosen here (docs/reconstruction.md): the landmark stage's shape prior 0.02 (near
       the MAP weight for 1 px landmark noise) over the former 0.5, the photometric stage's expression prior
       5e-3 over the former 5e-5, and a smooth albedo basis in the fits (benchmark.fit_albedo) over none.
-    overrides: [experiment=benchmark_ict, "momo_prt.checkpoint={runs}/train_benchmark/momoprt.safetensors",
+    overrides: [experiment=benchmark_ict, benchmark.transfer_rank=null, "momo_prt.checkpoint={runs}/train_benchmark/momoprt.safetensors",
                 progress=false]
     quick: [experiment=benchmark_tiny, momo_prt.checkpoint=null]
     report: benchmark.md
@@ -133,7 +133,7 @@ experiments:
       landmark stage's shape prior at 0.5 (fit.stages.0.weights.shape),
       25 x the MAP weight for 1 px landmark noise: the landmark fit shrinks large true coefficients, and every
       photometric fit starts from it. Steps 4-6 of docs/reconstruction.md (the leads below) change this run.
-    overrides: [experiment=benchmark_ict, benchmark.fit_albedo=null, fit.stages.1.weights.expression=5e-5,
+    overrides: [experiment=benchmark_ict, benchmark.transfer_rank=null, benchmark.fit_albedo=null, fit.stages.1.weights.expression=5e-5,
                 fit.stages.0.weights.shape=0.5,
                 "momo_prt.checkpoint={runs}/train_benchmark/momoprt.safetensors", progress=false]
     quick: [experiment=benchmark_tiny, benchmark.num_targets=1, momo_prt.checkpoint=null]
@@ -149,7 +149,7 @@ experiments:
       Step 7 of docs/reconstruction.md: the former validation run (the section above) with the landmark
       stage's shape prior at 0.02 instead of 0.5, near the MAP weight for 1 px landmark noise on 68 landmarks;
       kept. The photometric stage's expression prior at its former 5e-5, no albedo basis.
-    overrides: [experiment=benchmark_ict, benchmark.fit_albedo=null, fit.stages.1.weights.expression=5e-5,
+    overrides: [experiment=benchmark_ict, benchmark.transfer_rank=null, benchmark.fit_albedo=null, fit.stages.1.weights.expression=5e-5,
                 "momo_prt.checkpoint={runs}/train_benchmark/momoprt.safetensors", progress=false]
     quick: [experiment=benchmark_tiny, benchmark.num_targets=1, momo_prt.checkpoint=null]
     report: benchmark.md
@@ -162,7 +162,7 @@ experiments:
       own face region instead of a mask from the target's landmarks (the settings before the validation
       study), local and MoMo-PRT only. Compared with the former validation run above (landmark prior 0.5) it
       shows what the chosen settings gave.
-    overrides: [experiment=benchmark_ict, benchmark.fit_albedo=null, fit.stages.1.weights.expression=5e-5,
+    overrides: [experiment=benchmark_ict, benchmark.transfer_rank=null, benchmark.fit_albedo=null, fit.stages.1.weights.expression=5e-5,
                 fit.stages.0.weights.shape=0.5,
                 fitter.antialias=false, benchmark.loss_pixels=model,
                 "benchmark.methods=[local,momo_prt]",
@@ -182,7 +182,7 @@ experiments:
       (benchmark.forehead=0.3), so the fit sees the forehead, which the shape error counts but the default
       mask (up to the brows) leaves out; local and MoMo-PRT only. Validation only: the test split has not seen
       it.
-    overrides: [experiment=benchmark_ict, benchmark.fit_albedo=null, fit.stages.1.weights.expression=5e-5,
+    overrides: [experiment=benchmark_ict, benchmark.transfer_rank=null, benchmark.fit_albedo=null, fit.stages.1.weights.expression=5e-5,
                 fit.stages.0.weights.shape=0.5,
                 benchmark.forehead=0.3, "benchmark.methods=[local,momo_prt]",
                 "momo_prt.checkpoint={runs}/train_benchmark/momoprt.safetensors", progress=false]
@@ -199,7 +199,7 @@ experiments:
       iterations instead of 300 (the step size decays over the longer stage), because half of the MoMo-PRT
       fits of the validation runs stop at the 300-iteration cap rather than by the early-stopping test; local
       and MoMo-PRT only. Validation only: the test split has not seen it.
-    overrides: [experiment=benchmark_ict, benchmark.fit_albedo=null, fit.stages.1.weights.expression=5e-5,
+    overrides: [experiment=benchmark_ict, benchmark.transfer_rank=null, benchmark.fit_albedo=null, fit.stages.1.weights.expression=5e-5,
                 fit.stages.0.weights.shape=0.5,
                 fit.stages.1.iterations=600, "benchmark.methods=[local,momo_prt]",
                 "momo_prt.checkpoint={runs}/train_benchmark/momoprt.safetensors", progress=false]
@@ -215,7 +215,7 @@ experiments:
       summed over a three-level image pyramid (loss.image.levels=3: 128, 64 and 32 px, equal weights), so that
       coarse shading differences pull on the shape before the pixel-level ones; local and MoMo-PRT only.
       Validation only: the test split has not seen it.
-    overrides: [experiment=benchmark_ict, benchmark.fit_albedo=null, fit.stages.1.weights.expression=5e-5,
+    overrides: [experiment=benchmark_ict, benchmark.transfer_rank=null, benchmark.fit_albedo=null, fit.stages.1.weights.expression=5e-5,
                 fit.stages.0.weights.shape=0.5,
                 loss.image.levels=3, "benchmark.methods=[local,momo_prt]",
                 "momo_prt.checkpoint={runs}/train_benchmark/momoprt.safetensors", progress=false]
@@ -232,7 +232,7 @@ experiments:
       the landmarks agree; the photometric stage of the validation run adds little shape to the landmark fit
       with MoMo-PRT and makes local's worse. Local and MoMo-PRT only. Validation only: the test split has not
       seen it.
-    overrides: [experiment=benchmark_ict, benchmark.fit_albedo=null, fit.stages.1.weights.expression=5e-5,
+    overrides: [experiment=benchmark_ict, benchmark.transfer_rank=null, benchmark.fit_albedo=null, fit.stages.1.weights.expression=5e-5,
                 fit.stages.1.weights.landmarks=1e-2,
                 "benchmark.methods=[local,momo_prt]",
                 "momo_prt.checkpoint={runs}/train_benchmark/momoprt.safetensors", progress=false]
@@ -249,7 +249,7 @@ experiments:
       instead of 5e-5 (fit.stages.1.weights.shape), so that the image can move the shape further from its
       landmark start (a 10 x stronger prior made MoMo-PRT's first fits worse). Local and MoMo-PRT only.
       Validation only: the test split has not seen it.
-    overrides: [experiment=benchmark_ict, benchmark.fit_albedo=null, fit.stages.1.weights.expression=5e-5,
+    overrides: [experiment=benchmark_ict, benchmark.transfer_rank=null, benchmark.fit_albedo=null, fit.stages.1.weights.expression=5e-5,
                 fit.stages.1.weights.shape=5e-6,
                 "benchmark.methods=[local,momo_prt]",
                 "momo_prt.checkpoint={runs}/train_benchmark/momoprt.safetensors", progress=false]
@@ -266,7 +266,7 @@ experiments:
       that blendshapes (the targets show 1-4) cannot explain shading the identity shape or the shadows
       should. It gave the lowest MoMo-PRT shape error of the leads of its time and became the default (step
       12, with full PRT), the fits without an albedo basis (benchmark.fit_albedo=null).
-    overrides: [experiment=benchmark_ict, benchmark.fit_albedo=null, fit.stages.1.weights.expression=5e-3,
+    overrides: [experiment=benchmark_ict, benchmark.transfer_rank=null, benchmark.fit_albedo=null, fit.stages.1.weights.expression=5e-3,
                 "momo_prt.checkpoint={runs}/train_benchmark/momoprt.safetensors", progress=false]
     quick: [experiment=benchmark_tiny, benchmark.num_targets=1,
             fit.stages.1.weights.expression=5e-3, momo_prt.checkpoint=null]
@@ -283,7 +283,7 @@ experiments:
       fit.stages.1.weights.expression=5e-3), a candidate for the defaults (issue #11): the expression prior
       alone gave the lower MoMo-PRT shape error and became the default. Local and MoMo-PRT only. Validation
       only: the test split has not seen it.
-    overrides: [experiment=benchmark_ict, benchmark.fit_albedo=null, fit.stages.1.weights.shape=5e-6,
+    overrides: [experiment=benchmark_ict, benchmark.transfer_rank=null, benchmark.fit_albedo=null, fit.stages.1.weights.shape=5e-6,
                 fit.stages.1.weights.expression=5e-3,
                 "benchmark.methods=[local,momo_prt]",
                 "momo_prt.checkpoint={runs}/train_benchmark/momoprt.safetensors", progress=false]
@@ -302,7 +302,7 @@ experiments:
       the embedded model's albedo cannot express, so the image term would explain it by shape. Local and
       MoMo-PRT only. It lowered MoMo-PRT's shape error and became the default (step 13: the validation run
       above has the same local and MoMo-PRT fits).
-    overrides: [experiment=benchmark_ict, "benchmark.fit_albedo={degree:2,std:0.1,regions:[face]}",
+    overrides: [experiment=benchmark_ict, benchmark.transfer_rank=null, "benchmark.fit_albedo={degree:2,std:0.1,regions:[face]}",
                 "benchmark.methods=[local,momo_prt]",
                 "momo_prt.checkpoint={runs}/train_benchmark/momoprt.safetensors", progress=false]
     quick: [experiment=benchmark_tiny, benchmark.num_targets=1,
@@ -318,7 +318,7 @@ experiments:
       prior at 5e-2 instead of 5e-3 (fit.stages.1.weights.expression), the next point on the axis that gave
       step 12 (100 x the former 5e-5); no albedo basis (benchmark.fit_albedo=null). Local and MoMo-PRT only.
       Not kept; the test split has not seen it.
-    overrides: [experiment=benchmark_ict, benchmark.fit_albedo=null, fit.stages.1.weights.expression=5e-2,
+    overrides: [experiment=benchmark_ict, benchmark.transfer_rank=null, benchmark.fit_albedo=null, fit.stages.1.weights.expression=5e-2,
                 "benchmark.methods=[local,momo_prt]",
                 "momo_prt.checkpoint={runs}/train_benchmark/momoprt.safetensors", progress=false]
     quick: [experiment=benchmark_tiny, benchmark.num_targets=1,
@@ -333,7 +333,7 @@ experiments:
       for issue #11: 600 photometric iterations instead of 300 (fit.stages.1.iterations; the step size decays
       over the longer stage), because 7 of its 10 fits of each model stop at the 300-iteration cap. Local and
       MoMo-PRT only. Not kept; the test split has not seen it.
-    overrides: [experiment=benchmark_ict, fit.stages.1.iterations=600, "benchmark.methods=[local,momo_prt]",
+    overrides: [experiment=benchmark_ict, benchmark.transfer_rank=null, fit.stages.1.iterations=600, "benchmark.methods=[local,momo_prt]",
                 "momo_prt.checkpoint={runs}/train_benchmark/momoprt.safetensors", progress=false]
     quick: [experiment=benchmark_tiny, benchmark.num_targets=1,
             fit.stages.1.iterations=120, momo_prt.checkpoint=null]
@@ -348,7 +348,7 @@ experiments:
       (about 0.03 linear): the targets' noise is path-tracing noise below 0.5 % of white, for which L2 is
       the maximum-likelihood loss, and the closed-form light is an L2 solve. Local and MoMo-PRT only. Not
       kept; the test split has not seen it.
-    overrides: [experiment=benchmark_ict, loss.image.robust=l2, "benchmark.methods=[local,momo_prt]",
+    overrides: [experiment=benchmark_ict, benchmark.transfer_rank=null, loss.image.robust=l2, "benchmark.methods=[local,momo_prt]",
                 "momo_prt.checkpoint={runs}/train_benchmark/momoprt.safetensors", progress=false]
     quick: [experiment=benchmark_tiny, benchmark.num_targets=1, loss.image.robust=l2, momo_prt.checkpoint=null]
     report: benchmark.md
@@ -361,7 +361,7 @@ experiments:
       fits worse: the Charbonnier image loss at scale 0.003 instead of 0.01 (loss.image.scale), closer to L1,
       so that residuals the models cannot explain (eyes, teeth, the mouth interior, unmodelled albedo) weigh
       less. Local and MoMo-PRT only. Not kept; the test split has not seen it.
-    overrides: [experiment=benchmark_ict, loss.image.scale=0.003, "benchmark.methods=[local,momo_prt]",
+    overrides: [experiment=benchmark_ict, benchmark.transfer_rank=null, loss.image.scale=0.003, "benchmark.methods=[local,momo_prt]",
                 "momo_prt.checkpoint={runs}/train_benchmark/momoprt.safetensors", progress=false]
     quick: [experiment=benchmark_tiny, benchmark.num_targets=1, loss.image.scale=0.003,
             momo_prt.checkpoint=null]
@@ -375,7 +375,7 @@ experiments:
       schedule's full Adam step sizes (fit.stages.1.lr_scale=1.0 instead of 0.5), since 7 of its 10 fits of
       each model stop at the 300-iteration cap. Local and MoMo-PRT only. Not kept; the test split has not
       seen it.
-    overrides: [experiment=benchmark_ict, fit.stages.1.lr_scale=1.0, "benchmark.methods=[local,momo_prt]",
+    overrides: [experiment=benchmark_ict, benchmark.transfer_rank=null, fit.stages.1.lr_scale=1.0, "benchmark.methods=[local,momo_prt]",
                 "momo_prt.checkpoint={runs}/train_benchmark/momoprt.safetensors", progress=false]
     quick: [experiment=benchmark_tiny, benchmark.num_targets=1, fit.stages.1.lr_scale=1.0,
             momo_prt.checkpoint=null]
@@ -389,7 +389,7 @@ experiments:
       fits worse: the photometric stage at a quarter of the schedule's Adam step sizes
       (fit.stages.1.lr_scale=0.25 instead of 0.5), a smoother descent from the landmark fit. Local and
       MoMo-PRT only. The test split has not seen it.
-    overrides: [experiment=benchmark_ict, fit.stages.1.lr_scale=0.25, "benchmark.methods=[local,momo_prt]",
+    overrides: [experiment=benchmark_ict, benchmark.transfer_rank=null, fit.stages.1.lr_scale=0.25, "benchmark.methods=[local,momo_prt]",
                 "momo_prt.checkpoint={runs}/train_benchmark/momoprt.safetensors", progress=false]
     quick: [experiment=benchmark_tiny, benchmark.num_targets=1, fit.stages.1.lr_scale=0.25,
             momo_prt.checkpoint=null]
@@ -403,7 +403,7 @@ experiments:
       closed-form light solved without autograd (fitter.illumination.differentiable=false), so the image
       loss's gradient ignores how the light follows the shape (exact for an L2 loss only); it saves the
       solve's backward. Local and MoMo-PRT only. Not kept: it costs shape; the test split has not seen it.
-    overrides: [experiment=benchmark_ict, fitter.illumination.differentiable=false,
+    overrides: [experiment=benchmark_ict, benchmark.transfer_rank=null, fitter.illumination.differentiable=false,
                 "benchmark.methods=[local,momo_prt]",
                 "momo_prt.checkpoint={runs}/train_benchmark/momoprt.safetensors", progress=false]
     quick: [experiment=benchmark_tiny, benchmark.num_targets=1, fitter.illumination.differentiable=false,
@@ -433,7 +433,7 @@ experiments:
       degree 3 instead of 2 (benchmark.fit_albedo.degree; 60 colour coefficients instead of 27), since the
       targets' albedo fields have wavelengths down to 60 mm, finer than a quadratic over the face. Local
       and MoMo-PRT only. The test split has not seen it.
-    overrides: [experiment=benchmark_ict, "benchmark.fit_albedo={degree:3,std:0.1,regions:[face]}",
+    overrides: [experiment=benchmark_ict, benchmark.transfer_rank=null, "benchmark.fit_albedo={degree:3,std:0.1,regions:[face]}",
                 "benchmark.methods=[local,momo_prt]",
                 "momo_prt.checkpoint={runs}/train_benchmark/momoprt.safetensors", progress=false]
     quick: [experiment=benchmark_tiny, benchmark.num_targets=1,
@@ -450,7 +450,7 @@ experiments:
       14a and 14d showed the fits ending where Adam's descent takes them. Local and MoMo-PRT only; its fit
       times are the knob's speed, its shape and image errors the knob's cost. Not kept; the test split has
       not seen it.
-    overrides: [experiment=benchmark_ict, fit.stages.1.optimizer=lbfgs, fit.stages.1.iterations=100,
+    overrides: [experiment=benchmark_ict, benchmark.transfer_rank=null, fit.stages.1.optimizer=lbfgs, fit.stages.1.iterations=100,
                 "benchmark.methods=[local,momo_prt]",
                 "momo_prt.checkpoint={runs}/train_benchmark/momoprt.safetensors", progress=false]
     quick: [experiment=benchmark_tiny, benchmark.num_targets=1, fit.stages.1.optimizer=lbfgs,
@@ -462,7 +462,8 @@ experiments:
     script: reconstruction
     about: >-
       The same protocol and settings on the test split (seeds 2000-2029), used for nothing but these numbers;
-      full PRT on the first 10 targets.
+      full PRT on the first 10 targets. Its fourth run: the settings of step 14i (MoMo-PRT with the regression
+      compressed to rank 32); the landmark, local and full-PRT fits are those of the third (step 13).
     overrides: [experiment=benchmark_ict, benchmark.split=test,
                 "momo_prt.checkpoint={runs}/train_benchmark/momoprt.safetensors", progress=false]
     quick: [experiment=benchmark_tiny, benchmark.split=test, momo_prt.checkpoint=null]
@@ -475,6 +476,21 @@ experiments:
       "reconstruction (test): MoMo-PRT vs local shape, one-sided Wilcoxon p": tests.momo_prt_vs_local:shape.p_less
       "reconstruction (test): MoMo-PRT vs local shape, relative change of the means (goal -0.15)": tests.momo_prt_vs_local:shape.relative_change_of_means
       "reconstruction (test): MoMo-PRT shape / mean-shape baseline (goal 0.55)": goals.momo_prt_shape_relative_to_mean_shape
+  reconstruction_test_uncompressed:
+    title: "Reconstruction, test split, the uncompressed regression"
+    script: reconstruction
+    about: >-
+      The test split's third run, with the settings of step 13 of docs/reconstruction.md (MoMo-PRT with the
+      all-component regression as loaded, benchmark.transfer_rank=null), kept because the test split was run
+      with them before step 14i compressed the regression; nothing was chosen on it.
+    overrides: [experiment=benchmark_ict, benchmark.transfer_rank=null, benchmark.split=test,
+                "momo_prt.checkpoint={runs}/train_benchmark/momoprt.safetensors", progress=false]
+    quick: [experiment=benchmark_tiny, benchmark.split=test, benchmark.num_targets=1, momo_prt.checkpoint=null]
+    report: benchmark.md
+    figures: [shape_scatter.png]
+    summary:
+      "reconstruction (test, uncompressed regression): MoMo-PRT shape RMS, mm": means.momo_prt.shape
+      "reconstruction (test, uncompressed regression): local shape RMS, mm": means.local.shape
   reconstruction_test_no_albedo:
     title: "Reconstruction, test split, without the albedo basis"
     script: reconstruction
@@ -482,7 +498,7 @@ experiments:
       The test split's second run, with the settings of step 12 of docs/reconstruction.md (no albedo basis in
       the fits, benchmark.fit_albedo=null), kept because the test split was run with them before step 13
       added the basis; nothing was chosen on it.
-    overrides: [experiment=benchmark_ict, benchmark.fit_albedo=null, benchmark.split=test,
+    overrides: [experiment=benchmark_ict, benchmark.transfer_rank=null, benchmark.fit_albedo=null, benchmark.split=test,
                 "momo_prt.checkpoint={runs}/train_benchmark/momoprt.safetensors", progress=false]
     quick: [experiment=benchmark_tiny, benchmark.num_targets=1,
             benchmark.split=test, momo_prt.checkpoint=null]
@@ -499,7 +515,7 @@ experiments:
       The test split's first run, with the settings of step 7 of docs/reconstruction.md (the photometric
       stage's expression prior at its former 5e-5, no albedo basis), kept because the test split was run with
       them before steps 12 and 13 changed them; nothing was chosen on it.
-    overrides: [experiment=benchmark_ict, benchmark.fit_albedo=null, benchmark.split=test,
+    overrides: [experiment=benchmark_ict, benchmark.transfer_rank=null, benchmark.fit_albedo=null, benchmark.split=test,
                 fit.stages.1.weights.expression=5e-5,
                 "momo_prt.checkpoint={runs}/train_benchmark/momoprt.safetensors", progress=false]
     quick: [experiment=benchmark_tiny, benchmark.num_targets=1,
