@@ -394,3 +394,35 @@ def test_interpolate_rows_equals_a_zero_filled_full_attribute(channels):
         interpolate_rows(torch.zeros(3, 2), index, nv, frags)
     with pytest.raises(ShapeError, match=r"vertex ids in \[0, 5\)"):
         interpolate_rows(torch.zeros(index.numel(), 2), index, 5, frags)
+
+
+def test_barycentrics_of_a_sliver_stay_on_the_triangle(monkeypatch):
+    """An edge-on sliver thinner than the 1/256 px snap: its snapped copy covers pixel centres that the exact
+    triangle misses by a large fraction of its height, where the unclamped barycentrics reach -1 and beyond
+    (a fit's silhouette pixel rendered at -2900 x its albedo). They are clamped to the triangle; an ordinary
+    triangle's slightly negative edge coordinates are left alone."""
+    from momoprt_torch.rendering import interpolate_pixels
+    from momoprt_torch.rendering import rasterizer as rz
+
+    cam = Camera(torch.ones(1, 2), torch.zeros(1, 2), torch.eye(3)[None], torch.zeros(1, 3), 32, 16, True,
+                 0.0)
+    # screen = world x, y (orthographic, unit focal); the sliver lies 0.0015-0.003 px below the row of centres
+    verts = torch.tensor([[[10.0, 5.5015, 5.0], [20.0, 5.5015, 5.0], [15.0, 5.503, 5.0]]])
+    covered = []
+    for faces in (torch.tensor([[0, 1, 2]]), torch.tensor([[0, 2, 1]])):
+        frags = rasterize(verts, faces, cam)
+        if frags.num_covered:
+            covered.append(frags)
+            b = frags.pixel_bary
+            assert bool(((b >= 0) & (b <= 1)).all()) and torch.allclose(b.sum(1), torch.ones(len(b)))
+            colour = interpolate_pixels(torch.tensor([[0.5], [0.5], [0.5]]), frags)
+            assert torch.allclose(colour, torch.full_like(colour, 0.5))
+            monkeypatch.setattr(rz, "BARY_SLACK", float("inf"))  # without the bound: the explosion
+            raw = rasterize(verts, faces, cam).pixel_bary
+            monkeypatch.undo()
+            assert float(raw.min()) < -0.5
+    assert covered, "the snapped sliver covers no pixel centre in either winding: the test lost its case"
+    # an ordinary triangle keeps its unclamped values (some centres just outside get small negatives)
+    big = torch.tensor([[[2.3, 1.2, 5.0], [29.7, 3.1, 5.0], [14.1, 14.9, 5.0]]])
+    frags = rasterize(big, torch.tensor([[0, 1, 2]]), cam)
+    assert frags.num_covered > 100 and float(frags.pixel_bary.min()) > -rz.BARY_SLACK

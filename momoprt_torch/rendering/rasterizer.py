@@ -571,6 +571,23 @@ def _clip_kernel(zbuf, table, base, face, tile: int, width: int, perspective: bo
 # differentiable barycentrics
 
 
+#: how far outside [0, 1] a barycentric coordinate may be before it is clamped to the triangle: what a pixel
+#: centre 1/256 px (the snap) outside a triangle 0.08 px high gives; thinner ones are slivers
+BARY_SLACK = 0.05
+
+
+def _bounded_barycentrics(bary: torch.Tensor) -> torch.Tensor:
+    """``(P, 3)`` barycentrics with the rows that leave ``[-BARY_SLACK, 1 + BARY_SLACK]`` replaced by their
+    clamped and renormalised values (the nearest point of the triangle, roughly); the others untouched, so
+    their gradients stay smooth."""
+    wild = ((bary < -BARY_SLACK) | (bary > 1 + BARY_SLACK)).any(1, keepdim=True)
+    if not bool(wild.any()):
+        return bary
+    clamped = bary.clamp(0.0, 1.0)
+    clamped = clamped / clamped.sum(1, keepdim=True).clamp_min(1e-12)
+    return torch.where(wild, clamped, bary)
+
+
 def pixel_barycentrics(
     vertices_camera: torch.Tensor,
     faces: torch.Tensor,
@@ -584,7 +601,10 @@ def pixel_barycentrics(
     ``b_i ~ d_j x d_k``: well conditioned, valid for triangles crossing the near plane, and
     differentiable with respect to the vertices and to ``fx, fy, cx, cy, R, t`` (through the vertices).
     Pixels whose centre falls outside the exact (unsnapped) triangle by less than the 1/256 px snap get
-    slightly negative coordinates; they are not clamped, so gradients stay smooth.
+    slightly negative coordinates; they are not clamped, so gradients stay smooth. On a sliver (an edge-on
+    triangle thinner than the snap) that distance is a large fraction of the triangle's height and the
+    coordinates explode (measured: -2900 x the albedo at a silhouette pixel of a fit); coordinates beyond
+    ``BARY_SLACK`` outside ``[0, 1]`` are clamped to the triangle and renormalised instead.
 
     Args:
         vertices_camera: ``(B, V, 3)``.
@@ -622,8 +642,8 @@ def pixel_barycentrics(
     e = [d[(i + 1) % 3][0] * d[(i + 2) % 3][1] - d[(i + 1) % 3][1] * d[(i + 2) % 3][0] for i in range(3)]
     s = e[0] + e[1] + e[2]
     s = torch.where(s != 0, s, torch.ones_like(s))
-    bary_p = torch.stack(e, 1) / s.unsqueeze(1)
-    depth_p = (e[0] * zs[0] + e[1] * zs[1] + e[2] * zs[2]) / s
+    bary_p = _bounded_barycentrics(torch.stack(e, 1) / s.unsqueeze(1))
+    depth_p = (bary_p * torch.stack(zs, 1)).sum(1)
     return Fragments(
         triangle_id=triangle_id,
         pixel_index=pix,
