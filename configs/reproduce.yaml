@@ -425,6 +425,32 @@ experiments:
             momo_prt.checkpoint=null]
     report: benchmark.md
     figures: [shape_scatter.png]
+  reconstruction_transfer_rank16:
+    title: "Reconstruction, validation split, MoMo-PRT with a rank-16 regression"
+    script: reconstruction
+    about: >-
+      The validation run of step 14i with the regression compressed further, to 16 shared transfer modes
+      (benchmark.transfer_rank=16): the next point of the knob's time against error. Local and MoMo-PRT only;
+      the local fits are those of step 13. The test split has not seen it.
+    overrides: [experiment=benchmark_ict, benchmark.transfer_rank=16, "benchmark.methods=[local,momo_prt]",
+                "momo_prt.checkpoint={runs}/train_benchmark/momoprt.safetensors", progress=false]
+    quick: [experiment=benchmark_tiny, benchmark.num_targets=1, benchmark.transfer_rank=1,
+            momo_prt.checkpoint=null]
+    report: benchmark.md
+    figures: [shape_scatter.png]
+  reconstruction_fit64:
+    title: "Reconstruction, validation split, fits at 64 px"
+    script: reconstruction
+    about: >-
+      The validation run of step 14i with the fits at half the targets' resolution (benchmark.fit_width=64:
+      the 128 px targets box-filtered down, a quarter of the pixels), a speed knob of issue #16. Local and
+      MoMo-PRT only. The test split has not seen it.
+    overrides: [experiment=benchmark_ict, benchmark.fit_width=64, "benchmark.methods=[local,momo_prt]",
+                "momo_prt.checkpoint={runs}/train_benchmark/momoprt.safetensors", progress=false]
+    quick: [experiment=benchmark_tiny, benchmark.num_targets=1, benchmark.fit_width=32,
+            momo_prt.checkpoint=null]
+    report: benchmark.md
+    figures: [shape_scatter.png]
   reconstruction_albedo_degree3:
     title: "Reconstruction, validation split, a cubic albedo basis"
     script: reconstruction
