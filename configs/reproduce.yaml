@@ -442,7 +442,7 @@ experiments:
     title: "Reconstruction, validation split, fits at 64 px"
     script: reconstruction
     about: >-
-      The validation run of step 14i with the fits at half the targets' resolution (benchmark.fit_width=64:
+      The validation run of step 14j with the fits at half the targets' resolution (benchmark.fit_width=64:
       the 128 px targets box-filtered down, a quarter of the pixels), a speed knob of issue #16. Local and
       MoMo-PRT only. The test split has not seen it.
     overrides: [experiment=benchmark_ict, benchmark.fit_width=64, "benchmark.methods=[local,momo_prt]",
@@ -488,8 +488,8 @@ experiments:
     script: reconstruction
     about: >-
       The same protocol and settings on the test split (seeds 2000-2029), used for nothing but these numbers;
-      full PRT on the first 10 targets. Its fourth run: the settings of step 14i (MoMo-PRT with the regression
-      compressed to rank 32); the landmark, local and full-PRT fits are those of the third (step 13).
+      full PRT on the first 10 targets. Its fifth run: the settings of step 14j (MoMo-PRT with the regression
+      compressed to rank 16); the landmark, local and full-PRT fits are those of the third (step 13).
     overrides: [experiment=benchmark_ict, benchmark.split=test,
                 "momo_prt.checkpoint={runs}/train_benchmark/momoprt.safetensors", progress=false]
     quick: [experiment=benchmark_tiny, benchmark.split=test, momo_prt.checkpoint=null]
@@ -502,6 +502,22 @@ experiments:
       "reconstruction (test): MoMo-PRT vs local shape, one-sided Wilcoxon p": tests.momo_prt_vs_local:shape.p_less
       "reconstruction (test): MoMo-PRT vs local shape, relative change of the means (goal -0.15)": tests.momo_prt_vs_local:shape.relative_change_of_means
       "reconstruction (test): MoMo-PRT shape / mean-shape baseline (goal 0.55)": goals.momo_prt_shape_relative_to_mean_shape
+  reconstruction_test_rank32:
+    title: "Reconstruction, test split, the rank-32 regression"
+    script: reconstruction
+    about: >-
+      The test split's fourth run, with the settings of step 14i of docs/reconstruction.md (MoMo-PRT with the
+      regression compressed to rank 32), kept because the test split was run with them before step 14j
+      compressed it to rank 16; nothing was chosen on it. Its landmark, local and full-PRT fits are those of
+      the third run (step 13).
+    overrides: [experiment=benchmark_ict, benchmark.transfer_rank=32, benchmark.split=test,
+                "momo_prt.checkpoint={runs}/train_benchmark/momoprt.safetensors", progress=false]
+    quick: [experiment=benchmark_tiny, benchmark.split=test, benchmark.num_targets=1, benchmark.transfer_rank=1,
+            momo_prt.checkpoint=null]
+    report: benchmark.md
+    figures: [shape_scatter.png]
+    summary:
+      "reconstruction (test, rank-32 regression): MoMo-PRT shape RMS, mm": means.momo_prt.shape
   reconstruction_test_uncompressed:
     title: "Reconstruction, test split, the uncompressed regression"
     script: reconstruction

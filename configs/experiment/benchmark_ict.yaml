@@ -6,8 +6,8 @@
 # own face region without antialiasing), and a smooth albedo basis on the face (quadratic polynomials of the
 # position per channel, 10 % RMS per unit coefficient), since half of the targets have a smoothly varying
 # skin albedo that the embedded model's albedo cannot express (against none: benchmark.fit_albedo=null).
-# MoMo-PRT fits with the all-component regression compressed to 32 shared transfer modes (step 14i: half the
-# fitting time, no shape cost on validation; against the regression as loaded: benchmark.transfer_rank=null).
+# MoMo-PRT fits with the all-component regression compressed to 16 shared transfer modes (steps 14i-j: half
+# the fitting time, no shape cost on validation; against the regression as loaded: benchmark.transfer_rank=null).
 #
 #   python scripts/reconstruction.py experiment=benchmark_ict momo_prt.checkpoint=<all-component checkpoint>
 #   python scripts/reconstruction.py experiment=benchmark_ict benchmark.split=test ...   # final numbers only
@@ -23,4 +23,4 @@ benchmark:
   loss_pixels: landmarks
   full_prt_targets: 10
   fit_albedo: {degree: 2, std: 0.1, regions: [face]}
-  transfer_rank: 32
+  transfer_rank: 16
