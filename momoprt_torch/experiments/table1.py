@@ -34,6 +34,7 @@ import contextlib
 import json
 import logging
 import math
+import statistics
 import time
 import warnings
 from collections.abc import Mapping, Sequence
@@ -438,8 +439,6 @@ class SampleRenderer:
         seconds, timed outside, in call order): how much of a sample the stages account for. Paired per call,
         so a stall hits both sides; the sum of per-stage medians is no such check, because under load each
         stage's median stays clean while nearly every total catches a stall somewhere."""
-        import statistics
-
         n = len(totals)
         if n == 0 or any(len(v) < n for v in self.stage_seconds.values()):
             raise ValueError(f"stage_coverage: expected 1..{min(map(len, self.stage_seconds.values()))} "
@@ -449,8 +448,6 @@ class SampleRenderer:
 
     def stage_medians(self, last: int | None = None) -> dict[str, float]:
         """Median seconds per stage over the last ``last`` calls (all calls by default)."""
-        import statistics
-
         out = {}
         for name, vals in self.stage_seconds.items():
             vals = vals[-last:] if last else vals
