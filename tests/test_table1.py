@@ -213,8 +213,9 @@ def test_run_table1_tiny(tiny, tmp_path):
         stages = m["methods"][n]["stages_ms"]
         assert set(stages) == set(STAGES) and all(x >= 0 for x in stages.values())
         # Table 1's stages add up to the whole sample, paired per call: measured 0.985-0.994 at 96 px on a
-        # quiet machine; 0.92-1.00 with two busy-loop processes on the 2 cores, where the sum of per-stage
-        # medians fell to 0.74 (the check that failed on CI); 20 % is the issue's bound
+        # quiet machine; 0.83-1.00 with two busy-loop processes on the 2 cores (full PRT lowest, 3 rounds),
+        # where the sum of per-stage medians fell to 0.74 (the check that failed on CI); 20 % is the
+        # issue's bound
         assert 0.8 < m["methods"][n]["stage_coverage"] <= 1.0, (n, stages, m["methods"][n])
     # speedups are ratios of the medians (not t/t of one timing): recompute them from the stored medians
     for n in names:
