@@ -451,6 +451,20 @@ experiments:
             momo_prt.checkpoint=null]
     report: benchmark.md
     figures: [shape_scatter.png]
+  reconstruction_weaker_shape_prior:
+    title: "Reconstruction, validation split, a weaker photometric shape prior at the current defaults"
+    script: reconstruction
+    about: >-
+      The validation run of step 14j with one change, a lead for issue #11: the photometric stage's shape
+      prior at 5e-6 instead of 5e-5 (fit.stages.1.weights.shape), which step 9 tried before the strong
+      expression prior, the albedo basis and the compressed regression. Local and MoMo-PRT only. The test
+      split has not seen it.
+    overrides: [experiment=benchmark_ict, fit.stages.1.weights.shape=5e-6, "benchmark.methods=[local,momo_prt]",
+                "momo_prt.checkpoint={runs}/train_benchmark/momoprt.safetensors", progress=false]
+    quick: [experiment=benchmark_tiny, benchmark.num_targets=1, fit.stages.1.weights.shape=5e-6,
+            momo_prt.checkpoint=null]
+    report: benchmark.md
+    figures: [shape_scatter.png]
   reconstruction_albedo_degree3:
     title: "Reconstruction, validation split, a cubic albedo basis"
     script: reconstruction
