@@ -323,24 +323,33 @@ def test_random_scenes_of_every_size_match_reference():
         assert torch.allclose(a.bary[~diff], b.bary[~diff], atol=1e-6), seed
 
 
+def _two_heads_rasterized(seed: int):
+    """``(model, generator, vertices, fragments)``: two random synthetic heads (float64, vertices needing
+    gradients) rasterized at 24 px, for the interpolation tests."""
+    from momoprt_torch import load_model
+    from momoprt_torch.rendering import face_camera
+
+    model = load_model("synthetic", resolution=16, dtype=torch.float64)
+    gen = torch.Generator().manual_seed(seed)
+    verts = model(0.5 * torch.randn(2, model.num_shape, generator=gen, dtype=torch.float64),
+                  torch.zeros(2, model.num_expression, dtype=torch.float64)).requires_grad_(True)
+    frags = rasterize(verts, model.faces,
+                      face_camera(24, distance=600.0, field_of_view_mm=260.0, dtype=torch.float64))
+    return model, gen, verts, frags
+
+
 @pytest.mark.parametrize("channels", [5, 81])
 @pytest.mark.parametrize("path", ["embedding_bag", "one chunk", "many chunks"])
 def test_interpolate_pixels_matches_explicit_gather_with_gradients(channels, path, monkeypatch):
     """Both backward paths of the fused embedding_bag (its own, and the scatter-add one for narrow
     attributes, in one pixel chunk or in many) against the obvious per-corner gather, batched and shared,
     float64, gradients to the attributes and (through the barycentrics) to the vertices."""
-    from momoprt_torch import load_model
-    from momoprt_torch.rendering import face_camera, interpolate_pixels, interpolation
+    from momoprt_torch.rendering import interpolate_pixels, interpolation
 
     monkeypatch.setattr(interpolation, "NARROW_CHANNELS", 0 if path == "embedding_bag" else 1000)
     if path == "many chunks":  # 7 pixels per chunk: chunk boundaries everywhere, a ragged last one
         monkeypatch.setattr(interpolation, "_CHUNK_ELEMENTS", 7 * 3 * channels)
-    model = load_model("synthetic", resolution=16, dtype=torch.float64)
-    gen = torch.Generator().manual_seed(0)
-    verts = model(0.5 * torch.randn(2, model.num_shape, generator=gen, dtype=torch.float64),
-                  torch.zeros(2, model.num_expression, dtype=torch.float64)).requires_grad_(True)
-    frags = rasterize(verts, model.faces,
-                      face_camera(24, distance=600.0, field_of_view_mm=260.0, dtype=torch.float64))
+    _, gen, verts, frags = _two_heads_rasterized(0)
     for attrs in (torch.randn(2, verts.shape[1], channels, generator=gen, dtype=torch.float64),
                   torch.randn(verts.shape[1], channels, generator=gen, dtype=torch.float64)):
         attrs.requires_grad_(True)
@@ -364,16 +373,10 @@ def test_interpolate_pixels_matches_explicit_gather_with_gradients(channels, pat
 def test_interpolate_rows_equals_a_zero_filled_full_attribute(channels):
     """Rows of a vertex subset read through the vertex -> row map give the same pixels and gradients as
     the same rows scattered into a zero (B, V, C) tensor; batched and shared rows, float64."""
-    from momoprt_torch import load_model
     from momoprt_torch.checks import ShapeError
-    from momoprt_torch.rendering import face_camera, interpolate_pixels, interpolate_rows
+    from momoprt_torch.rendering import interpolate_pixels, interpolate_rows
 
-    model = load_model("synthetic", resolution=16, dtype=torch.float64)
-    gen = torch.Generator().manual_seed(1)
-    verts = model(0.5 * torch.randn(2, model.num_shape, generator=gen, dtype=torch.float64),
-                  torch.zeros(2, model.num_expression, dtype=torch.float64)).requires_grad_(True)
-    frags = rasterize(verts, model.faces,
-                      face_camera(24, distance=600.0, field_of_view_mm=260.0, dtype=torch.float64))
+    model, gen, verts, frags = _two_heads_rasterized(1)
     nv = verts.shape[1]
     index = torch.nonzero(model.region_mask(["face"])).squeeze(1)
     # a subset that leaves some covered pixels with no row, some with all three, some mixed

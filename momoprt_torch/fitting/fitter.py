@@ -586,9 +586,10 @@ class Fitter(nn.Module):
     def transfer(self, normals: torch.Tensor) -> torch.Tensor | None:
         """The transfer of the current state for all vertices (``None`` for local shading)."""
         t, index = self.transfer_rows()
-        if t is None or index is None:
-            return t
-        return expand_transfer(t.to(normals.dtype), index, normals)
+        if t is None:
+            return None
+        t = t.to(normals.dtype)
+        return t if index is None else expand_transfer(t, index, normals)
 
     def transfer_rows(self) -> tuple[torch.Tensor | None, torch.Tensor | None]:
         """The transfer of the current state on the vertices it covers: ``(t, index)`` with ``t`` of shape

@@ -152,7 +152,7 @@ def _pixel_shadow_residual(fragments: Fragments, normals: torch.Tensor, light: t
     else:  # the shadow term at the vertices (their own normals), interpolated like a colour
         n_rows = normals.index_select(1, index)
         lobe_v = cosine_lobe(n_rows, bands)  # (B, S, K)
-        shadow_v = (lobe_v.unsqueeze(-2) @ residual).squeeze(-2)  # (B, S, 3)
+        shadow_v = vecmat(lobe_v, residual)  # (B, S, 3)
         shadow = interpolate_rows(shadow_v, index, nv, sub)
     return e.index_add(0, touched, shadow)
 
