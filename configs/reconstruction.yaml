@@ -78,6 +78,7 @@ benchmark:
   forehead: 0.0              # loss_pixels=landmarks: mask reaches this x face height above the brows
   fit_albedo: null           # smooth albedo basis of the fits: {degree: 2, std: 0.1, regions: [face]} | null
   fit_width: null            # fit at this resolution (a divisor of targets.width; targets box-filtered down)
+  init: landmarks            # photometric fits start from: landmarks (the landmark fit) | truth (an oracle)
   truth_bake_rays: 512       # full-PRT bake of each true shape: MoMo-PRT / local error at the truth (0: off)
   transfer_rank: null        # MoMo-PRT fits with the regression compressed to this rank (null = as loaded)
   face_regions: [face]

@@ -465,6 +465,20 @@ experiments:
             momo_prt.checkpoint=null]
     report: benchmark.md
     figures: [shape_scatter.png]
+  reconstruction_from_truth:
+    title: "Reconstruction, validation split, fits started at the truth (an oracle diagnostic)"
+    script: reconstruction
+    about: >-
+      The validation run of step 14j with the photometric fits started from the true shape, expression and
+      pose instead of the landmark fit (benchmark.init=truth), a diagnostic for issue #11: how far from the
+      truth each model's objective lets a fit drift shows whether the shape error comes from the objective
+      (its minimum is far from the truth) or from the optimiser's path from the landmark fit. Local and
+      MoMo-PRT only; not a protocol a user can run. The test split has not seen it.
+    overrides: [experiment=benchmark_ict, benchmark.init=truth, "benchmark.methods=[local,momo_prt]",
+                "momo_prt.checkpoint={runs}/train_benchmark/momoprt.safetensors", progress=false]
+    quick: [experiment=benchmark_tiny, benchmark.num_targets=1, benchmark.init=truth, momo_prt.checkpoint=null]
+    report: benchmark.md
+    figures: [shape_scatter.png]
   reconstruction_albedo_degree3:
     title: "Reconstruction, validation split, a cubic albedo basis"
     script: reconstruction

@@ -525,6 +525,9 @@ class BenchmarkSettings:
         loss_pixels: the target pixels of the image loss (:func:`loss_pixel_mask`).
         fit_width: fit at this resolution (a divisor of the targets' width; the targets are box-filtered down;
             ``None``: the targets' own).
+        init: where the photometric fits start: ``"landmarks"`` (the landmark fit, as a user's fit does) or
+            ``"truth"`` (the true shape, expression and pose: an oracle diagnostic that shows where the
+            objective's minimum lies, apart from the optimiser's path to it).
         truth_bake_rays: rays of a full-PRT bake of each true shape, against which the MoMo-PRT and local
             renderings of the truth are compared (:func:`transfer_error_at_truth`; 0: skipped).
         transfer_rank: fit MoMo-PRT with the regression compressed to this many shared transfer modes
@@ -551,6 +554,7 @@ class BenchmarkSettings:
     forehead: float = 0.0
     fit_albedo: dict | None = None
     fit_width: int | None = None
+    init: str = "landmarks"
     truth_bake_rays: int = 512
     transfer_rank: int | None = None
     face_regions: tuple[str, ...] = ("face",)
@@ -566,6 +570,8 @@ class BenchmarkSettings:
             raise ValueError(f"split: expected one of {sorted(self.splits)}, got {self.split!r}")
         if self.loss_pixels not in LOSS_PIXELS:
             raise ValueError(f"loss_pixels: expected one of {LOSS_PIXELS}, got {self.loss_pixels!r}")
+        if self.init not in FIT_INITS:
+            raise ValueError(f"init: expected one of {FIT_INITS}, got {self.init!r}")
         bad = [m for m in self.methods if m not in FIT_METHODS]
         if bad:
             raise ValueError(f"methods: unknown {bad}; expected names from {FIT_METHODS}")
@@ -982,6 +988,7 @@ def fit_landmarks_only(model, camera, target: Mapping[str, Any], schedule, loss=
 
 
 LOSS_PIXELS = ("model", "landmarks", "target")
+FIT_INITS = ("landmarks", "truth")
 
 
 def loss_pixel_mask(target: Mapping[str, Any], mode: str = "model",
@@ -1009,6 +1016,16 @@ def fit_photometric(model, camera, target: Mapping[str, Any], method: str, init:
     return fit(target["image"].to(model.dtype), model, camera, lms, vis, shading=method,
                transfer=transfer if method == "momo_prt" else None, schedule=schedule, loss=loss,
                init=dict(init), init_pose="none", progress=False, pixel_mask=pixel_mask, **dict(fitter or {}))
+
+
+def truth_init(truth: Mapping[str, Any], dtype) -> dict:
+    """The starting values :func:`~momoprt_torch.fitting.fit` takes (``init=``) at the target's true shape,
+    expression and pose (the colour coefficients stay at their start)."""
+    c, pose = truth["coefficients"], truth["pose"]
+    return {"shape": torch.tensor(c["shape"], dtype=dtype),
+            "expression": torch.tensor(c["expression"], dtype=dtype),
+            "axis_angle": torch.tensor(pose["axis_angle"], dtype=dtype),
+            "translation": torch.tensor(pose["translation"], dtype=dtype)}
 
 
 def _init_to_json(init: Mapping[str, torch.Tensor]) -> dict:
@@ -1068,12 +1085,13 @@ def fit_target(model, camera, target: Mapping[str, Any], out_dir: str | Path, *,
                transfer=None, schedule=None, loss=None, fitter=None, face_mask_v: torch.Tensor,
                settings_hashes: Mapping[str, str] | None = None, save_images: bool = True,
                pixel_mask: torch.Tensor | None = None, truth_bake_rays: int = 0,
-               transfer_id: str | None = None) -> dict:
+               transfer_id: str | None = None, init_from: str = "landmarks") -> dict:
     """All fits of one target (mean shape, landmarks only, then each photometric method from the landmark
     fit), resumable: each method's metrics go to ``out_dir/<method>.json`` (per-vertex errors to
     ``<method>_errors.npy``) and methods already there (with the same ``settings_hashes[method]``, see
     :func:`fit_settings_hashes`) are not refitted. ``transfer_id`` (the regression's
-    :func:`transfer_fingerprint`) keys the cached transfer error at the truth.
+    :func:`transfer_fingerprint`) keys the cached transfer error at the truth. ``init_from="truth"`` starts
+    the photometric fits from the true shape, expression and pose instead (:attr:`BenchmarkSettings.init`).
 
     Returns ``{"target": name, <method>: metrics, ...}`` plus the target's light hardness / albedo kind and
     ``fits_read``, the fits found on disk instead of made."""
@@ -1100,7 +1118,10 @@ def fit_target(model, camera, target: Mapping[str, Any], out_dir: str | Path, *,
         metrics["init"] = _init_to_json(result_init(res))
         m = fits.store("landmarks", metrics, err)
     row["landmarks"] = m
-    init = _init_from_json(m["init"], model.dtype)
+    if init_from not in FIT_INITS:
+        raise ValueError(f"init_from: expected one of {FIT_INITS}, got {init_from!r}")
+    init = (_init_from_json(m["init"], model.dtype) if init_from == "landmarks"
+            else truth_init(truth, model.dtype))
     lm_seconds, lm_cpu = m["seconds"], m["cpu_seconds"]
     for method in methods:
         if (m := fits.cached(method)) is None:
@@ -1480,6 +1501,8 @@ def run_benchmark(
     extra = {"loss_pixels": bench.loss_pixels, "forehead": bench.forehead, "fit_albedo": bench.fit_albedo}
     if bench.fit_width:  # only when set, so that earlier runs resume
         extra["fit_width"] = int(bench.fit_width)
+    if bench.init != "landmarks":
+        extra["init"] = bench.init
     shash = fit_settings_hashes(Schedule.coerce(schedule), loss, fitter, transfer_info, bench.methods, extra)
     rows = []
     for tgt in tqdm(loaded, desc=f"benchmark {bench.split}", disable=not bench.progress):
@@ -1489,7 +1512,7 @@ def run_benchmark(
                                save_images=bench.save_images,
                                pixel_mask=loss_pixel_mask(tgt, bench.loss_pixels, bench.forehead),
                                truth_bake_rays=bench.truth_bake_rays,
-                               transfer_id=transfer_info.get("fingerprint")))
+                               transfer_id=transfer_info.get("fingerprint"), init_from=bench.init))
     summary = summarise_benchmark(rows, bench.methods, bench.alpha)
     table = benchmark_table(summary, bench.methods)
     fitting = fit_time_totals(rows, ("landmarks", *bench.methods))
