@@ -16,6 +16,7 @@ quick: false
 only: null
 force: []
 timeout_minutes: null
+jobs: 1   # experiments at once (each its own process, after the runs it reads); 2 for --quick in CI, 1 for timings
 progress: true
 # Full mode writes the documents into the repository; quick mode into its run dir.
 docs_dir: ${oc.select:docs_override,null}

@@ -3,6 +3,7 @@ README's results block from the runs' own outputs (momoprt_torch.experiments.rep
 
     python scripts/reproduce.py                 # everything; a rerun resumes
     python scripts/reproduce.py --quick         # tiny settings, documents in the run dir (CI)
+    python scripts/reproduce.py --quick jobs=2  # two experiments at a time (CI)
     python scripts/reproduce.py only=[train]
 """
 
@@ -30,7 +31,7 @@ def main(cfg: DictConfig) -> dict:
     summary = run_reproduction(experiments, run_root, quick=bool(cfg.quick), docs_dir=docs,
                                readme=None if cfg.quick else REPO / "README.md",
                                only=list(cfg.only) if cfg.only else None, force=list(cfg.force),
-                               timeout_s=timeout, progress=cfg.progress)
+                               timeout_s=timeout, progress=cfg.progress, jobs=int(cfg.jobs))
     log.info("wrote %s (%d figures); failed: %s", summary["results"], len(summary["figures"]),
              summary["failed"])
     if summary["failed"]:

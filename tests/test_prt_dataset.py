@@ -1,6 +1,7 @@
 """Training-set generation: samples, shard contract, reader, resume after a kill, refusal to mix."""
 
 import json
+import os
 import signal
 import subprocess
 import sys
@@ -270,6 +271,19 @@ def test_killed_between_write_and_rename_leaves_no_shard_and_resumes(model, tmp_
     assert len(leftovers) == 1  # the complete-but-unrenamed temporary
     ts = bake_training_set(model, out, progress=False, **TINY)
     assert not list(out.glob(".*tmp*")) and ts.complete and _same_sets(ref, out)
+
+
+def test_a_live_writers_temporary_is_left_alone_a_dead_ones_removed(model, tmp_path):
+    # two processes baking into one shared cache (reproduce jobs=2): the temporary file of one that is still
+    # writing is not the leftover of a crash
+    out = tmp_path / "shared"
+    bake_training_set(model, out, progress=False, **TINY)
+    live = out / f".{shard_name(0)}.tmp.{os.getppid()}.0123abcd"  # the parent process runs
+    dead = out / f".{shard_name(0)}.tmp.999999999.0123abcd"
+    live.write_bytes(b"being written")
+    dead.write_bytes(b"partial")
+    ts = bake_training_set(model, out, progress=False, **TINY)
+    assert ts.complete and live.is_file() and not dead.exists()
 
 
 def test_corrupt_or_truncated_shard_is_detected_and_rebaked(model, tmp_path):

@@ -274,6 +274,20 @@ def test_tiny_benchmark_protocol_resumes_and_refuses_bad_targets(tmp_path, mi):
     fitting = json.loads((tmp_path / "albedo" / "metrics.json").read_text())["timings"]["fitting"]
     assert (fitting["made"], fitting["read"]) == (3, 3), fitting
     assert albedo["means"]["landmarks"] == means["landmarks"]
+    # fits started at the truth (benchmark.init=truth, an oracle diagnostic) keep the landmark fits and end
+    # far nearer the truth than those started at the landmark fit (measured 1.79 against 4.75 mm: a ratio of
+    # 0.38, bound 0.6)
+    for fit_json in (tmp_path / "run" / "fits").glob("*/landmarks.json"):
+        dest = tmp_path / "truth" / "fits" / fit_json.parent.name
+        dest.mkdir(parents=True)
+        for name in ("landmarks.json", "landmarks_errors.npy"):
+            (dest / name).write_bytes((fit_json.parent / name).read_bytes())
+    oracle = script.run(_tiny_cfg(tmp_path, "truth", "benchmark.methods=[local]", "benchmark.init=truth"))
+    fitting = json.loads((tmp_path / "truth" / "metrics.json").read_text())["timings"]["fitting"]
+    assert (fitting["made"], fitting["read"]) == (3, 3), fitting
+    assert oracle["means"]["local"]["shape"] < 0.6 * means["local"]["shape"], oracle["means"]["local"]
+    with pytest.raises(ValueError, match="init: expected one of"):
+        R.BenchmarkSettings(init="mean")
     # a compressed regression (benchmark.transfer_rank) refits MoMo-PRT alone and recomputes the transfer
     # error at the truth, which is cached with the regression's fingerprint
     for target_dir in (tmp_path / "run" / "fits").iterdir():

@@ -25,7 +25,7 @@ CONFIG = OmegaConf.load(ROOT / "configs" / "reproduce.yaml")
 
 
 # The default suite runs these (about 1.5 min); every experiment runs in `--slow` and in .ci/run, which
-# calls `python scripts/reproduce.py --quick` itself (about 5 min on 2 cores).
+# calls `python scripts/reproduce.py --quick jobs=2` itself (about 5 min on 2 cores).
 SUBSET = ["train", "fig3_ict", "table1_ict", "table1_synthetic", "regression_cost", "transfer_limit"]
 
 
@@ -75,6 +75,39 @@ def test_a_failing_experiment_is_reported_and_fails_the_run(tmp_path):
     made = json.loads((tmp_path / "cost" / "reproduce.json").read_text())
     assert made["command"].startswith("python scripts/benchmark_regression.py") and made["seconds"] > 0
     assert f"Made: commit {made['commit'][:12]}" in text and f"started {made['started']}" in text
+
+
+def _cost(name: str, *extra: str) -> Experiment:
+    """A seconds-long real experiment (the regression cost benchmark at one tiny size)."""
+    return Experiment(name, name.title(), "benchmark_regression", quick=[
+        "vertices=[100]", "params=[2]", "batch=[1]", "kinds=[vector]", "repeats=1", "warmup=0", "min_time=0",
+        *extra], report="benchmark_regression.md")
+
+
+def test_two_jobs_run_at_once_and_a_run_that_reads_another_waits_for_it(tmp_path):
+    # b reads a's run folder; c is independent, so with two jobs it runs beside a
+    exps = [_cost("a"), _cost("b", "+after={runs}/a/benchmark_regression.json"), _cost("c")]
+    summary = run_reproduction(exps, tmp_path, quick=True, progress=False, jobs=2)
+    assert summary["failed"] == [] and list(summary["records"]) == ["a", "b", "c"]
+    made = {n: json.loads((tmp_path / n / "reproduce.json").read_text()) for n in "abc"}
+    starts = {n: m["started_unix"] for n, m in made.items()}
+    ends = {n: m["started_unix"] + m["seconds"] for n, m in made.items()}
+    assert starts["b"] >= ends["a"], (starts, ends)
+    assert starts["c"] < ends["a"], (starts, ends)  # c did not wait for a
+
+
+def test_a_run_whose_need_failed_is_failed_without_running_and_cycles_are_refused(tmp_path):
+    exps = [_cost("a", "no_such_key=1"), _cost("b", "+after={runs}/a/x")]
+    summary = run_reproduction(exps, tmp_path, quick=True, progress=False, jobs=2)
+    assert summary["failed"] == ["a", "b"]
+    assert "it needs ['a'], which failed" in summary["records"]["b"]["error"]
+    assert not (tmp_path / "b").exists()
+    loop = [_cost("x", "+after={runs}/y/m"), _cost("y", "+after={runs}/x/m")]
+    with pytest.raises(ValueError, match=r"\['x', 'y'\] need each other's runs"):
+        run_reproduction(loop, tmp_path / "loop", quick=True, progress=False, jobs=2)
+    assert not (tmp_path / "loop" / "x").exists()
+    with pytest.raises(ValueError, match="jobs: expected"):
+        run_reproduction(exps, tmp_path / "none", quick=True, progress=False, jobs=0)
 
 
 def test_a_partial_rerun_keeps_the_published_sections_whose_runs_are_absent(tmp_path):

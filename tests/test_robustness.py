@@ -472,7 +472,7 @@ def shared_dir():
 def test_complete_read_only_set_with_a_stale_temporary_is_reused(model, shared_dir):
     out = shared_dir / "set"
     bake_training_set(model, out, **TINY_SET)
-    (out / ".shard_00000.safetensors.tmp.123.deadbeef").write_bytes(b"partial")  # a crash left it
+    (out / ".shard_00000.safetensors.tmp.999999999.deadbeef").write_bytes(b"partial")  # a crash left it
     for f in out.iterdir():
         f.chmod(0o644)
     with _read_only(out), pytest.warns(UserWarning, match=r"cannot remove this stale temporary file"):

@@ -803,6 +803,9 @@ def write_target(folder: str | Path, target: Mapping[str, Any]) -> Path:
     write_image(tmp / "face_mask.png", target["face_mask"].float(), linear=False)
     write_landmarks_json(tmp / "landmarks.json", target["landmarks"], target["visible"])
     (tmp / "truth.json").write_text(json.dumps(target["truth"], indent=1))
+    if (folder / "truth.json").is_file():  # another process sharing the cache finished it meanwhile
+        shutil.rmtree(tmp)
+        return folder
     if folder.exists():
         shutil.rmtree(folder)
     os.replace(tmp, folder)

@@ -1,8 +1,9 @@
 """Regenerate every published result: run each experiment, then write ``docs/results.md``, ``docs/figures/``
 and the README's results summary from the runs' own outputs.
 
-``python scripts/reproduce.py`` runs the experiments listed in ``configs/reproduce.yaml`` one after the other,
-each as its own script invocation (``python scripts/<script>.py <overrides> hydra.run.dir=<run>/<name>``), so
+``python scripts/reproduce.py`` runs the experiments listed in ``configs/reproduce.yaml`` one after the other
+(``jobs=2``: two at a time, each after the runs it reads), each as its own script invocation
+(``python scripts/<script>.py <overrides> hydra.run.dir=<run>/<name>``), so
 every run has its Hydra config, log and ``metrics.json`` as if typed by hand. Then, for every experiment,
 ``docs/results.md`` gets a section with the exact command, the run's machine line and the experiment's own
 markdown report (which the experiment code writes from its metrics); its figures are copied to
@@ -30,12 +31,14 @@ import subprocess
 import sys
 import time
 from collections.abc import Mapping, Sequence
+from concurrent.futures import FIRST_COMPLETED, ThreadPoolExecutor, wait
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
 from tqdm.auto import tqdm
 
+from ..checks import check_number
 from ..timing import machine_info
 from .collect import METRICS_FILES, STATUS_FILE, flatten_metrics
 
@@ -47,6 +50,7 @@ __all__ = [
     "Experiment",
     "environment",
     "experiment_command",
+    "experiment_needs",
     "kept_experiments",
     "provenance",
     "published_rows",
@@ -115,6 +119,20 @@ def experiment_command(exp: Experiment, quick: bool = False) -> list[str]:
     return ["python", f"scripts/{exp.script}.py", *kept, *quick_over]
 
 
+def experiment_needs(exp: Experiment, names: Sequence[str], quick: bool = False) -> list[str]:
+    """The experiments among ``names`` whose run folder the command of ``exp`` reads (``{runs}/<name>``), so
+    that :func:`run_reproduction` starts it only after they finished.
+
+    Example:
+        >>> exp = Experiment("t", "T", "transfer_limit", overrides=["momo_prt.checkpoint={runs}/train/m"],
+        ...                  quick=["momo_prt.checkpoint=null"])
+        >>> experiment_needs(exp, ["train", "t"]), experiment_needs(exp, ["train", "t"], quick=True)
+        (['train'], [])
+    """
+    used = set(re.findall(r"\{runs\}/([^/\s'\"]+)", " ".join(experiment_command(exp, quick))))
+    return [n for n in names if n in used and n != exp.name]
+
+
 def _metrics_file(run_dir: Path, script: str) -> Path | None:
     for name in METRICS_FILES:
         f = run_dir / name.format(job=script)
@@ -168,7 +186,7 @@ def run_experiment(exp: Experiment, run_dir: Path, quick: bool = False, timeout_
     run_dir.mkdir(parents=True, exist_ok=True)
     full = [sys.executable, str(REPO / "scripts" / f"{exp.script}.py"), *cmd[2:], f"hydra.run.dir={run_dir}"]
     started = {"commit": environment_commit(), "started": time.strftime("%Y-%m-%d %H:%M:%S %Z"),
-               "loadavg_start": os.getloadavg()[0]}
+               "started_unix": time.time(), "loadavg_start": os.getloadavg()[0]}
     t0 = time.perf_counter()
     with open(run_dir / "reproduce.log", "w") as logfile:
         try:
@@ -453,10 +471,53 @@ def _copy_figures(exp: Experiment, run_dir: Path, figures_dir: Path) -> list[str
     return copied
 
 
+def _run_one(exp: Experiment, run_root: Path, quick: bool, timeout_s: float | None) -> dict:
+    log.info("%s: %s", exp.name, " ".join(experiment_command(exp, quick)))
+    record = run_experiment(exp, run_root / exp.name, quick, timeout_s)
+    log.info("%s: %s in %.1f min %s", exp.name, record["status"], record["seconds"] / 60, record["error"])
+    return record
+
+
+def _run_all(todo: Sequence[Experiment], run_root: Path, quick: bool, timeout_s: float | None,
+             progress: bool, jobs: int) -> dict[str, dict]:
+    """Run ``todo`` with up to ``jobs`` at once, in list order, each after the experiments it needs; one
+    whose need failed fails without running."""
+    names = [e.name for e in todo]
+    needs = {e.name: experiment_needs(e, names, quick) for e in todo}
+    waiting, running, records = list(todo), {}, {}
+    with ThreadPoolExecutor(max_workers=jobs) as pool, tqdm(total=len(todo), desc="reproduce",
+                                                            disable=not progress) as bar:
+        while waiting or running:
+            for exp in list(waiting):
+                if len(running) >= jobs:
+                    break
+                if any(n not in records for n in needs[exp.name]):
+                    continue
+                waiting.remove(exp)
+                failed = [n for n in needs[exp.name] if records[n]["status"] == "failed"]
+                if failed:
+                    records[exp.name] = {"name": exp.name, "status": "failed", "seconds": 0.0,
+                                         "command": shown_command(exp, run_root, quick),
+                                         "error": f"not run: it needs {failed}, which failed",
+                                         "provenance": {}}
+                    bar.update()
+                    continue
+                running[pool.submit(_run_one, exp, run_root, quick, timeout_s)] = exp.name
+            if not running:
+                if waiting:  # nothing runs and nothing can start: the needs form a cycle
+                    raise ValueError(f"experiments: {[e.name for e in waiting]} need each other's runs")
+                continue
+            done, _ = wait(running, return_when=FIRST_COMPLETED)
+            for future in done:
+                records[running.pop(future)] = future.result()
+                bar.update()
+    return {n: records[n] for n in names}
+
+
 def run_reproduction(experiments: Sequence[Experiment], run_root: str | Path, *, quick: bool = False,
                      docs_dir: str | Path | None = None, readme: str | Path | None = None,
                      only: Sequence[str] | None = None, force: Sequence[str] = (),
-                     timeout_s: float | None = None, progress: bool = True) -> dict:
+                     timeout_s: float | None = None, progress: bool = True, jobs: int = 1) -> dict:
     """Run the experiments (all, or ``only`` these names) and write the documents.
 
     Args:
@@ -469,6 +530,9 @@ def run_reproduction(experiments: Sequence[Experiment], run_root: str | Path, *,
             without a run there, keep their sections of the existing ``results.md`` and README rows).
         force: names to run again even when their run finished.
         timeout_s: per experiment.
+        jobs: experiments run at once (each is its own process; one that reads another's run folder,
+            :func:`experiment_needs`, waits for it). Timed experiments measure each other's load: more than
+            one job suits the quick mode, not published timings.
 
     Returns:
         ``{"records", "failed", "results", "figures", "readme_updated", "environment"}``.
@@ -485,11 +549,8 @@ def run_reproduction(experiments: Sequence[Experiment], run_root: str | Path, *,
     for exp in todo:
         if exp.name in force and (run_root / exp.name / STATUS_FILE).is_file():
             (run_root / exp.name / STATUS_FILE).unlink()  # not finished any more: it runs again
-    for exp in tqdm(todo, desc="reproduce", disable=not progress):
-        log.info("%s: %s", exp.name, " ".join(experiment_command(exp, quick)))
-        records[exp.name] = run_experiment(exp, run_root / exp.name, quick, timeout_s)
-        log.info("%s: %s in %.1f min %s", exp.name, records[exp.name]["status"],
-                 records[exp.name]["seconds"] / 60, records[exp.name]["error"])
+    records.update(_run_all(todo, run_root, quick, timeout_s, progress, check_number(
+        jobs, "jobs", minimum=1, integer=True)))
     for exp in experiments:
         if exp.name not in records:
             done = _finished(run_root / exp.name, exp.script)

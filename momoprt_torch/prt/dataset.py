@@ -433,6 +433,24 @@ def _temporary(path: Path) -> Path:
     return path.with_name(f".{path.name}.tmp.{os.getpid()}.{uuid.uuid4().hex[:8]}")
 
 
+def _writer_alive(tmp: str) -> bool:
+    """Whether the process that named temporary file ``tmp`` (:func:`_temporary`) still runs on this host:
+    another process baking into the same folder (a shared cache), whose file is not stale."""
+    try:
+        pid = int(Path(tmp).name.split(".tmp.", 1)[1].split(".", 1)[0])
+    except (IndexError, ValueError):
+        return False
+    if pid == os.getpid():
+        return False
+    try:
+        os.kill(pid, 0)
+    except ProcessLookupError:
+        return False
+    except (PermissionError, OverflowError, OSError) as err:
+        return isinstance(err, PermissionError)  # another user's live process
+    return True
+
+
 def _remove_quietly(path: Path) -> None:
     try:
         path.unlink(missing_ok=True)
@@ -749,10 +767,12 @@ def _shard_status(path: Path, settings: dict, shard: int) -> str:
 
 def _shards_to_bake(out: Path, settings: dict, shards: list[int], callback) -> list[int]:
     """Which of ``shards`` still need baking: missing or corrupt ones (with a warning), not the finished;
-    stale temporary files of an interrupted write are removed first."""
+    stale temporary files of an interrupted write (by a process no longer running) are removed first."""
     todo = []
     for i in shards:
         for stale in glob.glob(str(out / f".{shard_name(i)}.tmp.*")):
+            if _writer_alive(stale):  # a concurrent bake's write in progress, not a crash's leftover
+                continue
             logger.info("removing stale temporary file %s", stale)
             try:
                 os.remove(stale)
