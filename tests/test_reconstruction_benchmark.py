@@ -37,8 +37,17 @@ def test_kabsch_undoes_a_rigid_motion_and_keeps_the_rest():
     err = R.aligned_vertex_errors(ref * 1.1, ref, mask)
     spread = (ref - ref.mean(0)).norm(dim=-1).square().mean().sqrt()
     assert float(err.square().mean().sqrt() / spread) == pytest.approx(0.1, rel=1e-6)
+    # ... which a similarity alignment removes, recovering the scale (Umeyama)
+    assert float(R.aligned_vertex_errors(moved * 1.1, ref, mask, scale=True).max()) < 1e-9
+    _, _, c = R.similarity_transform(moved * 0.9, ref)
+    assert c == pytest.approx(1 / 0.9, rel=1e-12)
+    # the scale does not absorb a non-uniform stretch
+    stretch = ref * torch.tensor([1.1, 1.0, 1.0], dtype=torch.float64)
+    assert float(R.aligned_vertex_errors(stretch, ref, mask, scale=True).square().mean().sqrt()) > 0.02 * spread
     # reflections are not rotations
     r, _ = R.kabsch(ref * torch.tensor([-1.0, 1, 1], dtype=torch.float64), ref)
+    assert float(torch.linalg.det(r)) == pytest.approx(1.0)
+    r, _, _ = R.similarity_transform(ref * torch.tensor([-1.0, 1, 1], dtype=torch.float64), ref)
     assert float(torch.linalg.det(r)) == pytest.approx(1.0)
 
 
@@ -242,6 +251,9 @@ def test_tiny_benchmark_protocol_resumes_and_refuses_bad_targets(tmp_path, mi):
     # Measured (3 targets): landmarks 0.91 of the mean shape's error, photometric fits 0.73-0.76, and
     # 16-19 % below the landmarks-only fit; the bounds leave about 0.1 of margin.
     assert means["landmarks"]["shape"] < 0.97 * ms
+    for method in ("mean_shape", "landmarks", "local", "momo_prt", "full_prt"):
+        # the size-aligned error is never above the rigid one (the rigid alignment is its scale-1 case)
+        assert means[method]["shape_similarity"] <= means[method]["shape"] + 1e-9
     for method in ("local", "momo_prt", "full_prt"):
         assert means[method]["shape"] < 0.85 * ms, (method, means[method]["shape"], ms)
         assert means[method]["shape"] < 0.95 * means["landmarks"]["shape"]
@@ -296,11 +308,18 @@ def test_tiny_benchmark_protocol_resumes_and_refuses_bad_targets(tmp_path, mi):
         for name in ("mean_shape.json", "mean_shape_errors.npy", "landmarks.json", "landmarks_errors.npy",
                      "transfer_at_truth.json"):
             (dest / name).write_bytes((target_dir / name).read_bytes())
+        for name in ("mean_shape.json", "landmarks.json"):  # as stored before the size-aligned error
+            data = json.loads((dest / name).read_text())
+            del data["shape_similarity"]
+            (dest / name).write_text(json.dumps(data))
     ranked = script.run(_tiny_cfg(tmp_path, "rank", "benchmark.methods=[momo_prt]",
                                   "benchmark.transfer_rank=1"))
     rank_metrics = json.loads((tmp_path / "rank" / "metrics.json").read_text())
     assert (rank_metrics["timings"]["fitting"]["made"], rank_metrics["timings"]["fitting"]["read"]) == (3, 3)
     assert rank_metrics["transfer"]["rank"] == 1
+    for name in ("mean_shape", "landmarks"):  # recomputed from the stored coefficients
+        assert ranked["means"][name]["shape_similarity"] == pytest.approx(means[name]["shape_similarity"],
+                                                                          rel=1e-6)
     assert rank_metrics["transfer"]["fingerprint"] != metrics["transfer"]["fingerprint"]
     assert ranked["transfer_at_truth"]["momo_prt"] != out["transfer_at_truth"]["momo_prt"]
     saved = json.loads(next((tmp_path / "rank" / "fits").glob("*/transfer_at_truth.json")).read_text())

@@ -410,7 +410,7 @@ TARGET_FILES = ("image.exr", "landmarks.json", "truth.json", "face_mask.png")
 SPLITS = ("validation", "test")
 FIT_METHODS = ("local", "momo_prt", "full_prt")
 BASELINES = ("mean_shape", "landmarks")
-BENCHMARK_METRICS = ("shape", "image", "light", "seconds", "cpu_seconds")
+BENCHMARK_METRICS = ("shape", "shape_similarity", "image", "light", "seconds", "cpu_seconds")
 # Albedos of the non-skin parts of a target (linear RGB); unknown regions keep the skin albedo.
 PART_ALBEDO = {
     "sclera_left": (0.70, 0.66, 0.62), "sclera_right": (0.70, 0.66, 0.62),
@@ -898,24 +898,34 @@ def make_targets(model, settings: TargetSettings, seeds: Sequence[int], cache_di
 def kabsch(source: torch.Tensor, target: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
     """Rotation ``R (3, 3)`` and translation ``t (3,)`` minimising ``sum_i |R s_i + t - t_i|^2`` (no
     scale)."""
+    rot, t, _ = similarity_transform(source, target, scale=False)
+    return rot, t
+
+
+def similarity_transform(source: torch.Tensor, target: torch.Tensor,
+                         scale: bool = True) -> tuple[torch.Tensor, torch.Tensor, float]:
+    """Rotation ``R (3, 3)``, translation ``t (3,)`` and uniform scale ``c`` minimising
+    ``sum_i |c R s_i + t - t_i|^2`` (Umeyama, 1991; ``scale=False``: ``c = 1``, Kabsch)."""
     check_tensor(source, ("N", 3), "source")
     check_tensor(target, ("N", 3), "target", {"N": source.shape[0]})
     s, t = source.double(), target.double()
     cs, ct = s.mean(0), t.mean(0)
     h = (s - cs).T @ (t - ct)
-    u, _, vh = torch.linalg.svd(h)
-    d = torch.sign(torch.linalg.det(vh.T @ u.T))
-    r = vh.T @ torch.diag(torch.tensor([1.0, 1.0, float(d)], dtype=torch.float64)) @ u.T
-    return r, ct - r @ cs
+    u, sv, vh = torch.linalg.svd(h)
+    signs = torch.tensor([1.0, 1.0, float(torch.sign(torch.linalg.det(vh.T @ u.T)))], dtype=torch.float64)
+    r = vh.T @ torch.diag(signs) @ u.T
+    c = float((sv * signs).sum() / (s - cs).square().sum()) if scale else 1.0
+    return r, ct - c * (r @ cs), c
 
 
-def aligned_vertex_errors(vertices: torch.Tensor, reference: torch.Tensor,
-                          mask: torch.Tensor) -> torch.Tensor:
+def aligned_vertex_errors(vertices: torch.Tensor, reference: torch.Tensor, mask: torch.Tensor,
+                          scale: bool = False) -> torch.Tensor:
     """Per-vertex distances ``(M,)`` (mm) of the masked vertices after rigid (Kabsch) alignment to the
-    reference."""
+    reference; ``scale=True``: a similarity alignment (uniform scale too), which leaves out the head's size,
+    the part of the shape that a single image at an unknown distance does not show."""
     v, r = vertices.detach().double()[mask], reference.detach().double()[mask]
-    rot, t = kabsch(v, r)
-    return (v @ rot.T + t - r).norm(dim=-1)
+    rot, t, c = similarity_transform(v, r, scale=scale)
+    return (c * (v @ rot.T) + t - r).norm(dim=-1)
 
 
 def apparent_light_error(light: torch.Tensor, albedo: torch.Tensor, reference: torch.Tensor,
@@ -936,6 +946,21 @@ def truth_vertices(model, truth: Mapping[str, Any]) -> torch.Tensor:
                      torch.tensor(c["expression"], dtype=dt)[None])[0]
 
 
+def _rms(x: torch.Tensor) -> float:
+    return float(x.square().mean().sqrt())
+
+
+def similarity_shape_error(model, metrics: Mapping[str, Any], target: Mapping[str, Any],
+                           face_mask_v: torch.Tensor) -> float:
+    """The shape RMS after a similarity alignment of a stored fit (its ``coefficients``; without them the
+    mean shape), for fits stored before :func:`evaluate_fit` reported it."""
+    c = metrics.get("coefficients")
+    with torch.no_grad():
+        verts = model.mean if c is None else model(torch.tensor(c["shape"], dtype=model.dtype)[None],
+                                                   torch.tensor(c["expression"], dtype=model.dtype)[None])[0]
+    return _rms(aligned_vertex_errors(verts, truth_vertices(model, target["truth"]), face_mask_v, scale=True))
+
+
 def evaluate_fit(model, result, target: Mapping[str, Any], face_mask_v: torch.Tensor, photometric: bool = True
                  ) -> tuple[dict, torch.Tensor]:
     """Metrics of one fit (a :class:`FitResult`, or ``None`` for the mean shape): ``shape`` (aligned RMS, mm),
@@ -945,7 +970,8 @@ def evaluate_fit(model, result, target: Mapping[str, Any], face_mask_v: torch.Te
     ref = truth_vertices(model, truth)
     verts = model.mean.detach() if result is None else result.vertices[0]
     err = aligned_vertex_errors(verts, ref, face_mask_v)
-    out = {"shape": float(err.square().mean().sqrt()), "shape_mean_distance": float(err.mean())}
+    out = {"shape": float(err.square().mean().sqrt()), "shape_mean_distance": float(err.mean()),
+           "shape_similarity": _rms(aligned_vertex_errors(verts, ref, face_mask_v, scale=True))}
     if result is not None:
         out["seconds"] = float(result.timings["total_s"])
         out["cpu_seconds"] = float(result.timings["cpu_total_s"])
@@ -1068,6 +1094,15 @@ class _FitStore:
         return metrics
 
 
+def _with_similarity_error(model, metrics: dict, target: Mapping[str, Any],
+                           face_mask_v: torch.Tensor) -> dict:
+    """``metrics`` with ``shape_similarity``, computed from its coefficients when a fit stored before it was
+    reported lacks it (the file is left as it is)."""
+    if "shape_similarity" in metrics:
+        return metrics
+    return {**metrics, "shape_similarity": similarity_shape_error(model, metrics, target, face_mask_v)}
+
+
 def _cached_transfer_at_truth(path: Path, transfer_id: str | None, model, target, camera, transfer,
                               rays: int) -> dict:
     """:func:`transfer_error_at_truth`, cached in ``path`` with the regression's fingerprint: a file made with
@@ -1111,7 +1146,7 @@ def fit_target(model, camera, target: Mapping[str, Any], out_dir: str | Path, *,
     fits = _FitStore(out_dir, settings_hashes)
     if (m := fits.cached("mean_shape")) is None:
         m = fits.store("mean_shape", *evaluate_fit(model, None, target, face_mask_v))
-    row["mean_shape"] = m
+    row["mean_shape"] = _with_similarity_error(model, m, target, face_mask_v)
     if truth_bake_rays and "momo_prt" in methods:
         row["transfer_at_truth"] = _cached_transfer_at_truth(out_dir / "transfer_at_truth.json", transfer_id,
                                                              model, target, camera, transfer, truth_bake_rays)
@@ -1120,7 +1155,7 @@ def fit_target(model, camera, target: Mapping[str, Any], out_dir: str | Path, *,
         metrics, err = evaluate_fit(model, res, target, face_mask_v, photometric=False)
         metrics["init"] = _init_to_json(result_init(res))
         m = fits.store("landmarks", metrics, err)
-    row["landmarks"] = m
+    row["landmarks"] = m = _with_similarity_error(model, m, target, face_mask_v)
     if init_from not in FIT_INITS:
         raise ValueError(f"init_from: expected one of {FIT_INITS}, got {init_from!r}")
     init = (_init_from_json(m["init"], model.dtype) if init_from == "landmarks"
@@ -1139,7 +1174,7 @@ def fit_target(model, camera, target: Mapping[str, Any], out_dir: str | Path, *,
             m = fits.store(method, metrics, err)
             log.info("%s %s: shape %.3f mm (landmarks %.3f), image %.4f", target["name"], method, m["shape"],
                      row["landmarks"]["shape"], m["image"])
-        row[method] = m
+        row[method] = _with_similarity_error(model, m, target, face_mask_v)
     row["fits_read"] = fits.read
     return row
 
@@ -1212,7 +1247,7 @@ def summarise_benchmark(rows: Sequence[Mapping], methods: Sequence[str], alpha: 
              ("landmarks", "momo_prt"), ("landmarks", "full_prt")]
     for base, other in pairs:
         if (base in names) and (other in names):
-            for metric in ("shape", "image", "light"):
+            for metric in ("shape", "shape_similarity", "image", "light"):
                 t = paired_test(rows, metric, base, other)
                 if t["n"]:
                     tests[f"{other}_vs_{base}:{metric}"] = t
@@ -1248,6 +1283,9 @@ def summarise_benchmark(rows: Sequence[Mapping], methods: Sequence[str], alpha: 
             "shape_at_most_55_percent_of_mean_shape": bool(means["momo_prt"]["shape"] <= 0.55 * mean_shape),
             "momo_prt_shape_relative_to_mean_shape": float(means["momo_prt"]["shape"] / mean_shape),
         }
+        if "shape_similarity" in means["momo_prt"]:  # not a goal of the issue: the size left out
+            goals["momo_prt_similarity_relative_to_mean_shape"] = float(
+                means["momo_prt"]["shape_similarity"] / means["mean_shape"]["shape_similarity"])
     at_truth = {}
     for n in ("local", "momo_prt"):
         vals = [r["transfer_at_truth"][n] for r in rows if n in r.get("transfer_at_truth", {})]
@@ -1266,14 +1304,18 @@ def benchmark_table(summary: Mapping[str, Any], methods: Sequence[str]) -> str:
     tests."""
     means = summary["means"]
     base = means["mean_shape"]["shape"]
-    lines = [("| method | n | shape RMS [mm] | / mean shape | image RMS | light error | wall s / fit | "
-             "CPU s / fit |"), "| --- | --- | --- | --- | --- | --- | --- | --- |"]
+    base_sim = means["mean_shape"].get("shape_similarity", float("nan"))
+    lines = [("| method | n | shape RMS [mm] | / mean shape | shape RMS, size aligned [mm] | / mean shape | "
+              "image RMS | light error | wall s / fit | CPU s / fit |"),
+             "| --- | --- | --- | --- | --- | --- | --- | --- | --- | --- |"]
     for n in [*BASELINES, *methods]:
         m = means.get(n, {})
         if not m.get("n"):
             continue
         f = partial(_cell, m)
-        lines.append(f"| {n} | {m['n']} | {f('shape', '{:.3f}')} | {m['shape'] / base:.1%} | {f('image')} | "
+        lines.append(f"| {n} | {m['n']} | {f('shape', '{:.3f}')} | {m['shape'] / base:.1%} | "
+                     f"{f('shape_similarity', '{:.3f}')} | "
+                     f"{m.get('shape_similarity', float('nan')) / base_sim:.1%} | {f('image')} | "
                      f"{f('light')} | {f('total_seconds_median', '{:.1f}')} | "
                      f"{f('total_cpu_seconds_median', '{:.1f}')} |")
     lines += ["",
@@ -1612,8 +1654,9 @@ def _benchmark_report(model, targets: TargetSettings, bench: BenchmarkSettings, 
     protocol = (f"Mitsuba targets ({targets.spp} spp, noise max {max(noise):.4f} of white), "
                 f"{targets.width} px, "
                 f"estimated pose, landmarks + N(0, {targets.landmark_noise_px} px). Shape: RMS over "
-                f"{', '.join(bench.face_regions)} after rigid alignment; image: RMS on the target's "
-                "face pixels "
+                f"{', '.join(bench.face_regions)} after rigid alignment (rotation and translation; "
+                "size aligned: a uniform scale too, which leaves out the head's size, which one image at "
+                "an unknown distance does not show); image: RMS on the target's face pixels "
                 "(linear); light: sphere under light x mean face albedo. Times: medians per fit (landmark "
                 "stage included).")
     made = (f"Fits: {fitting['fits']}, {fitting['made']} made by this run and {fitting['read']} read from "
