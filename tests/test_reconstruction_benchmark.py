@@ -43,7 +43,8 @@ def test_kabsch_undoes_a_rigid_motion_and_keeps_the_rest():
     assert c == pytest.approx(1 / 0.9, rel=1e-12)
     # the scale does not absorb a non-uniform stretch
     stretch = ref * torch.tensor([1.1, 1.0, 1.0], dtype=torch.float64)
-    assert float(R.aligned_vertex_errors(stretch, ref, mask, scale=True).square().mean().sqrt()) > 0.02 * spread
+    left = R.aligned_vertex_errors(stretch, ref, mask, scale=True).square().mean().sqrt()
+    assert float(left) > 0.02 * spread  # about 0.047 of the spread for isotropic points
     # reflections are not rotations
     r, _ = R.kabsch(ref * torch.tensor([-1.0, 1, 1], dtype=torch.float64), ref)
     assert float(torch.linalg.det(r)) == pytest.approx(1.0)
