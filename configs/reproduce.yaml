@@ -531,6 +531,8 @@ experiments:
       "reconstruction (test): MoMo-PRT vs local shape, one-sided Wilcoxon p": tests.momo_prt_vs_local:shape.p_less
       "reconstruction (test): MoMo-PRT vs local shape, relative change of the means (goal -0.15)": tests.momo_prt_vs_local:shape.relative_change_of_means
       "reconstruction (test): MoMo-PRT shape / mean-shape baseline (goal 0.55)": goals.momo_prt_shape_relative_to_mean_shape
+      "reconstruction (test, size aligned): MoMo-PRT vs local shape, relative change of the means": tests.momo_prt_vs_local:shape_similarity.relative_change_of_means
+      "reconstruction (test, size aligned): MoMo-PRT shape / mean-shape baseline": goals.momo_prt_similarity_relative_to_mean_shape
   reconstruction_test_rank32:
     title: "Reconstruction, test split, the rank-32 regression"
     script: reconstruction

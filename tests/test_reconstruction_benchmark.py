@@ -5,6 +5,7 @@ from __future__ import annotations
 import json
 from dataclasses import replace
 from pathlib import Path
+from types import SimpleNamespace
 
 import pytest
 import torch
@@ -50,6 +51,24 @@ def test_kabsch_undoes_a_rigid_motion_and_keeps_the_rest():
     assert float(torch.linalg.det(r)) == pytest.approx(1.0)
     r, _, _ = R.similarity_transform(ref * torch.tensor([-1.0, 1, 1], dtype=torch.float64), ref)
     assert float(torch.linalg.det(r)) == pytest.approx(1.0)
+
+
+def test_size_modes_find_the_mode_that_scales_the_head():
+    g = torch.Generator().manual_seed(1)
+    mean = torch.randn(300, 3, generator=g, dtype=torch.float64) * torch.tensor([60.0, 80.0, 40.0],
+                                                                               dtype=torch.float64)
+    centred = mean - mean.mean(0)
+    basis = torch.stack([
+        torch.randn(300, 3, generator=g, dtype=torch.float64),  # noise: nearly no scale
+        2.0 * centred,  # a pure uniform scale (2 mm per mm of radius)
+        torch.tensor([1.0, 0.0, 0.0], dtype=torch.float64).expand(300, 3),  # a translation: no shape at all
+    ], dim=-1)
+    model = SimpleNamespace(mean=mean, shape_basis=basis)  # the two tensors size_modes reads
+    modes = R.size_modes(model, torch.ones(300, dtype=torch.bool))
+    assert modes[0]["mode"] == 1 and modes[0]["scale_share"] == pytest.approx(1.0, rel=1e-12)
+    assert modes[0]["rms_mm"] == pytest.approx(float(2.0 * centred.square().sum(1).mean().sqrt()), rel=1e-12)
+    rest = {m["mode"]: m["scale_share"] for m in modes[1:]}
+    assert rest[0] < 0.05 and rest[2] == 0.0
 
 
 def test_apparent_light_error_ignores_the_albedo_light_ambiguity():

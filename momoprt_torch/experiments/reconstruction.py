@@ -928,6 +928,26 @@ def aligned_vertex_errors(vertices: torch.Tensor, reference: torch.Tensor, mask:
     return (c * (v @ rot.T) + t - r).norm(dim=-1)
 
 
+def size_modes(model, face_mask_v: torch.Tensor) -> list[dict]:
+    """Per identity mode, how much of its displacement over the masked vertices is a uniform scale of the mean
+    shape about its centroid (``scale_share``, 0-1) and its RMS per unit coefficient with its mean translation
+    removed (``rms_mm``): the modes
+    that change the head's size, which one image at an unknown distance does not show. Sorted by
+    ``scale_share``, largest first."""
+    basis = model.shape_basis.detach().double()[face_mask_v]  # (M, 3, K)
+    if basis.shape[-1] == 0:
+        return []
+    centred = model.mean.detach().double()[face_mask_v]
+    centred = centred - centred.mean(0)
+    disp = basis - basis.mean(0, keepdim=True)
+    dot = torch.einsum("mc,mck->k", centred, disp)
+    norm2 = disp.square().sum((0, 1))
+    share = dot.square() / (centred.square().sum() * norm2).clamp_min(1e-300)
+    rms = (norm2 / basis.shape[0]).sqrt()
+    order = torch.argsort(share, descending=True)
+    return [{"mode": int(k), "scale_share": float(share[k]), "rms_mm": float(rms[k])} for k in order]
+
+
 def apparent_light_error(light: torch.Tensor, albedo: torch.Tensor, reference: torch.Tensor,
                          reference_albedo: torch.Tensor) -> float:
     """:func:`sphere_light_error` of the lights times the mean face albedos (per channel): the product is
@@ -1291,8 +1311,13 @@ def summarise_benchmark(rows: Sequence[Mapping], methods: Sequence[str], alpha: 
         vals = [r["transfer_at_truth"][n] for r in rows if n in r.get("transfer_at_truth", {})]
         if vals:
             at_truth[n] = float(sum(vals) / len(vals))
+    size_share = {}  # of the mean squared shape error, the part the size alignment removes
+    for n in names:
+        both = [(r[n]["shape"], r[n]["shape_similarity"]) for r in rows if "shape_similarity" in r.get(n, {})]
+        if both:
+            size_share[n] = 1.0 - sum(b * b for _, b in both) / max(sum(a * a for a, _ in both), 1e-300)
     return {"means": means, "tests": tests, "by_hardness": by_hardness, "hardness_correlation": hardness,
-            "transfer_at_truth": at_truth, "goals": goals}
+            "transfer_at_truth": at_truth, "size_share": size_share, "goals": goals}
 
 
 def _cell(row: Mapping[str, Any], key: str, fmt: str = "{:.4f}") -> str:
@@ -1335,6 +1360,15 @@ def benchmark_table(summary: Mapping[str, Any], methods: Sequence[str]) -> str:
         for e in hb:
             lines.append(f"| [{e['hardness'][0]}, {e['hardness'][1]}) | {e['n']} | " +
                          " | ".join(f"{e[n]:.3f}" for n in names) + " |")
+    share = summary.get("size_share") or {}
+    if share:
+        lines += ["", "Of the mean squared shape error, the part that aligning the size removes: "
+                  + ", ".join(f"{k} {v:.0%}" for k, v in share.items()) + "."]
+    mode = summary.get("size_mode")
+    if mode:
+        lines += ["", (f"The model's size: identity mode {mode['mode']} is {mode['scale_share']:.0%} a "
+                       f"uniform scale of the mean face ({mode['rms_mm']:.2f} mm RMS over the face per unit "
+                       "coefficient); a larger head farther away gives the same landmarks and shading.")]
     at = summary.get("transfer_at_truth") or {}
     if at:
         lines += ["",
@@ -1559,6 +1593,7 @@ def run_benchmark(
                                truth_bake_rays=bench.truth_bake_rays,
                                transfer_id=transfer_info.get("fingerprint"), init_from=bench.init))
     summary = summarise_benchmark(rows, bench.methods, bench.alpha)
+    summary["size_mode"] = next(iter(size_modes(model, face_v)), None)
     table = benchmark_table(summary, bench.methods)
     fitting = fit_time_totals(rows, ("landmarks", *bench.methods))
     noise = [t["truth"]["render"]["noise_rms"] for t in loaded]
