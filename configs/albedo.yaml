@@ -14,7 +14,7 @@ defaults:
   - model: ict
   - loss: default
   - fit: reconstruction
-  - fitter/full_prt: default       # momoprt_torch.fitting.FullPRTOptions (fitter.full_prt.*)
+  - fitter: default              # momoprt_torch.fitting.FitterOptions (fitter.*)
   - experiment: null
 
 num_targets: 3
@@ -30,8 +30,6 @@ regions: [face]        # vertices whose pixels are used and scored
 progress: true
 threads: 1
 figure: null           # also copy albedo_study.png to this path
-fitter:                # Fitter options of the fit mode
-  light_mode: closed_form
 albedo:                # delit_albedo options
   smoothness: 0.3
   prior_weight: 0.01

@@ -23,8 +23,7 @@ defaults:
   - model: ict
   - loss: default
   - fit: default                  # schedule: default | fast (Schedule presets) | reconstruction
-  - fitter/illumination: default   # momoprt_torch.fitting.IlluminationOptions (fitter.illumination.*)
-  - fitter/full_prt: default       # momoprt_torch.fitting.FullPRTOptions (fitter.full_prt.*)
+  - fitter: face_antialiased      # momoprt_torch.fitting.FitterOptions: default | face | face_antialiased
   - experiment: null
 
 seed: 0
@@ -84,18 +83,3 @@ albedo:                # de-lit albedo from the photo (momoprt_torch.fitting.alb
   prior_weight: 0.01   # pull toward the seen skin mean (and, where unseen, the mirrored side)
   mirror: true         # mirrored fill of unseen vertices from their mirror image across x = 0
   mirror_weight: 1.0
-# momoprt_torch.fitting.Fitter options.
-fitter:
-  light_mode: closed_form    # closed_form (Eq. 8-9 solved at every step) | optimise (light as a parameter)
-  bands: 3
-  num_shape: null            # leading components fitted (null = all)
-  num_expression: null
-  num_color: null
-  optimise_focal: false
-  per_pixel: true
-  antialias: true            # silhouette gradients (chosen with target.mask=landmarks on the benchmark's validation split)
-  cull_backfaces: true
-  background: 0.0
-  image_regions: [face]      # model regions whose pixels enter the image loss and the light solve
-  expression_mode: project   # blendshape weights (ICT): project (clamp after each step) | sigmoid
-  coefficient_bound: null    # clamp shape / colour coefficients to +-bound (standard deviations)

@@ -24,8 +24,7 @@ defaults:
   - model: ict_head
   - loss: default
   - fit: default                  # schedule: default | fast (Schedule presets) | reconstruction
-  - fitter/illumination: default   # momoprt_torch.fitting.IlluminationOptions (fitter.illumination.*)
-  - fitter/full_prt: default       # momoprt_torch.fitting.FullPRTOptions (fitter.full_prt.*)
+  - fitter: face                  # momoprt_torch.fitting.FitterOptions: default | face | face_antialiased
   - experiment: null
 
 protocol: independent
@@ -85,13 +84,6 @@ benchmark:
   alpha: 0.05
   save_images: true
   progress: ${progress}
-# Fitter options of every fit (momoprt_torch.fitting.Fitter).
-fitter:
-  light_mode: closed_form
-  per_pixel: true
-  antialias: false
-  cull_backfaces: true
-  image_regions: [face]
 
 # protocol=same_renderer (Table 2 as first reproduced; see experiment=same_renderer_*): full-PRT targets
 # (a ray-traced bake of each exact target shape) under the side light at the known pose.

@@ -1,15 +1,15 @@
 """Typed settings in Hydra's ConfigStore, so that a default lives in one place: the library's dataclass.
 
 :func:`register_configs` stores each dataclass below as a config group option that the YAML configs
-compose through their defaults lists (``- fitter/illumination: default``), instead of repeating its
+compose through their defaults lists (``- fitter: default``), instead of repeating its
 values; a value set in a YAML file or on the command line is then checked against the field's type. Every
 script calls it before Hydra composes (and ``tests/conftest.py`` before the tests compose).
 
 =============================  ==============================================================
 group                          dataclass
 =============================  ==============================================================
-``fitter/illumination``        :class:`momoprt_torch.fitting.IlluminationOptions`
-``fitter/full_prt``            :class:`momoprt_torch.fitting.FullPRTOptions`
+``fitter``                     :class:`momoprt_torch.fitting.FitterOptions` (with its
+                               ``illumination`` and ``full_prt`` options)
 ``pareto/<section>``           each section of :class:`momoprt_torch.experiments.pareto.ParetoSettings`
                                (``baseline``, ``training``, ...; ``- pareto/baseline@baseline: default``)
 ``table1/full_prt``            :class:`momoprt_torch.experiments.table1.FullPRTSettings`
@@ -49,14 +49,14 @@ from collections.abc import Mapping
 from hydra.core.config_store import ConfigStore
 from hydra.utils import get_object
 
-from .fitting.options import FullPRTOptions, IlluminationOptions
+from .fitting.options import FitterOptions
 from .fitting.schedule import Schedule
 
 __all__ = ["PRESETS", "SCHEMAS", "register_configs", "schemas"]
 
 #: ``(group, dataclass or its import path)`` stored as option ``default`` of each group; a path to a
 #: ``{section: dataclass}`` mapping stores one group ``<group>/<section>`` per entry
-SCHEMAS = (("fitter/illumination", IlluminationOptions), ("fitter/full_prt", FullPRTOptions),
+SCHEMAS = (("fitter", FitterOptions),
            ("pareto", "momoprt_torch.experiments.pareto.SECTIONS"),
            ("table1/full_prt", "momoprt_torch.experiments.table1.FullPRTSettings"),
            ("table1/ray_selection", "momoprt_torch.experiments.table1.RaySelectionSettings"),

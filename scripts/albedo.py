@@ -34,7 +34,7 @@ def run(cfg: DictConfig) -> dict:
             progress=bool(cfg.progress), figure=cfg.figure)
 
 
-register_configs()  # the typed fitter settings its config composes (fitter/illumination, ...)
+register_configs()  # the typed settings its config composes (the fitter group, ...)
 
 
 @hydra.main(config_path="../configs", config_name="albedo", version_base="1.3")

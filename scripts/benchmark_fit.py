@@ -14,7 +14,7 @@ from momoprt_torch.config_store import register_configs
 from momoprt_torch.experiments.benchmark_fit import benchmark_fit_step, stand_in_regression
 from momoprt_torch.transfer import TransferRegression
 
-register_configs()  # the typed fitter settings its config composes (fitter/illumination, ...)
+register_configs()  # the typed settings its config composes (the fitter group, ...)
 
 
 @hydra.main(config_path="../configs", config_name="benchmark_fit", version_base="1.3")

@@ -91,7 +91,7 @@ class FolderRunFailed(RuntimeError):
     """Some images of a folder run failed; the others are fitted and the summary is written."""
 
 
-register_configs()  # the typed fitter settings its config composes (fitter/illumination, ...)
+register_configs()  # the typed settings its config composes (the fitter group, ...)
 
 
 @hydra.main(config_path="../configs", config_name="fit", version_base="1.3")

@@ -93,7 +93,7 @@ def _same_renderer(cfg: DictConfig, model) -> dict:
     return {k: metrics[k] for k in ("means", "goals", "tests")}
 
 
-register_configs()  # the typed fitter settings its config composes (fitter/illumination, ...)
+register_configs()  # the typed settings its config composes (the fitter group, ...)
 
 
 @hydra.main(config_path="../configs", config_name="reconstruction", version_base="1.3")

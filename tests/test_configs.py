@@ -167,3 +167,29 @@ def test_in_process_training_rejects_bad_settings_before_baking():
         TransferTraining(evaluation={"distance": [1.0]})
     with pytest.raises(ValueError, match="momo_prt.train: unknown option"):
         ensure_transfer(None, None, "unused", "unused", {"num_rays": 16})
+
+
+def test_the_fitter_defaults_live_in_fitter_options():
+    """One source: every keyword default of Fitter is the FitterOptions field's, and the fitting configs
+    compose that schema (a wrong type is refused at composition, not deep inside a fit)."""
+    import dataclasses
+    import inspect
+
+    from hydra.errors import ConfigCompositionException
+
+    from momoprt_torch.fitting import Fitter, FitterOptions
+
+    params = inspect.signature(Fitter).parameters
+    defaults = FitterOptions()
+    for f in dataclasses.fields(FitterOptions):
+        assert f.name in params, f.name
+        if f.name in ("illumination", "full_prt"):  # None: the nested options' own defaults
+            assert params[f.name].default is None
+        else:
+            assert params[f.name].default == getattr(defaults, f.name), f.name
+    cfg = _compose("fit")
+    assert OmegaConf.to_container(cfg.fitter)["antialias"] is True  # fitter=face_antialiased
+    assert _compose("fit", ["fitter=default"]).fitter.antialias is False
+    assert FitterOptions.coerce(OmegaConf.to_container(cfg.fitter)).image_regions == ["face"]
+    with pytest.raises(ConfigCompositionException):
+        _compose("fit", ["fitter.bands=three"])

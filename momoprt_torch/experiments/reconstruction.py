@@ -45,7 +45,7 @@ from kornia.geometry.conversions import rotation_matrix_to_axis_angle
 from tqdm.auto import tqdm
 
 from ..checks import check_number, check_tensor
-from ..fitting import FullPRTOptions, Schedule, default_camera, fit
+from ..fitting import FitterOptions, FullPRTOptions, Schedule, default_camera, fit
 from ..fitting.landmarks import landmark_face_mask, read_landmarks, write_landmarks_json
 from ..io import read_image, write_image
 from ..metrics import masked_rms
@@ -1471,8 +1471,17 @@ _LATE_FULL_PRT_OPTIONS = {f.name: f.default for f in fields(FullPRTOptions)
                           if f.name in ("seed", "offset_scale")}
 
 
+# Fitter options that joined the benchmark's config when it took every FitterOptions field (before, it listed
+# only light_mode, per_pixel, antialias, cull_backfaces, image_regions, illumination and full_prt): at their
+# defaults they stay out of the settings hash, so runs made before resume.
+_LATE_FITTER_OPTIONS = {f.name: f.default for f in fields(FitterOptions)
+                        if f.name in ("bands", "num_shape", "num_expression", "num_color", "optimise_focal",
+                                      "background", "expression_mode", "coefficient_bound")}
+
+
 def _hashed_fitter(fitter: Mapping[str, Any]) -> dict:
-    out = dict(fitter)
+    out = {k: v for k, v in dict(fitter).items()
+           if not (k in _LATE_FITTER_OPTIONS and v == _LATE_FITTER_OPTIONS[k])}
     full = out.get("full_prt")
     if isinstance(full, Mapping):
         out["full_prt"] = {k: v for k, v in full.items()

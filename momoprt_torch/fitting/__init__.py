@@ -52,7 +52,7 @@ from .losses import (
     light_prior_loss,
     masked_mean,
 )
-from .options import FullPRTOptions, IlluminationOptions
+from .options import FitterOptions, FullPRTOptions, IlluminationOptions
 from .pose import default_camera, pose_from_landmarks
 from .result import FitError, FitResult, FitStep
 from .schedule import Schedule, Stage
@@ -67,6 +67,7 @@ __all__ = [
     "FitResult",
     "FitStep",
     "Fitter",
+    "FitterOptions",
     "FullPRTOptions",
     "IlluminationEstimator",
     "IlluminationOptions",

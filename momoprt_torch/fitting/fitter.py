@@ -97,7 +97,7 @@ from ..sh import ambient_light, num_coeffs
 from .illumination import estimate_illumination, saturation_weights
 from .landmarks import LandmarkError, check_landmarks
 from .losses import FitLoss
-from .options import FullPRTOptions, IlluminationOptions
+from .options import FitterOptions, FullPRTOptions, IlluminationOptions
 from .pose import default_camera, pose_from_landmarks
 from .result import FitResult, FitStep, record_step
 from .schedule import Schedule, Stage
@@ -334,21 +334,21 @@ class Fitter(nn.Module):
         shading: str = "local",
         transfer=None,
         loss: FitLoss | None = None,
-        light_mode: str = "closed_form",
-        bands: int = 3,
-        num_shape: int | None = None,
-        num_expression: int | None = None,
-        num_color: int | None = None,
-        optimise_focal: bool = False,
-        per_pixel: bool = True,
-        antialias: bool = False,
-        cull_backfaces: bool = True,
-        background: float | Sequence[float] = 0.0,
-        image_regions: Sequence[str] | None = None,
+        light_mode: str = FitterOptions.light_mode,
+        bands: int = FitterOptions.bands,
+        num_shape: int | None = FitterOptions.num_shape,
+        num_expression: int | None = FitterOptions.num_expression,
+        num_color: int | None = FitterOptions.num_color,
+        optimise_focal: bool = FitterOptions.optimise_focal,
+        per_pixel: bool = FitterOptions.per_pixel,
+        antialias: bool = FitterOptions.antialias,
+        cull_backfaces: bool = FitterOptions.cull_backfaces,
+        background: float | Sequence[float] = FitterOptions.background,
+        image_regions: Sequence[str] | None = FitterOptions.image_regions,
         illumination: Mapping[str, Any] | None = None,
         full_prt: Mapping[str, Any] | None = None,
-        expression_mode: str = "project",
-        coefficient_bound: float | None = None,
+        expression_mode: str = FitterOptions.expression_mode,
+        coefficient_bound: float | None = FitterOptions.coefficient_bound,
     ) -> None:
         super().__init__()
         _check_modes(model, camera, shading, light_mode, expression_mode)

@@ -1,8 +1,9 @@
-"""Typed options of the fitter that travel through configs: the closed-form light solve and the full-PRT
-re-bakes. The dataclass defaults are the only home of these defaults: :class:`~momoprt_torch.fitting.Fitter`
-uses them, and :func:`momoprt_torch.config_store.register_configs` stores them as the Hydra schemas
-``fitter/illumination`` and ``fitter/full_prt`` that ``configs/fit.yaml`` and the other fitting configs
-compose (so ``fitter.illumination.max_pixels=4096`` is checked against the type on the command line).
+"""Typed options of the fitter that travel through configs: the :class:`FitterOptions` of every fit, with
+the closed-form light solve and the full-PRT re-bakes inside. The dataclass defaults are the only home of
+these defaults: :class:`~momoprt_torch.fitting.Fitter` takes its keyword defaults from them, and
+:func:`momoprt_torch.config_store.register_configs` stores :class:`FitterOptions` as the Hydra schema
+``fitter`` that ``configs/fit.yaml`` and the other fitting configs compose (so ``fitter.bands=x`` or
+``fitter.illumination.max_pixels=many`` is refused on the command line, before any work).
 
 Example:
     >>> IlluminationOptions.coerce({"max_pixels": 4096}).max_pixels
@@ -13,18 +14,21 @@ Example:
     ValueError: illumination: unknown option(s) ['max_pixel']; expected keys from [...]
     >>> FullPRTOptions().rebake_every, FullPRTOptions().regions
     (10, ['face'])
+    >>> options = FitterOptions.coerce({"antialias": True, "illumination": {"max_pixels": 4096}})
+    >>> options.antialias, options.illumination.max_pixels, options.bands
+    (True, 4096, 3)
 """
 
 from __future__ import annotations
 
 from collections.abc import Mapping
-from dataclasses import dataclass, field
+from dataclasses import asdict, dataclass, field, fields
 from typing import Any, Optional
 
 from ..checks import check_number, coerce_settings
 from ..prt.sampling import KINDS
 
-__all__ = ["FullPRTOptions", "IlluminationOptions"]
+__all__ = ["FitterOptions", "FullPRTOptions", "IlluminationOptions"]
 
 
 # typing.Optional, not "X | None": OmegaConf's structured configs read these annotations at runtime.
@@ -110,3 +114,45 @@ class FullPRTOptions:
         """From itself, a mapping of options (a misspelt key is an error naming it) or ``None``."""
         return coerce_settings(cls, value, "full_prt")
 
+
+
+@dataclass
+class FitterOptions:
+    """The options of a :class:`~momoprt_torch.fitting.Fitter` (and of :func:`~momoprt_torch.fitting.fit`)
+    besides the model, camera, shading, transfer and loss: each field is the keyword of the same name, whose
+    meaning the Fitter's docstring gives. ``illumination`` and ``full_prt`` nest their own options.
+
+    The cheap path is the default (no antialiasing, every covered pixel); the fitting scripts' configs
+    (``configs/fit.yaml``, ``configs/reconstruction.yaml``) set what they need on top.
+    """
+
+    light_mode: str = "closed_form"
+    bands: int = 3
+    num_shape: Optional[int] = None  # noqa: UP045
+    num_expression: Optional[int] = None  # noqa: UP045
+    num_color: Optional[int] = None  # noqa: UP045
+    optimise_focal: bool = False
+    per_pixel: bool = True
+    antialias: bool = False
+    cull_backfaces: bool = True
+    background: Any = 0.0
+    image_regions: Optional[list[str]] = None  # noqa: UP045
+    expression_mode: str = "project"
+    coefficient_bound: Optional[float] = None  # noqa: UP045
+    illumination: IlluminationOptions = field(default_factory=IlluminationOptions)
+    full_prt: FullPRTOptions = field(default_factory=FullPRTOptions)
+
+    def __post_init__(self) -> None:
+        self.illumination = IlluminationOptions.coerce(self.illumination)
+        self.full_prt = FullPRTOptions.coerce(self.full_prt)
+
+    @classmethod
+    def coerce(cls, value: FitterOptions | Mapping | None) -> FitterOptions:
+        """From itself, a mapping of options (a misspelt key is an error naming it) or ``None``."""
+        return coerce_settings(cls, value, "fitter")
+
+    def to_kwargs(self) -> dict[str, Any]:
+        """The keyword arguments of :class:`~momoprt_torch.fitting.Fitter` (nested options as mappings)."""
+        out = {f.name: getattr(self, f.name) for f in fields(self)}
+        out["illumination"], out["full_prt"] = asdict(self.illumination), asdict(self.full_prt)
+        return out
