@@ -102,6 +102,18 @@ def test_a_run_whose_need_failed_is_failed_without_running_and_cycles_are_refuse
     assert summary["failed"] == ["a", "b"]
     assert "it needs ['a'], which failed" in summary["records"]["b"]["error"]
     assert not (tmp_path / "b").exists()
+    # a chain behind a failure fails whole, in whatever order it is listed (not a "cycle")
+    chain = [_cost("x", "+after={runs}/y/m"), _cost("y", "+after={runs}/z/m"), _cost("z", "no_such_key=1")]
+    summary = run_reproduction(chain, tmp_path / "chain", quick=True, progress=False, jobs=2)
+    assert summary["failed"] == ["x", "y", "z"]
+    assert "needs ['y']" in summary["records"]["x"]["error"]
+    # a finished run is kept when a rerun of what it needs fails (force=[a] with a now broken)
+    first = run_reproduction([_cost("a"), _cost("b", "+after={runs}/a/m")], tmp_path / "keep", quick=True,
+                             progress=False, jobs=2)
+    assert first["failed"] == []
+    broken = [_cost("a", "no_such_key=1"), _cost("b", "+after={runs}/a/m")]
+    again = run_reproduction(broken, tmp_path / "keep", quick=True, progress=False, jobs=2, force=["a"])
+    assert again["failed"] == ["a"] and again["records"]["b"]["status"] == "skipped"
     loop = [_cost("x", "+after={runs}/y/m"), _cost("y", "+after={runs}/x/m")]
     with pytest.raises(ValueError, match=r"\['x', 'y'\] need each other's runs"):
         run_reproduction(loop, tmp_path / "loop", quick=True, progress=False, jobs=2)

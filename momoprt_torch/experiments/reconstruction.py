@@ -297,7 +297,7 @@ def run_reconstruction(
     else:
         transfer_info = {"checkpoint": None, "trained": False, "given": True}
     schedule = Schedule.coerce(schedule)
-    fitter = {"image_regions": list(face_regions), **dict(fitter or {})}
+    fitter = _with_image_regions(fitter, face_regions)
     cam = default_camera(model, width, **dict(camera or {}))
     face_v = model.region_mask(list(face_regions))
     region_w = face_v.to(dt).reshape(-1, 1)
@@ -806,9 +806,14 @@ def write_target(folder: str | Path, target: Mapping[str, Any]) -> Path:
     if (folder / "truth.json").is_file():  # another process sharing the cache finished it meanwhile
         shutil.rmtree(tmp)
         return folder
-    if folder.exists():
-        shutil.rmtree(folder)
-    os.replace(tmp, folder)
+    if folder.exists():  # an incomplete folder (no truth.json: nothing reads it)
+        shutil.rmtree(folder, ignore_errors=True)
+    try:
+        os.replace(tmp, folder)
+    except OSError:
+        if not (folder / "truth.json").is_file():
+            raise
+        shutil.rmtree(tmp)  # another process's complete folder landed first
     return folder
 
 
@@ -970,11 +975,11 @@ def _rms(x: torch.Tensor) -> float:
     return float(x.square().mean().sqrt())
 
 
-def similarity_shape_error(model, metrics: Mapping[str, Any], target: Mapping[str, Any],
+def similarity_shape_error(model, coefficients: Mapping[str, Any] | None, target: Mapping[str, Any],
                            face_mask_v: torch.Tensor) -> float:
-    """The shape RMS after a similarity alignment of a stored fit (its ``coefficients``; without them the
-    mean shape), for fits stored before :func:`evaluate_fit` reported it."""
-    c = metrics.get("coefficients")
+    """The shape RMS after a similarity alignment of a stored fit's ``coefficients`` (``{"shape",
+    "expression"}``; ``None``: the mean shape), for fits stored before :func:`evaluate_fit` reported it."""
+    c = coefficients
     with torch.no_grad():
         verts = model.mean if c is None else model(torch.tensor(c["shape"], dtype=model.dtype)[None],
                                                    torch.tensor(c["expression"], dtype=model.dtype)[None])[0]
@@ -1056,6 +1061,15 @@ def loss_pixel_mask(target: Mapping[str, Any], mode: str = "model",
     return landmark_face_mask(target["landmarks"], target["visible"], h, w, forehead=forehead)
 
 
+def _with_image_regions(fitter: Mapping[str, Any] | None, face_regions: Sequence[str]) -> dict:
+    """The fitter options with the image loss on ``face_regions`` unless they name other regions (a
+    composed ``fitter`` config always has the key, ``None`` at its default)."""
+    out = dict(fitter or {})
+    if out.get("image_regions") is None:
+        out["image_regions"] = list(face_regions)
+    return out
+
+
 def fit_photometric(model, camera, target: Mapping[str, Any], method: str, init: Mapping[str, Any], schedule,
                     loss=None, fitter=None, transfer=None, pixel_mask: torch.Tensor | None = None):
     """One photometric fit (``local``, ``momo_prt`` or ``full_prt``) of a target from ``init``."""
@@ -1120,7 +1134,11 @@ def _with_similarity_error(model, metrics: dict, target: Mapping[str, Any],
     reported lacks it (the file is left as it is)."""
     if "shape_similarity" in metrics:
         return metrics
-    return {**metrics, "shape_similarity": similarity_shape_error(model, metrics, target, face_mask_v)}
+    if "coefficients" not in metrics and "seconds" in metrics:  # a fit (not the mean shape) without them
+        raise TargetError("a stored fit has neither shape_similarity nor coefficients to compute it from; "
+                          "delete its json to refit it")
+    return {**metrics, "shape_similarity": similarity_shape_error(model, metrics.get("coefficients"), target,
+                                                                  face_mask_v)}
 
 
 def _cached_transfer_at_truth(path: Path, transfer_id: str | None, model, target, camera, transfer,
@@ -1571,7 +1589,7 @@ def run_benchmark(
     output_dir.mkdir(parents=True, exist_ok=True)
     schedule = Schedule.coerce(schedule)
     split_schedule(schedule, loss)  # fail early on a schedule without a photometric stage
-    fitter = {"image_regions": list(bench.face_regions), **dict(fitter or {})}
+    fitter = _with_image_regions(fitter, bench.face_regions)
     face_v = model.region_mask(list(bench.face_regions)).cpu()
     seeds = bench.seeds()
     folders = make_targets(model, targets, seeds, cache_dir, bench.face_regions, bench.progress)

@@ -129,7 +129,7 @@ def experiment_needs(exp: Experiment, names: Sequence[str], quick: bool = False)
         >>> experiment_needs(exp, ["train", "t"]), experiment_needs(exp, ["train", "t"], quick=True)
         (['train'], [])
     """
-    used = set(re.findall(r"\{runs\}/([^/\s'\"]+)", " ".join(experiment_command(exp, quick))))
+    used = set(re.findall(r"\{runs\}/([^/\s'\",\]]+)", " ".join(experiment_command(exp, quick))))
     return [n for n in names if n in used and n != exp.name]
 
 
@@ -473,39 +473,62 @@ def _copy_figures(exp: Experiment, run_dir: Path, figures_dir: Path) -> list[str
 
 def _run_one(exp: Experiment, run_root: Path, quick: bool, timeout_s: float | None) -> dict:
     log.info("%s: %s", exp.name, " ".join(experiment_command(exp, quick)))
-    record = run_experiment(exp, run_root / exp.name, quick, timeout_s)
+    try:
+        record = run_experiment(exp, run_root / exp.name, quick, timeout_s)
+    except Exception as err:  # noqa: BLE001 - one experiment's crash must not lose the others' records
+        record = _not_run(exp, run_root, quick, f"{type(err).__name__}: {err}")
     log.info("%s: %s in %.1f min %s", exp.name, record["status"], record["seconds"] / 60, record["error"])
     return record
+
+
+def _not_run(exp: Experiment, run_root: Path, quick: bool, error: str) -> dict:
+    return {"name": exp.name, "status": "failed", "seconds": 0.0,
+            "command": shown_command(exp, run_root, quick), "run_dir": str(run_root / exp.name),
+            "error": error, "provenance": {}}
+
+
+def _check_acyclic(needs: Mapping[str, Sequence[str]]) -> None:
+    """Refuse needs that form a cycle before anything runs (they could never start)."""
+    done: set[str] = set()
+    left = dict(needs)
+    while left:
+        ready = [n for n, ns in left.items() if all(m in done for m in ns)]
+        if not ready:
+            raise ValueError(f"experiments: {sorted(left)} need each other's runs")
+        done.update(ready)
+        for n in ready:
+            del left[n]
 
 
 def _run_all(todo: Sequence[Experiment], run_root: Path, quick: bool, timeout_s: float | None,
              progress: bool, jobs: int) -> dict[str, dict]:
     """Run ``todo`` with up to ``jobs`` at once, in list order, each after the experiments it needs; one
-    whose need failed fails without running."""
+    whose need failed fails without running (unless its own run already finished: it is kept)."""
     names = [e.name for e in todo]
     needs = {e.name: experiment_needs(e, names, quick) for e in todo}
+    _check_acyclic(needs)
     waiting, running, records = list(todo), {}, {}
     with ThreadPoolExecutor(max_workers=jobs) as pool, tqdm(total=len(todo), desc="reproduce",
                                                             disable=not progress) as bar:
         while waiting or running:
-            for exp in list(waiting):
-                if len(running) >= jobs:
-                    break
-                if any(n not in records for n in needs[exp.name]):
-                    continue
-                waiting.remove(exp)
-                failed = [n for n in needs[exp.name] if records[n]["status"] == "failed"]
-                if failed:
-                    records[exp.name] = {"name": exp.name, "status": "failed", "seconds": 0.0,
-                                         "command": shown_command(exp, run_root, quick),
-                                         "error": f"not run: it needs {failed}, which failed",
-                                         "provenance": {}}
-                    bar.update()
-                    continue
-                running[pool.submit(_run_one, exp, run_root, quick, timeout_s)] = exp.name
+            started = True
+            while started and len(running) < jobs:  # rescan: a need failed here can release others
+                started = False
+                for exp in list(waiting):
+                    if len(running) >= jobs:
+                        break
+                    if any(n not in records for n in needs[exp.name]):
+                        continue
+                    waiting.remove(exp)
+                    started = True
+                    failed = [n for n in needs[exp.name] if records[n]["status"] == "failed"]
+                    if failed and not _finished(run_root / exp.name, exp.script):
+                        records[exp.name] = _not_run(exp, run_root, quick,
+                                                     f"not run: it needs {failed}, which failed")
+                        bar.update()
+                        continue
+                    running[pool.submit(_run_one, exp, run_root, quick, timeout_s)] = exp.name
             if not running:
-                if waiting:  # nothing runs and nothing can start: the needs form a cycle
-                    raise ValueError(f"experiments: {[e.name for e in waiting]} need each other's runs")
                 continue
             done, _ = wait(running, return_when=FIRST_COMPLETED)
             for future in done:

@@ -1051,7 +1051,7 @@ def fit(
     schedule: Schedule | str | Mapping | None = None,
     loss: FitLoss | None = None,
     optimizer: str | None = None,
-    light_mode: str = "closed_form",
+    light_mode: str = FitterOptions.light_mode,
     init: Mapping[str, Any] | None = None,
     init_pose: str = "auto",
     progress: bool = True,
