@@ -480,6 +480,22 @@ experiments:
     quick: [experiment=benchmark_tiny, benchmark.num_targets=1, benchmark.init=truth, momo_prt.checkpoint=null]
     report: benchmark.md
     figures: [shape_scatter.png]
+  reconstruction_photometric_restart:
+    title: "Reconstruction, validation split, the photometric stage run twice (a warm restart)"
+    script: reconstruction
+    about: >-
+      The validation run of step 14j with one change, a lead for issue #11 after step 15 found the fits
+      ending short of better minima near the truth: a second photometric stage (300 iterations, the same
+      weights and step size) after the first, so Adam's moments and the decaying step size start again from
+      where the first stage ended (a warm restart), unlike step 14a's one longer stage. Local and MoMo-PRT
+      only. The test split has not seen it.
+    overrides: [experiment=benchmark_ict, "fit.stages=[{name:landmarks,iterations:150,optimise:[rotation,translation,shape,expression],weights:{image:0.0,landmarks:1.0,shape:0.02,expression:0.5,color:0.0}},{name:photometric,iterations:300,optimise:[rotation,translation,shape,expression,color,light],lr_scale:0.5,weights:{image:1.0,landmarks:1.0e-4,shape:5.0e-5,expression:5.0e-3,color:5.0e-5}},{name:photometric_restart,iterations:300,optimise:[rotation,translation,shape,expression,color,light],lr_scale:0.5,weights:{image:1.0,landmarks:1.0e-4,shape:5.0e-5,expression:5.0e-3,color:5.0e-5}}]",
+                "benchmark.methods=[local,momo_prt]", "momo_prt.checkpoint={runs}/train_benchmark/momoprt.safetensors",
+                progress=false]
+    quick: [experiment=benchmark_tiny, benchmark.num_targets=1, momo_prt.checkpoint=null,
+            "fit.stages=[{name:landmarks,iterations:30,optimise:[rotation,translation,shape,expression],weights:{image:0.0,landmarks:1.0,shape:0.5,expression:0.5,color:0.0}},{name:photometric,iterations:30,optimise:[rotation,translation,shape,expression,color,light],lr_scale:0.5},{name:photometric_restart,iterations:30,optimise:[rotation,translation,shape,expression,color,light],lr_scale:0.5}]"]
+    report: benchmark.md
+    figures: [shape_scatter.png]
   reconstruction_albedo_degree3:
     title: "Reconstruction, validation split, a cubic albedo basis"
     script: reconstruction
