@@ -25,6 +25,7 @@ import hashlib
 import json
 import logging
 import math
+import os
 import time
 from collections.abc import Sequence
 from dataclasses import dataclass, field
@@ -376,7 +377,7 @@ def cached_reference_transfers(
     refs, seconds = reference_transfers(model, shapes, bands, kind, vertex_index, bake_options, progress)
     if path is not None:
         path.parent.mkdir(parents=True, exist_ok=True)
-        tmp = path.with_suffix(".tmp")
+        tmp = path.with_name(f".{path.name}.tmp{os.getpid()}")  # one per writer: a cache may be shared
         save_file({**{f"t{i}": r.float().contiguous() for i, r in enumerate(refs)},
                    "seconds": torch.tensor(seconds)}, str(tmp))
         tmp.replace(path)

@@ -35,6 +35,7 @@ import hashlib
 import json
 import logging
 import math
+import os
 import time
 import warnings
 from collections.abc import Sequence
@@ -311,7 +312,7 @@ def _ranking(ts, model, sel, lights, everything, progress, cache_dir) -> dict:
            "all": subset_error(p_train, p_val, list(range(len(everything))), ridge,
                                len(light_names)).tolist()}
     path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = path.with_suffix(".tmp")
+    tmp = path.with_name(f".{path.name}.tmp{os.getpid()}")  # one per writer: a cache may be shared
     tmp.write_text(json.dumps(out))
     tmp.replace(path)
     return out

@@ -927,7 +927,8 @@ def aligned_vertex_errors(vertices: torch.Tensor, reference: torch.Tensor, mask:
                           scale: bool = False) -> torch.Tensor:
     """Per-vertex distances ``(M,)`` (mm) of the masked vertices after rigid (Kabsch) alignment to the
     reference; ``scale=True``: a similarity alignment (uniform scale too), which leaves out the head's size,
-    the part of the shape that a single image at an unknown distance does not show."""
+    the part of the shape that a single image at an unknown distance barely shows (through perspective
+    alone)."""
     v, r = vertices.detach().double()[mask], reference.detach().double()[mask]
     rot, t, c = similarity_transform(v, r, scale=scale)
     return (c * (v @ rot.T) + t - r).norm(dim=-1)
@@ -937,7 +938,7 @@ def size_modes(model, face_mask_v: torch.Tensor) -> list[dict]:
     """Per identity mode, how much of its displacement over the masked vertices is a uniform scale of the mean
     shape about its centroid (``scale_share``, 0-1) and its RMS per unit coefficient with its mean translation
     removed (``rms_mm``): the modes
-    that change the head's size, which one image at an unknown distance does not show. Sorted by
+    that change the head's size, which one image at an unknown distance barely shows. Sorted by
     ``scale_share``, largest first."""
     basis = model.shape_basis.detach().double()[face_mask_v]  # (M, 3, K)
     if basis.shape[-1] == 0:
@@ -1386,7 +1387,8 @@ def benchmark_table(summary: Mapping[str, Any], methods: Sequence[str]) -> str:
     if mode:
         lines += ["", (f"The model's size: identity mode {mode['mode']} is {mode['scale_share']:.0%} a "
                        f"uniform scale of the mean face ({mode['rms_mm']:.2f} mm RMS over the face per unit "
-                       "coefficient); a larger head farther away gives the same landmarks and shading.")]
+                       "coefficient); a larger head farther away gives the same shading, and landmarks that "
+                       "differ only by perspective.")]
     at = summary.get("transfer_at_truth") or {}
     if at:
         lines += ["",
@@ -1718,7 +1720,7 @@ def _benchmark_report(model, targets: TargetSettings, bench: BenchmarkSettings, 
                 f"estimated pose, landmarks + N(0, {targets.landmark_noise_px} px). Shape: RMS over "
                 f"{', '.join(bench.face_regions)} after rigid alignment (rotation and translation; "
                 "size aligned: a uniform scale too, which leaves out the head's size, which one image at "
-                "an unknown distance does not show); image: RMS on the target's face pixels "
+                "an unknown distance barely shows); image: RMS on the target's face pixels "
                 "(linear); light: sphere under light x mean face albedo. Times: medians per fit (landmark "
                 "stage included).")
     made = (f"Fits: {fitting['fits']}, {fitting['made']} made by this run and {fitting['read']} read from "
