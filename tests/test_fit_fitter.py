@@ -398,3 +398,25 @@ def test_schedule_presets_are_the_fit_group_options():
     assert Schedule.coerce("fast") == Schedule.fast() and Schedule.coerce(None) == Schedule.default()
     with pytest.raises(ValueError, match="schedule"):
         Schedule.coerce("slowest")
+
+
+def test_a_step_without_an_image_projects_the_landmark_vertices_alone(model, scene):
+    """A landmark step evaluates the 68 landmark vertices (MorphableModel.vertices_at), not the whole mesh:
+    the same projections, validity, loss and gradients as from the full vertices, batch of two."""
+    fitter = Fitter(model, scene["camera"], batch_size=2)
+    g = torch.Generator().manual_seed(5)
+    fitter.initialise(shape=torch.randn(2, model.num_shape, generator=g, dtype=model.dtype),
+                      expression=0.3 * torch.rand(2, model.num_expression, generator=g, dtype=model.dtype),
+                      translation=torch.tensor([[1.0, -2.0, 3.0], [0.0, 0.0, -5.0]], dtype=model.dtype))
+    lms = scene["landmarks"][None].expand(2, -1, -1)
+    step = fitter(landmarks=lms)
+    uv, valid = fitter.project_landmarks(fitter.vertices(), fitter.camera())
+    assert torch.allclose(step.landmarks, uv, atol=1e-5) and torch.equal(step.landmarks_valid, valid)
+    step.total.backward()
+    grad = fitter.shape.grad.clone()
+    fitter.zero_grad()
+    full = fitter(landmarks=lms, render_image=True, target=torch.zeros(2, SIZE, SIZE, 3, dtype=model.dtype),
+                  weights={"image": 0.0})
+    assert torch.allclose(full.total, step.total, rtol=1e-5)
+    full.total.backward()
+    assert torch.allclose(fitter.shape.grad, grad, rtol=1e-4, atol=1e-7)

@@ -696,7 +696,12 @@ class Fitter(nn.Module):
     def project_landmarks(self, vertices: torch.Tensor, camera: Camera) -> tuple[torch.Tensor, torch.Tensor]:
         """``(B, 68, 2)`` projected landmarks and ``(B, 68)`` validity (on the model, in front of the
         camera)."""
-        pts = vertices[:, self.landmark_index]
+        return self._project(vertices[:, self.landmark_index], camera)
+
+    def _project(self, pts: torch.Tensor, camera: Camera) -> tuple[torch.Tensor, torch.Tensor]:
+        """:meth:`project_landmarks` of the ``(B, 68, 3)`` landmark vertices themselves."""
+        if pts.shape[0] != self.batch_size:
+            pts = pts.expand(self.batch_size, -1, -1)
         pc = camera.world_to_camera(pts)
         z = pc[..., 2:3]
         near = max(camera.near, 1e-6)
@@ -768,13 +773,18 @@ class Fitter(nn.Module):
         """
         wts = dict(self.loss.weights)
         wts.update(weights or {})
+        image_on = wts.get("image", 0.0) != 0.0 and target is not None
+        do_render = image_on if render_image is None else (render_image or image_on)
+        bsz = self.batch_size
         with record_function(STEP_STAGES["model"]):
             cam = self.camera()
-            verts = self.vertices()
-            bsz = self.batch_size
-            if verts.shape[0] != bsz:
-                verts = verts.expand(bsz, -1, -1)
-            uv, lm_valid = self.project_landmarks(verts, cam)
+            if do_render:
+                verts = self.vertices()
+                uv, lm_valid = self.project_landmarks(verts.expand(bsz, -1, -1), cam)
+            else:  # a step without an image needs the landmark vertices alone
+                verts = None
+                uv, lm_valid = self._project(self.model.vertices_at(self.landmark_index, self.shape,
+                                                                    self.expression_values()), cam)
         vis = lm_valid
         if landmarks is not None:
             lmt = landmarks if landmarks.dim() == 3 else landmarks.unsqueeze(0)
@@ -788,14 +798,13 @@ class Fitter(nn.Module):
         if target is not None:
             target = _as_batch_image(target)
             check_tensor(target, (bsz if target.shape[0] != 1 else 1, cam.height, cam.width, 3), "target")
-            target = target.to(verts.dtype).expand(bsz, -1, -1, -1)
-        image_on = wts.get("image", 0.0) != 0.0 and target is not None
-        do_render = image_on if render_image is None else (render_image or image_on)
+            target = target.to(self.model.dtype).expand(bsz, -1, -1, -1)
         image = mask = pixel_weight_img = light = None
-        with record_function(STEP_STAGES["model"]):
-            albedo = self.albedo()
         if do_render:
-            image, mask, pixel_weight_img, light = self._render(verts, cam, albedo, target, pixel_mask)
+            with record_function(STEP_STAGES["model"]):
+                albedo = self.albedo()
+            image, mask, pixel_weight_img, light = self._render(verts.expand(bsz, -1, -1), cam, albedo,
+                                                                target, pixel_mask)
         elif self.light_mode == "optimise":
             light = self.light
         coeffs = {"shape": self.shape, "expression": self.expression_values(), "color": self.color}

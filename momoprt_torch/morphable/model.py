@@ -217,6 +217,28 @@ class MorphableModel(nn.Module):
             verts = verts + (e.to(self.dtype) @ flat.transpose(0, 1)).reshape(e.shape[0], -1, 3)
         return verts
 
+    def vertices_at(self, index: torch.Tensor, shape: torch.Tensor | None = None,
+                    expression: torch.Tensor | None = None) -> torch.Tensor:
+        """The vertices ``index`` ``(N,)`` only, ``(B, N, 3)``: the same rows as :meth:`forward` at a fraction
+        of its cost (a landmark fit needs 68 of the model's vertices, not all of them).
+
+        Example:
+            >>> from momoprt_torch import load_model
+            >>> m = load_model("synthetic", resolution=16)
+            >>> s = torch.randn(2, m.num_shape, dtype=m.dtype)
+            >>> idx = m.landmarks.clamp_min(0)
+            >>> bool(torch.allclose(m.vertices_at(idx, s), m(s)[:, idx]))
+            True
+        """
+        idx = torch.as_tensor(index, dtype=torch.long, device=self.device).reshape(-1)
+        s = self._coeffs(shape, self.num_shape, "shape", None)
+        e = self._coeffs(expression, self.num_expression, "expression", None if s is None else s.shape[0])
+        verts = linear_combination(self.mean[idx], self.shape_basis[idx], s)
+        if e is not None:
+            flat = self.expression_basis[idx].reshape(idx.numel() * 3, -1)[:, : e.shape[-1]]
+            verts = verts + (e.to(self.dtype) @ flat.transpose(0, 1)).reshape(e.shape[0], -1, 3)
+        return verts
+
     def albedo(self, color: torch.Tensor | None = None, clamp: bool = False) -> torch.Tensor:
         """Per-vertex albedo in linear RGB, ``(B, V, 3)``, from colour coefficients ``(B, Kc')``.
 
