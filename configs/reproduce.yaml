@@ -496,6 +496,20 @@ experiments:
             "fit.stages=[{name:landmarks,iterations:30,optimise:[rotation,translation,shape,expression],weights:{image:0.0,landmarks:1.0,shape:0.5,expression:0.5,color:0.0}},{name:photometric,iterations:30,optimise:[rotation,translation,shape,expression,color,light],lr_scale:0.5},{name:photometric_restart,iterations:30,optimise:[rotation,translation,shape,expression,color,light],lr_scale:0.5}]"]
     report: benchmark.md
     figures: [shape_scatter.png]
+  reconstruction_rerun:
+    title: "Reconstruction, validation split, step 14j refitted from scratch (the fits' sensitivity to rounding)"
+    script: reconstruction
+    about: >-
+      The validation run of step 14j (the current defaults) refitted from scratch, landmark fits included,
+      with code whose landmark steps evaluate the 68 landmark vertices alone (issue #16): the same
+      arithmetic in another order, so the landmark fits differ from step 14j's by float rounding (about
+      1e-7 in their coefficients) and nothing else. The per-target changes against step 14j are the noise
+      floor of a comparison of two validation runs. Local and MoMo-PRT only. The test split has not seen it.
+    overrides: [experiment=benchmark_ict, "benchmark.methods=[local,momo_prt]",
+                "momo_prt.checkpoint={runs}/train_benchmark/momoprt.safetensors", progress=false]
+    quick: [experiment=benchmark_tiny, benchmark.num_targets=1, momo_prt.checkpoint=null]
+    report: benchmark.md
+    figures: [shape_scatter.png]
   reconstruction_albedo_degree3:
     title: "Reconstruction, validation split, a cubic albedo basis"
     script: reconstruction
