@@ -996,7 +996,7 @@ def evaluate_fit(model, result, target: Mapping[str, Any], face_mask_v: torch.Te
     ref = truth_vertices(model, truth)
     verts = model.mean.detach() if result is None else result.vertices[0]
     err = aligned_vertex_errors(verts, ref, face_mask_v)
-    out = {"shape": float(err.square().mean().sqrt()), "shape_mean_distance": float(err.mean()),
+    out = {"shape": _rms(err), "shape_mean_distance": float(err.mean()),
            "shape_similarity": _rms(aligned_vertex_errors(verts, ref, face_mask_v, scale=True))}
     if result is not None:
         out["seconds"] = float(result.timings["total_s"])
@@ -1172,6 +1172,8 @@ def fit_target(model, camera, target: Mapping[str, Any], out_dir: str | Path, *,
 
     Returns ``{"target": name, <method>: metrics, ...}`` plus the target's light hardness / albedo kind and
     ``fits_read``, the fits found on disk instead of made."""
+    if init_from not in FIT_INITS:
+        raise ValueError(f"init_from: expected one of {FIT_INITS}, got {init_from!r}")
     out_dir = Path(out_dir)
     out_dir.mkdir(parents=True, exist_ok=True)
     lm_schedule, photo_schedule = split_schedule(schedule, loss)
@@ -1195,8 +1197,6 @@ def fit_target(model, camera, target: Mapping[str, Any], out_dir: str | Path, *,
         metrics["init"] = _init_to_json(result_init(res))
         m = fits.store("landmarks", metrics, err)
     row["landmarks"] = m = _with_similarity_error(model, m, target, face_mask_v)
-    if init_from not in FIT_INITS:
-        raise ValueError(f"init_from: expected one of {FIT_INITS}, got {init_from!r}")
     init = (_init_from_json(m["init"], model.dtype) if init_from == "landmarks"
             else truth_init(truth, model.dtype))
     lm_seconds, lm_cpu = m["seconds"], m["cpu_seconds"]

@@ -780,7 +780,7 @@ class Fitter(nn.Module):
             cam = self.camera()
             if do_render:
                 verts = self.vertices()
-                uv, lm_valid = self.project_landmarks(verts.expand(bsz, -1, -1), cam)
+                uv, lm_valid = self.project_landmarks(verts, cam)
             else:  # a step without an image needs the landmark vertices alone
                 verts = None
                 uv, lm_valid = self._project(self.model.vertices_at(self.landmark_index, self.shape,

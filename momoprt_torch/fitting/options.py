@@ -22,7 +22,7 @@ Example:
 from __future__ import annotations
 
 from collections.abc import Mapping
-from dataclasses import asdict, dataclass, field, fields
+from dataclasses import dataclass, field
 from typing import Any, Optional
 
 from ..checks import check_number, coerce_settings
@@ -150,9 +150,3 @@ class FitterOptions:
     def coerce(cls, value: FitterOptions | Mapping | None) -> FitterOptions:
         """From itself, a mapping of options (a misspelt key is an error naming it) or ``None``."""
         return coerce_settings(cls, value, "fitter")
-
-    def to_kwargs(self) -> dict[str, Any]:
-        """The keyword arguments of :class:`~momoprt_torch.fitting.Fitter` (nested options as mappings)."""
-        out = {f.name: getattr(self, f.name) for f in fields(self)}
-        out["illumination"], out["full_prt"] = asdict(self.illumination), asdict(self.full_prt)
-        return out

@@ -209,13 +209,7 @@ class MorphableModel(nn.Module):
         Returns:
             ``(B, V, 3)`` vertices in millimetres.
         """
-        s = self._coeffs(shape, self.num_shape, "shape", None)
-        e = self._coeffs(expression, self.num_expression, "expression", None if s is None else s.shape[0])
-        verts = linear_combination(self.mean, self.shape_basis, s)
-        if e is not None:
-            flat = self.expression_basis.reshape(self.num_vertices * 3, -1)[:, : e.shape[-1]]
-            verts = verts + (e.to(self.dtype) @ flat.transpose(0, 1)).reshape(e.shape[0], -1, 3)
-        return verts
+        return self._vertices(self.mean, self.shape_basis, self.expression_basis, shape, expression)
 
     def vertices_at(self, index: torch.Tensor, shape: torch.Tensor | None = None,
                     expression: torch.Tensor | None = None) -> torch.Tensor:
@@ -231,11 +225,17 @@ class MorphableModel(nn.Module):
             True
         """
         idx = torch.as_tensor(index, dtype=torch.long, device=self.device).reshape(-1)
+        return self._vertices(self.mean[idx], self.shape_basis[idx], self.expression_basis[idx], shape,
+                              expression)
+
+    def _vertices(self, mean: torch.Tensor, shape_basis: torch.Tensor, expression_basis: torch.Tensor,
+                  shape: torch.Tensor | None, expression: torch.Tensor | None) -> torch.Tensor:
+        """:meth:`forward` on the rows ``mean (N, 3)`` and bases ``(N, 3, K)`` of some (or all) vertices."""
         s = self._coeffs(shape, self.num_shape, "shape", None)
         e = self._coeffs(expression, self.num_expression, "expression", None if s is None else s.shape[0])
-        verts = linear_combination(self.mean[idx], self.shape_basis[idx], s)
+        verts = linear_combination(mean, shape_basis, s)
         if e is not None:
-            flat = self.expression_basis[idx].reshape(idx.numel() * 3, -1)[:, : e.shape[-1]]
+            flat = expression_basis.reshape(mean.shape[0] * 3, -1)[:, : e.shape[-1]]
             verts = verts + (e.to(self.dtype) @ flat.transpose(0, 1)).reshape(e.shape[0], -1, 3)
         return verts
 

@@ -444,10 +444,10 @@ def _writer_alive(tmp: str) -> bool:
         return False
     try:
         os.kill(pid, 0)
-    except ProcessLookupError:
+    except PermissionError:  # another user's live process
+        return True
+    except (OSError, OverflowError):  # ProcessLookupError: it is gone
         return False
-    except (PermissionError, OverflowError, OSError) as err:
-        return isinstance(err, PermissionError)  # another user's live process
     return True
 
 
