@@ -502,8 +502,8 @@ experiments:
     about: >-
       The validation run of step 14j (the current defaults) refitted from scratch, landmark fits included,
       with code whose landmark steps evaluate the 68 landmark vertices alone (issue #16): the same
-      arithmetic in another order, so the landmark fits differ from step 14j's by float rounding (about
-      1e-7 in their coefficients) and nothing else. The per-target changes against step 14j are the noise
+      arithmetic in another order, so the landmark fits differ from step 14j's by float rounding and
+      nothing else (their mean shape error is the same to the digits shown). The per-target changes against step 14j are the noise
       floor of a comparison of two validation runs. Local and MoMo-PRT only. The test split has not seen it.
     overrides: [experiment=benchmark_ict, "benchmark.methods=[local,momo_prt]",
                 "momo_prt.checkpoint={runs}/train_benchmark/momoprt.safetensors", progress=false]
